@@ -1,0 +1,250 @@
+"""The energy regressor: one linear equation per sample, d = A theta, solved in closed form.
+
+Energy balance between two times ta < tb (seed convention, REFERENCE.md section 1):
+
+    H(tb) - H(ta) + a5 int q1d^2 + a6 int q2d^2 = int v q1d,
+
+linear in theta = (a1..a6). `"cumulative"` rows take ta = t0 for every sample (the seed);
+`"windowed"` rows take ta = tb - window, which keeps rows from sharing one error at t0 and so
+are less correlated. With a zero-order-hold input the power integral is exact from the angles.
+
+The work for one trajectory is written once and `jax.vmap`-ed over a batch; `jax.jit` sits at
+the public entry points. A batch can also be sharded across devices (`shard_batch`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._lstsq import LstsqSolution, check_identifiable, solve_lstsq
+from ._model import PARAM_NAMES, FurutaParams, energy_basis
+from ._quadrature import Rule, interval_integrals
+from ._trajectory import Trajectory, stack
+
+Rows = Literal["cumulative", "windowed"]
+
+
+def energy_rows(
+    traj: Trajectory,
+    rows: Rows = "cumulative",
+    window: int = 200,
+    quadrature: Rule | None = None,
+) -> tuple[Float[Array, "rows 6"], Float[Array, " rows"], Float[Array, " rows"]]:
+    """Regressor rows (A, d, weights) of one trajectory with velocities, in the seed convention.
+
+    **Arguments:**
+
+    - `traj`: a single (unbatched) trajectory with `qd`; any convention.
+    - `rows`: "cumulative" (from t0, the seed's) or "windowed" (`window` samples long).
+    - `quadrature`: "trapezoid" (the seed's), "cubic" or "interval" (see `sysid_jax._quadrature`);
+      default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
+
+    **Returns:** `A` (rows, 6), `d` (rows,), and `weights` (rows,): 1 for real rows, 0 for rows
+    touching padding. With cumulative rows there are time-1 rows, with windowed time-window.
+    """
+    if traj.qd is None:
+        raise ValueError(
+            "the energy regressor needs velocities: estimate them first "
+            "(sysid_jax.estimate_velocities) or pass `velocity=` to fit_energy."
+        )
+    if traj.batch_shape:
+        raise ValueError("`energy_rows` takes one trajectory; use jax.vmap for a batch.")
+    tr = traj.to_seed()
+    if quadrature is None:
+        quadrature = "interval"
+    valid = tr.valid()
+    n_valid = jnp.sum(valid)
+    inc = interval_integrals(tr.t, tr.q, tr.qd, tr.v, tr.hold, quadrature, n_valid)
+    inc = inc * valid[1:, None]
+    cum = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(inc, axis=0)], axis=0)
+    basis = energy_basis(tr.q, tr.qd)  # (n, 4)
+    # Columns of the cumulative balance at every sample: [H basis, int q1d^2, int q2d^2].
+    C = jnp.concatenate([basis, cum[:, 1:]], axis=1)
+    P = cum[:, 0]
+    if rows == "cumulative":
+        A = C[1:] - C[:1]
+        d = P[1:] - P[0]
+        w = valid[1:].astype(A.dtype)
+    elif rows == "windowed":
+        if not 0 < window < tr.n_samples:
+            raise ValueError(
+                f"`window` must be between 1 and the number of samples - 1 "
+                f"({tr.n_samples - 1}), got {window}."
+            )
+        A = C[window:] - C[:-window]
+        d = P[window:] - P[:-window]
+        w = valid[window:].astype(A.dtype)
+    else:
+        raise ValueError(f"`rows` must be 'cumulative' or 'windowed', got {rows!r}.")
+    return A, d, w
+
+
+class EnergyFit(eqx.Module):
+    """Result of the energy fit.
+
+    **Fields:**
+
+    - `params`: identified `FurutaParams` (seed convention); batched for independent fits.
+    - `solution`: the least-squares solution: `theta`, `covariance` (plain OLS formula, which
+      ignores the correlation of cumulative rows, so it is optimistic), `residual_rms`,
+      `condition_number` (of the column-scaled regressor), singular values and directions.
+    - `rows`, `quadrature`: how the regressor was built. `joint`: one fit over all experiments.
+    """
+
+    params: FurutaParams
+    solution: LstsqSolution
+    rows: str = eqx.field(static=True)
+    quadrature: str = eqx.field(static=True)
+    joint: bool = eqx.field(static=True)
+
+    @property
+    def theta(self) -> Float[Array, "*batch 6"]:
+        return self.solution.theta
+
+    def diagnostics(self) -> dict:
+        """JSON-ready summary (condition number, residual RMS, rows, standard deviations)."""
+        sol = self.solution
+        std = np.sqrt(np.clip(np.diagonal(np.asarray(sol.covariance), axis1=-2, axis2=-1), 0, None))
+        return {
+            "condition_number": np.asarray(sol.condition_number).tolist(),
+            "residual_rms": np.asarray(sol.residual_rms).tolist(),
+            "n_rows": np.asarray(sol.n_rows).astype(int).tolist(),
+            "std_ols": std.tolist(),
+            "rows": self.rows,
+            "quadrature": self.quadrature,
+            "joint": self.joint,
+        }
+
+
+@eqx.filter_jit
+def _fit_batch(batch: Trajectory, rows, window, quadrature, joint):
+    A, d, w = jax.vmap(lambda tr: energy_rows(tr, rows, window, quadrature))(batch)
+    if joint:
+        return solve_lstsq(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
+    return jax.vmap(solve_lstsq)(A, d, w)
+
+
+def _as_batch(data: Trajectory | Sequence[Trajectory]) -> Trajectory:
+    if isinstance(data, Trajectory):
+        return data if data.batch_shape else jax.tree_util.tree_map(lambda x: x[None], data)
+    return stack(list(data))
+
+
+def fit_energy(
+    data: Trajectory | Sequence[Trajectory],
+    *,
+    joint: bool = True,
+    rows: Rows = "cumulative",
+    window: int = 200,
+    quadrature: Rule | None = None,
+    velocity: str | None = "savgol",
+    velocity_options: dict | None = None,
+    warn_condition: float = 1e6,
+    max_condition: float = 1e12,
+) -> EnergyFit:
+    """Identify the six parameters with the energy method.
+
+    **Arguments:**
+
+    - `data`: one `Trajectory`, a batched one, or a list of experiments of one rig (possibly
+      of different lengths: they are padded and masked).
+    - `joint`: True fits one parameter set to all experiments; False fits each independently
+      (a batch of results, computed with `jax.vmap`).
+    - `rows`, `window`, `quadrature`: see `energy_rows`.
+    - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
+      velocities (`sysid_jax.estimate_velocities`); None to require velocities.
+    - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
+      which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
+      the parameter combinations the data cannot determine.
+
+    **Returns:** an `EnergyFit`, parameters in the seed convention whatever the data's.
+    """
+    batch = _as_batch(data)
+    estimated = batch.qd is None
+    if estimated:
+        if velocity is None:
+            raise ValueError("the data has no velocities and `velocity=None` was given.")
+        from ._signals import estimate_velocities
+
+        batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
+    if batch.n_samples < 7:
+        raise ValueError(
+            f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
+        )
+    # The interval rule reads the angle change over each sample interval; with quantised angles
+    # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
+    # velocities are integrated with the four-point rule instead.
+    quad = quadrature or ("cubic" if estimated else "interval")
+    sol = _fit_batch(batch, rows, window, quad, joint)
+    if not joint:
+        real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
+        if not real.all():
+            sol = jax.tree_util.tree_map(lambda x: x[real], sol)
+    check_identifiable(
+        sol,
+        warn_condition=warn_condition,
+        max_condition=max_condition,
+        hint="Excite the rig more: a larger input, and a pendulum that swings.",
+    )
+    return EnergyFit(FurutaParams.from_vector(sol.theta), sol, rows, quad, joint)
+
+
+def fit_energy_seed(traj: Trajectory) -> np.ndarray:
+    """The seed's algorithm in plain NumPy (cumulative rows, trapezoid rule, `lstsq`).
+
+    The baseline for tests and benchmarks; one unbatched trajectory with velocities.
+    """
+    tr = traj.to_seed()
+    t, q, qd, v = (np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v))
+    s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
+    w1, w2 = qd[:, 0], qd[:, 1]
+    from scipy.integrate import cumulative_trapezoid
+
+    basis = np.stack([0.5 * w1**2, 0.5 * (s**2 * w1**2 + w2**2), c * w1 * w2, 9.81 * c], 1)
+    A = np.column_stack([
+        basis - basis[0],
+        cumulative_trapezoid(w1**2, t, initial=0.0),
+        cumulative_trapezoid(w2**2, t, initial=0.0),
+    ])
+    d = cumulative_trapezoid(v * w1, t, initial=0.0)
+    theta, *_ = np.linalg.lstsq(A[1:], d[1:], rcond=None)
+    return theta
+
+
+def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
+    """Place a batch across devices along its leading axis with `jax.sharding`.
+
+    The batch is padded (with fully masked copies of its last experiment) to a multiple of
+    the device count. Returns the sharded batch and the number of real experiments; the fit
+    functions take the sharded batch unchanged and XLA partitions the work.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices() if devices is None else list(devices)
+    if len(batch.batch_shape) != 1:
+        raise ValueError("`shard_batch` needs a Trajectory with exactly one batch axis.")
+    n = batch.batch_shape[0]
+    n_dev = len(devices)
+    pad = (-n) % n_dev
+    mask = batch.valid()
+    if pad:
+        rep = lambda x: None if x is None else jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)])  # noqa: E731
+        mask = jnp.concatenate([mask, jnp.zeros((pad, batch.n_samples), bool)])
+        batch = Trajectory(rep(batch.t), rep(batch.q), rep(batch.v), rep(batch.qd), mask,
+                           batch.hold, batch.convention)
+    else:
+        batch = Trajectory(batch.t, batch.q, batch.v, batch.qd, mask, batch.hold, batch.convention)
+    mesh = Mesh(np.array(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.device_put(batch, sharding), n
+
+
+__all__ = ["EnergyFit", "energy_rows", "fit_energy", "fit_energy_seed", "shard_batch",
+           "PARAM_NAMES"]

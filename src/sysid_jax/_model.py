@@ -1,0 +1,303 @@
+"""The Furuta pendulum model: six base parameters, the energy and the equations of motion.
+
+Everything in the package (simulator, energy regressor, shooting fit) reads the physics from
+this one module, so that a simulator and an estimator can never disagree about a sign.
+
+Convention (the *seed* convention, see `Convention` for data in other conventions): q1 is the arm
+angle, q2 the pendulum angle with q2 = 0 upright, both in radians; the input v is the motor
+voltage; positive v accelerates q1 positively. All six parameters are divided by the motor gain
+k (torque per volt), so the input power is v * q1dot.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+#: Gravitational acceleration [m/s^2] used everywhere in the package.
+G = 9.81
+
+#: Names of the six base parameters, in the seed's order.
+PARAM_NAMES: tuple[str, ...] = (
+    "arm_inertia",
+    "pendulum_inertia",
+    "coupling",
+    "gravity_moment",
+    "arm_damping",
+    "pendulum_damping",
+)
+
+#: Units of the six base parameters (k is the motor gain in N m / V).
+PARAM_UNITS: tuple[str, ...] = (
+    "kg m^2 / (N m/V)",
+    "kg m^2 / (N m/V)",
+    "kg m^2 / (N m/V)",
+    "kg m / (N m/V)",
+    "N m s / (N m/V)",
+    "N m s / (N m/V)",
+)
+
+
+class FurutaParams(eqx.Module):
+    """The six base parameters of the Furuta pendulum, each divided by the motor gain k.
+
+    Every field is a JAX scalar (or an array with a common leading batch shape, for a batch of
+    rigs). Construct from a vector with `FurutaParams.from_vector`, from physical quantities with
+    `from_physical`, or take the QUBE-Servo 2 preset `qube_servo2()`.
+
+    **Fields** (seed convention, q2 = 0 upright):
+
+    - `arm_inertia`: (J_arm + m_p L_r^2) / k, multiplies 1/2 q1d^2 in the energy.
+    - `pendulum_inertia`: J_p,pivot / k, multiplies 1/2 (sin^2 q2 q1d^2 + q2d^2).
+    - `coupling`: m_p L_r l_c / k, multiplies cos q2 q1d q2d.
+    - `gravity_moment`: m_p l_c / k, multiplies g cos q2.
+    - `arm_damping`: (b_1 + k_t k_m / R_m) / k: viscous friction and back-EMF together.
+    - `pendulum_damping`: b_2 / k.
+    """
+
+    arm_inertia: Float[Array, "*rigs"]
+    pendulum_inertia: Float[Array, "*rigs"]
+    coupling: Float[Array, "*rigs"]
+    gravity_moment: Float[Array, "*rigs"]
+    arm_damping: Float[Array, "*rigs"]
+    pendulum_damping: Float[Array, "*rigs"]
+
+    def __init__(
+        self,
+        arm_inertia: ArrayLike,
+        pendulum_inertia: ArrayLike,
+        coupling: ArrayLike,
+        gravity_moment: ArrayLike,
+        arm_damping: ArrayLike,
+        pendulum_damping: ArrayLike,
+    ):
+        self.arm_inertia = jnp.asarray(arm_inertia, dtype=float)
+        self.pendulum_inertia = jnp.asarray(pendulum_inertia, dtype=float)
+        self.coupling = jnp.asarray(coupling, dtype=float)
+        self.gravity_moment = jnp.asarray(gravity_moment, dtype=float)
+        self.arm_damping = jnp.asarray(arm_damping, dtype=float)
+        self.pendulum_damping = jnp.asarray(pendulum_damping, dtype=float)
+
+    @classmethod
+    def from_vector(cls, theta: Float[ArrayLike, "*rigs 6"]) -> FurutaParams:
+        """Build from a vector `theta` in the seed's order (`PARAM_NAMES`)."""
+        theta = jnp.asarray(theta, dtype=float)
+        if theta.shape[-1:] != (6,):
+            raise ValueError(
+                f"`theta` must have a last axis of length 6 (the parameters {PARAM_NAMES}), "
+                f"got shape {theta.shape}."
+            )
+        return cls(*(theta[..., i] for i in range(6)))
+
+    def to_vector(self) -> Float[Array, "*rigs 6"]:
+        """The parameters as a vector in the seed's order (`PARAM_NAMES`)."""
+        return jnp.stack(
+            [
+                self.arm_inertia,
+                self.pendulum_inertia,
+                self.coupling,
+                self.gravity_moment,
+                self.arm_damping,
+                self.pendulum_damping,
+            ],
+            axis=-1,
+        )
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain Python floats keyed by parameter name (for printing and JSON)."""
+        vec = np.asarray(self.to_vector())
+        if vec.ndim != 1:
+            raise ValueError("`as_dict` needs the parameters of a single rig, not a batch.")
+        return {name: float(x) for name, x in zip(PARAM_NAMES, vec)}
+
+
+def energy_basis(
+    q: Float[ArrayLike, "*time 2"], qd: Float[ArrayLike, "*time 2"]
+) -> Float[Array, "*time 4"]:
+    """The four functions of the state that the energy is linear in.
+
+    H = theta[:4] . energy_basis(q, qd), seed convention (q2 = 0 upright).
+    """
+    q = jnp.asarray(q)
+    qd = jnp.asarray(qd)
+    s = jnp.sin(q[..., 1])
+    c = jnp.cos(q[..., 1])
+    w1 = qd[..., 0]
+    w2 = qd[..., 1]
+    return jnp.stack(
+        [0.5 * w1**2, 0.5 * (s**2 * w1**2 + w2**2), c * w1 * w2, G * c],
+        axis=-1,
+    )
+
+
+def energy(
+    params: FurutaParams, q: Float[ArrayLike, "*time 2"], qd: Float[ArrayLike, "*time 2"]
+) -> Float[Array, "*time"]:
+    """Total energy H(q, qd) divided by the motor gain, in J / (N m/V)."""
+    return energy_basis(q, qd) @ params.to_vector()[:4]
+
+
+def accelerations(
+    params: FurutaParams,
+    q: Float[ArrayLike, "2"],
+    qd: Float[ArrayLike, "2"],
+    v: Float[ArrayLike, ""],
+    arm_torque: Float[ArrayLike, ""] = 0.0,
+    pendulum_torque: Float[ArrayLike, ""] = 0.0,
+) -> Float[Array, "2"]:
+    """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations.
+
+    `arm_torque` and `pendulum_torque` are extra generalised forces (already divided by k), the
+    hook through which model extensions (friction, springs, ...) enter.
+    """
+    a1, a2, a3, a4, a5, a6 = (
+        params.arm_inertia,
+        params.pendulum_inertia,
+        params.coupling,
+        params.gravity_moment,
+        params.arm_damping,
+        params.pendulum_damping,
+    )
+    s = jnp.sin(q[1])
+    c = jnp.cos(q[1])
+    w1, w2 = qd[0], qd[1]
+    m11 = a1 + a2 * s**2
+    m12 = a3 * c
+    m22 = a2
+    f1 = v - a5 * w1 - 2.0 * a2 * s * c * w1 * w2 + a3 * s * w2**2 + arm_torque
+    f2 = -a6 * w2 + a2 * s * c * w1**2 + a4 * G * s + pendulum_torque
+    # The 2x2 mass matrix is symmetric positive definite for physical parameters; Cramer's rule
+    # is exact and cheaper than a general solve inside the ODE right-hand side.
+    det = m11 * m22 - m12**2
+    return jnp.stack([(m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det])
+
+
+class PhysicalParams(NamedTuple):
+    """Physical quantities recovered from the base parameters (SI units; None where unknown)."""
+
+    motor_gain: float
+    arm_inertia_total: float
+    pendulum_inertia_pivot: float
+    pendulum_mass_times_com: float
+    pendulum_mass_arm_com: float
+    pendulum_damping: float
+    arm_damping_total: float
+    arm_length: float | None
+    arm_viscous_friction: float | None
+    pendulum_mass: float | None
+    pendulum_com: float | None
+
+
+def from_physical(
+    *,
+    pendulum_mass: float,
+    arm_length: float,
+    pendulum_length: float,
+    arm_inertia: float,
+    kt: float,
+    km: float,
+    Rm: float,
+    pendulum_com: float | None = None,
+    pendulum_inertia: float | None = None,
+    arm_viscous_friction: float = 0.0,
+    pendulum_viscous_friction: float = 0.0,
+) -> FurutaParams:
+    """Base parameters from physical quantities (SI units), voltage-driven DC motor.
+
+    The motor gain is k = kt / Rm (torque per volt at stall); back-EMF adds km to the arm damping.
+
+    **Arguments:**
+
+    - `pendulum_mass`: m_p [kg].
+    - `arm_length`: L_r, motor axis to pendulum pivot [m].
+    - `pendulum_length`: L_p [m]; with the defaults below the pendulum is a uniform rod.
+    - `arm_inertia`: J_arm, the arm alone about the motor axis [kg m^2].
+    - `kt`, `km`, `Rm`: torque constant [N m/A], back-EMF constant [V s/rad], resistance [ohm].
+    - `pendulum_com`: l_c, pivot to centre of mass [m]; default L_p / 2.
+    - `pendulum_inertia`: J_p about the pivot [kg m^2]; default m_p L_p^2 / 3.
+    - `arm_viscous_friction`, `pendulum_viscous_friction`: b_1, b_2 [N m s/rad].
+    """
+    for name, value in (("pendulum_mass", pendulum_mass), ("arm_length", arm_length),
+                        ("pendulum_length", pendulum_length), ("kt", kt), ("Rm", Rm)):
+        if not value > 0:
+            raise ValueError(f"`{name}` must be positive, got {value}.")
+    lc = pendulum_length / 2 if pendulum_com is None else pendulum_com
+    jp = pendulum_mass * pendulum_length**2 / 3 if pendulum_inertia is None else pendulum_inertia
+    k = kt / Rm
+    return FurutaParams(
+        arm_inertia=(arm_inertia + pendulum_mass * arm_length**2) / k,
+        pendulum_inertia=jp / k,
+        coupling=pendulum_mass * arm_length * lc / k,
+        gravity_moment=pendulum_mass * lc / k,
+        arm_damping=arm_viscous_friction / k + km,
+        pendulum_damping=pendulum_viscous_friction / k,
+    )
+
+
+def to_physical(
+    params: FurutaParams,
+    *,
+    kt: float,
+    Rm: float,
+    km: float | None = None,
+) -> PhysicalParams:
+    """Physical quantities that the base parameters determine, given the motor constants.
+
+    With kt and Rm the gain k = kt/Rm undoes the scaling. The arm length follows from
+    coupling / gravity_moment; with km the arm's viscous friction separates from back-EMF
+    (without current measurement the data cannot do this on its own). The pendulum mass and
+    centre of mass separate only for a uniform rod (J_p = m_p L_p^2/3 = 4/3 m_p l_c^2); they are
+    reported under that assumption.
+    """
+    p = params.as_dict()
+    k = kt / Rm
+    lr = p["coupling"] / p["gravity_moment"] if p["gravity_moment"] != 0 else None
+    # Uniform rod: J_p = 4/3 m l_c^2 and m l_c known, so l_c = 3/4 J_p / (m l_c).
+    mlc = p["gravity_moment"] * k
+    jp = p["pendulum_inertia"] * k
+    lc = 0.75 * jp / mlc if mlc > 0 else None
+    return PhysicalParams(
+        motor_gain=k,
+        arm_inertia_total=p["arm_inertia"] * k,
+        pendulum_inertia_pivot=jp,
+        pendulum_mass_times_com=mlc,
+        pendulum_mass_arm_com=p["coupling"] * k,
+        pendulum_damping=p["pendulum_damping"] * k,
+        arm_damping_total=p["arm_damping"] * k,
+        arm_length=lr,
+        arm_viscous_friction=None if km is None else (p["arm_damping"] - km) * k,
+        pendulum_mass=None if lc is None else mlc / lc,
+        pendulum_com=lc,
+    )
+
+
+def qube_servo2() -> FurutaParams:
+    """Nominal QUBE-Servo 2 parameters (seed convention), from Quanser's published values.
+
+    Rm 8.4 ohm, kt = km 0.042; arm 0.095 kg, 0.085 m (J about its pivot m L^2 / 12 as in
+    Quanser's workbook); pendulum 0.024 kg, 0.129 m, a uniform rod pivoting at its end.
+    Published damping values disagree by more than 10x between sources, so the viscous friction
+    here (arm 5e-4, pendulum 3e-5 N m s/rad) is a plausible placeholder, not a measured value.
+    """
+    return from_physical(
+        pendulum_mass=0.024,
+        arm_length=0.085,
+        pendulum_length=0.129,
+        arm_inertia=0.095 * 0.085**2 / 12,
+        kt=0.042,
+        km=0.042,
+        Rm=8.4,
+        arm_viscous_friction=5e-4,
+        pendulum_viscous_friction=3e-5,
+    )
+
+
+def natural_frequency(params: FurutaParams) -> float:
+    """Small-oscillation frequency of the hanging pendulum with the arm held [rad/s]."""
+    p = params.as_dict()
+    return math.sqrt(p["gravity_moment"] * G / p["pendulum_inertia"])
