@@ -1,0 +1,46 @@
+"""Shared problems and comparison helpers for the tests."""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import sysid_jax as sj
+from sysid_jax import _excitation as excitation
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "furuta_macstepien"
+COUNTS_PER_REV = 2048
+QSTEP = 2 * np.pi / COUNTS_PER_REV
+
+
+def tree_allclose(a, b, rtol=0.0, atol=0.0) -> bool:
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(
+        np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb)
+    )
+
+
+def quantise(q, step=QSTEP):
+    return np.round(np.asarray(q) / step) * step
+
+
+@cache
+def reference_rig(seconds: float = 10.0, rate: float = 1000.0, kind: str = "swing"):
+    """(true params, exact-velocity Trajectory) for the QUBE-like rig under a ZOH input."""
+    params = sj.qube_servo2()
+    t = np.arange(int(round(seconds * rate)) + 1) / rate
+    v = excitation.make(kind, t)
+    return params, sj.simulate(params, t, v)
+
+
+def quantised(traj: sj.Trajectory, step=QSTEP) -> sj.Trajectory:
+    """Angles only, quantised like an encoder."""
+    return sj.Trajectory(traj.t, quantise(traj.q, step), traj.v, hold=traj.hold,
+                         convention=traj.convention)
+
+
+def rel_err(theta, true) -> np.ndarray:
+    return np.asarray(theta).ravel() / np.asarray(true).ravel() - 1.0
