@@ -38,25 +38,31 @@ def solve_lstsq(
     dw = d * w
     scale = jnp.linalg.norm(Aw, axis=0)
     safe = jnp.where(scale > 0, scale, 1.0)
-    As = Aw / safe
-    Q, R = jnp.linalg.qr(As, mode="reduced")
+    As = Aw / safe[None, :]
+    # QR of the augmented matrix [As | d]: its triangular factor holds R, Q^T d and the residual
+    # norm, so the tall Q is never formed (the expensive part of a full QR).
+    p = A.shape[1]
+    R_aug = jnp.linalg.qr(jnp.concatenate([As, dw[:, None]], axis=1), mode="r")
+    R = R_aug[:p, :p]
+    qtd = R_aug[:p, p]
     U, S, Vt = jnp.linalg.svd(R)
     tol = S[0] * jnp.finfo(S.dtype).eps * As.shape[0]
     Sinv = jnp.where(S > tol, 1.0 / jnp.where(S > tol, S, 1.0), 0.0)
-    x = Vt.T @ (Sinv * (U.T @ (Q.T @ dw)))
+    x = Vt.T @ (Sinv * (U.T @ qtd))
     theta = x / safe
-    resid = dw - Aw @ theta
+    # Residual norm^2 = |R_aug[p, p]|^2 plus what a truncated (rank-deficient) solve leaves.
+    resid2 = R_aug[p, p] ** 2 + jnp.sum(jnp.where(S > tol, 0.0, (U.T @ qtd) ** 2))
     n_rows = jnp.sum(w > 0)
     dof = jnp.maximum(n_rows - A.shape[1], 1)
-    s2 = jnp.sum(resid**2) / dof
+    s2 = resid2 / dof
     # (As^T As)^+ = V S^-2 V^T; unscale to theta coordinates.
-    cov_x = (Vt.T * Sinv**2) @ Vt
+    cov_x = (Vt.T * Sinv[None, :] ** 2) @ Vt
     cov = s2 * cov_x / (safe[:, None] * safe[None, :])
     cond = jnp.where(S[-1] > 0, S[0] / jnp.where(S[-1] > 0, S[-1], 1.0), jnp.inf)
     return LstsqSolution(
         theta=theta,
         covariance=cov,
-        residual_rms=jnp.sqrt(jnp.sum(resid**2) / jnp.maximum(n_rows, 1)),
+        residual_rms=jnp.sqrt(resid2 / jnp.maximum(n_rows, 1)),
         condition_number=cond,
         singular_values=S,
         right_vectors=Vt,
@@ -96,9 +102,15 @@ def check_identifiable(
     names=PARAM_NAMES,
     warn_condition: float = 1e6,
     max_condition: float = 1e12,
+    warn_rel_std: float = 0.05,
     hint: str = "",
 ) -> None:
-    """Warn when ill-conditioned, raise `IdentifiabilityError` when (numerically) singular."""
+    """Warn when ill-conditioned, raise `IdentifiabilityError` when (numerically) singular.
+
+    A well-conditioned regressor can still be uninformative when the signal is weak against the
+    noise, so parameters whose relative standard error exceeds `warn_rel_std` are warned about
+    too (the OLS standard error, itself optimistic for correlated rows).
+    """
     conds = np.atleast_1d(np.asarray(sol.condition_number))
     S = np.asarray(sol.singular_values).reshape(-1, len(names))
     V = np.asarray(sol.right_vectors).reshape(-1, len(names), len(names))
@@ -116,6 +128,19 @@ def check_identifiable(
             warnings.warn(
                 f"{label}the regressor is ill-conditioned (condition number {cond:.3g}); poorly "
                 f"determined: {'; '.join(combos)}. {hint}".strip(),
+                IllConditionedWarning,
+                stacklevel=3,
+            )
+            continue
+        theta = np.asarray(sol.theta).reshape(-1, len(names))[b]
+        cov = np.asarray(sol.covariance).reshape(-1, len(names), len(names))[b]
+        rel = np.sqrt(np.clip(np.diag(cov), 0, None)) / np.maximum(np.abs(theta), 1e-300)
+        bad = [f"{names[i]} ({100 * rel[i]:.0f} %)" for i in np.flatnonzero(rel > warn_rel_std)]
+        if bad:
+            warnings.warn(
+                f"{label}the data determine these parameters poorly (relative standard error "
+                f"above {100 * warn_rel_std:.0f} %): {', '.join(bad)}; poorly determined. "
+                f"{hint}".strip(),
                 IllConditionedWarning,
                 stacklevel=3,
             )

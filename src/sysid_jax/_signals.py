@@ -1,22 +1,43 @@
-"""Velocity estimation from measured angles (NumPy/SciPy; runs before the jitted estimators).
+"""Velocity estimation from measured angles, and its automatic choice.
+
+Estimators (NumPy/SciPy; they run before the jitted fits). All take the true sample times:
 
 - `"savgol"`: Savitzky-Golay differentiation (local polynomial least squares, zero phase).
   On a uniform grid this is `scipy.signal.savgol_filter(deriv=1)`; on jittered time stamps the
-  same local fit is done on the actual times (no resampling).
-- `"butter"`: central differences on the actual times, then a Butterworth low-pass applied
-  forwards and backwards (`scipy.signal.sosfiltfilt`, zero phase). The filter is designed for
-  the mean sample rate; on jittered stamps this treats samples as equally spaced for the
-  filter only (the differences use the true times), which is stated in the result.
+  same local fit is done on the actual times (no resampling). The window is a number of samples
+  (`window` seconds at the mean rate).
+- `"butter"`: central differences, then a Butterworth low-pass applied forwards and backwards
+  (`scipy.signal.sosfiltfilt`, zero phase). A recursive filter assumes equal spacing, so on
+  jittered stamps the angles are first *resampled*: linearly interpolated onto a uniform grid at
+  the median sample interval, filtered there, and the velocity is interpolated back (linearly) to
+  the original times. Nothing else changes the time base.
+- `"kalman"`: the Rauch-Tung-Striebel smoother of a constant-acceleration model (state angle,
+  velocity, acceleration; white jerk of spectral density `S`), with measurement noise
+  R = step^2 / 12 (uniform quantisation of an encoder with angle step `step`). Each interval is
+  discretised with its own length, so jitter and gaps are exact. The smoother's mean is computed
+  as the equivalent banded least-squares problem (the MAP estimate of the same Gauss-Markov
+  model, identical to a forward Kalman filter plus RTS pass with a diffuse prior), which SciPy
+  solves in O(n). Its steady-state response is |H(f)|^2 = 1 / (1 + (f / f_c)^6) with
+  (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly, or `jerk` sets S and the quantisation
+  step then decides the smoothing.
+- `"diff"`: central differences (`numpy.gradient` on the true times), unsmoothed.
+
+`choose_velocity` picks an estimator and its setting by how well the energy-identified model
+predicts held-out data, never by smoothness.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
 import numpy as np
-from scipy import signal
+from scipy import linalg, signal
 
 from ._trajectory import Trajectory
 
-METHODS = ("savgol", "butter", "diff")
+METHODS = ("savgol", "butter", "kalman", "diff")
 
 
 def _uniform(t: np.ndarray, rtol: float = 1e-6) -> bool:
@@ -49,24 +70,114 @@ def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 
 
 
 def butter_velocity(t: np.ndarray, x: np.ndarray, cutoff_hz: float, order: int = 2) -> np.ndarray:
-    """Central differences on the true times, then zero-phase Butterworth smoothing."""
-    fs = 1.0 / float(np.mean(np.diff(t)))
+    """Central differences and zero-phase Butterworth smoothing (resampled if `t` jitters)."""
+    uniform = _uniform(t)
+    dt = float(np.mean(np.diff(t))) if uniform else float(np.median(np.diff(t)))
+    fs = 1.0 / dt
     if not 0 < cutoff_hz < fs / 2:
         raise ValueError(f"`cutoff` must be between 0 and the Nyquist rate {fs / 2:.4g} Hz, "
                          f"got {cutoff_hz}.")
-    dx = np.gradient(x, t, axis=0)
     sos = signal.butter(order, cutoff_hz, fs=fs, output="sos")
-    return signal.sosfiltfilt(sos, dx, axis=0)
+    if uniform:
+        return signal.sosfiltfilt(sos, np.gradient(x, t, axis=0), axis=0)
+    grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt)) + 1)
+    x2 = x.reshape(t.shape[0], -1)
+    xg = np.stack([np.interp(grid, t, c) for c in x2.T], axis=1)
+    vg = signal.sosfiltfilt(sos, np.gradient(xg, dt, axis=0), axis=0)
+    # Beyond the last grid point (less than one interval) hold the last value.
+    return np.stack([np.interp(t, grid, c) for c in vg.T], axis=1).reshape(x.shape)
+
+
+def quantisation_step(x: np.ndarray) -> float:
+    """The smallest non-zero change between consecutive samples: the encoder step of `x`."""
+    d = np.abs(np.diff(np.asarray(x, dtype=float), axis=0)).ravel()
+    tiny = 1e-12 * max(float(np.max(np.abs(x))), 1.0)
+    d = d[d > tiny]
+    return float(d.min()) if d.size else 0.0
+
+
+def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff_hz: float | None = None,
+                  jerk: float | None = None, step: float | None = None) -> np.ndarray:
+    """Smoothed (angle, velocity, acceleration) of `x` by the constant-acceleration RTS smoother.
+
+    **Arguments:**
+
+    - `t`: sample times [s], strictly increasing (any spacing).
+    - `x`: samples, shape (time,) or (time, k); channels are smoothed independently.
+    - `cutoff_hz`: the smoother's -3 dB frequency [Hz]; or give `jerk` instead.
+    - `jerk`: spectral density S of the white jerk [units^2 / s^5].
+    - `step`: quantisation step [units] for R = step^2 / 12; default `quantisation_step(x)`.
+
+    **Returns:** an array of shape (time, 3) or (time, k, 3): angle, velocity, acceleration.
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    n = t.shape[0]
+    if n < 3:
+        raise ValueError(f"the Kalman smoother needs at least 3 samples, got {n}.")
+    dt_m = float(np.median(np.diff(t)))
+    if (cutoff_hz is None) == (jerk is None):
+        raise ValueError("give exactly one of `cutoff` [Hz] and `jerk` [units^2/s^5].")
+    if cutoff_hz is None:
+        step = quantisation_step(x) if step is None else step
+        if not (jerk > 0 and step > 0):
+            raise ValueError(f"`jerk` and the quantisation `step` must be positive, got {jerk} "
+                             f"and {step}; pass `step=` for data that is not quantised.")
+        cutoff_hz = (jerk / (step**2 / 12 * dt_m)) ** (1 / 6) / (2 * math.pi)
+    if not cutoff_hz > 0:
+        raise ValueError(f"`cutoff` must be positive, got {cutoff_hz}.")
+    # Work in time units of the median interval with R = 1: only S / (R dt) shapes the mean.
+    s_tau = (2 * math.pi * cutoff_hz * dt_m) ** 6
+    d = np.diff(t) / dt_m  # (n-1,)
+    F = np.zeros((n - 1, 3, 3))
+    F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
+    F[:, 0, 1] = F[:, 1, 2] = d
+    F[:, 0, 2] = d**2 / 2
+    # Inverse of the white-jerk process covariance S [[d^5/20, d^4/8, d^3/6], ..., [.., d]].
+    Qi = np.stack([
+        np.stack([720 / d**5, -360 / d**4, 60 / d**3], -1),
+        np.stack([-360 / d**4, 192 / d**3, -36 / d**2], -1),
+        np.stack([60 / d**3, -36 / d**2, 9 / d], -1),
+    ], -2) / s_tau
+    QiF = Qi @ F
+    D = np.zeros((n, 3, 3))
+    D[:-1] += np.swapaxes(F, 1, 2) @ QiF
+    D[1:] += Qi
+    D[:, 0, 0] += 1.0  # measurement H = [1, 0, 0], R = 1
+    O = -np.swapaxes(QiF, 1, 2)  # block (k, k+1) of the normal matrix
+    u = 5
+    ab = np.zeros((u + 1, 3 * n))
+    for a in range(3):
+        for b in range(3):
+            if a <= b:
+                ab[u + a - b, 3 * np.arange(n) + b] = D[:, a, b]
+            ab[u + a - b - 3, 3 * np.arange(1, n) + b] = O[:, a, b]
+    x2 = x.reshape(n, -1)
+    rhs = np.zeros((3 * n, x2.shape[1]))
+    rhs[0::3] = x2
+    sol = linalg.solveh_banded(ab, rhs, lower=False, check_finite=False).reshape(n, 3, -1)
+    sol = np.moveaxis(sol, 1, -1) / np.array([1.0, dt_m, dt_m**2])
+    return sol.reshape(*x.shape, 3)
 
 
 def velocity(t, x, method: str = "savgol", **options) -> np.ndarray:
-    """Velocity of the sampled signal `x` at times `t` with the named estimator."""
+    """Velocity of the sampled signal `x` at times `t` with the named estimator.
+
+    Options: savgol `window` [s] (0.02) and `order` (3); butter `cutoff` [Hz] (20) and `order`
+    (2); kalman `cutoff` [Hz] (30) or `jerk` [rad^2/s^5], and `step` [rad] (estimated).
+    """
     t = np.asarray(t, dtype=float)
     x = np.asarray(x, dtype=float)
+    if t.ndim != 1 or t.shape[0] != x.shape[0] or not np.all(np.diff(t) > 0):
+        raise ValueError("velocity estimation needs strictly increasing 1-D times `t` with one "
+                         f"per sample of `x`; got t of shape {t.shape}, x of shape {x.shape}.")
     if method == "savgol":
         return savgol_velocity(t, x, options.get("window", 0.02), options.get("order", 3))
     if method == "butter":
         return butter_velocity(t, x, options.get("cutoff", 20.0), options.get("order", 2))
+    if method == "kalman":
+        cutoff = options.get("cutoff", None if "jerk" in options else 30.0)
+        return kalman_smooth(t, x, cutoff, options.get("jerk"), options.get("step"))[..., 1]
     if method == "diff":
         return np.gradient(x, t, axis=0)
     raise ValueError(f"velocity `method` must be one of {METHODS}, got {method!r}.")
@@ -75,8 +186,7 @@ def velocity(t, x, method: str = "savgol", **options) -> np.ndarray:
 def estimate_velocities(traj: Trajectory, method: str = "savgol", **options) -> Trajectory:
     """A copy of `traj` with `qd` estimated from `q` (batched and padded trajectories too).
 
-    Options: savgol `window` [s] (default 0.02) and `order` (3); butter `cutoff` [Hz] (20) and
-    `order` (2).
+    Options: see `velocity`.
     """
     t = np.asarray(traj.t)
     q = np.asarray(traj.q)
@@ -93,3 +203,190 @@ def estimate_velocities(traj: Trajectory, method: str = "savgol", **options) -> 
             out[b, :n] = velocity(flat_t[b, :n], flat_q[b, :n], method, **options)
         qd = out.reshape(q.shape)
     return traj.with_velocities(qd)
+
+
+# ------------------------------------------------------------------ automatic choice
+
+DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
+    *(("savgol", {"window": w}) for w in (0.01, 0.015, 0.02, 0.03, 0.04)),
+    *(("butter", {"cutoff": c}) for c in (20.0, 30.0, 50.0, 80.0)),
+    *(("kalman", {"cutoff": c}) for c in (15.0, 20.0, 30.0, 45.0)),
+)
+
+
+@dataclass(frozen=True)
+class VelocityChoice:
+    """What `choose_velocity` chose, and why.
+
+    **Fields:**
+
+    - `method`, `options`: the chosen estimator (pass as `velocity=`, `velocity_options=`).
+    - `scores`: one dict per candidate: `method`, `options`, `score` (RMS k-step-ahead angle
+      prediction error on the held-out data [rad]; inf where the fit failed) and `theta`.
+    - `horizon`, `n_segments`: prediction horizon [s] and number of held-out segments scored.
+    """
+
+    method: str
+    options: dict
+    scores: tuple[dict, ...] = field(repr=False)
+    horizon: float
+    n_segments: int
+
+    def table(self) -> str:
+        """The scores as text, best first."""
+        rows = sorted(self.scores, key=lambda s: s["score"])
+        return "\n".join(f"{s['method']:>7} {s['options']!s:<22} {s['score']:.6e}" for s in rows)
+
+
+def _rk4_predict(params, t, v, y0, hold):
+    """Angles (H, 2) from state y0 under inputs v, one RK4 step per sample interval.
+
+    The input is constant (zoh) or linear (continuous) on each interval, so a step per interval
+    never crosses a switch; at 1 kHz the global error is ~1e-8 rad, far below a 2048-count step.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from ._model import accelerations
+
+    def f(y, u):
+        return jnp.concatenate([y[2:], accelerations(params, y[:2], y[2:], u)])
+
+    def body(y, k):
+        h = t[k + 1] - t[k]
+        u0 = v[k]
+        u1 = v[k] if hold == "zoh" else v[k + 1]
+        um = 0.5 * (u0 + u1)
+        k1 = f(y, u0)
+        k2 = f(y + 0.5 * h * k1, um)
+        k3 = f(y + 0.5 * h * k2, um)
+        k4 = f(y + h * k3, u1)
+        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return y, y[:2]
+
+    _, qs = jax.lax.scan(body, y0, jnp.arange(t.shape[0] - 1))
+    return jnp.concatenate([y0[None, :2], qs], axis=0)
+
+
+def _make_scorer(hold: str, iterations: int):
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    def one(params, t, v, q, y0):
+        pred = lambda y: _rk4_predict(params, t, v, y, hold)  # noqa: E731
+        # Gauss-Newton on the segment's initial state, so that the score measures the model
+        # and not the estimator's noise at one sample (which would grow linearly in time).
+        for _ in range(iterations):
+            r = (q - pred(y0)).reshape(-1)
+            J = jax.jacfwd(pred)(y0).reshape(-1, 4)
+            scale = jnp.sqrt(jnp.sum(J**2, 0)) + 1e-300
+            dy, *_ = jnp.linalg.lstsq(J / scale, r)
+            y0 = y0 + dy / scale
+        return jnp.mean((q - pred(y0)) ** 2)
+
+    over_segments = jax.vmap(one, in_axes=(None, 0, 0, 0, 0))
+    return eqx.filter_jit(jax.vmap(over_segments, in_axes=(0, None, None, None, None)))
+
+
+def _as_list(data) -> list[Trajectory]:
+    if isinstance(data, Trajectory):
+        if not data.batch_shape:
+            return [data]
+        return data.unpad()
+    return list(data)
+
+
+def choose_velocity(
+    data: Trajectory | Sequence[Trajectory],
+    candidates: Sequence[tuple[str, dict]] | None = None,
+    *,
+    holdout: float = 0.3,
+    horizon: float = 0.5,
+    iterations: int = 2,
+    fit_options: dict | None = None,
+) -> VelocityChoice:
+    """Choose the velocity estimator by how well the identified model predicts held-out data.
+
+    Each experiment is split in time: the first `1 - holdout` is the fitting part, the rest is
+    cut into segments `horizon` seconds long. For every candidate, velocities are estimated on
+    the fitting parts and `fit_energy` identifies the parameters; the model then predicts the
+    angles over each held-out segment (RK4 per sample interval, see `_rk4_predict`) from an
+    initial state estimated with the default Savitzky-Golay and refined by `iterations`
+    Gauss-Newton steps on the segment's angles. The score is the RMS angle prediction error
+    over all segments; the lowest wins. Smoothness plays no part.
+
+    **Arguments:**
+
+    - `data`: one experiment, a batch, or a list (angles only; velocities are ignored).
+    - `candidates`: (method, options) pairs; default `DEFAULT_CANDIDATES` (5 Savitzky-Golay
+      windows, 4 Butterworth and 4 Kalman cut-offs). Settings the sample rate cannot realise
+      (a cut-off above Nyquist) are skipped.
+    - `holdout`: fraction of each experiment held out for scoring (0 < holdout < 1).
+    - `horizon`: prediction horizon [s] of one held-out segment.
+    - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, ...).
+
+    **Returns:** a `VelocityChoice`.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from ._energy import fit_energy
+    from ._lstsq import IdentifiabilityError
+
+    if not 0 < holdout < 1:
+        raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
+    trajs = [tr.to_seed() for tr in _as_list(data)]
+    fit_parts, segs = [], []
+    for i, tr in enumerate(trajs):
+        t = np.asarray(tr.t)
+        q = np.asarray(tr.q)
+        v = np.asarray(tr.v)
+        n = t.shape[0]
+        n_fit = int(round((1 - holdout) * n))
+        h = int(round(horizon / float(np.median(np.diff(t)))))
+        n_seg = (n - n_fit) // max(h, 1)
+        if h < 5 or n_seg < 1:
+            raise ValueError(
+                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} in segments "
+                f"of `horizon`={horizon} s; use a shorter `horizon` or a longer record."
+            )
+        fit_parts.append(Trajectory(tr.t[:n_fit], tr.q[:n_fit], tr.v[:n_fit], hold=tr.hold))
+        held = slice(n_fit, n)
+        qd0 = velocity(t[held], q[held], "savgol")
+        for s in range(n_seg):
+            sl = slice(s * h, s * h + h)
+            tt, qq = t[held][sl], q[held][sl]
+            segs.append((tt, v[held][sl], qq, np.concatenate([qq[0], qd0[sl][0]])))
+    hold = trajs[0].hold
+    fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
+    cands = [(m, dict(o)) for m, o in (DEFAULT_CANDIDATES if candidates is None else candidates)
+             if not (m in ("butter", "kalman") and o.get("cutoff", 0) >= 0.45 * fs)]
+    if not cands:
+        raise ValueError("no velocity candidate is usable at this sample rate; pass `candidates`.")
+    fit_options = dict(fit_options or {})
+    thetas, ok = [], []
+    for m, o in cands:
+        try:
+            fit = fit_energy(fit_parts, velocity=m, velocity_options=o, **fit_options)
+            thetas.append(np.asarray(fit.theta))
+            ok.append(bool(np.all(np.isfinite(thetas[-1]))))
+        except IdentifiabilityError:
+            thetas.append(np.full(6, np.nan))
+            ok.append(False)
+    from ._model import FurutaParams
+
+    if not any(ok):
+        raise IdentifiabilityError("no velocity candidate gave a usable energy fit.")
+    # Failed fits are scored with a stand-in (then set to inf) to keep one batched computation.
+    safe = np.stack([th if good else thetas[ok.index(True)] for th, good in zip(thetas, ok)])
+    stack = lambda k: jnp.asarray(np.stack([s[k] for s in segs]))  # noqa: E731
+    mse = _make_scorer(hold, iterations)(FurutaParams.from_vector(jnp.asarray(safe)),
+                                         stack(0), stack(1), stack(2), stack(3))
+    mse = np.asarray(jax.device_get(mse))  # (candidates, segments)
+    score = np.sqrt(np.mean(mse, axis=1))
+    score = np.where(np.array(ok) & np.isfinite(score), score, np.inf)
+    best = int(np.argmin(score))
+    scores = tuple({"method": m, "options": o, "score": float(sc), "theta": th}
+                   for (m, o), sc, th in zip(cands, score, thetas))
+    return VelocityChoice(cands[best][0], cands[best][1], scores, horizon, len(segs))

@@ -64,7 +64,8 @@ class Convention(eqx.Module):
 
     def qd_to_seed(self, qd: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
         qd = jnp.asarray(qd)
-        return qd * jnp.array([self.arm_sign, self.pendulum_sign], dtype=qd.dtype)
+        sign = jnp.array([self.arm_sign, self.pendulum_sign], dtype=qd.dtype)
+        return qd * sign.reshape((1,) * (qd.ndim - 1) + (2,))
 
     qd_from_seed = qd_to_seed  # the sign flips are their own inverse
 

@@ -1,0 +1,107 @@
+"""Energy regressor: jitted + vmapped JAX batch against the seed's algorithm in a NumPy loop.
+
+Both sides get the same B trajectories of 10,000 samples with velocities (so the benchmark
+times the regressor, not the velocity filter). The NumPy side is the seed's algorithm as a user
+would write it: cumulative trapezoid rows (scipy.integrate.cumulative_trapezoid) and
+numpy.linalg.lstsq, one trajectory at a time. The JAX side is `sysid_jax.fit_energy(batch,
+joint=False)`: one jitted, vmapped call for the whole batch, interval quadrature, QR solve,
+identifiability checks included. Compile time is reported apart from the steady state (min of
+several repeats).
+
+One JSON line per case; the last line is a summary with "speedup_vs_numpy" (largest batch).
+
+    python benchmarks/bench_energy.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import sysid_jax as sj  # noqa: E402
+from sysid_jax import _excitation as excitation  # noqa: E402
+
+
+def make_batch(B: int, n: int = 10_000, distinct: int = 4, seed: int = 0):
+    """B experiments: `distinct` simulated ones, tiled, each with tiny velocity noise."""
+    params = sj.qube_servo2()
+    t = np.arange(n) * 1e-3
+    sims = [sj.simulate(params, t, excitation.swing(t, f_swing=1.4 + 0.1 * i)) for i in
+            range(distinct)]
+    rng = np.random.default_rng(seed)
+    exps = []
+    for b in range(B):
+        s = sims[b % distinct]
+        qd = np.asarray(s.qd) + 1e-6 * rng.standard_normal(s.qd.shape)
+        exps.append(sj.Trajectory(s.t, s.q, s.v, qd=qd))
+    return params, exps
+
+
+def time_min(fn, repeats: int) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run_case(B: int, repeats: int) -> dict:
+    params, exps = make_batch(B)
+    batch = sj.stack(exps)
+    true = np.asarray(params.to_vector())
+
+    t0 = time.perf_counter()
+    first = sj.fit_energy(batch, joint=False)
+    jax.block_until_ready(first.theta)
+    first_call = time.perf_counter() - t0
+    jax_s = time_min(lambda: jax.block_until_ready(sj.fit_energy(batch, joint=False).theta),
+                     repeats)
+    np_s = time_min(lambda: [sj.fit_energy_seed(e) for e in exps], max(1, repeats // 2))
+    seed_theta = np.stack([sj.fit_energy_seed(e) for e in exps])
+    return {
+        "case": f"B={B}",
+        "batch": B,
+        "samples": exps[0].n_samples,
+        "jax_compile_s": round(first_call - jax_s, 4),
+        "jax_steady_s": round(jax_s, 5),
+        "numpy_loop_s": round(np_s, 5),
+        "speedup_vs_numpy": round(np_s / jax_s, 2),
+        "jax_worst_rel_err": float(np.max(np.abs(np.asarray(first.theta) / true - 1))),
+        "numpy_worst_rel_err": float(np.max(np.abs(seed_theta / true - 1))),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small batches, finishes in < 1 min")
+    args = ap.parse_args(argv)
+    sizes = (1, 16, 64) if args.quick else (1, 16, 64, 256)
+    repeats = 5 if args.quick else 10
+    results = []
+    for B in sizes:
+        r = run_case(B, repeats)
+        results.append(r)
+        print(json.dumps(r), flush=True)
+    summary = {
+        "summary": True,
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "jax": jax.__version__,
+        "batch": results[-1]["batch"],
+        "speedup_vs_numpy": results[-1]["speedup_vs_numpy"],
+    }
+    print(json.dumps(summary), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""The energy regressor: accuracy, batching, sharding and identifiability diagnostics."""
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sysid_jax as sj
+from helpers import quantised, reference_rig, rel_err
+from sysid_jax import _excitation as excitation
+
+
+@pytest.fixture(scope="module")
+def smooth_rig():
+    params = sj.qube_servo2()
+    t = np.arange(10001) * 1e-3
+    v = excitation.multisine(t, amplitude=3.0)
+    return params, sj.simulate(params, t, v, hold="continuous")
+
+
+def test_noiseless_accuracy_beats_seed(smooth_rig):
+    # Acceptance 1: exact velocities, smooth input, 10 s at 1 kHz. The interval rule's error is
+    # O(dt^4) per interval against the trapezoid's O(dt^2): measured ~6e-9 against ~9e-6 here.
+    params, traj = smooth_rig
+    ours = np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector())))
+    seed = np.max(np.abs(rel_err(sj.fit_energy_seed(traj), params.to_vector())))
+    trapezoid = np.max(np.abs(rel_err(sj.fit_energy(traj, quadrature="trapezoid").theta,
+                                      params.to_vector())))
+    assert ours <= 1e-6
+    assert seed > 1e-6 and seed > 100 * ours
+    assert trapezoid == pytest.approx(seed, rel=1e-3)  # our trapezoid option is the seed's rule
+
+
+def test_noiseless_zoh_accuracy():
+    # Zero-order hold: the power integral is exact from the angles (v_k * (q1[k+1] - q1[k])).
+    params, traj = reference_rig()
+    assert np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector()))) <= 1e-6
+
+
+def test_quantised_accuracy():
+    # Acceptance 2: 2048 counts/rev, no velocities, Savitzky-Golay (zero phase). Measured
+    # worst error ~5e-4 (pendulum damping, the smallest column); the bound is 0.2 %.
+    params, traj = reference_rig()
+    fit = sj.fit_energy(quantised(traj))
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) <= 2e-3
+
+
+def test_convergence_order_of_quadrature():
+    # The interval rule is fourth order per interval (third overall): halving dt on a smooth
+    # problem must shrink the row error by ~8x at least. The trapezoid shrinks ~4x (second).
+    params = sj.qube_servo2()
+    errs = {}
+    for rate in (250, 500):
+        t = np.arange(int(2 * rate) + 1) / rate
+        traj = sj.simulate(params, t, excitation.multisine(t, amplitude=3.0), hold="continuous")
+        for rule in ("interval", "trapezoid"):
+            A, d, _ = sj.energy_rows(traj, quadrature=rule)
+            errs[rule, rate] = np.max(np.abs(np.asarray(A @ params.to_vector() - d)))
+    assert errs["interval", 250] / errs["interval", 500] > 7.0
+    assert 3.5 < errs["trapezoid", 250] / errs["trapezoid", 500] < 4.5
+
+
+def _experiments():
+    params = sj.qube_servo2()
+    out = []
+    for i, n in enumerate((3001, 2501, 3001, 2001)):
+        t = np.arange(n) * 1e-3
+        v = excitation.swing(t, f_swing=1.5 + 0.1 * i, f_slow=0.2 + 0.05 * i)
+        out.append(sj.simulate(params, t, v))
+    return params, out
+
+
+def test_batch_loop_and_joint_agree():
+    # Acceptance 4: vmapped batch (padded, different lengths) == loop of single fits to 1e-10.
+    params, exps = _experiments()
+    batch = sj.stack(exps)
+    assert batch.mask is not None
+    per = sj.fit_energy(batch, joint=False).theta
+    loop = np.stack([np.asarray(sj.fit_energy(e).theta) for e in exps])
+    assert np.allclose(np.asarray(per), loop, rtol=1e-10, atol=0)
+    joint = sj.fit_energy(exps).theta
+    assert np.max(np.abs(rel_err(joint, params.to_vector()))) <= 1e-6
+
+
+def test_windowed_rows():
+    params, traj = reference_rig()
+    fit = sj.fit_energy(traj, rows="windowed", window=500)
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) <= 1e-6
+    with pytest.raises(ValueError, match="`window` must be between 1 and"):
+        sj.fit_energy(traj, rows="windowed", window=10**6)
+
+
+SHARD_SCRIPT = r"""
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 2, jax.devices()
+import sysid_jax as sj
+from sysid_jax import _excitation as ex
+p = sj.qube_servo2()
+exps = []
+for i, n in enumerate((2001, 1801, 2001)):
+    t = np.arange(n) * 1e-3
+    exps.append(sj.simulate(p, t, ex.swing(t, f_swing=1.5 + 0.1 * i)))
+batch = sj.stack(exps)
+sharded, n_real = sj.shard_batch(batch)
+assert len(sharded.t.sharding.device_set) == 2
+a = np.asarray(sj.fit_energy(sharded, joint=False).theta)
+b = np.asarray(sj.fit_energy(batch, joint=False).theta)
+c = np.stack([np.asarray(sj.fit_energy(e).theta) for e in exps])
+ja = np.asarray(sj.fit_energy(sharded).theta); jb = np.asarray(sj.fit_energy(batch).theta)
+assert a.shape == (3, 6), a.shape
+assert np.allclose(a, b, rtol=1e-10, atol=0) and np.allclose(a, c, rtol=1e-10, atol=0)
+assert np.allclose(ja, jb, rtol=1e-10, atol=0)
+print("SHARDED-OK")
+"""
+
+
+def test_sharded_batch_agrees():
+    # Acceptance 4, sharded: two host devices forced through XLA_FLAGS in a fresh process
+    # (the device count is fixed at JAX start-up). Three experiments on two devices also
+    # exercises the padding to a multiple of the device count.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True,
+                         text=True, cwd=Path(__file__).parent, timeout=300)
+    assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
+
+
+def test_pendulum_never_swings_is_flagged():
+    # Pendulum held still (arm only): the pendulum columns vanish; the fit must refuse and name
+    # the parameters the data cannot determine.
+    params = sj.qube_servo2()
+    t = np.arange(3001) * 1e-3
+    traj = sj.simulate(params, t, excitation.swing(t))
+    frozen = sj.Trajectory(traj.t, np.column_stack([np.asarray(traj.q[:, 0]), np.full(3001, np.pi)]),
+                           traj.v, qd=np.column_stack([np.asarray(traj.qd[:, 0]), np.zeros(3001)]))
+    with pytest.raises(sj.IdentifiabilityError, match="pendulum_damping"):
+        sj.fit_energy(frozen)
+
+
+def test_weak_input_warns():
+    # A tiny input on encoder data: the regressor is well conditioned but the signal drowns in
+    # quantisation noise; that must come out as a warning naming the parameters.
+    params = sj.qube_servo2()
+    t = np.arange(2001) * 1e-3
+    traj = quantised(sj.simulate(params, t, 0.02 * excitation.step(t, t_on=0.1)))
+    with pytest.warns(sj.IllConditionedWarning, match="poorly.*arm_inertia"):
+        sj.fit_energy(traj)
+    # ...while the reference experiment fits silently.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sj.fit_energy(quantised(reference_rig()[1]))
+
+
+def test_too_few_samples():
+    params = sj.qube_servo2()
+    t = np.arange(6) * 1e-3
+    traj = sj.simulate(params, t, np.ones(6))
+    with pytest.raises(ValueError, match="more samples than parameters"):
+        sj.fit_energy(traj)
+
+
+def test_fit_is_jittable_pytree():
+    # Trajectory and EnergyFit are pytrees: jax.tree_util sees only arrays.
+    params, traj = reference_rig()
+    leaves = jax.tree_util.tree_leaves(sj.fit_energy(traj))
+    assert all(hasattr(x, "shape") for x in leaves)
