@@ -1,29 +1,69 @@
-"""sysid_jax: identify a Furuta pendulum's physics from data, on JAX."""
+"""sysid_jax: identify a Furuta pendulum's physics from data, and explain the sim-to-real gap.
 
+The public names are re-exported lazily (PEP 562), so that `sysid-jax --help` and the file and
+serial-port modules start without importing JAX.
+"""
+
+from __future__ import annotations
+
+import importlib
 from importlib.metadata import PackageNotFoundError, version
+from typing import TYPE_CHECKING
 
-from ._energy import EnergyFit as EnergyFit
-from ._energy import energy_rows as energy_rows
-from ._energy import fit_energy as fit_energy
-from ._energy import fit_energy_seed as fit_energy_seed
-from ._energy import shard_batch as shard_batch
-from ._lstsq import IdentifiabilityError as IdentifiabilityError
-from ._lstsq import IllConditionedWarning as IllConditionedWarning
-from ._model import G as G
-from ._model import PARAM_NAMES as PARAM_NAMES
-from ._model import FurutaParams as FurutaParams
-from ._model import accelerations as accelerations
-from ._model import energy as energy
-from ._model import energy_basis as energy_basis
-from ._model import from_physical as from_physical
-from ._model import qube_servo2 as qube_servo2
-from ._model import to_physical as to_physical
-from ._signals import estimate_velocities as estimate_velocities
-from ._simulate import simulate as simulate
-from ._trajectory import SEED as SEED
-from ._trajectory import Convention as Convention
-from ._trajectory import Trajectory as Trajectory
-from ._trajectory import stack as stack
+# public name -> private module that defines it
+_EXPORTS = {
+    "FurutaParams": "_model",
+    "PARAM_NAMES": "_model",
+    "G": "_model",
+    "accelerations": "_model",
+    "energy": "_model",
+    "energy_basis": "_model",
+    "from_physical": "_model",
+    "to_physical": "_model",
+    "qube_servo2": "_model",
+    "Convention": "_trajectory",
+    "SEED": "_trajectory",
+    "Trajectory": "_trajectory",
+    "stack": "_trajectory",
+    "simulate": "_simulate",
+    "EnergyFit": "_energy",
+    "energy_rows": "_energy",
+    "fit_energy": "_energy",
+    "fit_energy_seed": "_energy",
+    "shard_batch": "_energy",
+    "IdentifiabilityError": "_lstsq",
+    "IllConditionedWarning": "_lstsq",
+    "estimate_velocities": "_signals",
+    "read_trajectory": "_io",
+    "write_trajectory": "_io",
+    "load_macstepien": "_io",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'sysid_jax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value  # cache: later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # static checkers and IDEs see the real names
+    from ._energy import EnergyFit, energy_rows, fit_energy, fit_energy_seed, shard_batch
+    from ._io import load_macstepien, read_trajectory, write_trajectory
+    from ._lstsq import IdentifiabilityError, IllConditionedWarning
+    from ._model import (G, PARAM_NAMES, FurutaParams, accelerations, energy, energy_basis,
+                         from_physical, qube_servo2, to_physical)
+    from ._signals import estimate_velocities
+    from ._simulate import simulate
+    from ._trajectory import SEED, Convention, Trajectory, stack
 
 try:
     __version__ = version("sysid_jax")
