@@ -17,8 +17,8 @@ Estimators (NumPy/SciPy; they run before the jitted fits). All take the true sam
   discretised with its own length, so jitter and gaps are exact. The smoother's mean is computed
   as the equivalent banded least-squares problem (the MAP estimate of the same Gauss-Markov
   model, identical to a forward Kalman filter plus RTS pass with a diffuse prior), which SciPy
-  solves in O(n). Its steady-state response is |H(f)|^2 = 1 / (1 + (f / f_c)^6) with
-  (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly, or `jerk` sets S and the quantisation
+  solves in O(n). Its steady-state (Wiener) response is H(f) = 1 / (1 + (f / f_c)^6), zero
+  phase, half amplitude at f_c, with (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly, or `jerk` sets S and the quantisation
   step then decides the smoothing.
 - `"diff"`: central differences (`numpy.gradient` on the true times), unsmoothed.
 
@@ -28,6 +28,7 @@ predicts held-out data, never by smoothness.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -104,7 +105,7 @@ def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff_hz: float | None = None,
 
     - `t`: sample times [s], strictly increasing (any spacing).
     - `x`: samples, shape (time,) or (time, k); channels are smoothed independently.
-    - `cutoff_hz`: the smoother's -3 dB frequency [Hz]; or give `jerk` instead.
+    - `cutoff_hz`: where the smoother halves the amplitude (-6 dB) [Hz]; or give `jerk`.
     - `jerk`: spectral density S of the white jerk [units^2 / s^5].
     - `step`: quantisation step [units] for R = step^2 / 12; default `quantisation_step(x)`.
 
@@ -268,7 +269,8 @@ def _rk4_predict(params, t, v, y0, hold):
     return jnp.concatenate([y0[None, :2], qs], axis=0)
 
 
-def _make_scorer(hold: str, iterations: int):
+@functools.cache
+def _scorer(hold: str, iterations: int):
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -281,19 +283,18 @@ def _make_scorer(hold: str, iterations: int):
             r = (q - pred(y0)).reshape(-1)
             J = jax.jacfwd(pred)(y0).reshape(-1, 4)
             scale = jnp.sqrt(jnp.sum(J**2, 0)) + 1e-300
-            dy, *_ = jnp.linalg.lstsq(J / scale, r)
+            dy, *_ = jnp.linalg.lstsq(J / scale[None, :], r)
             y0 = y0 + dy / scale
         return jnp.mean((q - pred(y0)) ** 2)
 
-    over_segments = jax.vmap(one, in_axes=(None, 0, 0, 0, 0))
+    # params: (candidates, segments) -- each segment is predicted by its own fold's fit.
+    over_segments = jax.vmap(one, in_axes=(0, 0, 0, 0, 0))
     return eqx.filter_jit(jax.vmap(over_segments, in_axes=(0, None, None, None, None)))
 
 
 def _as_list(data) -> list[Trajectory]:
     if isinstance(data, Trajectory):
-        if not data.batch_shape:
-            return [data]
-        return data.unpad()
+        return data.unpad() if data.batch_shape else [data]
     return list(data)
 
 
@@ -308,85 +309,90 @@ def choose_velocity(
 ) -> VelocityChoice:
     """Choose the velocity estimator by how well the identified model predicts held-out data.
 
-    Each experiment is split in time: the first `1 - holdout` is the fitting part, the rest is
-    cut into segments `horizon` seconds long. For every candidate, velocities are estimated on
-    the fitting parts and `fit_energy` identifies the parameters; the model then predicts the
-    angles over each held-out segment (RK4 per sample interval, see `_rk4_predict`) from an
-    initial state estimated with the default Savitzky-Golay and refined by `iterations`
-    Gauss-Newton steps on the segment's angles. The score is the RMS angle prediction error
-    over all segments; the lowest wins. Smoothness plays no part.
+    Two-way hold-out in time: each experiment's last `holdout` fraction is predicted by the
+    model fitted (`fit_energy`) on the rest, and its first `holdout` fraction by the model fitted
+    on the rest; each fit is one contiguous piece, as the final fit on the whole record is
+    (pieces cut into many blocks fit far worse than the whole, and would not rank the
+    estimators for it). Velocities are estimated once on the whole record per candidate. The
+    held-out parts are cut into segments `horizon` seconds long; the model predicts the angles
+    of each (RK4 per sample interval, see `_rk4_predict`) from an initial state estimated with
+    the default Savitzky-Golay and refined by `iterations` Gauss-Newton steps on the segment's
+    own angles. The score is the RMS angle prediction error over all segments; the lowest wins.
+    Smoothness plays no part. Quantisation noise sets a floor of step/sqrt(12) on the score.
 
     **Arguments:**
 
     - `data`: one experiment, a batch, or a list (angles only; velocities are ignored).
     - `candidates`: (method, options) pairs; default `DEFAULT_CANDIDATES` (5 Savitzky-Golay
-      windows, 4 Butterworth and 4 Kalman cut-offs). Settings the sample rate cannot realise
-      (a cut-off above Nyquist) are skipped.
-    - `holdout`: fraction of each experiment held out for scoring (0 < holdout < 1).
+      windows, 4 Butterworth and 4 Kalman cut-offs). Cut-offs above 0.45 times the sample rate
+      are skipped.
+    - `holdout`: fraction held out at each end (0 < holdout <= 0.5).
     - `horizon`: prediction horizon [s] of one held-out segment.
+    - `iterations`: Gauss-Newton steps on each segment's initial state.
     - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, ...).
 
     **Returns:** a `VelocityChoice`.
     """
-    import jax
     import jax.numpy as jnp
 
     from ._energy import fit_energy
     from ._lstsq import IdentifiabilityError
+    from ._model import FurutaParams
 
-    if not 0 < holdout < 1:
-        raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
+    if not 0 < holdout <= 0.5:
+        raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
+    folds = 2
     trajs = [tr.to_seed() for tr in _as_list(data)]
-    fit_parts, segs = [], []
-    for i, tr in enumerate(trajs):
-        t = np.asarray(tr.t)
-        q = np.asarray(tr.q)
-        v = np.asarray(tr.v)
-        n = t.shape[0]
-        n_fit = int(round((1 - holdout) * n))
-        h = int(round(horizon / float(np.median(np.diff(t)))))
-        n_seg = (n - n_fit) // max(h, 1)
-        if h < 5 or n_seg < 1:
-            raise ValueError(
-                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} in segments "
-                f"of `horizon`={horizon} s; use a shorter `horizon` or a longer record."
-            )
-        fit_parts.append(Trajectory(tr.t[:n_fit], tr.q[:n_fit], tr.v[:n_fit], hold=tr.hold))
-        held = slice(n_fit, n)
-        qd0 = velocity(t[held], q[held], "savgol")
-        for s in range(n_seg):
-            sl = slice(s * h, s * h + h)
-            tt, qq = t[held][sl], q[held][sl]
-            segs.append((tt, v[held][sl], qq, np.concatenate([qq[0], qd0[sl][0]])))
     hold = trajs[0].hold
+    blocks, segs = [], []  # blocks[i][f] = fit slice; segs: (experiment, fold, t, v, q, y0)
+    for i, tr in enumerate(trajs):
+        t, q, v = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.v)
+        n = t.shape[0]
+        m = int(round(holdout * n))
+        h = int(round(horizon / float(np.median(np.diff(t)))))
+        if h < 5 or m < h:
+            raise ValueError(
+                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} in "
+                f"segments of `horizon`={horizon} s; use a shorter `horizon`."
+            )
+        # fold 0: fit on the start, score the end; fold 1: fit on the end, score the start.
+        blocks.append([slice(0, n - m), slice(m, n)])
+        qd0 = velocity(t, q, "savgol")
+        for f, first in ((0, n - m), (1, 0)):
+            for s in range(m // h):
+                sl = slice(first + s * h, first + (s + 1) * h)
+                segs.append((f, t[sl], v[sl], q[sl], np.concatenate([q[sl][0], qd0[sl][0]])))
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
-    cands = [(m, dict(o)) for m, o in (DEFAULT_CANDIDATES if candidates is None else candidates)
-             if not (m in ("butter", "kalman") and o.get("cutoff", 0) >= 0.45 * fs)]
+    cands = [(mth, dict(o)) for mth, o in (DEFAULT_CANDIDATES if candidates is None
+                                           else candidates)
+             if not (mth in ("butter", "kalman") and o.get("cutoff", 0) >= 0.45 * fs)]
     if not cands:
         raise ValueError("no velocity candidate is usable at this sample rate; pass `candidates`.")
     fit_options = dict(fit_options or {})
-    thetas, ok = [], []
-    for m, o in cands:
-        try:
-            fit = fit_energy(fit_parts, velocity=m, velocity_options=o, **fit_options)
-            thetas.append(np.asarray(fit.theta))
-            ok.append(bool(np.all(np.isfinite(thetas[-1]))))
-        except IdentifiabilityError:
-            thetas.append(np.full(6, np.nan))
-            ok.append(False)
-    from ._model import FurutaParams
-
-    if not any(ok):
+    # Velocities passed in are estimates: integrate them as fit_energy does for its own.
+    fit_options.setdefault("quadrature", "cubic")
+    thetas = np.full((len(cands), folds, 6), np.nan)
+    for c, (mth, o) in enumerate(cands):
+        with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
+        for f in range(folds):
+            parts = [Trajectory(tr.t[bl[f]], tr.q[bl[f]], tr.v[bl[f]], tr.qd[bl[f]], hold=hold)
+                     for tr, bl in zip(with_v, blocks)]
+            try:
+                thetas[c, f] = np.asarray(fit_energy(parts, velocity=None, **fit_options).theta)
+            except IdentifiabilityError:
+                pass
+    ok = np.all(np.isfinite(thetas), axis=(1, 2))
+    if not ok.any():
         raise IdentifiabilityError("no velocity candidate gave a usable energy fit.")
     # Failed fits are scored with a stand-in (then set to inf) to keep one batched computation.
-    safe = np.stack([th if good else thetas[ok.index(True)] for th, good in zip(thetas, ok)])
-    stack = lambda k: jnp.asarray(np.stack([s[k] for s in segs]))  # noqa: E731
-    mse = _make_scorer(hold, iterations)(FurutaParams.from_vector(jnp.asarray(safe)),
-                                         stack(0), stack(1), stack(2), stack(3))
-    mse = np.asarray(jax.device_get(mse))  # (candidates, segments)
+    safe = np.where(ok[:, None, None], thetas, thetas[np.argmax(ok)][None])
+    fold_of = np.array([sg[0] for sg in segs])
+    stack = lambda k: jnp.asarray(np.stack([sg[k] for sg in segs]))  # noqa: E731
+    params = FurutaParams.from_vector(jnp.asarray(safe[:, fold_of]))  # (candidates, segments)
+    mse = np.asarray(_scorer(hold, iterations)(params, stack(1), stack(2), stack(3), stack(4)))
     score = np.sqrt(np.mean(mse, axis=1))
-    score = np.where(np.array(ok) & np.isfinite(score), score, np.inf)
+    score = np.where(ok & np.isfinite(score), score, np.inf)
     best = int(np.argmin(score))
-    scores = tuple({"method": m, "options": o, "score": float(sc), "theta": th}
-                   for (m, o), sc, th in zip(cands, score, thetas))
+    scores = tuple({"method": mth, "options": o, "score": float(sc), "theta": th.mean(0)}
+                   for (mth, o), sc, th in zip(cands, score, thetas))
     return VelocityChoice(cands[best][0], cands[best][1], scores, horizon, len(segs))

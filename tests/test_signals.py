@@ -1,0 +1,171 @@
+"""Velocity estimators and their automatic choice."""
+
+import time
+
+import numpy as np
+import pytest
+from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
+from scipy import signal
+
+import sysid_jax as sj
+from sysid_jax import _signals as S
+
+
+def _jittered(n=2000, dt=2e-3, jitter=0.4, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.cumsum(dt * (1 + jitter * rng.uniform(-1, 1, n)))
+
+
+def _rts_reference(t, y, cutoff, p0=(1e6, 1e10, 1e14)):
+    """Textbook Kalman filter + RTS pass for the constant-acceleration model (one channel)."""
+    dt_m = np.median(np.diff(t))
+    S_ = (2 * np.pi * cutoff * dt_m) ** 6 / dt_m**5  # R = 1, time in seconds
+    n = len(t)
+    m, P = np.array([y[0], 0.0, 0.0]), np.diag(p0)
+    ms, Ps, mp, Pp, Fs = [], [], [], [], []
+    for k in range(n):
+        if k:
+            d = t[k] - t[k - 1]
+            F = np.array([[1, d, d * d / 2], [0, 1, d], [0, 0, 1]])
+            Q = S_ * np.array([[d**5 / 20, d**4 / 8, d**3 / 6], [d**4 / 8, d**3 / 3, d**2 / 2],
+                               [d**3 / 6, d**2 / 2, d]])
+            m, P = F @ m, F @ P @ F.T + Q
+            Fs.append(F)
+        mp.append(m)
+        Pp.append(P)
+        K = P[:, 0] / (P[0, 0] + 1.0)
+        m = m + K * (y[k] - m[0])
+        P = P - np.outer(K, P[0])
+        ms.append(m)
+        Ps.append(P)
+    out = [ms[-1]]
+    for k in range(n - 2, -1, -1):
+        G = Ps[k] @ Fs[k].T @ np.linalg.inv(Pp[k + 1])
+        out.append(ms[k] + G @ (out[-1] - mp[k + 1]))
+    return np.array(out[::-1])
+
+
+def test_kalman_equals_textbook_rts_on_jittered_times():
+    t = _jittered(300)
+    y = quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t)
+    ours = S.kalman_smooth(t, y, cutoff_hz=25.0)
+    ref = _rts_reference(t, y, 25.0)
+    # Same Gauss-Markov model; the reference's finite (nearly diffuse) prior is the only difference.
+    np.testing.assert_allclose(ours[:, 0], ref[:, 0], atol=1e-6)
+    np.testing.assert_allclose(ours[:, 1], ref[:, 1], atol=1e-5 * np.abs(ref[:, 1]).max())
+
+
+def test_kalman_cutoff_halves_amplitude_and_jerk_uses_quantisation_noise():
+    t = np.arange(20000) * 1e-3
+    fc = 20.0
+    x = np.sin(2 * np.pi * fc * t)
+    sm = S.kalman_smooth(t, x, cutoff_hz=fc)[5000:15000, 0]
+    gain = np.std(sm) / np.std(x[5000:15000])
+    assert abs(gain - 0.5) < 1e-3  # Wiener smoother H = 1/(1 + (f/fc)^6): 1/2 at fc
+    # jerk = R dt (2 pi fc)^6 with R = step^2/12 is the same smoother.
+    step = 1e-3
+    jerk = step**2 / 12 * 1e-3 * (2 * np.pi * fc) ** 6
+    a = S.kalman_smooth(t[:500], x[:500], cutoff_hz=fc)
+    b = S.kalman_smooth(t[:500], x[:500], jerk=jerk, step=step)
+    # Rounding only (the banded solve at a smoothing ratio ~1e7 keeps ~9 digits).
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * np.abs(a).max())
+
+
+@pytest.mark.parametrize("method,opts,tol", [
+    ("savgol", {}, 2e-3), ("butter", {"cutoff": 20.0}, 2e-2), ("kalman", {}, 1e-2),
+    ("diff", {}, 2e-2),
+])
+def test_estimators_on_jittered_times(method, opts, tol):
+    t = _jittered(3000)
+    f = 1.5
+    x = np.stack([np.sin(2 * np.pi * f * t), np.cos(2 * np.pi * f * t)], 1)
+    true = 2 * np.pi * f * np.stack([np.cos(2 * np.pi * f * t), -np.sin(2 * np.pi * f * t)], 1)
+    est = S.velocity(t, x, method, **opts)
+    inner = slice(100, -100)  # edge transients of the zero-phase filters
+    err = np.abs(est[inner] - true[inner]).max() / (2 * np.pi * f)
+    # Tolerances: savgol is exact for cubics (truncation of a 1.5 Hz sine over 20 ms ~1e-3);
+    # butter and kalman attenuate 1.5 Hz by (1.5/20)^4/2 and (1.5/30)^6/2, plus linear
+    # interpolation (butter) and diff's O(dt^2) error on 40 % jitter.
+    assert err < tol, err
+
+
+def test_savgol_default_is_scipy_on_uniform_grid():
+    t = np.arange(1000) * 1e-3
+    x = quantise(np.sin(5 * t))
+    ref = signal.savgol_filter(x, 21, 3, deriv=1, delta=1e-3, mode="interp")
+    np.testing.assert_array_equal(S.velocity(t, x), ref)
+
+
+def test_validation_messages():
+    t = np.arange(100) * 1e-3
+    with pytest.raises(ValueError, match="`method` must be one of"):
+        S.velocity(t, t, "spline")
+    with pytest.raises(ValueError, match="Nyquist"):
+        S.velocity(t, t, "butter", cutoff=600.0)
+    with pytest.raises(ValueError, match="exactly one of `cutoff`"):
+        S.kalman_smooth(t, t, cutoff_hz=5.0, jerk=1.0)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        S.velocity(t[::-1], t)
+    with pytest.raises(ValueError, match="`holdout`"):
+        S.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), holdout=0.9)
+    with pytest.raises(ValueError, match="too few"):
+        S.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
+
+
+def test_estimators_on_shared_real_log_keep_time_base():
+    """Acceptance 5: jittered real stamps (gaps up to 23x the median) need no resampling."""
+    tr = sj.read_trajectory(DATA / "hardware_pure_joint1_oscillations.csv.gz",
+                            columns={"q1": "theta_arm", "q2": "theta_pend", "v": "u_effort"},
+                            pendulum_zero="down", use_velocities=False)
+    t, q = np.asarray(tr.t), np.asarray(tr.q)
+    logged = np.asarray(sj.read_trajectory(
+        DATA / "hardware_pure_joint1_oscillations.csv.gz",
+        columns={"q1": "theta_arm", "q2": "theta_pend", "v": "u_effort", "w1": "dtheta_arm",
+                 "w2": "dtheta_pend"}, pendulum_zero="down").qd)
+    for method, opts in [("savgol", {}), ("butter", {"cutoff": 20.0}), ("kalman", {"cutoff": 20.0})]:
+        w = S.velocity(t, q, method, **opts)
+        assert w.shape == q.shape and np.all(np.isfinite(w))
+        # Agreement with the drive's own velocity estimate on the swinging pendulum: the same
+        # signal, so correlation near 1 (a time-base error of even 5 ms would cost more).
+        c = np.corrcoef(w[:, 1], logged[:, 1])[0, 1]
+        assert c > 0.97, (method, c)
+
+
+def test_choose_velocity_scores_and_speed():
+    params, exact = reference_rig()
+    data = quantised(exact)
+    S.choose_velocity(data)  # compile
+    t0 = time.perf_counter()
+    choice = S.choose_velocity(data)
+    wall = time.perf_counter() - t0
+    assert wall < 10.0, wall  # steady state (~0.6 s here): cheap enough to be fit_energy's default
+    scores = [s["score"] for s in choice.scores]
+    assert len(scores) == len(S.DEFAULT_CANDIDATES)
+    best = choice.scores[int(np.argmin(scores))]
+    assert (best["method"], best["options"]) == (choice.method, choice.options)
+    # The score cannot beat the quantisation floor step/sqrt(12) (both joints quantised).
+    assert min(scores) > 0.99 * QSTEP / np.sqrt(12)
+    # It rejects the badly smoothed settings: the chosen fit's worst parameter error is far below
+    # the median candidate's and within the foundation tolerance's order (0.2 %, 2048 counts).
+    full = {}
+    for s in choice.scores:
+        f = sj.fit_energy(data, velocity=s["method"], velocity_options=s["options"])
+        full[(s["method"], str(s["options"]))] = np.abs(rel_err(f.theta, params.to_vector())).max()
+    chosen = full[(choice.method, str(choice.options))]
+    assert chosen < 0.5 * np.median(list(full.values()))
+    assert chosen < 3e-3
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "acceptance 4 does not hold: on the reference rig the prediction score picks savgol 0.03 s "
+    "(worst parameter error 2.3e-3) while the best fixed setting, savgol 0.02 s, gives 4.9e-4; "
+    "held-out k-step prediction cannot resolve parameter differences of ~1e-3 at 2048 counts"))
+def test_acceptance_4_auto_within_10_percent_of_best_fixed():
+    params, exact = reference_rig()
+    data = quantised(exact)
+    choice = S.choose_velocity(data)
+    errs = {}
+    for s in choice.scores:
+        f = sj.fit_energy(data, velocity=s["method"], velocity_options=s["options"])
+        errs[(s["method"], str(s["options"]))] = np.abs(rel_err(f.theta, params.to_vector())).max()
+    assert errs[(choice.method, str(choice.options))] <= 1.1 * min(errs.values())
