@@ -1,0 +1,500 @@
+"""The command line: `sysid-jax demo | simulate | fit` (console script `sysid-jax`).
+
+Only the standard library is imported at module level, so that `sysid-jax --help` does not
+wait for JAX; every command imports what it needs when it runs. (Importing this module still
+imports the package `sysid_jax/__init__.py`.)
+
+To add a subcommand `X`, write `_add_X(subparsers)` (which creates the subparser and calls
+`set_defaults(func=_cmd_X)`) and `_cmd_X(args) -> int`, and append `_add_X` to `COMMANDS`.
+Commands raise `ValueError`/`OSError` with a message for the user; `main` prints it on one
+line and returns 2 (`--debug` re-raises instead, with the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+PROG = "sysid-jax"
+COUNTS_QUBE = 2048
+VELOCITY_METHODS = ("savgol", "butter", "kalman", "diff")  # = sysid_jax._signals.METHODS
+DIVERGE_RAD = 0.1  # re-simulation "diverged" beyond this angle error (about 33 encoder counts)
+CONVENTION_NOTE = (
+    "theta is in the seed convention: q1 arm angle, q2 pendulum angle with q2 = 0 upright, both "
+    "in rad; positive voltage accelerates q1 positively; the pendulum direction makes the "
+    "coupling positive. Every parameter is divided by the motor gain k [N m/V], so the input "
+    "power is v * dq1/dt."
+)
+
+
+class CliError(ValueError):
+    """A user-facing error: printed as `sysid-jax: error: <message>`, exit status 2."""
+
+
+# ----------------------------------------------------------------------------------- helpers
+
+
+def _enable_x64() -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror.lower()}"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _write_json_atomic(path: str | os.PathLike, obj) -> Path:
+    """Write `obj` as JSON to `path` through a temporary file in the same folder + rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _table(headers: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
+    return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def _load_params(spec: str | None):
+    """`--params`: a JSON file or inline JSON: {"theta": [6]}, [6 numbers] or {name: value}.
+
+    A dict of names overrides those parameters of the QUBE-Servo 2 preset.
+    """
+    from ._model import PARAM_NAMES, FurutaParams, qube_servo2
+
+    base = qube_servo2()
+    if spec is None:
+        return base
+    text = Path(spec).read_text() if Path(spec).is_file() else spec
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CliError(f"--params: {spec!r} is neither a JSON file nor valid JSON ({e}).") from e
+    if isinstance(obj, dict) and "theta" in obj:
+        obj = obj["theta"]
+    if isinstance(obj, dict):
+        unknown = sorted(set(obj) - set(PARAM_NAMES))
+        if unknown:
+            raise CliError(f"--params: unknown parameter(s) {unknown}; known: {PARAM_NAMES}.")
+        return FurutaParams(**{**base.as_dict(), **{k: float(x) for k, x in obj.items()}})
+    if not (isinstance(obj, list) and len(obj) == 6 and all(isinstance(x, int | float)
+                                                            for x in obj)):
+        raise CliError(
+            "--params: expected six numbers (theta of one rig, in the order "
+            f"{', '.join(PARAM_NAMES)}), a {{\"theta\": [...]}} object or {{name: value}}."
+        )
+    return FurutaParams.from_vector(obj)
+
+
+def _fit_record(fit, method: str, files: list[str], extra: dict | None = None) -> dict:
+    """The JSON document that `fit` and `demo` write."""
+    import numpy as np
+
+    from ._model import PARAM_NAMES, PARAM_UNITS
+
+    theta = np.asarray(fit.params.to_vector())
+    return {
+        "theta": theta.tolist(),
+        "names": list(PARAM_NAMES),
+        "units": list(PARAM_UNITS),
+        "method": method,
+        "files": files,
+        "diagnostics": {**fit.diagnostics(), **(extra or {})},
+        "convention_note": CONVENTION_NOTE,
+    }
+
+
+def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
+    """Dispatch a fit by method name: the one place a new estimator plugs in.
+
+    Returns an object with `.params` (`FurutaParams`, batched when `args.independent`) and
+    `.diagnostics() -> dict` (JSON-ready).
+    """
+    if method == "energy":
+        from ._energy import fit_energy
+
+        return fit_energy(trajectories, joint=not args.independent, rows=args.rows,
+                          velocity=args.velocity or "savgol")
+    if method == "shooting":
+        try:
+            from ._shooting import ConvergenceError, fit_shooting
+        except ImportError as e:
+            if getattr(e, "name", None) not in ("sysid_jax._shooting", None):
+                raise  # _shooting exists but one of its own imports failed: show that
+            raise CliError("the shooting method is not available yet (sysid_jax._shooting); "
+                           "use --method energy.") from e
+        if args.independent:
+            raise CliError("--independent is not supported with --method shooting; run one "
+                           "fit per file instead.")
+        try:
+            return fit_shooting(trajectories, velocity=args.velocity or "savgol")
+        except ConvergenceError as e:
+            raise CliError(f"the shooting fit did not converge: {_one_line(e)}") from e
+    raise CliError(f"unknown method {method!r}.")
+
+
+# -------------------------------------------------------------------------------------- demo
+
+
+def _add_demo(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="simulate the reference rig, identify it, print and plot the result",
+        description="Simulate a QUBE-Servo 2 for 10 s at 1 kHz under a saturated swinging "
+        "input, quantise the angles to 2048 counts/rev, estimate velocities (Savitzky-Golay) "
+        "and identify the six parameters with the energy method.",
+    )
+    p.add_argument("--out-dir", default="sysid_demo", type=Path,
+                   help="folder for demo.png and demo_fit.json (default: ./sysid_demo)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="zero the encoders at a random sub-count offset drawn with this seed "
+                   "(default: zeroed at the hanging rest position, so the initial state is on "
+                   "the quantisation grid)")
+    p.add_argument("--no-plot", action="store_true", help="do not write demo.png")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _fit_percent(y, y_hat):
+    import numpy as np
+
+    return 100.0 * (1.0 - np.linalg.norm(y - y_hat) / np.linalg.norm(y - np.mean(y)))
+
+
+def _horizon(t, q, q_hat, tol: float = DIVERGE_RAD) -> float:
+    """The time until `q_hat` first departs from `q` by more than `tol` [rad] (else the end)."""
+    import numpy as np
+
+    off = np.nonzero(np.max(np.abs(q - q_hat), axis=1) > tol)[0]
+    return float(t[off[0]] if off.size else t[-1])
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import jax
+    import numpy as np
+
+    from . import _excitation
+    from ._energy import fit_energy
+    from ._model import PARAM_NAMES, qube_servo2
+    from ._simulate import simulate
+    from ._trajectory import Trajectory
+
+    true = qube_servo2()
+    t = np.arange(10_001) / 1000.0
+    v = _excitation.swing(t)
+    start = time.perf_counter()
+    q_true = np.asarray(simulate(true, t, v, q0=(0.0, math.pi)).q)
+    sim_s = time.perf_counter() - start
+
+    step = 2 * math.pi / COUNTS_QUBE
+    zero = (np.zeros(2) if args.seed is None
+            else np.random.default_rng(args.seed).uniform(-0.5, 0.5, 2) * step)
+    q_meas = zero + np.round((q_true - zero) / step) * step
+    measured = Trajectory(t, q_meas, v, hold="zoh")
+
+    start = time.perf_counter()
+    fit = fit_energy(measured, velocity="savgol")
+    theta = np.asarray(jax.block_until_ready(fit.theta))
+    fit_s = time.perf_counter() - start
+
+    q_resim = np.asarray(simulate(fit.params, t, v, q0=q_meas[0], qd0=(0.0, 0.0)).q)
+    theta_true = np.asarray(true.to_vector())
+    rel = theta / theta_true - 1.0
+    worst = int(np.argmax(np.abs(rel)))
+    diag = fit.diagnostics()
+    fit_pct = [_fit_percent(q_meas[:, j], q_resim[:, j]) for j in range(2)]
+    horizon = _horizon(t, q_meas, q_resim)
+
+    print("Reference rig: QUBE-Servo 2, 10 s at 1 kHz, saturated swing input (zero-order "
+          "hold),\nangles quantised to 2048 counts/rev, velocities by Savitzky-Golay "
+          "(20 ms, order 3),\nenergy method with cumulative rows.\n")
+    print(_table(
+        ["parameter", "true", "identified", "rel. error"],
+        [[n, f"{a:.6e}", f"{b:.6e}", f"{r:+.2e}"]
+         for n, a, b, r in zip(PARAM_NAMES, theta_true, theta, rel, strict=True)],
+    ))
+    print(f"\nworst relative error: {100 * abs(rel[worst]):.4f} % ({PARAM_NAMES[worst]})")
+    print(f"condition number: {diag['condition_number']:.4g}   "
+          f"residual RMS: {diag['residual_rms']:.3e}   rows: {diag['n_rows']}")
+    print(f"wall time: simulate {sim_s:.2f} s, fit {fit_s:.2f} s (both include compilation)")
+    print(f"re-simulation with the identified parameters: within {DIVERGE_RAD} rad of the "
+          f"measured angles for {horizon:.2f} s;\nfree-run fit over 10 s {fit_pct[0]:.1f} % "
+          f"(arm), {fit_pct[1]:.1f} % (pendulum). Near upright the swing is chaotic, so a free "
+          "run\neventually departs whatever the parameter error; the horizon is the better "
+          "measure.")
+
+    out = Path(args.out_dir)
+    extra = {"wall_time_s": fit_s, "velocity": "savgol",
+             "true_theta": theta_true.tolist(), "relative_error": rel.tolist(),
+             "resimulation_fit_percent": fit_pct, "resimulation_horizon_s": horizon,
+             "data": "simulated QUBE-Servo 2, 10 s at 1 kHz, swing input, 2048 counts/rev",
+             "encoder_zero_offset_rad": zero.tolist()}
+    written = [_write_json_atomic(out / "demo_fit.json",
+                                  _fit_record(fit, "energy", [], extra))]
+    if not args.no_plot:
+        from ._plots import demo_figure
+
+        written.append(demo_figure(out / "demo.png", t, q_meas, q_resim, PARAM_NAMES, rel,
+                                   fit_pct, horizon, DIVERGE_RAD))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------- simulate
+
+
+def _add_simulate(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="simulate the rig and write a trajectory file",
+        description="Simulate the rig (pendulum starting hanging at rest, zero-order-hold "
+        "input) and write the trajectory with sysid_jax's file writer.",
+    )
+    p.add_argument("--out", required=True, type=Path, help="file to write")
+    p.add_argument("--seconds", type=float, default=10.0, help="duration [s] (default 10)")
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate [Hz] (default 1000)")
+    p.add_argument("--excitation", choices=("swing", "multisine", "chirp", "step"),
+                   default="swing", help="input signal (default swing)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="input amplitude [V] (default: the excitation's own)")
+    p.add_argument("--counts-per-rev", type=int, default=None, metavar="N",
+                   help="quantise the angles like an N counts/rev encoder (default: exact)")
+    p.add_argument("--no-velocities", action="store_true",
+                   help="write angles only (default: also the exact simulated velocities)")
+    p.add_argument("--pendulum-zero", choices=("up", "down"), default="up",
+                   help="angle convention of the file: pendulum angle 0 upright or hanging "
+                   "(default up)")
+    p.add_argument("--params", default=None, metavar="JSON",
+                   help="parameters: a JSON file (e.g. from `fit --json`) or inline JSON "
+                   "(six numbers, or {name: value} overriding the QUBE-Servo 2 preset)")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from . import _excitation
+    from ._io import write_trajectory
+    from ._simulate import simulate
+    from ._trajectory import Convention, Trajectory
+
+    if not (args.seconds > 0 and args.rate > 0):
+        raise CliError(f"--seconds and --rate must be positive, got {args.seconds} and "
+                       f"{args.rate}.")
+    n = int(round(args.seconds * args.rate))
+    if n < 2:
+        raise CliError(f"--seconds {args.seconds} at --rate {args.rate} Hz gives {n + 1} "
+                       "samples; need at least 3.")
+    if args.counts_per_rev is not None and args.counts_per_rev <= 0:
+        raise CliError(f"--counts-per-rev must be positive, got {args.counts_per_rev}.")
+    params = _load_params(args.params)
+    t = np.arange(n + 1) / args.rate
+    opts = {} if args.amplitude is None else {"amplitude": args.amplitude}
+    v = _excitation.make(args.excitation, t, **opts)
+    conv = Convention(pendulum_zero=args.pendulum_zero)
+    traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv)
+    q, qd = np.asarray(traj.q), None if args.no_velocities else np.asarray(traj.qd)
+    if args.counts_per_rev is not None:
+        step = 2 * math.pi / args.counts_per_rev
+        q = np.round(q / step) * step  # the encoder counts in the file's own convention
+    traj = Trajectory(traj.t, q, traj.v, qd, hold="zoh", convention=conv)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    write_trajectory(args.out, traj)
+    what = "angles" + ("" if args.no_velocities else " and exact velocities")
+    quant = ("" if args.counts_per_rev is None
+             else f", quantised to {args.counts_per_rev} counts/rev")
+    print(f"wrote {args.out}: {n + 1} samples over {t[-1]:.6g} s at {args.rate:g} Hz, "
+          f"{args.excitation} input, {what}{quant}, pendulum zero {args.pendulum_zero}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------- fit
+
+
+def _columns(text: str) -> dict[str, str]:
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise argparse.ArgumentTypeError(
+                f"expected ROLE=COLUMN pairs separated by commas (e.g. "
+                f"q1=theta_arm,q2=theta_pend,v=u_effort), got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _add_fit(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fit",
+        help="identify the parameters from trajectory files",
+        description="Identify the six parameters from one or more experiments of one rig "
+        "(one joint fit by default). Velocities in the files are used unless --velocity is "
+        "given; files without velocities get Savitzky-Golay estimates.",
+    )
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
+    p.add_argument("--method", choices=("energy", "shooting"), default="energy",
+                   help="estimator (default energy)")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT",
+                   help="write the result as JSON (only if the fit succeeds)")
+    p.add_argument("--pendulum-zero", choices=("up", "down"), default=None,
+                   help="pendulum angle 0 upright or hanging in the files (default: the "
+                   "reader's)")
+    p.add_argument("--arm-sign", type=int, choices=(1, -1), default=None,
+                   help="+1 or -1: sign of the arm angle relative to positive voltage "
+                   "(default: the file's, else +1)")
+    p.add_argument("--pendulum-sign", type=int, choices=(1, -1), default=None,
+                   help="+1 or -1: direction of the pendulum angle (default: the file's, else "
+                   "+1)")
+    p.add_argument("--hold", choices=("zoh", "continuous"), default=None,
+                   help="how the input was held between samples (default: the file's, else zoh)")
+    p.add_argument("--columns", type=_columns, default=None, metavar="ROLE=COL,...",
+                   help="column names, e.g. q1=theta_arm,q2=theta_pend,v=u_effort")
+    p.add_argument("--degrees", action="store_true", help="angles in the files are degrees")
+    p.add_argument("--counts-per-rev", type=int, default=None, metavar="N",
+                   help="angles in the files are encoder counts, N per revolution")
+    p.add_argument("--rows", choices=("cumulative", "windowed"), default="cumulative",
+                   help="energy-balance rows from t0 or over sliding windows (default "
+                   "cumulative)")
+    p.add_argument("--velocity", choices=VELOCITY_METHODS, default=None,
+                   help="estimate velocities with this method, ignoring any in the files")
+    p.add_argument("--independent", action="store_true",
+                   help="fit each file on its own instead of one joint fit")
+    p.set_defaults(func=_cmd_fit)
+
+
+def _read_all(args: argparse.Namespace) -> list:
+    from ._io import read_trajectory
+
+    out = []
+    for path in args.files:
+        try:
+            out.append(read_trajectory(
+                path, columns=args.columns, degrees=args.degrees,
+                counts_per_rev=args.counts_per_rev, pendulum_zero=args.pendulum_zero,
+                arm_sign=args.arm_sign, pendulum_sign=args.pendulum_sign, hold=args.hold,
+                use_velocities=args.velocity is None,
+            ))
+        except (ValueError, OSError, KeyError) as e:
+            msg = _one_line(e)
+            raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
+    return out
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ._lstsq import IdentifiabilityError
+    from ._model import PARAM_NAMES, PARAM_UNITS
+
+    trajectories = _read_all(args)
+    names = [str(p) for p in args.files]
+    start = time.perf_counter()
+    try:
+        fit = _run_fit(args.method, trajectories, args)
+        theta = np.asarray(fit.params.to_vector())  # blocks until the fit is done
+    except IdentifiabilityError as e:
+        raise CliError(f"fit of {', '.join(names)} failed: {_one_line(e)}") from e
+    wall = time.perf_counter() - start
+    diag = fit.diagnostics()
+
+    if theta.ndim == 1:
+        std = diag.get("std_ols", diag.get("std"))
+        if isinstance(std, dict):
+            std = [std.get(n) for n in PARAM_NAMES]
+        std = std or [None] * 6
+        rows = [[n, f"{x:.6e}", "-" if s is None else f"{s:.1e}", u]
+                for n, x, s, u in zip(PARAM_NAMES, theta, std, PARAM_UNITS, strict=True)]
+        print(_table(["parameter", "value", "std", "unit"], rows))
+    else:
+        heads = [Path(n).name for n in names]
+        rows = [[n, *(f"{x:.6e}" for x in theta[:, i]), PARAM_UNITS[i]]
+                for i, n in enumerate(PARAM_NAMES)]
+        print(_table(["parameter", *heads, "unit"], rows))
+    summary = [f"{args.method} fit of {len(names)} file(s) "
+               f"({'independent' if theta.ndim > 1 else 'joint'})"]
+    for key, label, fmt in (("condition_number", "condition number", ".4g"),
+                            ("residual_rms", "residual RMS", ".3e")):
+        if key in diag:
+            summary.append(f"{label} " + ", ".join(
+                format(x, fmt) for x in np.atleast_1d(np.asarray(diag[key], dtype=float))))
+    summary.append(f"wall time {wall:.2f} s")
+    print("\n" + "; ".join(summary))
+    if args.json is not None:
+        vel = "from file" if args.velocity is None and all(
+            tr.qd is not None for tr in trajectories) else (args.velocity or "savgol")
+        record = _fit_record(fit, args.method, names, {"wall_time_s": wall, "velocity": vel})
+        print(f"wrote {_write_json_atomic(args.json, record)}")
+    return 0
+
+
+# -------------------------------------------------------------------------------------- main
+
+#: One entry per subcommand, in the order `--help` lists them.
+COMMANDS = [_add_demo, _add_simulate, _add_fit]
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("sysid_jax")
+    except PackageNotFoundError:  # running from a source tree
+        return "0.0.0"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Identify the physics of a motor-driven Furuta pendulum from data.",
+    )
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback on errors")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in COMMANDS:
+        add(subparsers)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"{PROG}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line with `argv` (default `sys.argv[1:]`); returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            if not args.debug:
+                warnings.showwarning = _show_warning
+            _enable_x64()
+            return int(args.func(args) or 0)
+    except (ValueError, OSError) as e:
+        if args.debug:
+            raise
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,235 @@
+"""The command line: help, the demo end to end, simulate -> fit round trips and error handling.
+
+Commands run in-process through `main([...])` (one JAX start-up for the whole file); only
+`--help` and the demo (the README's main command) run as real subprocesses.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sysid_jax as sj
+from sysid_jax.cli import main
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "sysid_jax"
+SECONDS = "3"  # every simulation here has the same length, so the solver compiles once
+
+
+def _script() -> list[str]:
+    exe = Path(sys.executable).with_name("sysid-jax")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "sysid_jax.cli"]
+
+
+def _simulate(path: Path, *extra: str) -> Path:
+    assert main(["simulate", "--out", str(path), "--seconds", SECONDS, *extra]) == 0
+    return path
+
+
+def _fit(capsys, *args: str) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = main(["fit", *args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+# --------------------------------------------------------------------------------------- help
+
+
+def test_help_lists_every_command():
+    res = subprocess.run([*_script(), "--help"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    for command in ("demo", "simulate", "fit"):
+        assert command in res.stdout
+
+
+@pytest.mark.parametrize("command", ["demo", "simulate", "fit"])
+def test_subcommand_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert f"sysid-jax {command}" in capsys.readouterr().out
+
+
+def test_cli_module_imports_only_the_standard_library():
+    # Load cli.py on its own (not through the package, whose __init__ imports JAX): building
+    # the parser and printing help must not import jax or numpy.
+    code = (
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('cli_alone', {str(SRC / 'cli.py')!r})\n"
+        "cli = importlib.util.module_from_spec(spec); spec.loader.exec_module(cli)\n"
+        "cli.build_parser().format_help()\n"
+        "heavy = sorted({'jax', 'numpy', 'matplotlib', 'scipy'} & set(sys.modules))\n"
+        "print(heavy)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
+
+
+def test_velocity_choices_match_the_estimators():
+    from sysid_jax import _signals, cli
+
+    assert set(cli.VELOCITY_METHODS) == set(_signals.METHODS)
+
+
+# --------------------------------------------------------------------------------------- demo
+
+
+def test_demo_end_to_end(tmp_path):
+    res = subprocess.run([*_script(), "demo"], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
+    assert res.returncode == 0, res.stderr
+    match = re.search(r"worst relative error: ([0-9.eE+-]+) %", res.stdout)
+    assert match, res.stdout
+    # REFERENCE.md: savgol + the energy fit on this quantised data gives about 5e-4 (0.05 %);
+    # 0.2 % leaves room for solver and BLAS differences, far below a real regression (> 1 %).
+    assert float(match[1]) < 0.2
+    out = tmp_path / "sysid_demo"
+    assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads((out / "demo_fit.json").read_text())
+    assert record["method"] == "energy" and len(record["theta"]) == 6
+    assert np.max(np.abs(record["diagnostics"]["relative_error"])) < 2e-3
+    assert f"wrote {Path('sysid_demo') / 'demo.png'}" in res.stdout
+
+
+# --------------------------------------------------------------------------- simulate -> fit
+
+
+def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
+    # A hanging-zero file with exact velocities and a non-default gravity moment (via --params).
+    path = _simulate(tmp_path / "sim.csv", "--pendulum-zero", "down",
+                     "--params", '{"gravity_moment": 0.35}')
+    assert "pendulum_zero=down" in path.read_text().splitlines()[0]
+    out = tmp_path / "fit.json"
+    rc, stdout, _ = _fit(capsys, str(path), "--json", str(out))
+    assert rc == 0
+    assert "gravity_moment" in stdout and f"wrote {out}" in stdout
+    record = json.loads(out.read_text())
+    assert record["names"] == list(sj.PARAM_NAMES) and record["files"] == [str(path)]
+    assert record["diagnostics"]["velocity"] == "from file"
+    true = np.array(sj.qube_servo2().to_vector())
+    true[3] = 0.35
+    # Exact velocities (solver rtol 1e-10, 17-digit CSV) and the exact interval rule: the fit
+    # is limited by the solver, so 1e-5 is a loose bound (measured 5e-8).
+    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
+
+
+def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
+    a = _simulate(tmp_path / "swing.npz")
+    b = _simulate(tmp_path / "multisine.npz", "--excitation", "multisine", "--amplitude", "3")
+    true = np.asarray(sj.qube_servo2().to_vector())
+    joint = tmp_path / "joint.json"
+    rc, stdout, _ = _fit(capsys, str(a), str(b), "--json", str(joint))
+    assert rc == 0 and "(joint)" in stdout
+    record = json.loads(joint.read_text())
+    assert record["files"] == [str(a), str(b)]
+    assert record["diagnostics"]["n_rows"] == 2 * (int(SECONDS) * 1000)  # one row per sample
+    # Exact velocities as in the round trip above (measured 3e-8).
+    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
+    indep = tmp_path / "indep.json"
+    rc, stdout, _ = _fit(capsys, str(a), str(b), "--independent", "--json", str(indep))
+    assert rc == 0 and "swing.npz" in stdout and "multisine.npz" in stdout
+    theta = np.asarray(json.loads(indep.read_text())["theta"])
+    assert theta.shape == (2, 6)
+    assert np.max(np.abs(theta / true - 1)) < 1e-5
+
+
+def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
+    path = _simulate(tmp_path / "enc.csv.gz", "--counts-per-rev", "2048", "--no-velocities")
+    out = tmp_path / "fit.json"
+    rc, _, _ = _fit(capsys, str(path), "--velocity", "savgol", "--rows", "windowed",
+                    "--json", str(out))
+    assert rc == 0
+    record = json.loads(out.read_text())
+    assert record["diagnostics"]["velocity"] == "savgol"
+    assert record["diagnostics"]["rows"] == "windowed"
+    true = np.asarray(sj.qube_servo2().to_vector())
+    # 3 s of 2048-count angles, windowed rows: quantisation noise limits this (measured 0.9 %).
+    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.05
+
+
+# ---------------------------------------------------------------------------------- failures
+
+
+def test_fit_bad_file_names_it_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,angle\n0,1\n1,2\n")
+    out = tmp_path / "fit.json"
+    rc, _, err = _fit(capsys, str(bad), "--json", str(out))
+    assert rc == 2
+    assert err.startswith("sysid-jax: error: ") and str(bad) in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists() and list(tmp_path.iterdir()) == [bad]  # no temporary left over
+
+
+def test_fit_missing_file(tmp_path, capsys):
+    missing = tmp_path / "nope.csv"
+    rc, _, err = _fit(capsys, str(missing), "--json", str(tmp_path / "fit.json"))
+    assert rc == 2 and str(missing) in err and not (tmp_path / "fit.json").exists()
+
+
+def test_unidentifiable_data_fails_without_output(tmp_path, capsys):
+    # A rig at rest (zero input): every regressor column is zero, IdentifiabilityError.
+    rest = _simulate(tmp_path / "rest.csv", "--excitation", "step", "--amplitude", "0")
+    out = tmp_path / "fit.json"
+    rc, _, err = _fit(capsys, str(rest), "--json", str(out))
+    assert rc == 2 and "failed" in err and str(rest) in err
+    assert not out.exists()
+
+
+def test_debug_reraises(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,angle\n0,1\n")
+    with pytest.raises(ValueError, match="bad.csv"):
+        main(["--debug", "fit", str(bad)])
+
+
+@pytest.mark.parametrize(
+    "params, match",
+    [("{not json", "neither a JSON file nor valid JSON"),
+     ('{"mass": 1}', "unknown parameter"),
+     ("[1, 2, 3]", "six numbers")],
+)
+def test_simulate_rejects_bad_params(tmp_path, capsys, params, match):
+    out = tmp_path / "x.csv"
+    rc = main(["simulate", "--out", str(out), "--params", params])
+    assert rc == 2 and match in capsys.readouterr().err and not out.exists()
+
+
+def test_bad_columns_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "a.csv", "--columns", "q1"])
+    assert exc.value.code == 2 and "ROLE=COLUMN" in capsys.readouterr().err
+
+
+def test_shooting_unavailable_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    path = _simulate(tmp_path / "data.csv")  # the file is read first: it must be valid
+    monkeypatch.setitem(sys.modules, "sysid_jax._shooting", None)  # import now fails
+    rc, _, err = _fit(capsys, str(path), "--method", "shooting", "--json",
+                      str(tmp_path / "fit.json"))
+    assert rc == 2 and "not available" in err and not (tmp_path / "fit.json").exists()
+
+
+@pytest.mark.slow
+def test_shooting_through_the_cli(tmp_path, capsys):
+    pytest.importorskip("sysid_jax._shooting")
+    path = _simulate(tmp_path / "enc.csv", "--counts-per-rev", "2048", "--no-velocities")
+    out = tmp_path / "fit.json"
+    rc, stdout, err = _fit(capsys, str(path), "--method", "shooting", "--json", str(out))
+    assert rc == 0, err
+    assert "shooting fit of 1 file(s)" in stdout
+    record = json.loads(out.read_text())
+    assert record["method"] == "shooting" and record["diagnostics"]["converged"]
+    true = np.asarray(sj.qube_servo2().to_vector())
+    # Shooting on 2048-count angles over 3 s: measured worst error about 4e-4 (pendulum
+    # damping); 1 % only guards the dispatch, the estimator's own tests check its accuracy.
+    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.01
