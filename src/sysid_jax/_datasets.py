@@ -1,0 +1,149 @@
+"""The shared real logs of a home-built Furuta pendulum (macstepien/furuta_pendulum), in one call.
+
+The logs (`<data>/furuta_macstepien/*.csv.gz`, see the README there) have columns `t`,
+`u_effort`, `theta_arm`, `theta_pend`, `dtheta_arm`, `dtheta_pend` (and `u_effort_corrected` in
+`hardware_signal_response`). Their quirks and how `load_macstepien` handles them:
+
+- Time is each message's receive time (about 540 Hz, jittered; one interval in
+  `hardware_step_response_2V` is 30 us): kept as recorded, never resampled.
+- The pendulum angle is 0 hanging down and both angles wind without limit (the arm to 370 rad):
+  `pendulum_zero="down"`, angles left unwrapped.
+- `u_effort` is forward-filled from the command topic, so it is held between samples:
+  `hold="zoh"`. `u_effort_corrected` is used where present (the README: the first command of
+  `hardware_signal_response` is missing from `u_effort`).
+- The same defect, not listed in the README, is in `hardware_step_response_01`, `_3V`, `_4V`,
+  `_5V` and `_6V`: the arm starts turning about 0.99 s before the first logged command and is
+  already at the steady speed the command gives when it appears (e.g. 3V: 11.2 rad/s before,
+  11.2 rad/s after). There the logged input is wrong (0) over that second; `load_macstepien`
+  warns (`DataQualityWarning`) whenever the arm turns more than 0.5 rad before the first
+  logged command, and `start=` drops the samples before a given time.
+- `dtheta_*` are the drive's own estimates (its filtering is undocumented; values come in steps
+  of 0.006 rad/s), so they are not used unless asked (`use_velocities=True`); estimators then
+  estimate velocities from the angles like for any encoder data.
+
+Sign conventions, from the step responses: positive `u_effort` turns the arm positively (every
+step file spins up to a positive steady speed, 3.9 rad/s at 0.1 to 19.7 rad/s at 6), so
+`arm_sign=+1`. When the arm accelerates positively from rest (`_0575`, `_2V`, and
+`hardware_signal_response` at 4.90 s), `theta_pend` first decreases (2V: -0.59 rad while the
+arm turns +0.82 rad in the first 0.14 s). In the seed convention (coupling > 0) a hanging
+pendulum starts with q2'' = (coupling / pendulum_inertia) q1'' > 0, as `simulate` reproduces;
+so `pendulum_sign=-1`: seed q2 = pi - theta_pend.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from ._trajectory import Trajectory
+
+ENV_VAR = "SYSID_JAX_DATA"
+DEFAULT_DATA_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "furuta_macstepien"
+CONVENTION = {"pendulum_zero": "down", "arm_sign": 1, "pendulum_sign": -1, "hold": "zoh"}
+UNLOGGED_TRAVEL = 0.5  # rad the arm may turn before the first logged command (held arm: 0.01)
+
+
+class DataQualityWarning(UserWarning):
+    """A data file has a known defect that biases identification (the message says which)."""
+
+
+def data_dir() -> Path:
+    """The folder of the logs: `$SYSID_JAX_DATA` (or its `furuta_macstepien` subfolder when it
+    has one) if set, else `DEFAULT_DATA_DIR` (`<repo>/../shared/data/furuta_macstepien`)."""
+    env = os.environ.get(ENV_VAR)
+    if not env:
+        return DEFAULT_DATA_DIR
+    root = Path(env).expanduser()
+    return root / "furuta_macstepien" if (root / "furuta_macstepien").is_dir() else root
+
+
+def macstepien_logs() -> list[str]:
+    """The names of the logs found in `data_dir()`, e.g. `"hardware_signal_response"`."""
+    folder = data_dir()
+    files = sorted(folder.glob("*.csv.gz")) + sorted(folder.glob("*.csv"))
+    return [p.name.removesuffix(".gz").removesuffix(".csv") for p in files]
+
+
+def _resolve(name_or_path: str | os.PathLike) -> Path:
+    path = Path(name_or_path)
+    if path.exists() and path.is_file():
+        return path
+    if path.name != str(name_or_path) or path.suffix in (".csv", ".gz"):
+        raise FileNotFoundError(f"{path}: no such file.")
+    folder = data_dir()
+    for candidate in (folder / f"{path.name}.csv.gz", folder / f"{path.name}.csv"):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(
+        f"no log named {str(name_or_path)!r} in {folder} (set ${ENV_VAR} to the folder of the "
+        f"logs); available: {', '.join(macstepien_logs()) or 'none'}."
+    )
+
+
+def load_macstepien(
+    name_or_path: str | os.PathLike,
+    *,
+    use_velocities: bool = False,
+    start: float | None = None,
+) -> Trajectory:
+    """Load one of the shared real logs as a `Trajectory` (see the module notes for its quirks).
+
+    Maps `theta_arm` -> q1, `theta_pend` -> q2, `u_effort_corrected` (when present, else
+    `u_effort`) -> v, and `dtheta_arm`, `dtheta_pend` -> qd only when `use_velocities`. The
+    convention is `Convention("down", arm_sign=1, pendulum_sign=-1)` (evidence in the module
+    notes), `hold="zoh"`; time stamps are kept as logged.
+
+    **Arguments:**
+
+    - `name_or_path`: a bare name such as `"hardware_signal_response"` (looked up in
+      `data_dir()`: `$SYSID_JAX_DATA` or `DEFAULT_DATA_DIR`) or a path to a log.
+    - `use_velocities`: also return the drive's velocity estimates as `qd`.
+    - `start`: keep only samples with `t >= start` [s] (times are not shifted), e.g. the time
+      of the first logged command where the warning below says the input is missing before it.
+
+    **Returns:** the `Trajectory`, in the log's own convention (`.to_seed()` to convert).
+
+    **Warns:** `DataQualityWarning` when the arm turns more than 0.5 rad before the first
+    logged command (the command that moved it is missing from the log) and `start` does not
+    drop those samples.
+    """
+    from ._io import check_arrays, read_trajectory
+    from ._trajectory import Trajectory
+
+    path = _resolve(name_or_path)
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        header = f.readline().strip().split(",")
+    columns = {"q1": "theta_arm", "q2": "theta_pend", "w1": "dtheta_arm", "w2": "dtheta_pend",
+               "v": "u_effort_corrected" if "u_effort_corrected" in header else "u_effort"}
+    traj = read_trajectory(path, columns=columns, use_velocities=use_velocities, **CONVENTION)
+    t, q1, v = np.asarray(traj.t), np.asarray(traj.q[:, 0]), np.asarray(traj.v)
+    first = int(np.argmax(v != 0)) if np.any(v != 0) else t.size - 1
+    moved = np.abs(q1[: first + 1] - q1[0])
+    if moved.max() > UNLOGGED_TRAVEL and (start is None or start < t[first]):
+        onset = int(np.argmax(moved > 0.01))
+        warnings.warn(
+            f"{path}: the arm turns {moved.max():.3g} rad from t = {t[onset]:.4f} s while "
+            f"`{columns['v']}` is 0, before the first logged command at t = {t[first]:.4f} s: "
+            f"the command that moved it is missing from the log. Pass `start={float(t[first])!r}` "
+            "to drop those samples.",
+            DataQualityWarning,
+            stacklevel=2,
+        )
+    if start is None:
+        return traj
+    keep = t >= start
+    fields = [np.asarray(x)[keep] for x in (traj.t, traj.q, traj.v)]
+    qd = None if traj.qd is None else np.asarray(traj.qd)[keep]
+    check_arrays(*fields, qd, f"{path} (samples from `start`={start})")
+    import jax.numpy as jnp
+
+    return Trajectory(*(jnp.asarray(x) for x in fields),
+                      qd=None if qd is None else jnp.asarray(qd),
+                      hold=traj.hold, convention=traj.convention)
