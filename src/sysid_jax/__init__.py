@@ -37,6 +37,9 @@ _EXPORTS = {
     "read_trajectory": "_io",
     "write_trajectory": "_io",
     "load_macstepien": "_io",
+    "macstepien_logs": "_io",
+    "check_arrays": "_io",
+    "DataQualityWarning": "_io",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -57,7 +60,8 @@ def __dir__():
 
 if TYPE_CHECKING:  # static checkers and IDEs see the real names
     from ._energy import EnergyFit, energy_rows, fit_energy, fit_energy_seed, shard_batch
-    from ._io import load_macstepien, read_trajectory, write_trajectory
+    from ._io import (DataQualityWarning, check_arrays, load_macstepien, macstepien_logs,
+                      read_trajectory, write_trajectory)
     from ._lstsq import IdentifiabilityError, IllConditionedWarning
     from ._model import (G, PARAM_NAMES, FurutaParams, accelerations, energy, energy_basis,
                          from_physical, qube_servo2, to_physical)

@@ -1,9 +1,16 @@
 """Closed-form weighted least squares, solved stably, with identifiability diagnostics.
 
 Columns are scaled to unit norm (the six regressor columns differ by orders of magnitude), the
-scaled matrix is QR-factorised, and the small triangular factor is inverted through its SVD, so
-that a rank-deficient problem returns the minimum-norm solution and its singular values instead
-of infinities. No normal equations, no explicit inverse of A^T A.
+scaled matrix is QR-factorised, and the small triangular factor is inverted through
+its SVD, so that a rank-deficient problem returns the minimum-norm solution and its singular
+values instead of infinities. No normal equations, no explicit inverse of A^T A.
+
+The QR is shifted Cholesky QR with two refinement passes (sCholeskyQR3: Fukaya, Kannan,
+Nakatsukasa, Zhang and Yamamoto, "Shifted Cholesky QR for computing the QR factorization of
+ill-conditioned matrices", SIAM J. Sci. Comput. 42(1), 2020), which is backward stable for
+condition numbers up to about 1/eps, like Householder QR, but runs as a few matrix products:
+several times faster than LAPACK's Householder on the tall, six-column matrices here. `qr="householder"`
+selects `jnp.linalg.qr` instead.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import warnings
 
 import equinox as eqx
 import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
 import numpy as np
 from jaxtyping import Array, Float
 
@@ -30,35 +38,80 @@ class LstsqSolution(eqx.Module):
     n_rows: Float[Array, "*batch"]
 
 
+def _upper_cholesky(G):
+    return jnp.linalg.cholesky(G).T
+
+
+def thin_qr(M: Float[Array, "rows k"], method: str = "cholesky") -> tuple[Array, Array, Array]:
+    """Thin QR factorisation M = Q R, Q (rows, k) with orthonormal columns, R (k, k) upper.
+
+    Returns (Q, R, ok); ok is False when M is numerically rank deficient and the Cholesky
+    refinement broke down (then R is the shifted first pass and must not be trusted).
+
+    `method="cholesky"`: shifted Cholesky QR, then two Cholesky QR passes (sCholeskyQR3).
+    The shift makes the first Cholesky factorisation succeed whatever the conditioning; each
+    pass multiplies by the inverse of a small triangular factor (k x k) and re-orthogonalises.
+    When M is numerically rank deficient (a column of zeros, say) the refinement cannot run.
+    `method="householder"`: LAPACK's Householder QR (`jnp.linalg.qr`).
+    """
+    if method == "householder":
+        Q, R = jnp.linalg.qr(M, mode="reduced")
+        return Q, R, jnp.array(True)
+    if method != "cholesky":
+        raise ValueError(f"`qr` must be 'cholesky' or 'householder', got {method!r}.")
+    n, k = M.shape
+    eye = jnp.eye(k, dtype=M.dtype)
+    G = M.T @ M
+    shift = 11.0 * (n * k + k * (k + 1)) * jnp.finfo(M.dtype).eps * jnp.trace(G)
+    R1 = _upper_cholesky(G + shift * eye)
+    Q1 = M @ solve_triangular(R1, eye, lower=False)
+    Q, R = Q1, R1
+    for _ in range(2):
+        Ri = _upper_cholesky(Q.T @ Q)
+        Q = Q @ solve_triangular(Ri, eye, lower=False)
+        R = Ri @ R
+    ok = jnp.all(jnp.isfinite(R))
+    return jnp.where(ok, Q, Q1), jnp.where(ok, R, R1), ok
+
+
 def solve_lstsq(
-    A: Float[Array, "rows p"], d: Float[Array, " rows"], w: Float[Array, " rows"]
+    A: Float[Array, "rows p"],
+    d: Float[Array, " rows"],
+    w: Float[Array, " rows"],
+    qr: str = "cholesky",
 ) -> LstsqSolution:
     """Minimise sum_i w_i^2 (d_i - A_i theta)^2 (rows with w = 0 are ignored)."""
     Aw = A * w[:, None]
     dw = d * w
     scale = jnp.linalg.norm(Aw, axis=0)
-    safe = jnp.where(scale > 0, scale, 1.0)
-    As = Aw / safe[None, :]
-    # QR of the augmented matrix [As | d]: its triangular factor holds R, Q^T d and the residual
-    # norm, so the tall Q is never formed (the expensive part of a full QR).
-    p = A.shape[1]
-    R_aug = jnp.linalg.qr(jnp.concatenate([As, dw[:, None]], axis=1), mode="r")
-    R = R_aug[:p, :p]
-    qtd = R_aug[:p, p]
+    # A column that is zero up to round-off (sin(pi) ~ 1e-16 when the pendulum never moves)
+    # must stay zero, not be blown up to unit norm: it carries no information.
+    negligible = scale <= jnp.finfo(A.dtype).eps * A.shape[0] * jnp.max(scale)
+    safe = jnp.where(negligible, 1.0, scale)
+    As = jnp.where(negligible[None, :], 0.0, Aw / safe[None, :])
+    Q, R, ok = thin_qr(As, qr)
     U, S, Vt = jnp.linalg.svd(R)
-    tol = S[0] * jnp.finfo(S.dtype).eps * As.shape[0]
+    # Rank-deficient data (the QR refinement broke down): singular values and directions from
+    # the eigen-decomposition of the small Gram matrix, accurate enough to expose the
+    # deficiency (values below sqrt(eps) come out as ~0), and the minimum-norm solution.
+    evals, evecs = jnp.linalg.eigh(As.T @ As)
+    S = jnp.where(ok, S, jnp.sqrt(jnp.clip(evals[::-1], 0.0, None)))
+    Vt = jnp.where(ok, Vt, evecs[:, ::-1].T)
+    eps = jnp.finfo(S.dtype).eps
+    tol = S[0] * jnp.where(ok, eps * As.shape[0], jnp.sqrt(eps))
     Sinv = jnp.where(S > tol, 1.0 / jnp.where(S > tol, S, 1.0), 0.0)
-    x = Vt.T @ (Sinv * (U.T @ qtd))
+    x_qr = Vt.T @ (Sinv * (U.T @ (Q.T @ dw)))
+    x_eig = Vt.T @ (Sinv**2 * (Vt @ (As.T @ dw)))
+    x = jnp.where(ok, x_qr, x_eig)
     theta = x / safe
-    # Residual norm^2 = |R_aug[p, p]|^2 plus what a truncated (rank-deficient) solve leaves.
-    resid2 = R_aug[p, p] ** 2 + jnp.sum(jnp.where(S > tol, 0.0, (U.T @ qtd) ** 2))
+    resid2 = jnp.sum((dw - Aw @ theta) ** 2)
     n_rows = jnp.sum(w > 0)
     dof = jnp.maximum(n_rows - A.shape[1], 1)
     s2 = resid2 / dof
     # (As^T As)^+ = V S^-2 V^T; unscale to theta coordinates.
     cov_x = (Vt.T * Sinv[None, :] ** 2) @ Vt
     cov = s2 * cov_x / (safe[:, None] * safe[None, :])
-    cond = jnp.where(S[-1] > 0, S[0] / jnp.where(S[-1] > 0, S[-1], 1.0), jnp.inf)
+    cond = jnp.where(S[-1] > tol, S[0] / jnp.where(S[-1] > 0, S[-1], 1.0), jnp.inf)
     return LstsqSolution(
         theta=theta,
         covariance=cov,
@@ -135,7 +188,8 @@ def check_identifiable(
         theta = np.asarray(sol.theta).reshape(-1, len(names))[b]
         cov = np.asarray(sol.covariance).reshape(-1, len(names), len(names))[b]
         rel = np.sqrt(np.clip(np.diag(cov), 0, None)) / np.maximum(np.abs(theta), 1e-300)
-        bad = [f"{names[i]} ({100 * rel[i]:.0f} %)" for i in np.flatnonzero(rel > warn_rel_std)]
+        bad = [f"{names[i]} ({100 * rel[i]:.0f} %)" if rel[i] < 1e4 else f"{names[i]} (> 1e6 %)"
+               for i in np.flatnonzero(rel > warn_rel_std)]
         if bad:
             warnings.warn(
                 f"{label}the data determine these parameters poorly (relative standard error "
