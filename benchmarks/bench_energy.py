@@ -55,28 +55,32 @@ def time_min(fn, repeats: int) -> float:
     return best
 
 
-def run_case(B: int, repeats: int) -> dict:
+def run_case(B: int, repeats: int, stride: int) -> dict:
     params, exps = make_batch(B)
     batch = sj.stack(exps)
     true = np.asarray(params.to_vector())
+    # The baseline gets plain NumPy arrays, as a user of the seed's script would have them.
+    arrays = [tuple(np.asarray(x) for x in (e.t, e.q, e.qd, e.v)) for e in exps]
+
+    def jax_fit():
+        return jax.block_until_ready(sj.fit_energy(batch, joint=False, stride=stride).theta)
 
     t0 = time.perf_counter()
-    first = sj.fit_energy(batch, joint=False)
-    jax.block_until_ready(first.theta)
+    theta = jax_fit()
     first_call = time.perf_counter() - t0
-    jax_s = time_min(lambda: jax.block_until_ready(sj.fit_energy(batch, joint=False).theta),
-                     repeats)
-    np_s = time_min(lambda: [sj.fit_energy_seed(e) for e in exps], max(1, repeats // 2))
-    seed_theta = np.stack([sj.fit_energy_seed(e) for e in exps])
+    jax_s = time_min(jax_fit, repeats)
+    np_s = time_min(lambda: [sj.seed_numpy(*a) for a in arrays], repeats)
+    seed_theta = np.stack([sj.seed_numpy(*a) for a in arrays])
     return {
-        "case": f"B={B}",
+        "case": f"B={B} stride={stride}",
         "batch": B,
         "samples": exps[0].n_samples,
+        "stride": stride,
         "jax_compile_s": round(first_call - jax_s, 4),
         "jax_steady_s": round(jax_s, 5),
         "numpy_loop_s": round(np_s, 5),
         "speedup_vs_numpy": round(np_s / jax_s, 2),
-        "jax_worst_rel_err": float(np.max(np.abs(np.asarray(first.theta) / true - 1))),
+        "jax_worst_rel_err": float(np.max(np.abs(np.asarray(theta) / true - 1))),
         "numpy_worst_rel_err": float(np.max(np.abs(seed_theta / true - 1))),
     }
 
@@ -88,17 +92,20 @@ def main(argv=None):
     sizes = (1, 16, 64) if args.quick else (1, 16, 64, 256)
     repeats = 5 if args.quick else 10
     results = []
-    for B in sizes:
-        r = run_case(B, repeats)
-        results.append(r)
-        print(json.dumps(r), flush=True)
+    for stride in (1, 10):
+        for B in sizes:
+            r = run_case(B, repeats, stride)
+            results.append(r)
+            print(json.dumps(r), flush=True)
+    largest = [r for r in results if r["batch"] == sizes[-1]]
     summary = {
         "summary": True,
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "jax": jax.__version__,
-        "batch": results[-1]["batch"],
-        "speedup_vs_numpy": results[-1]["speedup_vs_numpy"],
+        "batch": sizes[-1],
+        "speedup_vs_numpy": largest[0]["speedup_vs_numpy"],
+        "speedup_vs_numpy_stride10": largest[1]["speedup_vs_numpy"],
     }
     print(json.dumps(summary), flush=True)
 

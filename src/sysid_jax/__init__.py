@@ -30,6 +30,7 @@ _EXPORTS = {
     "energy_rows": "_energy",
     "fit_energy": "_energy",
     "fit_energy_seed": "_energy",
+    "seed_numpy": "_energy",
     "shard_batch": "_energy",
     "IdentifiabilityError": "_lstsq",
     "IllConditionedWarning": "_lstsq",
@@ -59,7 +60,8 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # static checkers and IDEs see the real names
-    from ._energy import EnergyFit, energy_rows, fit_energy, fit_energy_seed, shard_batch
+    from ._energy import (EnergyFit, energy_rows, fit_energy, fit_energy_seed, seed_numpy,
+                          shard_batch)
     from ._io import (DataQualityWarning, check_arrays, load_macstepien, macstepien_logs,
                       read_trajectory, write_trajectory)
     from ._lstsq import IdentifiabilityError, IllConditionedWarning

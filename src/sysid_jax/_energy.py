@@ -36,6 +36,7 @@ def energy_rows(
     rows: Rows = "cumulative",
     window: int = 200,
     quadrature: Rule | None = None,
+    stride: int = 1,
 ) -> tuple[Float[Array, "rows 6"], Float[Array, " rows"], Float[Array, " rows"]]:
     """Regressor rows (A, d, weights) of one trajectory with velocities, in the seed convention.
 
@@ -45,9 +46,15 @@ def energy_rows(
     - `rows`: "cumulative" (from t0, the seed's) or "windowed" (`window` samples long).
     - `quadrature`: "trapezoid" (the seed's), "cubic" or "interval" (see `sysid_jax._quadrature`);
       default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
+    - `stride`: one row every `stride` samples (the integrals still use every sample). Rows
+      `stride` apart share almost all their error when velocities come from a filter whose
+      window is longer than `stride`, so a stride up to the filter length loses little
+      information while the least-squares work shrinks by `stride`. The last
+      (time-1) % stride samples end no row. With windowed rows, `window` must be a multiple.
 
     **Returns:** `A` (rows, 6), `d` (rows,), and `weights` (rows,): 1 for real rows, 0 for rows
-    touching padding. With cumulative rows there are time-1 rows, with windowed time-window.
+    touching padding. With cumulative rows there are (time-1)//stride rows, with windowed
+    (time-1-window)//stride + 1.
     """
     if traj.qd is None:
         raise ValueError(
@@ -63,24 +70,34 @@ def energy_rows(
     n_valid = jnp.sum(valid)
     inc = interval_integrals(tr.t, tr.q, tr.qd, tr.v, tr.hold, quadrature, n_valid)
     inc = inc * valid[1:, None]
-    cum = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(inc, axis=0)], axis=0)
-    basis = energy_basis(tr.q, tr.qd)  # (n, 4)
-    # Columns of the cumulative balance at every sample: [H basis, int q1d^2, int q2d^2].
+    if stride < 1:
+        raise ValueError(f"`stride` must be a positive integer, got {stride}.")
+    grid = np.arange(0, tr.n_samples, stride)  # static: sample indices where rows end
+    # Integrals from t0 to each grid point: sum each block of `stride` intervals, then a short
+    # cumulative sum (a long cumsum is one of the slower XLA operations on a CPU).
+    m = grid.size - 1
+    blocks = inc[: m * stride].reshape(m, stride, 3).sum(axis=1)
+    cum = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(blocks, axis=0)], axis=0)
+    # Columns of the cumulative balance on the grid: [H basis, int q1d^2, int q2d^2]. The
+    # trigonometric basis is only evaluated where a row needs it.
+    basis = energy_basis(tr.q[grid], tr.qd[grid])  # (grid, 4)
     C = jnp.concatenate([basis, cum[:, 1:]], axis=1)
     P = cum[:, 0]
+    vg = valid[grid]
     if rows == "cumulative":
         A = C[1:] - C[:1]
         d = P[1:] - P[0]
-        w = valid[1:].astype(A.dtype)
+        w = vg[1:].astype(A.dtype)
     elif rows == "windowed":
-        if not 0 < window < tr.n_samples:
+        if not 0 < window < tr.n_samples or window % stride:
             raise ValueError(
-                f"`window` must be between 1 and the number of samples - 1 "
-                f"({tr.n_samples - 1}), got {window}."
+                f"`window` must be a multiple of `stride` ({stride}) between 1 and the number "
+                f"of samples - 1 ({tr.n_samples - 1}), got {window}."
             )
-        A = C[window:] - C[:-window]
-        d = P[window:] - P[:-window]
-        w = valid[window:].astype(A.dtype)
+        k = window // stride
+        A = C[k:] - C[:-k]
+        d = P[k:] - P[:-k]
+        w = vg[k:].astype(A.dtype)
     else:
         raise ValueError(f"`rows` must be 'cumulative' or 'windowed', got {rows!r}.")
     return A, d, w
@@ -124,8 +141,8 @@ class EnergyFit(eqx.Module):
 
 
 @eqx.filter_jit
-def _fit_batch(batch: Trajectory, rows, window, quadrature, joint):
-    A, d, w = jax.vmap(lambda tr: energy_rows(tr, rows, window, quadrature))(batch)
+def _fit_batch(batch: Trajectory, rows, window, quadrature, joint, stride=1):
+    A, d, w = jax.vmap(lambda tr: energy_rows(tr, rows, window, quadrature, stride))(batch)
     if joint:
         return solve_lstsq(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
     return jax.vmap(solve_lstsq)(A, d, w)
@@ -144,6 +161,7 @@ def fit_energy(
     rows: Rows = "cumulative",
     window: int = 200,
     quadrature: Rule | None = None,
+    stride: int = 1,
     velocity: str | None = "savgol",
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
@@ -157,7 +175,7 @@ def fit_energy(
       of different lengths: they are padded and masked).
     - `joint`: True fits one parameter set to all experiments; False fits each independently
       (a batch of results, computed with `jax.vmap`).
-    - `rows`, `window`, `quadrature`: see `energy_rows`.
+    - `rows`, `window`, `quadrature`, `stride`: see `energy_rows`.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
       velocities (`sysid_jax.estimate_velocities`); None to require velocities.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
@@ -182,7 +200,7 @@ def fit_energy(
     # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
     # velocities are integrated with the four-point rule instead.
     quad = quadrature or ("cubic" if estimated else "interval")
-    sol = _fit_batch(batch, rows, window, quad, joint)
+    sol = _fit_batch(batch, rows, window, quad, joint, stride)
     if not joint:
         real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
         if not real.all():
@@ -196,17 +214,16 @@ def fit_energy(
     return EnergyFit(FurutaParams.from_vector(sol.theta), sol, rows, quad, joint)
 
 
-def fit_energy_seed(traj: Trajectory) -> np.ndarray:
-    """The seed's algorithm in plain NumPy (cumulative rows, trapezoid rule, `lstsq`).
+def seed_numpy(t, q, qd, v) -> np.ndarray:
+    """The seed's algorithm in plain NumPy/SciPy: cumulative rows, trapezoid rule, `lstsq`.
 
-    The baseline for tests and benchmarks; one unbatched trajectory with velocities.
+    Arrays in the seed convention: `t` (time,), `q` and `qd` (time, 2), `v` (time,). The
+    baseline for tests and benchmarks.
     """
-    tr = traj.to_seed()
-    t, q, qd, v = (np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v))
-    s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
-    w1, w2 = qd[:, 0], qd[:, 1]
     from scipy.integrate import cumulative_trapezoid
 
+    s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
+    w1, w2 = qd[:, 0], qd[:, 1]
     basis = np.stack([0.5 * w1**2, 0.5 * (s**2 * w1**2 + w2**2), c * w1 * w2, 9.81 * c], 1)
     A = np.column_stack([
         basis - basis[0],
@@ -216,6 +233,12 @@ def fit_energy_seed(traj: Trajectory) -> np.ndarray:
     d = cumulative_trapezoid(v * w1, t, initial=0.0)
     theta, *_ = np.linalg.lstsq(A[1:], d[1:], rcond=None)
     return theta
+
+
+def fit_energy_seed(traj: Trajectory) -> np.ndarray:
+    """`seed_numpy` on one unbatched trajectory with velocities (any convention)."""
+    tr = traj.to_seed()
+    return seed_numpy(*(np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v)))
 
 
 def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
@@ -246,5 +269,5 @@ def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
     return jax.device_put(batch, sharding), n
 
 
-__all__ = ["EnergyFit", "energy_rows", "fit_energy", "fit_energy_seed", "shard_batch",
+__all__ = ["EnergyFit", "energy_rows", "fit_energy", "fit_energy_seed", "seed_numpy", "shard_batch",
            "PARAM_NAMES"]

@@ -164,10 +164,18 @@ def check_identifiable(
     noise, so parameters whose relative standard error exceeds `warn_rel_std` are warned about
     too (the OLS standard error, itself optimistic for correlated rows).
     """
+    p = len(names)
     conds = np.atleast_1d(np.asarray(sol.condition_number))
-    S = np.asarray(sol.singular_values).reshape(-1, len(names))
-    V = np.asarray(sol.right_vectors).reshape(-1, len(names), len(names))
-    for b, cond in enumerate(conds):
+    S = np.asarray(sol.singular_values).reshape(-1, p)
+    V = np.asarray(sol.right_vectors).reshape(-1, p, p)
+    theta = np.asarray(sol.theta).reshape(-1, p)
+    var = np.clip(np.diagonal(np.asarray(sol.covariance).reshape(-1, p, p), axis1=1, axis2=2),
+                  0, None)
+    rel = np.sqrt(var) / np.maximum(np.abs(theta), 1e-300)
+    # Vectorised screening first: a large batch of healthy fits costs no Python loop.
+    flagged = ~np.isfinite(conds) | (conds > warn_condition) | np.any(rel > warn_rel_std, 1)
+    for b in np.flatnonzero(flagged):
+        cond = conds[b]
         label = f"experiment {b}: " if conds.size > 1 else ""
         if not np.isfinite(cond) or cond > max_condition:
             combos = weak_directions(S[b], V[b], names, threshold=max_condition) or \
@@ -185,16 +193,12 @@ def check_identifiable(
                 stacklevel=3,
             )
             continue
-        theta = np.asarray(sol.theta).reshape(-1, len(names))[b]
-        cov = np.asarray(sol.covariance).reshape(-1, len(names), len(names))[b]
-        rel = np.sqrt(np.clip(np.diag(cov), 0, None)) / np.maximum(np.abs(theta), 1e-300)
-        bad = [f"{names[i]} ({100 * rel[i]:.0f} %)" if rel[i] < 1e4 else f"{names[i]} (> 1e6 %)"
-               for i in np.flatnonzero(rel > warn_rel_std)]
-        if bad:
-            warnings.warn(
-                f"{label}the data determine these parameters poorly (relative standard error "
-                f"above {100 * warn_rel_std:.0f} %): {', '.join(bad)}; poorly determined. "
-                f"{hint}".strip(),
-                IllConditionedWarning,
-                stacklevel=3,
-            )
+        bad = [f"{names[i]} ({100 * rel[b, i]:.0f} %)" if rel[b, i] < 1e4
+               else f"{names[i]} (> 1e6 %)" for i in np.flatnonzero(rel[b] > warn_rel_std)]
+        warnings.warn(
+            f"{label}the data determine these parameters poorly (relative standard error "
+            f"above {100 * warn_rel_std:.0f} %): {', '.join(bad)}; poorly determined. "
+            f"{hint}".strip(),
+            IllConditionedWarning,
+            stacklevel=3,
+        )
