@@ -9,7 +9,8 @@ Every frame, in both directions, is
 with the CRC over type, length and payload. All integers are little-endian. Device to host:
 `TELEMETRY` (seq u16, t_us u32, enc1 u16, enc2 u16, applied mV i16, flags u8) at the loop rate,
 and `INFO` (version u8, rate Hz u16, counts/rev u16 x2, limit mV u16) on request. Host to
-device: `SET_VOLTAGE` (mV i16), `START` and `STOP` (no payload), `GET_INFO` (no payload).
+device: `SET_VOLTAGE` (mV i16, applied at the next tick), `SCHEDULE` (mV i16, seq u16: applied
+at the tick that will carry that sequence number), `START`, `STOP` and `GET_INFO` (no payload).
 
 `FrameParser.feed` never raises on any byte content: bytes that do not form a frame with a known
 type, its exact length and a correct CRC are skipped and counted; `ProtocolError` (the one
@@ -28,14 +29,15 @@ BAUD = 1_000_000
 TELEMETRY = 0x54  # 'T'
 INFO = 0x49  # 'I'
 SET_VOLTAGE = 0x56  # 'V'
+SCHEDULE = 0x51  # 'Q': a voltage for the tick with a given sequence number
 START = 0x47  # 'G'
 STOP = 0x53  # 'S'
 GET_INFO = 0x3F  # '?'
 
 _TELEMETRY = struct.Struct("<HIHHhB")
 _INFO = struct.Struct("<BHHHH")
-LENGTHS = {TELEMETRY: _TELEMETRY.size, INFO: _INFO.size, SET_VOLTAGE: 2, START: 0, STOP: 0,
-           GET_INFO: 0}
+LENGTHS = {TELEMETRY: _TELEMETRY.size, INFO: _INFO.size, SET_VOLTAGE: 2, SCHEDULE: 4, START: 0,
+           STOP: 0, GET_INFO: 0}
 MAX_FRAME = 6 + max(LENGTHS.values())
 
 FLAG_LIMITED = 1  # the device clipped the command to its own limit
@@ -105,10 +107,18 @@ class Info:
                                        self.limit_mv))
 
 
+def _mv(volts: float) -> int:
+    return int(round(max(-32.767, min(32.767, float(volts))) * 1000))
+
+
 def set_voltage(volts: float) -> bytes:
     """A SET_VOLTAGE command (rounded to mV, clipped to the i16 range)."""
-    mv = int(round(max(-32.767, min(32.767, float(volts))) * 1000))
-    return encode(SET_VOLTAGE, struct.pack("<h", mv))
+    return encode(SET_VOLTAGE, struct.pack("<h", _mv(volts)))
+
+
+def schedule(volts: float, seq: int) -> bytes:
+    """A SCHEDULE command: `volts` for the tick whose telemetry will carry `seq`."""
+    return encode(SCHEDULE, struct.pack("<hH", _mv(volts), seq & 0xFFFF))
 
 
 @dataclass

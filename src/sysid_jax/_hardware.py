@@ -1,0 +1,238 @@
+"""Run an experiment on a rig over a serial port and record it (pyserial; no JAX).
+
+`record` asks the device for its configuration, starts the stream, sends the excitation as
+voltage commands scheduled `lead` ticks ahead (each for the tick with a given sequence number,
+so the applied input is the excitation sampled at every tick whatever the host's and the USB
+link's latency; clipped to a host-side limit), and appends every valid sample to a CSV file
+that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`, pendulum hanging = 0, zero-order hold).
+The file is written incrementally (flushed every `flush_every` seconds, `os.fsync` every
+`fsync_every`), so Ctrl-C or a lost link leaves every sample received so far on disk. Whatever
+ends the run -- the requested duration, an error, Ctrl-C -- the last commands sent are
+SET_VOLTAGE 0 and STOP, while the port is still open (and the firmware's watchdog zeroes the
+output if even those cannot arrive).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import _protocol as P
+
+HEADER = "# sysid_jax: pendulum_zero=down hold=zoh arm_sign=1 pendulum_sign=1\nt,q1,q2,v\n"
+
+
+class RecordError(OSError):
+    """The recording stopped early (lost link, no device); the file holds what was received."""
+
+
+@dataclass
+class RecordReport:
+    """What a recording kept and what it skipped.
+
+    `frames`: samples written; `seconds`: device time of the last one; `dropped`: frames the
+    device sent but that never arrived intact (sequence gaps, corrupted ones included);
+    `corrupted`: frames with a bad CRC, length or type; `out_of_order`: stale or duplicate
+    frames skipped; `skipped_bytes`: bytes discarded between frames; `clipped`: commands the
+    host limit clipped; `device_limited`, `watchdog`: frames flagged by the device.
+    """
+
+    path: Path
+    frames: int = 0
+    seconds: float = 0.0
+    dropped: int = 0
+    corrupted: int = 0
+    out_of_order: int = 0
+    skipped_bytes: int = 0
+    clipped: int = 0
+    device_limited: int = 0
+    watchdog: int = 0
+    completed: bool = False
+
+    def summary(self) -> str:
+        return (f"{self.frames} samples over {self.seconds:.3f} s in {self.path}; skipped: "
+                f"{self.dropped} dropped, {self.corrupted} corrupted, {self.out_of_order} out of "
+                f"order frames, {self.skipped_bytes} stray bytes; {self.clipped} commands clipped "
+                f"to the limit, {self.watchdog} watchdog frames")
+
+
+def list_ports() -> list[tuple[str, str]]:
+    """(device, description) of every serial port pyserial sees."""
+    from serial.tools import list_ports as lp
+
+    return [(p.device, p.description) for p in sorted(lp.comports(), key=lambda p: p.device)]
+
+
+def _open(port, baud: int):
+    if not isinstance(port, str | os.PathLike):
+        return port  # an already open serial-like object (tests, custom transports)
+    import serial
+
+    try:
+        return serial.Serial(os.fspath(port), baud, timeout=0.02, write_timeout=1.0)
+    except serial.SerialException as e:
+        raise RecordError(f"cannot open serial port {port}: {e}; list ports with "
+                          "`sysid-jax ports`.") from e
+
+
+def _info(ser, parser: P.FrameParser, timeout: float) -> P.Info:
+    ser.reset_input_buffer()
+    ser.write(P.encode(P.STOP) + P.set_voltage(0.0) + P.encode(P.GET_INFO))
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for f in parser.feed(ser.read(256)):
+            if isinstance(f, P.Info):
+                return f
+    raise RecordError(f"no INFO reply from {getattr(ser, 'port', ser)} within {timeout} s: is "
+                      f"the sysid_jax firmware running, at {P.BAUD} baud?")
+
+
+def record(
+    port,
+    seconds: float,
+    out: str | os.PathLike,
+    *,
+    excitation: str | Callable[[np.ndarray], np.ndarray] = "swing",
+    excitation_options: dict | None = None,
+    limit: float = 5.0,
+    lead: int = 50,
+    baud: int = P.BAUD,
+    flush_every: float = 0.1,
+    fsync_every: float = 1.0,
+    progress: Callable[[RecordReport], None] | None = None,
+    info_timeout: float = 2.0,
+    stall_timeout: float = 2.0,
+) -> RecordReport:
+    """Drive the rig with an excitation for `seconds` (device time) and record it to `out`.
+
+    **Arguments:**
+
+    - `port`: serial port path (or an open pyserial-like object).
+    - `seconds`: duration [s] in the device's own clock.
+    - `out`: CSV file to write (overwritten).
+    - `excitation`: a name from `sysid_jax._excitation.KINDS` or a function of time [s] -> V.
+    - `limit`: host-side voltage limit [V]; every command is clipped to +-limit.
+    - `lead`: how many ticks ahead commands are scheduled (50 = 50 ms at 1 kHz; the host must
+      never fall further behind than this, else the device holds the last value).
+    - `flush_every`, `fsync_every`: how often [s, wall clock] rows reach the OS and the disk.
+    - `progress`: called with the running `RecordReport` about ten times a second.
+    - `stall_timeout`: wall seconds without a valid frame after which the link counts as lost.
+
+    **Returns:** the `RecordReport` (`completed` True).
+
+    **Raises:** `RecordError` when the link is lost or the device does not answer (the file
+    then holds every sample received before); `KeyboardInterrupt` passes through, after the
+    motor was commanded to zero and the file closed.
+    """
+    from ._excitation import make
+
+    if not seconds > 0:
+        raise ValueError(f"`seconds` must be positive, got {seconds}.")
+    if not limit > 0:
+        raise ValueError(f"`limit` must be a positive voltage, got {limit}.")
+    opts = dict(excitation_options or {})
+    drive = (lambda t: make(excitation, t, **opts)) if isinstance(excitation, str) else excitation
+    drive(np.zeros(1))  # fail on a bad excitation name before anything moves
+    path = Path(out)
+    report = RecordReport(path)
+    ser = _open(port, baud)
+    parser = P.FrameParser(accept=frozenset({P.TELEMETRY, P.INFO}))
+    unwrap = P.Unwrapper()
+    fh, rows = None, []
+    try:
+        info = _info(ser, parser, info_timeout)
+        if limit * 1000 > info.limit_mv:
+            warnings.warn(f"`limit`={limit} V is above the device's own limit "
+                          f"{info.limit_mv / 1000} V, which applies as well.", stacklevel=2)
+        s1, s2 = 2 * math.pi / info.counts1, 2 * math.pi / info.counts2
+        fh = open(path, "w", encoding="ascii", newline="\n")
+        fh.write(HEADER)
+        fh.flush()
+        ser.write(P.set_voltage(0.0) + P.encode(P.START))
+        dt = 1.0 / info.rate_hz
+        first_seq, planned = None, 0  # ticks 0 .. planned-1 have been scheduled
+        now = time.monotonic()
+        last_flush = last_sync = last_frame = last_progress = now
+        t_dev = 0.0
+        while t_dev < seconds:
+            try:
+                data = ser.read(max(1, ser.in_waiting))
+            except OSError as e:  # pyserial's SerialException is an OSError
+                raise RecordError(f"lost the serial link to {getattr(ser, 'port', port)} at "
+                                  f"t = {t_dev:.3f} s ({e})") from e
+            got = False
+            for f in parser.feed(data):
+                if not isinstance(f, P.Telemetry):
+                    continue
+                s = unwrap.push(f)
+                if s is None:
+                    continue
+                t, c1, c2, v = s
+                if first_seq is None:
+                    first_seq = f.seq
+                if t > seconds:
+                    t_dev = t
+                    break
+                rows.append(f"{t:.6f},{c1 * s1!r},{c2 * s2!r},{v:.3f}\n")
+                report.frames += 1
+                report.seconds = t
+                report.device_limited += bool(f.flags & P.FLAG_LIMITED)
+                report.watchdog += bool(f.flags & P.FLAG_WATCHDOG)
+                t_dev, got = t, True
+            now = time.monotonic()
+            if got:
+                last_frame = now
+                tick = int(round(t_dev / dt))
+                ticks = np.arange(max(planned, tick + 1), tick + 1 + lead)
+                if ticks.size:
+                    u = np.asarray(drive(ticks * dt), dtype=float).reshape(-1)
+                    report.clipped += int(np.sum(np.abs(u) > limit))
+                    u = np.clip(u, -limit, limit)
+                    ser.write(b"".join(P.schedule(x, first_seq + int(k))
+                                       for x, k in zip(u, ticks)))
+                    planned = int(ticks[-1]) + 1
+            elif now - last_frame > stall_timeout:
+                raise RecordError(f"no valid frame from {getattr(ser, 'port', port)} for "
+                                  f"{stall_timeout} s at t = {t_dev:.3f} s: link lost?")
+            report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order
+            report.corrupted, report.skipped_bytes = parser.corrupted, parser.skipped
+            if now - last_flush >= flush_every and rows:
+                fh.write("".join(rows))
+                rows.clear()
+                fh.flush()
+                last_flush = now
+                if now - last_sync >= fsync_every:
+                    os.fsync(fh.fileno())
+                    last_sync = now
+            if progress is not None and now - last_progress >= 0.1:
+                progress(report)
+                last_progress = now
+        report.completed = True
+        return report
+    finally:
+        # Motor to zero first, on every exit path; never let a failure here hide the cause.
+        try:
+            ser.write(P.set_voltage(0.0) + P.encode(P.STOP))
+            ser.flush()
+        except Exception:  # noqa: BLE001 -- the link may be gone; the watchdog then zeroes
+            pass
+        if fh is not None:
+            if rows:
+                fh.write("".join(rows))
+            fh.flush()
+            os.fsync(fh.fileno())
+            fh.close()
+        if isinstance(port, str | os.PathLike):
+            try:
+                ser.close()
+            except Exception:  # noqa: BLE001
+                pass
+        report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order
+        report.corrupted, report.skipped_bytes = parser.corrupted, parser.skipped

@@ -1,0 +1,234 @@
+"""A simulated rig that speaks the wire protocol on a pseudo-terminal (no hardware needed).
+
+`SimDevice` opens a pseudo-terminal pair (`os.openpty`), and a background thread plays the
+firmware's part on the master side: it answers `GET_INFO`, streams `TELEMETRY` at the loop rate
+after `START`, applies the `SET_VOLTAGE` and `SCHEDULE` commands it receives (clipped to its own limit, zeroed
+by a watchdog when commands stop), and integrates the pendulum. The host opens `device.port`
+(the slave side) with pyserial, exactly as it would open `/dev/ttyACM0`.
+
+Physics: the equations of `sysid_jax._model.accelerations` (the same Lagrangian, written out
+here in plain Python floats because a per-sample JAX call would be far too slow for a real-time
+loop; a test checks both agree to rounding), integrated with fixed-step RK4, two steps per loop
+tick, the voltage held over each tick (zero-order hold, as the firmware's PWM does). At 1 kHz the
+integration differs from diffrax by ~2e-8 rad after 2 s (1e-5 counts). The encoders report
+round(angle / step) relative to the start (pendulum hanging = 0), as 16-bit wrapping counters;
+the clock and sequence counters start close to their wrap so that every recording crosses it.
+
+Time runs `speed` times faster than the wall clock (the device's own time stamps are the
+simulation time, so a scaled run records exactly what a real-time run would). Faults: a fraction
+`corrupt` of frames gets one byte altered, `drop=(t, duration)` loses every frame in that window,
+`disconnect=t` closes the link at device time t (as an unplugged cable).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import select
+import threading
+import time
+import tty
+
+from . import _protocol as P
+
+G = 9.81  # the same constant as sysid_jax._model.G (that module imports JAX)
+
+
+def accelerations(theta, q2: float, w1: float, w2: float, v: float) -> tuple[float, float]:
+    """(q1dd, q2dd): `sysid_jax._model.accelerations` for plain floats (seed convention)."""
+    a1, a2, a3, a4, a5, a6 = theta
+    s, c = math.sin(q2), math.cos(q2)
+    m11, m12, m22 = a1 + a2 * s * s, a3 * c, a2
+    f1 = v - a5 * w1 - 2.0 * a2 * s * c * w1 * w2 + a3 * s * w2 * w2
+    f2 = -a6 * w2 + a2 * s * c * w1 * w1 + a4 * G * s
+    det = m11 * m22 - m12 * m12
+    return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
+
+
+def rk4_step(theta, y: tuple, v: float, h: float) -> tuple:
+    """One RK4 step of (q1, q2, w1, w2) with the voltage `v` held."""
+    def f(y):
+        a, b = accelerations(theta, y[1], y[2], y[3], v)
+        return (y[2], y[3], a, b)
+
+    k1 = f(y)
+    k2 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k1)))
+    k3 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k2)))
+    k4 = f(tuple(yi + h * ki for yi, ki in zip(y, k3)))
+    return tuple(yi + h / 6 * (p + 2 * q + 2 * r + s)
+                 for yi, p, q, r, s in zip(y, k1, k2, k3, k4))
+
+
+class SimDevice:
+    """The simulated rig. Use as a context manager; `port` is the path to open with pyserial.
+
+    **Arguments:**
+
+    - `params`: `FurutaParams` or a 6-vector (seed convention); default `qube_servo2()`.
+    - `rate`: loop rate [Hz]. `counts_per_rev`: encoder resolution (both joints).
+    - `speed`: simulated seconds per wall-clock second (1 = real time).
+    - `limit`: the device's own voltage limit [V].
+    - `corrupt`, `drop`, `disconnect`, `seed`: faults (see the module docstring).
+    - `watchdog`: wall-clock seconds without a command after which the output is forced to 0
+      (wall clock, not device time: it guards the link, whose stalls are wall-clock stalls).
+    """
+
+    def __init__(self, params=None, *, rate: int = 1000, counts_per_rev: int = 2048,
+                 speed: float = 1.0, limit: float = 10.0, corrupt: float = 0.0,
+                 drop: tuple[float, float] | None = None, disconnect: float | None = None,
+                 seed: int = 0, watchdog: float = 0.25):
+        if params is None:
+            from ._model import qube_servo2
+
+            params = qube_servo2()
+        vec = params.to_vector() if hasattr(params, "to_vector") else params
+        self.theta = tuple(float(x) for x in vec)
+        if len(self.theta) != 6:
+            raise ValueError(f"`params` must hold 6 parameters, got {len(self.theta)}.")
+        if not (speed > 0 and rate > 0):
+            raise ValueError(f"`speed` and `rate` must be positive, got {speed} and {rate}.")
+        self.rate, self.cpr, self.speed, self.limit = int(rate), int(counts_per_rev), speed, limit
+        self.corrupt, self.drop, self.disconnect = corrupt, drop, disconnect
+        self.watchdog = watchdog
+        self.batch = 4  # ticks per write at most (a real firmware sends one frame per tick)
+        self._rng = random.Random(seed)
+        self._master, slave = os.openpty()
+        tty.setraw(slave)  # no line discipline: binary frames pass untouched
+        self.port = os.ttyname(slave)
+        self._slave = slave  # kept open so the pty survives the host closing and reopening
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="SimDevice", daemon=True)
+        self.sent = []  # every telemetry frame written intact: what the host may record
+        self.applied = []  # (tick, volts) actually applied, for tests
+        self.command, self.streaming = 0.0, False  # the last command, and whether streaming
+
+    # -- lifecycle
+    def start(self) -> SimDevice:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._master = self._slave = -1
+
+    def __enter__(self) -> SimDevice:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the firmware loop
+    def _run(self) -> None:
+        parser = P.FrameParser(accept=frozenset({P.SET_VOLTAGE, P.SCHEDULE, P.START, P.STOP,
+                                                 P.GET_INFO}))
+        queue = [(-1, 0)] * 256  # SCHEDULE slots by seq & 0xFF: (seq, mV)
+        y = (0.0, math.pi, 0.0, 0.0)
+        step = 2 * math.pi / self.cpr
+        seq0, clock0 = 0xFFFF - 1500, 0xFFFFFFFF - 2_000_000  # both wrap early in a recording
+        streaming, tick, wall0, cmd, last_cmd = False, 0, 0.0, 0.0, 0.0
+        h = 1.0 / self.rate
+        fd = self._master
+        while not self._stop.is_set():
+            try:
+                behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
+                ready, _, _ = select.select([fd], [], [], 0.0 if behind else 0.0005)
+                data = os.read(fd, 4096) if ready else b""
+            except OSError:  # the host closed its side
+                data = b""
+                time.sleep(0.01)
+            out = bytearray()
+            for kind, payload in parser.feed(data):
+                if kind == P.SET_VOLTAGE:
+                    cmd = int.from_bytes(payload, "little", signed=True) / 1000
+                    last_cmd = time.perf_counter()
+                elif kind == P.SCHEDULE:
+                    mv_s, seq_s = int.from_bytes(payload[:2], "little", signed=True), \
+                        int.from_bytes(payload[2:], "little")
+                    queue[seq_s & 0xFF] = (seq_s, mv_s)
+                    last_cmd = time.perf_counter()
+                elif kind == P.START:
+                    streaming, tick, wall0 = True, 0, time.perf_counter()
+                    last_cmd = wall0
+                elif kind == P.STOP:
+                    streaming, cmd = False, 0.0
+                    queue = [(-1, 0)] * 256
+                elif kind == P.GET_INFO:
+                    out += P.Info(P.PROTOCOL_VERSION, self.rate, self.cpr, self.cpr,
+                                  int(self.limit * 1000)).encode()
+            self.command, self.streaming = cmd, streaming
+            if streaming:
+                due = min(int((time.perf_counter() - wall0) * self.speed * self.rate) + 1,
+                          tick + self.batch)  # small batches: the host's commands get in
+                while tick < due:
+                    t = tick * h
+                    if self.disconnect is not None and t >= self.disconnect:
+                        os.write(fd, bytes(out))
+                        # Let the host read what is already on the wire: a pulled cable loses
+                        # the bytes in flight, but the test asks about frames that arrived.
+                        time.sleep(0.3)
+                        os.close(fd)
+                        self._master = -1
+                        return
+                    flags = 0
+                    seq = (seq0 + tick) & 0xFFFF
+                    if queue[seq & 0xFF][0] == seq:
+                        cmd = queue[seq & 0xFF][1] / 1000
+                    u = cmd
+                    if time.perf_counter() - last_cmd > self.watchdog:
+                        u, flags = 0.0, P.FLAG_WATCHDOG
+                    if abs(u) > self.limit:
+                        u, flags = math.copysign(self.limit, u), flags | P.FLAG_LIMITED
+                    mv = int(round(u * 1000))
+                    u = mv / 1000  # the DAC/PWM resolution: what is applied is what is reported
+                    e1 = round(y[0] / step) & 0xFFFF
+                    e2 = round((y[1] - math.pi) / step) & 0xFFFF
+                    frame = P.Telemetry(seq,
+                                        (clock0 + round(t * 1e6)) & 0xFFFFFFFF, e1, e2, mv, flags)
+                    raw = frame.encode()
+                    dropped = self.drop is not None and self.drop[0] <= t < sum(self.drop)
+                    if not dropped:
+                        if self.corrupt and self._rng.random() < self.corrupt:
+                            i = self._rng.randrange(2, len(raw))
+                            raw = raw[:i] + bytes([raw[i] ^ self._rng.randrange(1, 256)]) \
+                                + raw[i + 1:]
+                        else:
+                            self.sent.append(frame)
+                        out += raw
+                    self.applied.append((tick, u))
+                    y = rk4_step(self.theta, y, u, h / 2)
+                    y = rk4_step(self.theta, y, u, h / 2)
+                    tick += 1
+            if out:
+                try:
+                    os.write(fd, bytes(out))
+                except OSError:
+                    time.sleep(0.01)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m sysid_jax._simdevice [--speed S]`: print the port and run until Ctrl-C."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m sysid_jax._simdevice")
+    ap.add_argument("--speed", type=float, default=1.0)
+    ap.add_argument("--corrupt", type=float, default=0.0)
+    args = ap.parse_args(argv)
+    with SimDevice(speed=args.speed, corrupt=args.corrupt) as dev:
+        print(dev.port, flush=True)
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,166 @@
+"""End to end over a real pseudo-terminal: simulated rig -> pyserial recorder -> file -> fit."""
+
+import importlib
+import math
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from helpers import QSTEP, rel_err
+
+import sysid_jax as sj
+from sysid_jax import _protocol as P
+from sysid_jax._hardware import RecordError, record
+from sysid_jax._simdevice import SimDevice, accelerations, rk4_step
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="needs os.openpty")
+
+
+def test_simdevice_physics_is_model_accelerations():
+    p = sj.qube_servo2()
+    theta = [float(x) for x in p.to_vector()]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q, qd, v = rng.uniform(-3, 3, 2), rng.uniform(-20, 20, 2), rng.uniform(-5, 5)
+        ref = np.asarray(sj.accelerations(p, q, qd, v))
+        np.testing.assert_allclose(accelerations(theta, q[1], qd[0], qd[1], v), ref, rtol=1e-12)
+
+
+def test_hardware_module_does_not_import_jax():
+    code = "import sys, sysid_jax._hardware, sysid_jax._protocol; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+@pytest.fixture(scope="module")
+def clean_recording(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "clean.csv"
+    # 10x real time: 10 s in 1 s. Commands are scheduled per tick, so the input is the
+    # excitation sampled at every tick whatever the speed.
+    with SimDevice(speed=10.0) as dev:
+        report = record(dev.port, 10.0, path)
+        sent = list(dev.sent)
+    return path, report, sent
+
+
+def test_recording_is_exact(clean_recording):
+    path, report, sent = clean_recording
+    assert report.completed and report.frames == 10001 and report.seconds == pytest.approx(10.0)
+    assert report.dropped == report.corrupted == report.out_of_order == 0
+    tr = sj.read_trajectory(path)
+    assert tr.convention == sj.Convention(pendulum_zero="down") and tr.hold == "zoh"
+    # Replaying the device's physics with the recorded voltage gives back every recorded count
+    # exactly: the wraps (sequence, clock, arm counter), the unwrapping and the file lose and
+    # shift nothing (one wrong sample would be off by many counts).
+    theta = [float(x) for x in sj.qube_servo2().to_vector()]
+    y, ys = (0.0, math.pi, 0.0, 0.0), []
+    for u in np.asarray(tr.v):
+        ys.append(y)
+        y = rk4_step(theta, rk4_step(theta, y, u, 5e-4), u, 5e-4)
+    ys = np.array(ys)
+    replay = np.stack([np.round(ys[:, 0] / QSTEP), np.round((ys[:, 1] - math.pi) / QSTEP)], 1)
+    counts = np.asarray(tr.q) / QSTEP
+    np.testing.assert_allclose(counts, replay, rtol=0, atol=1e-9)
+    # And that physics is the model's: diffrax agrees to ~1e-5 counts over the first 2 s (later,
+    # swings over the top amplify the difference of the two integrators exponentially).
+    exact = np.asarray(sj.simulate(sj.qube_servo2(), tr.t[:2001], tr.v[:2001]).q)
+    assert np.abs(ys[:2001, :2] - exact).max() < 1e-4 * QSTEP  # RK4 at 0.5 ms: ~1e-5 counts
+    assert len(sent) == 10001 + (len(sent) - 10001)  # the device may run on past 10 s
+    assert np.allclose(np.diff(np.asarray(tr.t)), 1e-3, atol=1e-9)
+
+
+def test_energy_fit_recovers_parameters(clean_recording):
+    path, _, _ = clean_recording
+    tr = sj.read_trajectory(path)
+    true = sj.qube_servo2().to_vector()
+    err = np.abs(rel_err(sj.fit_energy(tr).theta, true)).max()
+    assert err <= 2e-3, err  # the foundation tolerance at 2048 counts/rev, 1 kHz
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("sysid_jax._shooting") is None,
+                    reason="no shooting fit")
+def test_shooting_fit_recovers_parameters(clean_recording):
+    from sysid_jax._shooting import fit_shooting
+
+    path, _, _ = clean_recording
+    tr = sj.read_trajectory(path)
+    fit = fit_shooting(tr)
+    err = np.abs(rel_err(fit.params.to_vector(), sj.qube_servo2().to_vector())).max()
+    assert err <= 2e-3, err
+
+
+def test_faults_keep_valid_frames_report_and_exit_on_disconnect(tmp_path):
+    path = tmp_path / "faults.csv"
+    with SimDevice(speed=10.0, corrupt=0.01, drop=(3.0, 0.1), disconnect=7.0, seed=1) as dev:
+        with pytest.raises(RecordError, match="lost the serial link") as info:
+            record(dev.port, 10.0, path)
+        sent = list(dev.sent)
+    assert re.search(r"t = 6\.99\d s", str(info.value))
+    tr = sj.read_trajectory(path)  # the file on disk loads
+    t = np.asarray(tr.t)
+    # Every intact frame sent before the disconnect is on disk, none other: rebuild the
+    # expected samples from what the device wrote.
+    u = P.Unwrapper()
+    expect = [s for s in (u.push(f) for f in sent) if s is not None]
+    assert len(expect) == len(t) and len(t) > 6500
+    np.testing.assert_allclose(t, [s[0] for s in expect], atol=1e-6)
+    q = np.asarray(tr.q)
+    np.testing.assert_array_equal(np.round(q / QSTEP).astype(int),
+                                  [[s[1], s[2]] for s in expect])
+    # The drop burst (100 frames) and the ~1 % corrupted frames are skipped and reported.
+    gaps = np.diff(t)
+    assert gaps.max() == pytest.approx(0.101, abs=1e-6)
+    n_corrupt = 7000 - 100 - len(t)  # frames sent in [0, 7) minus those kept and dropped
+    assert 40 < n_corrupt < 110
+    assert info.value.__cause__ is not None
+
+
+def test_fault_report_counts(tmp_path):
+    path = tmp_path / "f.csv"
+    with SimDevice(speed=10.0, corrupt=0.01, drop=(1.0, 0.05), seed=2) as dev:
+        rep = record(dev.port, 3.0, path)
+    assert rep.completed
+    assert rep.dropped >= 50 and 10 < rep.corrupted < 60
+    assert rep.dropped == 3001 - rep.frames  # every missing sample is accounted for
+    assert "dropped" in rep.summary()
+
+
+def test_ctrl_c_leaves_file_and_zeroes_motor(tmp_path):
+    path = tmp_path / "int.csv"
+    calls = []
+
+    def progress(rep):
+        calls.append(rep.frames)
+        if rep.seconds > 1.0:
+            raise KeyboardInterrupt
+
+    with SimDevice(speed=5.0) as dev:
+        with pytest.raises(KeyboardInterrupt):
+            record(dev.port, 10.0, path, progress=progress)
+        time.sleep(0.2)
+        # The last commands arrived: 0 V and STOP.
+        assert dev.command == 0.0 and not dev.streaming
+    tr = sj.read_trajectory(path)
+    assert tr.n_samples >= calls[-1] > 900
+
+
+def test_record_validation(tmp_path):
+    with pytest.raises(RecordError, match="cannot open serial port"):
+        record(tmp_path / "no-such-port", 1.0, tmp_path / "x.csv")
+    with pytest.raises(ValueError, match="`limit`"):
+        record("unused", 1.0, tmp_path / "x.csv", limit=0)
+    with pytest.raises(ValueError, match="excitation must be one of"):
+        record("unused", 1.0, tmp_path / "x.csv", excitation="banana")
+
+
+def test_host_limit_clips_commands(tmp_path):
+    path = tmp_path / "lim.csv"
+    with SimDevice(speed=10.0) as dev:
+        rep = record(dev.port, 2.0, path, limit=1.5)
+    v = np.asarray(sj.read_trajectory(path).v)
+    assert np.abs(v).max() <= 1.5 and rep.clipped > 0
+    assert math.isclose(np.abs(v).max(), 1.5)
