@@ -91,8 +91,19 @@ def test_windowed_rows():
     params, traj = reference_rig()
     fit = sj.fit_energy(traj, rows="windowed", window=500)
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) <= 1e-6
-    with pytest.raises(ValueError, match="`window` must be between 1 and"):
+    with pytest.raises(ValueError, match="`window` must be a multiple of `stride`"):
         sj.fit_energy(traj, rows="windowed", window=10**6)
+
+
+def test_row_stride():
+    # Rows every 10th sample (integrals still over every sample): on exact data the estimate
+    # stays at quadrature accuracy, and the row count drops tenfold.
+    params, traj = reference_rig()
+    fit = sj.fit_energy(traj, stride=10)
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) <= 1e-6
+    assert int(fit.solution.n_rows) == (traj.n_samples - 1) // 10
+    with pytest.raises(ValueError, match="`stride` must be a positive integer"):
+        sj.fit_energy(traj, stride=0)
 
 
 SHARD_SCRIPT = r"""
