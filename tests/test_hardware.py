@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 import pytest
-from helpers import QSTEP, rel_err
 
 import sysid_jax as sj
+from helpers import QSTEP, rel_err
 from sysid_jax import _protocol as P
 from sysid_jax._hardware import RecordError, record
 from sysid_jax._simdevice import SimDevice, accelerations, rk4_step
@@ -164,3 +164,19 @@ def test_host_limit_clips_commands(tmp_path):
     v = np.asarray(sj.read_trajectory(path).v)
     assert np.abs(v).max() <= 1.5 and rep.clipped > 0
     assert math.isclose(np.abs(v).max(), 1.5)
+
+
+def test_cli_record_simulated_and_disconnect(tmp_path, capsys):
+    from sysid_jax.cli import main
+
+    out = tmp_path / "cli.csv"
+    assert main(["record", "--simulated", "--speed", "10", "--seconds", "1", "--out",
+                 str(out)]) == 0
+    assert sj.read_trajectory(out).n_samples == 1001
+    assert main(["record", "--simulated", "--speed", "10", "--seconds", "5", "--out", str(out),
+                 "--fault", "disconnect=1.5"]) == 1
+    err = capsys.readouterr().err
+    assert "lost the serial link" in err and "samples received so far" in err
+    assert sj.read_trajectory(out).n_samples == 1500
+    assert main(["record", "--seconds", "1", "--out", str(out)]) == 2  # neither port nor sim
+    assert main(["ports"]) == 0

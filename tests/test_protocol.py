@@ -34,7 +34,8 @@ def test_roundtrip_and_byte_by_byte():
     assert _parse_in_chunks(data, list(range(len(data))))[0] == frames
     info = P.Info(1, 1000, 2048, 2048, 10000)
     assert P.FrameParser().feed(info.encode()) == [info]
-    assert P.FrameParser().feed(P.set_voltage(-1.234)) == [(P.SET_VOLTAGE, (-1234).to_bytes(2, "little", signed=True))]
+    mv = (-1234).to_bytes(2, "little", signed=True)
+    assert P.FrameParser().feed(P.set_voltage(-1.234)) == [(P.SET_VOLTAGE, mv)]
 
 
 @SETTINGS
@@ -78,7 +79,7 @@ def test_unwrapper_handles_counter_and_clock_wrap_and_gaps():
     times = [0xFFFFFC18 + 1000 * k for k in (0, 1, 2, 5, 5, 4, 6)]  # clock wraps after 2nd
     enc = [0xFFF0, 0x0010, 0x0100, 0xFFFF, 0xFFFF, 0, 0xFF00]
     out = [u.push(P.Telemetry(s, t & 0xFFFFFFFF, e, (-e) & 0xFFFF, 5, 0))
-           for s, t, e in zip(seqs, times, enc)]
+           for s, t, e in zip(seqs, times, enc, strict=True)]
     kept = [o for o in out if o is not None]
     assert [round(o[0], 6) for o in kept] == [0.0, 0.001, 0.002, 0.005, 0.006]
     assert [o[1] for o in kept] == [0, 32, 272, 15, -240]

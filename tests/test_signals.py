@@ -1,13 +1,14 @@
 """Velocity estimators and their automatic choice."""
 
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
 from scipy import signal
 
 import sysid_jax as sj
+from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
 from sysid_jax import _signals as S
 
 
@@ -122,7 +123,8 @@ def test_estimators_on_shared_real_log_keep_time_base():
         DATA / "hardware_pure_joint1_oscillations.csv.gz",
         columns={"q1": "theta_arm", "q2": "theta_pend", "v": "u_effort", "w1": "dtheta_arm",
                  "w2": "dtheta_pend"}, pendulum_zero="down").qd)
-    for method, opts in [("savgol", {}), ("butter", {"cutoff": 20.0}), ("kalman", {"cutoff": 20.0})]:
+    cases = [("savgol", {}), ("butter", {"cutoff": 20.0}), ("kalman", {"cutoff": 20.0})]
+    for method, opts in cases:
         w = S.velocity(t, q, method, **opts)
         assert w.shape == q.shape and np.all(np.isfinite(w))
         # Agreement with the drive's own velocity estimate on the swinging pendulum: the same
@@ -169,3 +171,13 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
         f = sj.fit_energy(data, velocity=s["method"], velocity_options=s["options"])
         errs[(s["method"], str(s["options"]))] = np.abs(rel_err(f.theta, params.to_vector())).max()
     assert errs[(choice.method, str(choice.options))] <= 1.1 * min(errs.values())
+
+
+def test_example_velocity_real_logs(tmp_path):
+    import runpy
+
+    ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples"
+                            / "velocity_real_logs.py"))
+    rms = ns["main"](str(tmp_path / "fig.png"))  # the example ends in its own assertions
+    assert (tmp_path / "fig.png").stat().st_size > 10_000 and set(rms) == {"savgol", "butter",
+                                                                             "kalman"}

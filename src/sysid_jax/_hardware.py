@@ -196,7 +196,7 @@ def record(
                     report.clipped += int(np.sum(np.abs(u) > limit))
                     u = np.clip(u, -limit, limit)
                     ser.write(b"".join(P.schedule(x, first_seq + int(k))
-                                       for x, k in zip(u, ticks)))
+                                       for x, k in zip(u, ticks, strict=True)))
                     planned = int(ticks[-1]) + 1
             elif now - last_frame > stall_timeout:
                 raise RecordError(f"no valid frame from {getattr(ser, 'port', port)} for "

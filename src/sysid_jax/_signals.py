@@ -18,8 +18,8 @@ Estimators (NumPy/SciPy; they run before the jitted fits). All take the true sam
   as the equivalent banded least-squares problem (the MAP estimate of the same Gauss-Markov
   model, identical to a forward Kalman filter plus RTS pass with a diffuse prior), which SciPy
   solves in O(n). Its steady-state (Wiener) response is H(f) = 1 / (1 + (f / f_c)^6), zero
-  phase, half amplitude at f_c, with (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly, or `jerk` sets S and the quantisation
-  step then decides the smoothing.
+  phase, half amplitude at f_c, with (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly,
+  or `jerk` sets S and the quantisation step then decides the smoothing.
 - `"diff"`: central differences (`numpy.gradient` on the true times), unsmoothed.
 
 `choose_velocity` picks an estimator and its setting by how well the energy-identified model
@@ -145,14 +145,14 @@ def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff_hz: float | None = None,
     D[:-1] += np.swapaxes(F, 1, 2) @ QiF
     D[1:] += Qi
     D[:, 0, 0] += 1.0  # measurement H = [1, 0, 0], R = 1
-    O = -np.swapaxes(QiF, 1, 2)  # block (k, k+1) of the normal matrix
+    off = -np.swapaxes(QiF, 1, 2)  # block (k, k+1) of the normal matrix
     u = 5
     ab = np.zeros((u + 1, 3 * n))
     for a in range(3):
         for b in range(3):
             if a <= b:
                 ab[u + a - b, 3 * np.arange(n) + b] = D[:, a, b]
-            ab[u + a - b - 3, 3 * np.arange(1, n) + b] = O[:, a, b]
+            ab[u + a - b - 3, 3 * np.arange(1, n) + b] = off[:, a, b]
     x2 = x.reshape(n, -1)
     rhs = np.zeros((3 * n, x2.shape[1]))
     rhs[0::3] = x2
@@ -376,7 +376,7 @@ def choose_velocity(
         with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
         for f in range(folds):
             parts = [Trajectory(tr.t[bl[f]], tr.q[bl[f]], tr.v[bl[f]], tr.qd[bl[f]], hold=hold)
-                     for tr, bl in zip(with_v, blocks)]
+                     for tr, bl in zip(with_v, blocks, strict=True)]
             try:
                 thetas[c, f] = np.asarray(fit_energy(parts, velocity=None, **fit_options).theta)
             except IdentifiabilityError:
@@ -394,5 +394,5 @@ def choose_velocity(
     score = np.where(ok & np.isfinite(score), score, np.inf)
     best = int(np.argmin(score))
     scores = tuple({"method": mth, "options": o, "score": float(sc), "theta": th.mean(0)}
-                   for (mth, o), sc, th in zip(cands, score, thetas))
+                   for (mth, o), sc, th in zip(cands, score, thetas, strict=True))
     return VelocityChoice(cands[best][0], cands[best][1], scores, horizon, len(segs))

@@ -2,9 +2,9 @@
 
 `SimDevice` opens a pseudo-terminal pair (`os.openpty`), and a background thread plays the
 firmware's part on the master side: it answers `GET_INFO`, streams `TELEMETRY` at the loop rate
-after `START`, applies the `SET_VOLTAGE` and `SCHEDULE` commands it receives (clipped to its own limit, zeroed
-by a watchdog when commands stop), and integrates the pendulum. The host opens `device.port`
-(the slave side) with pyserial, exactly as it would open `/dev/ttyACM0`.
+after `START`, applies the `SET_VOLTAGE` and `SCHEDULE` commands it receives (clipped to its
+own limit, zeroed by a watchdog when commands stop), and integrates the pendulum. The host
+opens `device.port` (the slave side) with pyserial, exactly as it would open `/dev/ttyACM0`.
 
 Physics: the equations of `sysid_jax._model.accelerations` (the same Lagrangian, written out
 here in plain Python floats because a per-sample JAX call would be far too slow for a real-time
@@ -53,11 +53,11 @@ def rk4_step(theta, y: tuple, v: float, h: float) -> tuple:
         return (y[2], y[3], a, b)
 
     k1 = f(y)
-    k2 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k1)))
-    k3 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k2)))
-    k4 = f(tuple(yi + h * ki for yi, ki in zip(y, k3)))
+    k2 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k1, strict=True)))
+    k3 = f(tuple(yi + 0.5 * h * ki for yi, ki in zip(y, k2, strict=True)))
+    k4 = f(tuple(yi + h * ki for yi, ki in zip(y, k3, strict=True)))
     return tuple(yi + h / 6 * (p + 2 * q + 2 * r + s)
-                 for yi, p, q, r, s in zip(y, k1, k2, k3, k4))
+                 for yi, p, q, r, s in zip(y, k1, k2, k3, k4, strict=True))
 
 
 class SimDevice:

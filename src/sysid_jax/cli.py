@@ -447,10 +447,105 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- ports / record
+
+
+def _add_ports(subparsers) -> None:
+    p = subparsers.add_parser("ports", help="list serial ports",
+                              description="List the serial ports pyserial sees.")
+    p.set_defaults(func=_cmd_ports)
+
+
+def _cmd_ports(args: argparse.Namespace) -> int:
+    from ._hardware import list_ports
+
+    ports = list_ports()
+    for device, description in ports:
+        print(f"{device}\t{description}")
+    if not ports:
+        print("no serial ports found", file=sys.stderr)
+    return 0
+
+
+def _add_record(subparsers) -> None:
+    p = subparsers.add_parser(
+        "record", help="run an excitation on a rig over a serial port and record it",
+        description="Drive the motor with an excitation (host-side voltage limit) and write "
+        "every frame received to a CSV file as it arrives; the motor is commanded to 0 V on "
+        "every exit. Protocol: docs/protocol.md.")
+    p.add_argument("--port", help="serial port (see `sysid-jax ports`)")
+    p.add_argument("--seconds", type=float, required=True, help="duration [s, device clock]")
+    p.add_argument("--excitation", default="swing",
+                   choices=("swing", "multisine", "chirp", "step"), help="input signal")
+    p.add_argument("--out", required=True, help="CSV file to write")
+    p.add_argument("--limit", type=float, default=5.0, help="host-side voltage limit [V]")
+    p.add_argument("--simulated", action="store_true",
+                   help="record from the simulated rig on a pseudo-terminal (no hardware)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="with --simulated: simulated seconds per wall second")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE",
+                   help="with --simulated: corrupt=FRACTION, drop=START:SECONDS, "
+                   "disconnect=TIME (repeatable)")
+    p.set_defaults(func=_cmd_record)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from ._hardware import RecordError, record
+
+    faults = {}
+    for f in args.fault:
+        kind, _, value = f.partition("=")
+        try:
+            if kind == "corrupt":
+                faults["corrupt"] = float(value)
+            elif kind == "drop":
+                a, _, b = value.partition(":")
+                faults["drop"] = (float(a), float(b))
+            elif kind == "disconnect":
+                faults["disconnect"] = float(value)
+            else:
+                raise ValueError
+        except ValueError:
+            raise CliError(f"`--fault {f}` not understood: use corrupt=0.01, drop=3:0.1 or "
+                           "disconnect=7.") from None
+    if faults and not args.simulated:
+        raise CliError("`--fault` needs `--simulated`.")
+    if (args.port is None) == (not args.simulated):
+        raise CliError("give `--port PORT` or `--simulated` (exactly one).")
+
+    def progress(rep):
+        print(f"\r{rep.seconds:7.2f} / {args.seconds:g} s  {rep.frames} samples  "
+              f"{rep.dropped} dropped  {rep.corrupted} corrupted", end="", file=sys.stderr,
+              flush=True)
+
+    device = None
+    if args.simulated:
+        from ._simdevice import SimDevice
+
+        device = SimDevice(speed=args.speed, **faults).start()
+    port = device.port if device is not None else args.port
+    try:
+        rep = record(port, args.seconds, args.out, excitation=args.excitation,
+                     limit=args.limit, progress=progress)
+        print(f"\n{rep.summary()}")
+        return 0
+    except RecordError as e:
+        print(f"\n{PROG}: error: {_one_line(e)}; the samples received so far are in "
+              f"{args.out}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: motor commanded to 0 V; the samples received so far are in "
+              f"{args.out}", file=sys.stderr)
+        return 130
+    finally:
+        if device is not None:
+            device.close()
+
+
 # -------------------------------------------------------------------------------------- main
 
 #: One entry per subcommand, in the order `--help` lists them.
-COMMANDS = [_add_demo, _add_simulate, _add_fit]
+COMMANDS = [_add_demo, _add_simulate, _add_fit, _add_ports, _add_record]
 
 
 def _version() -> str:
