@@ -102,7 +102,7 @@ def record(
     excitation: str | Callable[[np.ndarray], np.ndarray] = "swing",
     excitation_options: dict | None = None,
     limit: float = 5.0,
-    lead: int = 50,
+    lead: int = 200,
     baud: int = P.BAUD,
     flush_every: float = 0.1,
     fsync_every: float = 1.0,
@@ -119,7 +119,8 @@ def record(
     - `out`: CSV file to write (overwritten).
     - `excitation`: a name from `sysid_jax._excitation.KINDS` or a function of time [s] -> V.
     - `limit`: host-side voltage limit [V]; every command is clipped to +-limit.
-    - `lead`: how many ticks ahead commands are scheduled (50 = 50 ms at 1 kHz; the host must
+    - `lead`: how many ticks ahead commands are scheduled (200 = 0.2 s at 1 kHz, within the
+      device's 256-slot ring; the host must
       never fall further behind than this, else the device holds the last value).
     - `flush_every`, `fsync_every`: how often [s, wall clock] rows reach the OS and the disk.
     - `progress`: called with the running `RecordReport` about ten times a second.
