@@ -149,11 +149,13 @@ def accelerations(
     v: Float[ArrayLike, ""],
     arm_torque: Float[ArrayLike, ""] = 0.0,
     pendulum_torque: Float[ArrayLike, ""] = 0.0,
+    extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
 ) -> Float[Array, "2"]:
     """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations.
 
-    `arm_torque` and `pendulum_torque` are extra generalised forces (already divided by k), the
-    hook through which model extensions (friction, springs, ...) enter.
+    `arm_torque` and `pendulum_torque` are extra generalised forces (already divided by k), and
+    `extra_pendulum_inertia` adds to the q2d^2 inertia only (a thick pendulum): the hooks through
+    which model extensions (`sysid_jax._effects`) enter.
     """
     a1, a2, a3, a4, a5, a6 = (
         params.arm_inertia,
@@ -168,7 +170,7 @@ def accelerations(
     w1, w2 = qd[0], qd[1]
     m11 = a1 + a2 * s**2
     m12 = a3 * c
-    m22 = a2
+    m22 = a2 + extra_pendulum_inertia
     f1 = v - a5 * w1 - 2.0 * a2 * s * c * w1 * w2 + a3 * s * w2**2 + arm_torque
     f2 = -a6 * w2 + a2 * s * c * w1**2 + a4 * G * s + pendulum_torque
     # The 2x2 mass matrix is symmetric positive definite for physical parameters; Cramer's rule

@@ -8,7 +8,8 @@ Continuous inputs are linear between samples; their kinks are passed the same wa
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import diffrax
 import equinox as eqx
@@ -19,9 +20,8 @@ from jaxtyping import Array, ArrayLike, Float
 from ._model import FurutaParams, accelerations
 from ._trajectory import SEED, Convention, Hold, Trajectory
 
-# Extra generalised torques (arm, pendulum), already divided by k, as a function of
-# (t, q, qd, v_applied) -> (2,). Model extensions (friction, springs) enter through this hook.
-ExtraTorque = Callable[[Array, Array, Array, Array], Array]
+if TYPE_CHECKING:
+    from ._effects import Effect
 
 
 def input_at(t: Float[Array, ""], ts: Float[Array, " time"], v: Float[Array, " time"],
@@ -39,17 +39,23 @@ class _VectorField(eqx.Module):
     params: FurutaParams
     ts: Float[Array, " time"]
     v: Float[Array, " time"]
+    effect_params: tuple[Array, ...]
     hold: Hold = eqx.field(static=True)
-    extra: ExtraTorque | None = eqx.field(static=True)
-    input_map: Callable[[Array, Array], Array] | None = eqx.field(static=True)
+    effects: tuple = eqx.field(static=True)
 
     def __call__(self, t, y, args):
         q, qd = y[:2], y[2:]
-        u = input_at(t, self.ts, self.v, self.hold)
-        if self.input_map is not None:
-            u = self.input_map(t, u)
-        tau = jnp.zeros(2) if self.extra is None else self.extra(t, q, qd, u)
-        qdd = accelerations(self.params, q, qd, u, tau[0], tau[1])
+        delay = sum((p[0] for e, p in zip(self.effects, self.effect_params) if e.shifts_input),
+                    start=0.0)
+        u = input_at(t - delay, self.ts, self.v, self.hold)
+        tau1 = tau2 = extra_inertia = 0.0
+        for effect, p in zip(self.effects, self.effect_params):
+            terms = effect.terms(p, q, qd, u)
+            u = terms.u
+            tau1 = tau1 + terms.arm_torque
+            tau2 = tau2 + terms.pendulum_torque
+            extra_inertia = extra_inertia + terms.pendulum_inertia
+        qdd = accelerations(self.params, q, qd, u, tau1, tau2, extra_inertia)
         return jnp.concatenate([qd, qdd])
 
 
@@ -65,8 +71,7 @@ def simulate(
     rtol: float = 1e-10,
     atol: float = 1e-10,
     max_steps: int | None = None,
-    extra_torque: ExtraTorque | None = None,
-    input_map: Callable[[Array, Array], Array] | None = None,
+    effects: Sequence[tuple[Effect, ArrayLike]] = (),
 ) -> Trajectory:
     """Simulate the rig for the input samples `v` at times `t`.
 
@@ -84,7 +89,9 @@ def simulate(
     - `convention`: convention of the returned angles (the simulation itself runs in the seed's).
     - `rtol`, `atol`: tolerances of the adaptive 8th-order Dormand-Prince solver.
     - `max_steps`: solver step limit; default 20 per sample plus 10,000.
-    - `extra_torque`, `input_map`: hooks for model extensions (see `sysid_jax.effects`).
+    - `effects`: unmodelled effects the simulated plant has, as `(effect, params)` pairs
+      (`sysid_jax._effects`); applied in order to the (delayed) input. Used to build data
+      whose effect the nominal model lacks.
 
     **Returns:** a `Trajectory` with exact velocities `qd` at the sample times.
     """
@@ -97,16 +104,21 @@ def simulate(
     y0 = jnp.concatenate([jnp.asarray(q0, dtype=float), jnp.asarray(qd0, dtype=float)])
     if max_steps is None:
         max_steps = 20 * t.shape[0] + 10_000
-    ys = _solve(params, t, v, y0, hold, rtol, atol, max_steps, extra_torque, input_map)
+    effects = tuple(effects)
+    kinds = tuple(e for e, _ in effects)
+    eparams = tuple(jnp.atleast_1d(jnp.asarray(p, dtype=float)) for _, p in effects)
+    ys = _solve(params, t, v, y0, hold, rtol, atol, max_steps, kinds, eparams)
     traj = Trajectory(t=t, q=ys[:, :2], v=v, qd=ys[:, 2:], hold=hold, convention=SEED)
     return traj if convention == SEED else traj.in_convention(convention)
 
 
 @eqx.filter_jit
-def _solve(params, t, v, y0, hold, rtol, atol, max_steps, extra, input_map):
-    field = _VectorField(params, t, v, hold, extra, input_map)
+def _solve(params, t, v, y0, hold, rtol, atol, max_steps, effects, effect_params):
+    field = _VectorField(params, t, v, effect_params, hold, effects)
+    # The input switches at the sample times, shifted by any input delay.
+    delay = sum((p[0] for e, p in zip(effects, effect_params) if e.shifts_input), start=0.0)
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=t[1:-1]
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=t[1:-1] + delay
     )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
