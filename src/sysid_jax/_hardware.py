@@ -41,7 +41,8 @@ class RecordReport:
     device sent but that never arrived intact (sequence gaps, corrupted ones included);
     `corrupted`: frames with a bad CRC, length or type; `out_of_order`: stale or duplicate
     frames skipped; `skipped_bytes`: bytes discarded between frames; `clipped`: commands the
-    host limit clipped; `device_limited`, `watchdog`: frames flagged by the device.
+    host limit clipped; `device_limited`, `watchdog`: frames flagged by the device; `late`:
+    ticks that applied an older value because their scheduled command came too late.
     """
 
     path: Path
@@ -54,13 +55,14 @@ class RecordReport:
     clipped: int = 0
     device_limited: int = 0
     watchdog: int = 0
+    late: int = 0
     completed: bool = False
 
     def summary(self) -> str:
         return (f"{self.frames} samples over {self.seconds:.3f} s in {self.path}; skipped: "
                 f"{self.dropped} dropped, {self.corrupted} corrupted, {self.out_of_order} out of "
                 f"order frames, {self.skipped_bytes} stray bytes; {self.clipped} commands clipped "
-                f"to the limit, {self.watchdog} watchdog frames")
+                f"to the limit, {self.watchdog} watchdog frames, {self.late} late commands")
 
 
 def list_ports() -> list[tuple[str, str]]:
@@ -102,7 +104,7 @@ def record(
     excitation: str | Callable[[np.ndarray], np.ndarray] = "swing",
     excitation_options: dict | None = None,
     limit: float = 5.0,
-    lead: int = 200,
+    lead: int = 250,
     baud: int = P.BAUD,
     flush_every: float = 0.1,
     fsync_every: float = 1.0,
@@ -119,7 +121,7 @@ def record(
     - `out`: CSV file to write (overwritten).
     - `excitation`: a name from `sysid_jax._excitation.KINDS` or a function of time [s] -> V.
     - `limit`: host-side voltage limit [V]; every command is clipped to +-limit.
-    - `lead`: how many ticks ahead commands are scheduled (200 = 0.2 s at 1 kHz, within the
+    - `lead`: how many ticks ahead commands are scheduled (250 = 0.25 s at 1 kHz, within the
       device's 256-slot ring; the host must
       never fall further behind than this, else the device holds the last value).
     - `flush_every`, `fsync_every`: how often [s, wall clock] rows reach the OS and the disk.
@@ -159,6 +161,7 @@ def record(
         ser.write(P.set_voltage(0.0) + P.encode(P.START))
         dt = 1.0 / info.rate_hz
         first_seq, planned = None, 0  # ticks 0 .. planned-1 have been scheduled
+        scheduled: dict[int, int] = {}  # tick -> mV, until its frame arrives
         now = time.monotonic()
         last_flush = last_sync = last_frame = last_progress = now
         t_dev = 0.0
@@ -186,6 +189,8 @@ def record(
                 report.seconds = t
                 report.device_limited += bool(f.flags & P.FLAG_LIMITED)
                 report.watchdog += bool(f.flags & P.FLAG_WATCHDOG)
+                want = scheduled.pop(int(round(t / dt)), None) if first_seq is not None else None
+                report.late += want is not None and not f.flags and want != f.mv
                 t_dev, got = t, True
             now = time.monotonic()
             if got:
@@ -199,6 +204,7 @@ def record(
                     ser.write(b"".join(P.schedule(x, first_seq + int(k))
                                        for x, k in zip(u, ticks, strict=True)))
                     planned = int(ticks[-1]) + 1
+                    scheduled.update(zip(ticks.tolist(), (P._mv(x) for x in u), strict=False))
             elif now - last_frame > stall_timeout:
                 raise RecordError(f"no valid frame from {getattr(ser, 'port', port)} for "
                                   f"{stall_timeout} s at t = {t_dev:.3f} s: link lost?")
