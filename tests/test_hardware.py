@@ -66,7 +66,7 @@ def test_recording_is_exact(clean_recording):
     replay = np.stack([np.round(ys[:, 0] / QSTEP), np.round((ys[:, 1] - math.pi) / QSTEP)], 1)
     counts = np.asarray(tr.q) / QSTEP
     np.testing.assert_allclose(counts, replay, rtol=0, atol=1e-9)
-    # And that physics is the model's: diffrax agrees to 1e-5..1e-4 counts over the first 2 s (later,
+    # And that physics is the model's: diffrax agrees to 1e-5..1e-4 counts over 2 s (later,
     # swings over the top amplify the difference of the two integrators exponentially).
     exact = np.asarray(sj.simulate(sj.qube_servo2(), tr.t[:2001], tr.v[:2001]).q)
     assert np.abs(ys[:2001, :2] - exact).max() < 1e-2 * QSTEP  # seen: 1e-5..1e-4 counts
