@@ -41,6 +41,15 @@ _EXPORTS = {
     "macstepien_logs": "_io",
     "check_arrays": "_io",
     "DataQualityWarning": "_io",
+    "choose_velocity": "_signals",
+    "VelocityChoice": "_signals",
+    "kalman_smooth": "_signals",
+    "record": "_hardware",
+    "list_ports": "_hardware",
+    "RecordReport": "_hardware",
+    "RecordError": "_hardware",
+    "SimDevice": "_simdevice",
+    "ProtocolError": "_protocol",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -67,7 +76,10 @@ if TYPE_CHECKING:  # static checkers and IDEs see the real names
     from ._lstsq import IdentifiabilityError, IllConditionedWarning
     from ._model import (G, PARAM_NAMES, FurutaParams, accelerations, energy, energy_basis,
                          from_physical, qube_servo2, to_physical)
-    from ._signals import estimate_velocities
+    from ._hardware import RecordError, RecordReport, list_ports, record
+    from ._protocol import ProtocolError
+    from ._signals import VelocityChoice, choose_velocity, estimate_velocities, kalman_smooth
+    from ._simdevice import SimDevice
     from ._simulate import simulate
     from ._trajectory import SEED, Convention, Trajectory, stack
 
