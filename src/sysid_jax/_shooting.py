@@ -39,6 +39,7 @@ from ._uncertainty import marginal_covariance
 SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, "input_delay")
 # Scales of the segment-state unknowns (LM damps all unknowns alike, so keep them O(1)).
 _XSCALE = np.array([1e-3, 1e-3, 1e-2, 1e-2])
+_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
 
 
 class ConvergenceError(RuntimeError):
@@ -115,6 +116,23 @@ class ShootingFit(eqx.Module):
         }
 
 
+class _LevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg-Marquardt (damped Newton descent in a classical trust region) whose region
+    grows whenever the quadratic model predicts the reduction well (ratio > `high_cutoff`).
+
+    optimistix's `LevenbergMarquardt` grows it only above 0.99; with quantised angles the ratio
+    rarely gets there, the damping then stays put and the correlated parameter directions
+    (the small singular values) converge linearly over a hundred steps.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.rms_norm
+    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=_LINEAR_SOLVER)
+    search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion(high_cutoff=0.5)
+    verbose: Callable[..., None] = lambda **kw: None
+
+
 class _Residuals(eqx.Module):
     """y -> weighted residuals; static configuration only, so jit caches across fits."""
 
@@ -132,7 +150,7 @@ class _Residuals(eqx.Module):
             theta = theta.at[i].set(
                 args["ref"][i] * jnp.exp(z[k]) if i < 6 else args["ref"][i] * z[k]
             )
-        X0 = args["X0"] + x * _XSCALE
+        X0 = args["X0"] + x * _XSCALE[None, :]
         return theta, X0
 
     def __call__(self, y, args):
@@ -140,7 +158,7 @@ class _Residuals(eqx.Module):
         sim, _ = make_simulator(self.margin, self.zoh)
         xs = sim(theta, X0, args["data"])
         r_ang = (xs[..., :2] - args["q"]) * args["w"][..., None]
-        defect = (xs[:-1, -1, :] - X0[1:]) * args["cscale"] * args["link"][:, None]
+        defect = (xs[:-1, -1, :] - X0[1:]) * args["cscale"][None, :] * args["link"][:, None]
         return jnp.concatenate([r_ang.reshape(-1), defect.reshape(-1)])
 
 
@@ -396,8 +414,7 @@ def _stage(trajs, theta0, seg_len, *, n_sparse, free, margin, velocity, velocity
     # Normal equations with Cholesky: the Jacobian is tall and thin (20,000 x 86 for 10 s at
     # 1 kHz), where XLA's CPU QR is ~20x slower than forming J^T J; the column scaling keeps
     # the squared condition number harmless in float64.
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm, verbose=verbose,
-                                     linear_solver=lx.Normal(lx.Cholesky()))
+    solver = _LevenbergMarquardt(rtol=rtol, atol=atol, **({"verbose": verbose} if verbose else {}))
     y, result, n_steps, theta, X0f, r, jt, jx = _solve(fn, solver, y0, args, max_steps)
     r = np.asarray(r)
     return {

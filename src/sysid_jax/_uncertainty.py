@@ -103,14 +103,183 @@ def marginal_covariance(jt, jx, r_ang, w, link, cscale, free, dtheta, xscale, n_
         omega += wl * (m + m.T)
     cov_hac_z = omega
 
+    # Second, absolute test: directions whose standard deviation exceeds one unit of z (a
+    # factor e in the parameters, or one sample of delay) are not determined either, however
+    # well conditioned the (column-scaled) information looks.
+    lam_c, Vc = np.linalg.eigh(cov_z)
+    loose = lam_c > 1.0
+    for lam, v in zip(lam_c[loose], Vc[:, loose].T):
+        order = np.argsort(-np.abs(v))
+        terms = [f"{v[i]:+.2f} {free_names[i]}" for i in order if abs(v[i]) >= 0.1]
+        weak.append(f"[{' '.join(terms)}] (standard deviation {np.sqrt(lam):.1e} in log units)")
+    bad = np.zeros(nf, bool)
+    if not ok.all():
+        bad |= np.any(np.abs(V[~ok]) >= 0.1, axis=0)
+    if loose.any():
+        bad |= np.any(np.abs(Vc[:, loose].T) >= 0.1, axis=0)
+
     out = []
     for cz in (cov_z, cov_hac_z):
         cov = np.zeros((len(names), len(names)))
         cz = cz * np.outer(dtheta, dtheta)
         cov[np.ix_(free, free)] = cz
-        if not ok.all():
-            bad = np.any(np.abs(V[~ok]) >= 0.1, axis=0)
-            for k in np.nonzero(bad)[0]:
-                cov[free[k], free[k]] = np.inf
+        for k in np.nonzero(bad)[0]:
+            cov[free[k], free[k]] = np.inf
         out.append(cov)
     return out[0], out[1], weak
+
+
+def _bartlett(u: np.ndarray, lags: int) -> np.ndarray:
+    """Newey-West long-run covariance sum_l w_l sum_t u_t u_{t+l}^T of a (time, p) series."""
+    omega = u.T @ u
+    for lag in range(1, min(lags, u.shape[0] - 1) + 1):
+        m = u[:-lag].T @ u[lag:]
+        omega += (1.0 - lag / (lags + 1)) * (m + m.T)
+    return omega
+
+
+def energy_covariance(data, theta=None, *, rows="cumulative", window: int = 200,
+                      velocity: str = "savgol", velocity_options: dict | None = None,
+                      quadrature=None, lags: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """An honest covariance of the energy fit's parameters (sandwich over increments).
+
+    Cumulative rows share every error made before them: row i's error is the sum of the
+    per-interval errors up to i (plus a local error from the velocities at t_i), a random walk,
+    so the rows are nowhere near independent and s^2 (A^T A)^-1 is optimistic by an order of
+    magnitude. Writing the error of row i as e_i = sum_{j <= i} eps_j, the estimate's error is
+    (A^T A)^-1 sum_j B_j eps_j with B_j = sum_{i >= j} A_i; the increments eps_j (differences of
+    consecutive residuals) are only locally correlated (quantisation and the velocity filter's
+    window), so a Newey-West sum with `lags` of the scores B_j eps_j gives the middle of the
+    sandwich. Windowed rows are sums over one window: their scores A_i r_i get a bandwidth of
+    `window + lags`. Experiments are independent and add.
+
+    **Arguments:** as `fit_energy` (`theta`: the estimate, default `fit_energy(data, ...)`);
+    `lags`: bandwidth [samples] for the increments' local correlation.
+
+    **Returns:** (theta (6,), covariance (6, 6)).
+    """
+    import jax
+
+    from ._energy import _as_batch, energy_rows, fit_energy
+    from ._signals import estimate_velocities
+
+    batch = _as_batch(data)
+    estimated = batch.qd is None
+    if estimated:
+        batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
+    quad = quadrature or ("cubic" if estimated else "interval")
+    if theta is None:
+        theta = fit_energy(batch, rows=rows, window=window, quadrature=quad).theta
+    theta = np.asarray(theta, dtype=float)
+    A, d, w = (np.asarray(x) for x in
+               jax.vmap(lambda tr: energy_rows(tr, rows, window, quad))(batch))
+    bread = np.zeros((6, 6))
+    omega = np.zeros((6, 6))
+    for Ab, db, wb in zip(A, d, w):
+        keep = wb > 0
+        Ab, db = Ab[keep], db[keep]
+        r = db - Ab @ theta
+        bread += Ab.T @ Ab
+        if rows == "cumulative":
+            eps = np.diff(r, prepend=0.0)
+            B = np.cumsum(Ab[::-1], axis=0)[::-1]
+            omega += _bartlett(B * eps[:, None], lags)
+        else:
+            omega += _bartlett(Ab * r[:, None], window + lags)
+    binv = np.linalg.pinv(bread)
+    cov = binv @ omega @ binv
+    return theta, 0.5 * (cov + cov.T)
+
+
+def quantisation_step(q: np.ndarray) -> float:
+    """The encoder step of angles `q` (time, 2): the smallest clearly non-zero change (0 if the
+    angles look continuous, i.e. no step occurs at least a tenth of the time)."""
+    dq = np.abs(np.diff(np.asarray(q, dtype=float), axis=0)).ravel()
+    dq = dq[dq > 1e-12]
+    if dq.size == 0:
+        return 0.0
+    step = float(np.min(dq))
+    multiples = dq / step
+    on_grid = np.abs(multiples - np.round(multiples)) < 1e-3
+    return step if on_grid.mean() > 0.9 else 0.0
+
+
+class EnergyBootstrap:
+    """Result of `energy_bootstrap` (plain NumPy; seed convention).
+
+    - `theta`: the bias-corrected estimate theta_hat - bias.
+    - `theta_raw`: the energy fit's own estimate theta_hat.
+    - `bias`: mean(theta*) - theta_hat over the replicates (the velocity filter's bias).
+    - `covariance`: spread of the replicates plus the uncertainty of the bias estimate.
+    - `replicates`: (n, 6) refitted parameters; `step`: quantisation step used [rad].
+    """
+
+    def __init__(self, theta, theta_raw, bias, covariance, replicates, step):
+        self.theta, self.theta_raw, self.bias = theta, theta_raw, bias
+        self.covariance, self.replicates, self.step = covariance, replicates, step
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance))
+
+
+def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std: float = 0.0,
+                     seed: int = 0, **fit_options) -> EnergyBootstrap:
+    """Parametric bootstrap of the energy fit: bias-corrected estimate and honest spread.
+
+    Cumulative rows share every error before them, so the OLS covariance is optimistic; worse,
+    the velocity filter biases the estimate (with quantised angles the bias of the default
+    Savitzky-Golay fit exceeds its scatter). Both show in a parametric bootstrap: the fitted
+    model is simulated under the measured input from the measured initial state (one exact
+    zero-order-hold simulation), measured again `n` times through a quantiser with a random
+    sub-step offset (plus optional white noise), and refitted. The replicates' mean minus the
+    estimate is the bias (removed from the returned estimate); their covariance (plus that of
+    the bias estimate, /n) is the uncertainty.
+
+    **Arguments:**
+
+    - `data`: one unbatched `Trajectory` (angles; velocities are estimated as in `fit_energy`).
+    - `n`: number of replicates; `seed`: of the offsets and noise.
+    - `step`: quantisation step [rad]; default detected from the angles (`quantisation_step`).
+    - `noise_std`: additional white angle noise [rad] per replicate.
+    - `fit_options`: passed to `fit_energy` (`rows`, `velocity`, ...).
+
+    **Returns:** an `EnergyBootstrap`.
+    """
+    import jax.numpy as jnp
+
+    from ._energy import fit_energy
+    from ._segments import simulate_segment
+    from ._signals import velocity as estimate
+    from ._trajectory import Trajectory
+
+    if not isinstance(data, Trajectory) or data.batch_shape:
+        raise ValueError("`data` must be one unbatched Trajectory.")
+    if n < 2:
+        raise ValueError(f"`n` must be at least 2 replicates, got {n}.")
+    tr = data.to_seed()
+    t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
+    step = quantisation_step(q) if step is None else float(step)
+    fit = fit_energy(tr, **fit_options)
+    theta_hat = np.asarray(fit.theta, dtype=float)
+    qd0 = estimate(t, q, fit_options.get("velocity", "savgol") or "savgol",
+                   **(fit_options.get("velocity_options") or {}))[0]
+    seg = {"t": jnp.asarray(t), "vext": jnp.asarray(np.append(v[:1], v)),
+           "dt": jnp.asarray(np.mean(np.diff(t)))}
+    xs = simulate_segment(jnp.asarray(np.append(theta_hat, 0.0)),
+                          jnp.asarray(np.concatenate([q[0], qd0])), seg, margin=1,
+                          zoh=tr.hold == "zoh")
+    q_model = np.asarray(xs[:, :2])
+    rng = np.random.default_rng(seed)
+    reps = []
+    for _ in range(n):
+        qb = q_model + noise_std * rng.standard_normal(q_model.shape)
+        if step > 0:
+            off = rng.uniform(-0.5, 0.5, 2) * step
+            qb = np.round((qb + off) / step) * step - off
+        rep = Trajectory(t, qb, v, hold=tr.hold)
+        reps.append(np.asarray(fit_energy(rep, **fit_options).theta))
+    reps = np.array(reps)
+    bias = reps.mean(axis=0) - theta_hat
+    cov = np.cov(reps.T) * (1.0 + 1.0 / n)
+    return EnergyBootstrap(theta_hat - bias, theta_hat, bias, cov, reps, step)

@@ -1,0 +1,260 @@
+"""Validation of an identified model against a measurement it was not fitted on.
+
+- Fit % as MATLAB's `compare` defines it, per angle: 100 (1 - ||y - y_hat|| / ||y - mean(y)||),
+  for the free-run simulation (from the measured initial angles and estimated velocities) and
+  for the k-step-ahead prediction (default horizon 0.2 s): y_hat(t) is the model simulated for
+  k samples from the state at t - k (measured angles, velocities estimated from the angles by
+  the zero-phase Savitzky-Golay filter, or the data's own `qd`). k-step residuals localise model
+  error; a free run of a swinging pendulum drifts away even for a nearly right model.
+- Residual tests as MATLAB's `resid` does them: normalised autocorrelation of the residuals at
+  lags 0..25 and their cross-correlation with the input at lags -25..25, against the band
+  +-z_{(1+c)/2} / sqrt(N) (99 %: 2.576 / sqrt(N)) that a white residual independent of the input
+  stays inside. The residuals are the k-step prediction errors by default (`residuals=`).
+
+Simulations use the shooting fit's engine (one diffrax Tsit5 step per sample interval, exact
+for a zero-order-hold input, with an optional input delay).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._model import FurutaParams
+from ._segments import simulate_segment
+from ._trajectory import Trajectory
+
+
+class Validation(eqx.Module):
+    """Result of `validate` (arrays in the seed convention, NumPy).
+
+    **Fields:**
+
+    - `fit_simulation`, `fit_prediction`: fit % of (arm, pendulum), free run and k-step.
+    - `horizon`, `horizon_samples`: the prediction horizon [s] and in samples.
+    - `t`, `q_measured`, `q_simulated`, `q_predicted` (NaN for the first k samples), `v`.
+    - `residuals`: (time, 2) residuals used by the correlation tests (`residual_kind`).
+    - `lags`: (2 lags + 1,) lags [samples]; `autocorrelation`, `crosscorrelation`: (2, lags) for
+      (arm, pendulum); `band`: the confidence band (same for both tests).
+    - `white`, `independent`: (2,) whether each residual passes the two tests.
+    """
+
+    fit_simulation: np.ndarray
+    fit_prediction: np.ndarray
+    t: np.ndarray
+    q_measured: np.ndarray
+    q_simulated: np.ndarray
+    q_predicted: np.ndarray
+    v: np.ndarray
+    residuals: np.ndarray
+    lags: np.ndarray
+    autocorrelation: np.ndarray
+    crosscorrelation: np.ndarray
+    band: float
+    white: np.ndarray
+    independent: np.ndarray
+    horizon: float = eqx.field(static=True)
+    horizon_samples: int = eqx.field(static=True)
+    residual_kind: str = eqx.field(static=True)
+    confidence: float = eqx.field(static=True)
+
+    def summary(self) -> dict:
+        """JSON-ready summary."""
+        joints = ("arm", "pendulum")
+        pos = self.lags >= 0
+        return {
+            "fit_simulation_percent": dict(zip(joints, map(float, self.fit_simulation))),
+            "fit_prediction_percent": dict(zip(joints, map(float, self.fit_prediction))),
+            "horizon_s": self.horizon,
+            "horizon_samples": self.horizon_samples,
+            "residuals": self.residual_kind,
+            "confidence": self.confidence,
+            "band": self.band,
+            "max_abs_autocorrelation": dict(zip(joints, (
+                float(np.max(np.abs(a[pos & (self.lags > 0)]))) for a in self.autocorrelation))),
+            "max_abs_crosscorrelation": dict(zip(joints, (
+                float(np.max(np.abs(c))) for c in self.crosscorrelation))),
+            "white": dict(zip(joints, map(bool, self.white))),
+            "independent_of_input": dict(zip(joints, map(bool, self.independent))),
+            "n_samples": int(self.t.shape[0]),
+        }
+
+
+def fit_percent(y: np.ndarray, y_hat: np.ndarray) -> np.ndarray:
+    """MATLAB `compare` fit % per column, over rows where `y_hat` is finite."""
+    y = np.asarray(y, dtype=float)
+    y_hat = np.asarray(y_hat, dtype=float)
+    ok = np.all(np.isfinite(y_hat), axis=-1)
+    y, y_hat = y[ok], y_hat[ok]
+    denom = np.linalg.norm(y - y.mean(axis=0), axis=0)
+    return 100.0 * (1.0 - np.linalg.norm(y - y_hat, axis=0) / np.where(denom > 0, denom, np.nan))
+
+
+def correlations(e: np.ndarray, u: np.ndarray, lags: int = 25, confidence: float = 0.99):
+    """Residual autocorrelation and input cross-correlation, as MATLAB's `resid`.
+
+    **Arguments:**
+
+    - `e`: (time, outputs) residuals; `u`: (time,) input.
+    - `lags`: largest lag M [samples]; `confidence`: of the band.
+
+    **Returns:** (lags -M..M, autocorrelation (outputs, 2M+1), cross-correlation r_eu(tau) =
+    E[e(t + tau) u(t)] normalised (outputs, 2M+1), band). Positive tau: input leads residual.
+    """
+    from scipy.stats import norm
+
+    e = np.asarray(e, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n = e.shape[0]
+    if n <= 2 * lags:
+        raise ValueError(f"the residual series ({n} samples) is too short for `lags`={lags}.")
+    e = e - e.mean(axis=0)
+    u = u - u.mean()
+    taus = np.arange(-lags, lags + 1)
+    ree0 = np.sum(e**2, axis=0) / n
+    ruu0 = np.sum(u**2) / n
+    auto = np.empty((e.shape[1], taus.size))
+    cross = np.empty((e.shape[1], taus.size))
+    for k, tau in enumerate(taus):
+        a = abs(tau)
+        auto[:, k] = np.sum(e[a:] * e[: n - a], axis=0) / n / ree0
+        if tau >= 0:
+            cross[:, k] = np.sum(e[tau:] * u[: n - tau, None], axis=0) / n
+        else:
+            cross[:, k] = np.sum(e[: n + tau] * u[-tau:, None], axis=0) / n
+    cross = cross / np.sqrt(ree0 * ruu0)[:, None] if ruu0 > 0 else np.zeros_like(cross)
+    band = float(norm.ppf(0.5 + confidence / 2) / np.sqrt(n))
+    return taus, auto, cross, band
+
+
+@eqx.filter_jit
+def _free_run(theta, x0, data, margin, zoh):
+    return simulate_segment(theta, x0, data, margin=margin, zoh=zoh)
+
+
+@eqx.filter_jit
+def _k_step(theta, X0, data, margin, zoh):
+    return jax.vmap(
+        lambda x0, d: simulate_segment(theta, x0, d, margin=margin, zoh=zoh)[-1]
+    )(X0, data)
+
+
+def _params_of(model) -> tuple[FurutaParams, float]:
+    delay = float(getattr(model, "delay", 0.0))
+    params = getattr(model, "params", model)
+    if not isinstance(params, FurutaParams):
+        raise TypeError(
+            f"`model` must be FurutaParams or a fit result with `.params`, got {type(model)}."
+        )
+    return params, delay
+
+
+def validate(
+    model,
+    data: Trajectory,
+    *,
+    delay: float | None = None,
+    horizon: float = 0.2,
+    lags: int = 25,
+    confidence: float = 0.99,
+    residuals: Literal["prediction", "simulation"] = "prediction",
+    velocity: str = "savgol",
+    velocity_options: dict | None = None,
+) -> Validation:
+    """Compare an identified model with one measurement (ideally not used for fitting).
+
+    **Arguments:**
+
+    - `model`: `FurutaParams`, or a fit result (`ShootingFit`, `EnergyFit`) with `.params`
+      (and `.delay`, used unless `delay` is given).
+    - `data`: one unbatched `Trajectory`, any convention.
+    - `delay`: input delay [s] of the model; default the model's, else 0.
+    - `horizon`: k-step prediction horizon [s] (k = horizon / mean sample interval, >= 1).
+    - `lags`, `confidence`: of the residual tests (MATLAB `resid`: 25 and 99 %).
+    - `residuals`: which residuals the tests use: the k-step "prediction" errors or the free-run
+      "simulation" errors.
+    - `velocity`, `velocity_options`: estimator of the initial velocities when `data` has none.
+
+    **Returns:** a `Validation`.
+    """
+    from ._signals import velocity as estimate
+
+    if not isinstance(data, Trajectory) or data.batch_shape:
+        raise ValueError("`data` must be one unbatched Trajectory; validate experiments one by one.")
+    if residuals not in ("prediction", "simulation"):
+        raise ValueError(f"`residuals` must be 'prediction' or 'simulation', got {residuals!r}.")
+    params, model_delay = _params_of(model)
+    delay = model_delay if delay is None else float(delay)
+    tr = data.to_seed()
+    t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
+    n = t.shape[0]
+    dt = float(np.mean(np.diff(t)))
+    k = max(int(round(horizon / dt)), 1)
+    if n <= k + 2 * lags + 1:
+        raise ValueError(
+            f"`data` has {n} samples, too few for a {k}-sample horizon and {lags} lags."
+        )
+    qd = (np.asarray(tr.qd) if tr.qd is not None
+          else estimate(t, q, velocity, **(velocity_options or {})))
+    margin = int(np.ceil(abs(delay) / dt)) + 2
+    zoh = tr.hold == "zoh"
+    theta = jnp.asarray(np.append(np.asarray(params.to_vector()), delay))
+    vpad = np.concatenate([np.full(margin, v[0]), v])
+
+    # Free run over the whole record from the first measured state.
+    full = {"t": jnp.asarray(t), "vext": jnp.asarray(vpad), "dt": jnp.asarray(dt)}
+    x0 = jnp.asarray(np.concatenate([q[0], qd[0]]))
+    q_sim = np.asarray(_free_run(theta, x0, full, margin, zoh))[:, :2]
+
+    # k-step prediction: one k-sample simulation from every measured state.
+    starts = np.arange(n - k)
+    idx = starts[:, None] + np.arange(k + 1)[None, :]
+    vidx = starts[:, None] + np.arange(margin + k + 1)[None, :]
+    windows = {"t": jnp.asarray(t[idx]), "vext": jnp.asarray(vpad[vidx]),
+               "dt": jnp.full(starts.size, dt)}
+    X0 = jnp.asarray(np.concatenate([q[starts], qd[starts]], axis=1))
+    q_pred = np.full((n, 2), np.nan)
+    q_pred[k:] = np.asarray(_k_step(theta, X0, windows, margin, zoh))[:, :2]
+
+    fit_sim = fit_percent(q, q_sim)
+    fit_pred = fit_percent(q, q_pred)
+    if residuals == "prediction":
+        e, u = (q - q_pred)[k:], v[k:]
+    else:
+        e, u = q - q_sim, v
+    taus, auto, cross, band = correlations(e, u, lags, confidence)
+    pos = taus > 0
+    return Validation(
+        fit_simulation=fit_sim, fit_prediction=fit_pred, t=t, q_measured=q, q_simulated=q_sim,
+        q_predicted=q_pred, v=v, residuals=e, lags=taus, autocorrelation=auto,
+        crosscorrelation=cross, band=band,
+        white=np.all(np.abs(auto[:, pos]) <= band, axis=1),
+        independent=np.all(np.abs(cross) <= band, axis=1),
+        horizon=k * dt, horizon_samples=k, residual_kind=residuals, confidence=confidence,
+    )
+
+
+def params_from_json(obj) -> tuple[FurutaParams, float]:
+    """Parameters and input delay [s] from a fit's JSON document (what `sysid-jax fit --json`
+    writes: `{"theta": [6 numbers], "diagnostics": {"delay": ...}}`), or `{name: value}`."""
+    from ._model import PARAM_NAMES
+
+    if isinstance(obj, dict) and "theta" in obj:
+        theta = np.asarray(obj["theta"], dtype=float)
+        diag = obj.get("diagnostics") or {}
+        delay = diag.get("delay", 0.0) if isinstance(diag, dict) else 0.0
+    elif isinstance(obj, dict):
+        missing = [name for name in PARAM_NAMES if name not in obj]
+        if missing:
+            raise ValueError(f"the parameters lack {missing}; expected keys {PARAM_NAMES}.")
+        theta = np.array([float(obj[name]) for name in PARAM_NAMES])
+        delay = obj.get("input_delay", 0.0)
+    else:
+        theta, delay = np.asarray(obj, dtype=float), 0.0
+    if theta.shape != (6,):
+        raise ValueError(f"expected six parameters ({', '.join(PARAM_NAMES)}), got {theta.shape}.")
+    return FurutaParams.from_vector(theta), float(delay or 0.0)

@@ -1,0 +1,172 @@
+"""Multiple-shooting fit: accuracy on quantised data, options, failure reporting, honest std."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
+
+import sysid_jax as sj
+from sysid_jax import _excitation as excitation
+from sysid_jax._shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
+
+
+@pytest.fixture(scope="module")
+def short_rig():
+    """3 s of the reference rig at 1 kHz, quantised (fast fits for option tests)."""
+    params, traj = reference_rig(3.0)
+    return params, quantised(traj)
+
+
+def test_recovers_quantised_rig_from_50_percent_off():
+    # Acceptance 1: 10 s at 1 kHz, 2048 counts/rev, angles only, every parameter 50 % off.
+    # The quantisation noise (step/sqrt(12) = 0.9 mrad on 20,000 angles) gives standard
+    # deviations of 1e-5..7e-5 relative (see fit.std), so 1e-3 is a bound with >10 sigma margin.
+    params, traj = reference_rig()
+    true = np.asarray(params.to_vector())
+    fit = fit_shooting(quantised(traj), start=sj.FurutaParams.from_vector(1.5 * true))
+    assert fit.converged and fit.result == 0
+    err = rel_err(fit.theta, true)
+    assert np.max(np.abs(err)) <= 1e-3, err
+    # The reported standard deviations are consistent with the error actually made.
+    std = np.asarray(fit.std)[:6]
+    assert np.all(np.abs(np.asarray(fit.theta) - true) <= 5 * std)
+    # Residuals are the quantisation noise (uniform, step/sqrt(12)) and nothing else.
+    assert float(fit.residual_rms) == pytest.approx(QSTEP / np.sqrt(12), rel=0.05)
+
+
+def test_exact_angles_recovered_to_integrator_accuracy():
+    # Exact (unquantised) angles, start from the default energy fit: only the integrator error
+    # (Tsit5, 1 ms steps: ~1e-9 rad) and the continuity penalty remain.
+    params, traj = reference_rig(3.0)
+    data = sj.Trajectory(traj.t, traj.q, traj.v)
+    fit = fit_shooting(data, warmup=None)
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 1e-6
+
+
+def test_fixed_parameters_stay_at_start(short_rig):
+    params, data = short_rig
+    true = np.asarray(params.to_vector())
+    start = 1.1 * true
+    start[4] = true[4] * (1 + 1e-3)  # held, slightly off
+    fit = fit_shooting(data, start=sj.FurutaParams.from_vector(start), fixed=("arm_damping",))
+    assert float(fit.params.arm_damping) == start[4]
+    assert "arm_damping" not in fit.estimated
+    assert float(fit.std[4]) == 0.0
+    # The free ones move from 10 % off to the truth; the held 0.1 % error leaks into them at
+    # most a few times over (pendulum damping is the smallest and most sensitive).
+    assert np.max(np.abs(rel_err(fit.theta, true))) < 1e-2
+
+
+def test_input_delay_estimated(short_rig):
+    params, _ = short_rig
+    t = np.arange(3001) * 1e-3
+    v = excitation.swing(t)
+    lag = 4  # samples: the motor sees v(t - 4 ms); exact for a zero-order hold
+    applied = np.concatenate([np.zeros(lag), v[:-lag]])
+    traj = sj.simulate(params, t, applied)
+    data = sj.Trajectory(t, quantise(traj.q), v)
+    fit = fit_shooting(data, start=params, estimate_delay=True, warmup=None)
+    assert "input_delay" in fit.estimated
+    # Quantisation limits the delay to ~1e-5 s (fit.std); 1e-4 s is a tenth of a sample.
+    assert float(fit.delay) == pytest.approx(lag * 1e-3, abs=1e-4)
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
+
+
+def test_joint_fit_of_two_experiments(short_rig):
+    params, data = short_rig
+    other = sj.simulate(params, np.arange(2001) * 1e-3,
+                        excitation.multisine(np.arange(2001) * 1e-3, amplitude=3.0))
+    fit = fit_shooting([data, quantised(other)], warmup=None)
+    assert fit.converged
+    assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
+    assert fit.segment_states.shape == (6 + 4, 4)  # 3 s and 2 s in 0.5 s segments
+
+
+def test_continuity_penalty_converges_to_the_constraint(short_rig):
+    # A heavier penalty shrinks the continuity defects roughly as 1 / weight^2 ... and the
+    # parameters converge (their change falls with the weight).
+    params, data = short_rig
+    fits = [fit_shooting(data, start=params, continuity_weight=w, warmup=None)
+            for w in (1.0, 10.0, 100.0)]
+    defects = [float(f.continuity_rms) / w for f, w in zip(fits, (1.0, 10.0, 100.0))]
+    assert defects[1] < 0.1 * defects[0] and defects[2] < 0.1 * defects[1]
+    d1 = np.max(np.abs(rel_err(fits[1].theta, fits[0].theta)))
+    d2 = np.max(np.abs(rel_err(fits[2].theta, fits[1].theta)))
+    assert d2 < d1
+
+
+def test_non_convergence_is_reported(short_rig):
+    params, data = short_rig
+    start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
+    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False)
+    assert not fit.converged and fit.result != 0
+    assert "maximum number of steps" in fit.message
+    assert fit.diagnostics()["converged"] is False
+    with pytest.raises(ConvergenceError, match="did not converge after 2 steps"):
+        fit_shooting(data, start=start, max_steps=2, warmup=None)
+
+
+def test_undetermined_direction_is_named():
+    # No input, the rig at rest hanging down, 1 mrad sensor noise: the angles are the same for
+    # any parameters, so no direction is determined: infinite std, named in a warning.
+    params = sj.qube_servo2()
+    t = np.arange(1001) * 1e-3
+    noise = 1e-3 * np.random.default_rng(0).standard_normal((t.size, 2))
+    data = sj.Trajectory(t, np.array([0.0, np.pi]) + noise, np.zeros(t.size))
+    with pytest.warns(UserWarning, match="cannot determine.*arm_inertia"):
+        fit = fit_shooting(data, start=params, warmup=None, throw=False)
+    assert len(fit.weak) >= 1
+    assert np.all(np.isinf(np.asarray(fit.std)[:6]))
+    assert fit.diagnostics()["std"]["coupling"] is None  # JSON: null, not a number
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"fixed": ("mass",)}, "`fixed` names"),
+        ({"segment": -1.0}, "`segment` must be"),
+        ({"delay": 0.2}, "exceeds `max_delay`"),
+        ({"start": sj.FurutaParams(0.05, 0.001, -0.001, 0.02, 0.1, 0.01)}, "coupling"),
+    ],
+)
+def test_argument_errors(short_rig, kwargs, match):
+    _, data = short_rig
+    with pytest.raises(ValueError, match=match):
+        fit_shooting(data, **kwargs)
+
+
+def test_argument_errors_data():
+    with pytest.raises(ValueError, match="holds no experiments"):
+        fit_shooting([])
+    with pytest.raises(TypeError, match="not a Trajectory"):
+        fit_shooting([np.zeros(3)])
+
+
+def test_names():
+    assert SHOOTING_NAMES[:6] == sj.PARAM_NAMES and SHOOTING_NAMES[6] == "input_delay"
+
+
+@pytest.mark.slow
+def test_standard_deviations_are_honest():
+    # Acceptance 3, both fits: 20 noise seeds (input phase and a random sub-count encoder
+    # offset change the trajectory and its quantisation error), true value within 2 sigma in
+    # >= 90 % of the cases of every parameter.
+    from sysid_jax._uncertainty import energy_bootstrap
+
+    params = sj.qube_servo2()
+    true = np.asarray(params.to_vector())
+    t = np.arange(10001) * 1e-3
+    z_shoot, z_energy = [], []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        v = excitation.swing(t + rng.uniform(0.0, 1.0))
+        traj = sj.simulate(params, t, v)
+        off = rng.uniform(-0.5, 0.5, 2) * QSTEP
+        data = sj.Trajectory(t, quantise(np.asarray(traj.q) + off) - off, v)
+        fit = fit_shooting(data, warmup=None)
+        z_shoot.append((np.asarray(fit.theta) - true) / np.asarray(fit.std)[:6])
+        boot = energy_bootstrap(data, n=30, seed=seed)
+        z_energy.append((boot.theta - true) / boot.std)
+    for z in (np.array(z_shoot), np.array(z_energy)):
+        assert np.all(np.mean(np.abs(z) <= 2.0, axis=0) >= 0.9), z
