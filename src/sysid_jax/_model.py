@@ -142,7 +142,7 @@ def energy(
     return energy_basis(q, qd) @ params.to_vector()[:4]
 
 
-def accelerations(
+def mass_and_forces(
     params: FurutaParams,
     q: Float[ArrayLike, "2"],
     qd: Float[ArrayLike, "2"],
@@ -150,12 +150,11 @@ def accelerations(
     arm_torque: Float[ArrayLike, ""] = 0.0,
     pendulum_torque: Float[ArrayLike, ""] = 0.0,
     extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
-) -> Float[Array, "2"]:
-    """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations.
+) -> tuple[Float[Array, "2 2"], Float[Array, "2"]]:
+    """The equations of motion as M(q) qdd = f(q, qd, v): the mass matrix and the right side.
 
-    `arm_torque` and `pendulum_torque` are extra generalised forces (already divided by k), and
-    `extra_pendulum_inertia` adds to the q2d^2 inertia only (a thick pendulum): the hooks through
-    which model extensions (`sysid_jax._effects`) enter.
+    Extra generalised forces (divided by k) and extra q2d^2 inertia (a thick pendulum) are the
+    hooks through which model extensions (`sysid_jax._effects`) enter.
     """
     a1, a2, a3, a4, a5, a6 = (
         params.arm_inertia,
@@ -173,10 +172,28 @@ def accelerations(
     m22 = a2 + extra_pendulum_inertia
     f1 = v - a5 * w1 - 2.0 * a2 * s * c * w1 * w2 + a3 * s * w2**2 + arm_torque
     f2 = -a6 * w2 + a2 * s * c * w1**2 + a4 * G * s + pendulum_torque
+    return jnp.stack([jnp.stack([m11, m12]), jnp.stack([m12, m22])]), jnp.stack([f1, f2])
+
+
+def accelerations(
+    params: FurutaParams,
+    q: Float[ArrayLike, "2"],
+    qd: Float[ArrayLike, "2"],
+    v: Float[ArrayLike, ""],
+    arm_torque: Float[ArrayLike, ""] = 0.0,
+    pendulum_torque: Float[ArrayLike, ""] = 0.0,
+    extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
+) -> Float[Array, "2"]:
+    """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations (seed convention).
+
+    Arguments as `mass_and_forces`.
+    """
+    M, f = mass_and_forces(params, q, qd, v, arm_torque, pendulum_torque, extra_pendulum_inertia)
     # The 2x2 mass matrix is symmetric positive definite for physical parameters; Cramer's rule
     # is exact and cheaper than a general solve inside the ODE right-hand side.
+    m11, m12, m22 = M[0, 0], M[0, 1], M[1, 1]
     det = m11 * m22 - m12**2
-    return jnp.stack([(m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det])
+    return jnp.stack([(m22 * f[0] - m12 * f[1]) / det, (m11 * f[1] - m12 * f[0]) / det])
 
 
 class PhysicalParams(NamedTuple):

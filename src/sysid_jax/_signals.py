@@ -46,8 +46,9 @@ def _uniform(t: np.ndarray, rtol: float = 1e-6) -> bool:
     return bool(np.all(np.abs(dt - dt.mean()) <= rtol * dt.mean()))
 
 
-def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3) -> np.ndarray:
-    """First derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
+def savgol_derivative(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3,
+                      deriv: int = 1) -> np.ndarray:
+    """`deriv`-th derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
     n = t.shape[0]
     dt = float(np.mean(np.diff(t)))
     half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
@@ -58,7 +59,7 @@ def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 
             "use a shorter `window`."
         )
     if _uniform(t):
-        return signal.savgol_filter(x, win, order, deriv=1, delta=dt, axis=0, mode="interp")
+        return signal.savgol_filter(x, win, order, deriv=deriv, delta=dt, axis=0, mode="interp")
     # Non-uniform: fit each centred window on the true time offsets.
     centres = np.clip(np.arange(n), half, n - 1 - half)
     idx = centres[:, None] + np.arange(-half, half + 1)[None, :]
@@ -66,8 +67,13 @@ def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 
     V = tau[..., None] ** np.arange(order + 1)  # (n, win, order+1)
     pinv = np.linalg.pinv(V)  # (n, order+1, win)
     xw = x[idx]  # (n, win, ...)
-    coef1 = np.einsum("nw,nw...->n...", pinv[:, 1, :], xw)
-    return coef1 / dt
+    coef = np.einsum("nw,nw...->n...", pinv[:, deriv, :], xw)
+    return coef * math.factorial(deriv) / dt**deriv
+
+
+def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3) -> np.ndarray:
+    """First derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
+    return savgol_derivative(t, x, window_s, order, deriv=1)
 
 
 def butter_velocity(t: np.ndarray, x: np.ndarray, cutoff_hz: float, order: int = 2) -> np.ndarray:
