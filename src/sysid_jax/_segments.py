@@ -15,6 +15,7 @@ Levenberg-Marquardt solver that materialises the full Jacobian with forward mode
 from __future__ import annotations
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -22,16 +23,44 @@ from jaxtyping import Array, Float
 from ._model import FurutaParams, accelerations
 
 
-def _field(t, x, args):
-    theta, t0, h, a, b = args
-    params = FurutaParams.from_vector(theta[:6])
-    # Linear between the two input values of the step (a == b for a zero-order hold).
-    frac = (t - t0) / jnp.where(h > 0, h, 1.0)
-    u = a + frac * (b - a)
-    return jnp.concatenate([x[2:], accelerations(params, x[:2], x[2:], u)])
+def effect_slices(effects) -> list[slice]:
+    """Where each effect's parameters sit in theta: after the six parameters and the delay.
+
+    The input delay (`shifts_input`) has none of its own: it is theta[6].
+    """
+    out, k = [], 7
+    for e in effects:
+        n = 0 if e.shifts_input else len(e.param_names)
+        out.append(slice(k, k + n))
+        k += n
+    return out
 
 
-_TERM = diffrax.ODETerm(_field)
+class _Field(eqx.Module):
+    """The vector field with the model's effects (static) applied to the held input."""
+
+    effects: tuple = eqx.field(static=True)
+
+    def __call__(self, t, x, args):
+        theta, t0, h, a, b = args
+        params = FurutaParams.from_vector(theta[:6])
+        # Linear between the two input values of the step (a == b for a zero-order hold).
+        frac = (t - t0) / jnp.where(h > 0, h, 1.0)
+        u = a + frac * (b - a)
+        q, qd = x[:2], x[2:]
+        tau1 = tau2 = extra = 0.0
+        for effect, sl in zip(self.effects, effect_slices(self.effects)):
+            if effect.shifts_input:
+                continue
+            terms = effect.terms(theta[sl], q, qd, u)
+            u = terms.u
+            tau1 = tau1 + terms.arm_torque
+            tau2 = tau2 + terms.pendulum_torque
+            extra = extra + terms.pendulum_inertia
+        return jnp.concatenate([qd, accelerations(params, q, qd, u, tau1, tau2, extra)])
+
+
+_TERM = diffrax.ODETerm(_Field(()))
 
 
 def default_solver() -> diffrax.AbstractSolver:
@@ -52,14 +81,16 @@ def delayed_input(theta: Float[Array, "7"], data: dict, margin: int) -> Float[Ar
     return jnp.interp(idx, jnp.arange(vext.shape[0], dtype=vext.dtype), vext)
 
 
-def simulate_segment(theta: Float[Array, "7"], x0: Float[Array, "4"], data: dict, *,
-                     margin: int = 0, solver=None,
-                     zoh: bool = True) -> Float[Array, "steps1 4"]:
+def simulate_segment(theta: Float[Array, " p"], x0: Float[Array, "4"], data: dict, *,
+                     margin: int = 0, solver=None, zoh: bool = True,
+                     effects: tuple = ()) -> Float[Array, "steps1 4"]:
     """States at the segment's sample times (`data["t"]`), from `x0` at its first sample.
 
-    `theta` is the six parameters (seed order) and the input delay [s].
+    `theta` is the six parameters (seed order), the input delay [s], then the parameters of
+    `effects` (`sysid_jax._effects`; see `effect_slices`).
     """
     solver = default_solver() if solver is None else solver
+    term = _TERM if not effects else diffrax.ODETerm(_Field(tuple(effects)))
     u = delayed_input(theta, data, margin)
     t = data["t"]
     a = u[:-1]
@@ -68,20 +99,23 @@ def simulate_segment(theta: Float[Array, "7"], x0: Float[Array, "4"], data: dict
     def body(x, inp):
         t0, t1, ak, bk = inp
         args = (theta, t0, t1 - t0, ak, bk)
-        state = solver.init(_TERM, t0, t1, x, args)
-        x1, _, _, _, _ = solver.step(_TERM, t0, t1, x, args, state, True)
+        state = solver.init(term, t0, t1, x, args)
+        x1, _, _, _, _ = solver.step(term, t0, t1, x, args, state, True)
         return x1, x1
 
     _, xs = jax.lax.scan(body, x0, (t[:-1], t[1:], a, b))
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
-def make_simulator(margin: int, zoh: bool = True, solver=None):
-    """`sim(theta (7,), X0 (segments, 4), data) -> (segments, steps+1, 4)` with a structured JVP,
-    and `jacobians(theta, X0, data) -> (states, d states/d theta, d states/d X0)`."""
+def make_simulator(margin: int, zoh: bool = True, solver=None, effects: tuple = ()):
+    """`sim(theta (p,), X0 (segments, 4), data) -> (segments, steps+1, 4)` with a structured JVP,
+    and `jacobians(theta, X0, data) -> (states, d states/d theta, d states/d X0)`.
+
+    p = 7 + the number of `effects` parameters (see `simulate_segment`)."""
 
     def one(theta, x0, data):
-        return simulate_segment(theta, x0, data, margin=margin, solver=solver, zoh=zoh)
+        return simulate_segment(theta, x0, data, margin=margin, solver=solver, zoh=zoh,
+                                effects=effects)
 
     def jac_one(theta, x0, data):
         out = one(theta, x0, data)
