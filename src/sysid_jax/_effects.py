@@ -113,7 +113,9 @@ class Deadzone(Effect):
     def terms(self, p, q, qd, u):
         # Exactly the identity at v0 = 0 (the nominal model is nested); piecewise linear in v0,
         # which is all Levenberg-Marquardt needs with a held (piecewise-constant) input.
-        return EffectTerms(u=jnp.sign(u) * jnp.maximum(jnp.abs(u) - jnp.abs(p[0]), 0.0))
+        # v0 enters without abs(): the derivative at v0 = 0 is -sign(v), not 0, so a fit that
+        # starts from the nominal model can move. A negative v0 is unphysical (reported as is).
+        return EffectTerms(u=jnp.sign(u) * jnp.maximum(jnp.abs(u) - p[0], 0.0))
 
 
 class InputOffset(Effect):

@@ -1,6 +1,6 @@
 """Trajectory matching by multiple shooting: fit simulated angles to measured angles.
 
-Each experiment is cut into segments (default 0.5 s) with their own initial state (q, qd),
+Each experiment is cut into segments (default 0.25 s) with their own initial state (q, qd),
 initialised from the data (angles, and Savitzky-Golay velocities). Every segment is simulated
 (`sysid_jax._segments`, one diffrax Tsit5 step per sample interval: exact for a zero-order-hold
 input); the residuals are the simulated minus the measured angles (never velocities) and the
@@ -63,6 +63,9 @@ class ShootingFit(eqx.Module):
     - `n_steps`, `result` (0 = converged, else an `optimistix.RESULTS` index), `message`.
     - `estimated`: names of the estimated quantities; `weak`: descriptions of the combinations
       that the data cannot determine (empty when all are determined).
+    - `effect_params`: fitted parameters of the model's `effects` (concatenated, in the order of
+      `names[7:]`); `effects`: the `Effect`s the model was extended with; `names`: names of
+      every covariance row (`SHOOTING_NAMES` then the effects' parameter names).
     """
 
     params: FurutaParams
@@ -79,6 +82,9 @@ class ShootingFit(eqx.Module):
     estimated: tuple[str, ...] = eqx.field(static=True)
     weak: tuple[str, ...] = eqx.field(static=True)
     segment_samples: int = eqx.field(static=True)
+    effect_params: Float[Array, " k"] = eqx.field(default_factory=lambda: jnp.zeros(0))
+    effects: tuple = eqx.field(static=True, default=())
+    names: tuple[str, ...] = eqx.field(static=True, default=SHOOTING_NAMES)
 
     @property
     def converged(self) -> bool:
@@ -109,8 +115,10 @@ class ShootingFit(eqx.Module):
             "continuity_rms": float(self.continuity_rms),
             "delay": float(self.delay),
             "estimated": list(self.estimated),
-            "std": dict(zip(SHOOTING_NAMES, fin(self.std))),
-            "std_hac": dict(zip(SHOOTING_NAMES, fin(self.std_hac))),
+            "std": dict(zip(self.names, fin(self.std))),
+            "std_hac": dict(zip(self.names, fin(self.std_hac))),
+            "effects": [e.name for e in self.effects],
+            "effect_params": dict(zip(self.names[7:], map(float, np.asarray(self.effect_params)))),
             "undetermined": list(self.weak),
             "segment_samples": self.segment_samples,
         }
@@ -139,6 +147,7 @@ class _Residuals(eqx.Module):
     free: tuple[int, ...] = eqx.field(static=True)
     margin: int = eqx.field(static=True)
     zoh: bool = eqx.field(static=True)
+    effects: tuple = eqx.field(static=True, default=())
 
     def unpack(self, y, args):
         # Unknowns are scaled by the Jacobian's column norms at the start (Jacobi scaling), so
@@ -147,15 +156,18 @@ class _Residuals(eqx.Module):
         x = y[1] / args["xs"]
         theta = args["theta0"]
         for k, i in enumerate(self.free):
+            # `active` switches linear unknowns (delay, effects) off without recompiling: an
+            # inactive one is held at zero and its Jacobian column vanishes.
             theta = theta.at[i].set(
                 args["ref"][i] * jnp.exp(z[k]) if i < 6 else args["ref"][i] * z[k]
+                * args["active"][k]
             )
         X0 = args["X0"] + x * _XSCALE[None, :]
         return theta, X0
 
     def __call__(self, y, args):
         theta, X0 = self.unpack(y, args)
-        sim, _ = make_simulator(self.margin, self.zoh)
+        sim, _ = make_simulator(self.margin, self.zoh, effects=self.effects)
         xs = sim(theta, X0, args["data"])
         r_ang = (xs[..., :2] - args["q"]) * args["w"][..., None]
         defect = (xs[:-1, -1, :] - X0[1:]) * args["cscale"][None, :] * args["link"][:, None]
@@ -183,7 +195,7 @@ def _solve(fn, solver, y0, args, max_steps):
                              max_steps=max_steps, throw=False)
     theta, X0 = fn.unpack(sol.value, args)
     r = fn(sol.value, args)
-    _, jacs = make_simulator(fn.margin, fn.zoh)
+    _, jacs = make_simulator(fn.margin, fn.zoh, effects=fn.effects)
     xs, jt, jx = jacs(theta, X0, args["data"])
     return sol.value, sol.result, sol.stats["num_steps"], theta, X0, r, jt, jx
 
@@ -258,7 +270,7 @@ def fit_shooting(
     data: Trajectory | Sequence[Trajectory],
     *,
     start: FurutaParams | None = None,
-    segment: float | None = 0.5,
+    segment: float | None = 0.25,
     fixed: Sequence[str] = (),
     delay: float = 0.0,
     estimate_delay: bool = False,
@@ -274,6 +286,9 @@ def fit_shooting(
     weak_threshold: float = 1e6,
     hac_lags: int = 20,
     warmup: tuple[float, int] | None = (0.1, 25),
+    effects: Sequence = (),
+    effect_start: Sequence[float] | None = None,
+    active: Sequence[str] | None = None,
 ) -> ShootingFit:
     """Identify the parameters by multiple shooting on the measured angles.
 
@@ -301,27 +316,58 @@ def fit_shooting(
     - `hac_lags`: bandwidth [samples] of the Newey-West correction in `covariance_hac`.
     - `warmup`: (segment length [s], number of segments per experiment) of a first, cheap fit
       on short unlinked segments that brings a poor start near the optimum; None to skip.
+    - `effects`: unmodelled effects to extend the model with (`sysid_jax._effects.Effect`s or
+      their names); their parameters are estimated too (linear parameterisation scaled by each
+      effect's `param_scales`), starting from `effect_start` (default zeros: the nominal model).
+      The `input_delay` effect is the same as `estimate_delay=True`.
+    - `active`: names of the effect parameters (and "input_delay") to estimate; the other
+      effect parameters are held at zero. Unlike `fixed`, changing `active` reuses the compiled
+      solver, which is what a search over candidate effects wants. Default: all.
 
     **Returns:** a `ShootingFit`.
     """
+    from ._effects import get_effect
+    from ._segments import effect_slices
+
     trajs = _experiments(data)
-    unknown = [f for f in fixed if f not in SHOOTING_NAMES]
+    effects = tuple(get_effect(e) for e in effects)
+    if any(e.shifts_input for e in effects):
+        estimate_delay = True
+    slices = effect_slices(effects)
+    names = SHOOTING_NAMES + tuple(n for e in effects if not e.shifts_input
+                                   for n in e.param_names)
+    scales = np.array([sc for e in effects if not e.shifts_input for sc in e.param_scales])
+    n_eff = len(names) - 7
+    e0 = np.zeros(n_eff) if effect_start is None else np.asarray(effect_start, dtype=float)
+    if e0.shape != (n_eff,):
+        raise ValueError(f"`effect_start` must have {n_eff} values ({names[7:]}), "
+                         f"got shape {e0.shape}.")
+    unknown = [f for f in fixed if f not in names]
     if unknown:
-        raise ValueError(f"`fixed` names {unknown} are not among {SHOOTING_NAMES}.")
+        raise ValueError(f"`fixed` names {unknown} are not among {names}.")
     if abs(delay) > max_delay:
         raise ValueError(f"`delay`={delay} exceeds `max_delay`={max_delay}.")
     if segment is not None and not segment > 0:
         raise ValueError(f"`segment` must be a positive length in seconds or None, got {segment}.")
-    theta0 = np.append(_start_vector(start, trajs), delay)
+    theta0 = np.concatenate([_start_vector(start, trajs), [delay], e0])
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
     seg_len = max(int(round(segment / dt)), 5) if segment is not None else 10**12
     margin = int(np.ceil(max_delay / dt)) + 2 if (estimate_delay or delay != 0.0) else 0
     free = [i for i in range(6) if PARAM_NAMES[i] not in fixed]
     if estimate_delay and "input_delay" not in fixed:
         free.append(6)
+    free += [7 + k for k in range(n_eff) if names[7 + k] not in fixed]
+    if active is not None:
+        stray = [a for a in active if a not in names[6:]]
+        if stray:
+            raise ValueError(f"`active` names {stray} are not among {names[6:]}.")
+    on = np.array([1.0 if (i < 6 or active is None or names[i] in active) else 0.0
+                   for i in free])
+    del slices  # the simulator finds each effect's parameters itself (effect_slices)
     verbose = _print_progress if progress is True else progress
     common = dict(free=free, margin=margin, velocity=velocity, velocity_options=velocity_options,
-                  continuity_weight=continuity_weight, verbose=verbose)
+                  continuity_weight=continuity_weight, verbose=verbose, effects=effects,
+                  scales=scales, on=on)
     if warmup is not None and warmup[0] * 1.5 < seg_len * dt:
         # Warm-up: short, unlinked segments spread over the data. Over a short horizon the
         # predicted angles are nearly linear in the parameters, so LM reaches the basin of the
@@ -335,10 +381,11 @@ def fit_shooting(
                  max_steps=max_steps, **common)
     r_ang, w, link = out["r_ang"], out["w"], out["link"]
     theta_np = np.asarray(out["theta"])
-    dtheta = np.array([theta_np[i] if i < 6 else dt for i in free])
+    free = [i for i, o in zip(free, on) if o]  # what was really estimated
+    dtheta = np.array([theta_np[i] if i < 6 else dt if i == 6 else scales[i - 7] for i in free])
     cov, cov_hac, weak = marginal_covariance(
         out["jt"], out["jx"], r_ang, w, link, out["cscale"], free, dtheta, _XSCALE,
-        2 * out["n_ang"], n_exp=len(trajs), names=SHOOTING_NAMES, threshold=weak_threshold,
+        2 * out["n_ang"], n_exp=len(trajs), names=names, threshold=weak_threshold,
         hac_lags=hac_lags,
     )
     if weak:
@@ -359,9 +406,12 @@ def fit_shooting(
         n_steps=out["n_steps"],
         result=out["result"],
         message=out["message"],
-        estimated=tuple(SHOOTING_NAMES[i] for i in free),
+        estimated=tuple(names[i] for i in free),
         weak=tuple(weak),
         segment_samples=out["L"],
+        effect_params=jnp.asarray(out["theta"][7:]),
+        effects=effects,
+        names=names,
     )
     if throw and not fit.converged:
         raise ConvergenceError(
@@ -392,7 +442,8 @@ def _experiments(data) -> list[Trajectory]:
 
 
 def _stage(trajs, theta0, seg_len, *, n_sparse, free, margin, velocity, velocity_options,
-           continuity_weight, verbose, rtol, atol, max_steps) -> dict:
+           continuity_weight, verbose, rtol, atol, max_steps, effects=(), scales=(),
+           on=None) -> dict:
     """One Levenberg-Marquardt solve on one segmentation; numpy outputs."""
     sdata, q, w, X0, link, n_ang, dt = _prepare(trajs, seg_len, margin, velocity,
                                                 velocity_options, n_sparse)
@@ -402,15 +453,18 @@ def _stage(trajs, theta0, seg_len, *, n_sparse, free, margin, velocity, velocity
     cscale = cw * np.array([1.0, 1.0, T, T])
     args = {
         "theta0": jnp.asarray(theta0),
-        "ref": jnp.asarray(np.append(theta0[:6], dt)),
+        "ref": jnp.asarray(np.concatenate([theta0[:6], [dt], scales])),
         "X0": jnp.asarray(X0), "data": sdata, "q": jnp.asarray(q), "w": jnp.asarray(w),
         "cscale": jnp.asarray(cscale), "link": jnp.asarray(link, float),
+        "active": jnp.asarray(np.ones(len(free)) if on is None else on),
     }
-    z0 = np.zeros(len(free))
-    if 6 in free:
-        z0[-1] = theta0[6] / dt
+    ref = np.concatenate([theta0[:6], [dt], scales])
+    # log-parameters start at 0 (theta = start); linear ones (delay, effects) at start / scale.
+    z0 = np.array([0.0 if i < 6 else theta0[i] / ref[i] for i in free])
+    if on is not None:
+        z0 = z0 * on
     y0 = (jnp.asarray(z0), jnp.zeros_like(args["X0"]))
-    fn = _Residuals(tuple(free), margin, trajs[0].hold == "zoh")
+    fn = _Residuals(tuple(free), margin, trajs[0].hold == "zoh", tuple(effects))
     # Normal equations with Cholesky: the Jacobian is tall and thin (20,000 x 86 for 10 s at
     # 1 kHz), where XLA's CPU QR is ~20x slower than forming J^T J; the column scaling keeps
     # the squared condition number harmless in float64.
