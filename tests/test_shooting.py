@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
 
 import sysid_jax as sj
+from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
 from sysid_jax import _excitation as excitation
 from sysid_jax._shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
 
@@ -80,7 +80,7 @@ def test_joint_fit_of_two_experiments(short_rig):
     fit = fit_shooting([data, quantised(other)], warmup=None)
     assert fit.converged
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
-    assert fit.segment_states.shape == (6 + 4, 4)  # 3 s and 2 s in 0.5 s segments
+    assert fit.segment_states.shape == (12 + 8, 4)  # 3 s and 2 s in 0.25 s segments
 
 
 def test_continuity_penalty_converges_to_the_constraint(short_rig):
@@ -89,7 +89,7 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
     params, data = short_rig
     fits = [fit_shooting(data, start=params, continuity_weight=w, warmup=None)
             for w in (1.0, 10.0, 100.0)]
-    defects = [float(f.continuity_rms) / w for f, w in zip(fits, (1.0, 10.0, 100.0))]
+    defects = [float(f.continuity_rms) / w for f, w in zip(fits, (1.0, 10.0, 100.0), strict=True)]
     assert defects[1] < 0.1 * defects[0] and defects[2] < 0.1 * defects[1]
     d1 = np.max(np.abs(rel_err(fits[1].theta, fits[0].theta)))
     d2 = np.max(np.abs(rel_err(fits[2].theta, fits[1].theta)))

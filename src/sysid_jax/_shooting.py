@@ -91,15 +91,15 @@ class ShootingFit(eqx.Module):
         return self.result == 0
 
     @property
-    def theta(self) -> Float[Array, "6"]:
+    def theta(self) -> Float[Array, " 6"]:
         return self.params.to_vector()
 
     @property
-    def std(self) -> Float[Array, "7"]:
+    def std(self) -> Float[Array, " 7"]:
         return jnp.sqrt(jnp.diagonal(self.covariance))
 
     @property
-    def std_hac(self) -> Float[Array, "7"]:
+    def std_hac(self) -> Float[Array, " 7"]:
         return jnp.sqrt(jnp.diagonal(self.covariance_hac))
 
     def diagnostics(self) -> dict:
@@ -115,10 +115,11 @@ class ShootingFit(eqx.Module):
             "continuity_rms": float(self.continuity_rms),
             "delay": float(self.delay),
             "estimated": list(self.estimated),
-            "std": dict(zip(self.names, fin(self.std))),
-            "std_hac": dict(zip(self.names, fin(self.std_hac))),
+            "std": dict(zip(self.names, fin(self.std), strict=True)),
+            "std_hac": dict(zip(self.names, fin(self.std_hac), strict=True)),
             "effects": [e.name for e in self.effects],
-            "effect_params": dict(zip(self.names[7:], map(float, np.asarray(self.effect_params)))),
+            "effect_params": dict(zip(self.names[7:], map(float, np.asarray(self.effect_params)),
+                                      strict=True)),
             "undetermined": list(self.weak),
             "segment_samples": self.segment_samples,
         }
@@ -381,7 +382,7 @@ def fit_shooting(
                  max_steps=max_steps, **common)
     r_ang, w, link = out["r_ang"], out["w"], out["link"]
     theta_np = np.asarray(out["theta"])
-    free = [i for i, o in zip(free, on) if o]  # what was really estimated
+    free = [i for i, o in zip(free, on, strict=True) if o]  # what was really estimated
     dtheta = np.array([theta_np[i] if i < 6 else dt if i == 6 else scales[i - 7] for i in free])
     cov, cov_hac, weak = marginal_covariance(
         out["jt"], out["jx"], r_ang, w, link, out["cscale"], free, dtheta, _XSCALE,

@@ -108,7 +108,7 @@ def marginal_covariance(jt, jx, r_ang, w, link, cscale, free, dtheta, xscale, n_
     # well conditioned the (column-scaled) information looks.
     lam_c, Vc = np.linalg.eigh(cov_z)
     loose = lam_c > 1.0
-    for lam, v in zip(lam_c[loose], Vc[:, loose].T):
+    for lam, v in zip(lam_c[loose], Vc[:, loose].T, strict=True):
         order = np.argsort(-np.abs(v))
         terms = [f"{v[i]:+.2f} {free_names[i]}" for i in order if abs(v[i]) >= 0.1]
         weak.append(f"[{' '.join(terms)}] (standard deviation {np.sqrt(lam):.1e} in log units)")
@@ -175,7 +175,7 @@ def energy_covariance(data, theta=None, *, rows="cumulative", window: int = 200,
                jax.vmap(lambda tr: energy_rows(tr, rows, window, quad))(batch))
     bread = np.zeros((6, 6))
     omega = np.zeros((6, 6))
-    for Ab, db, wb in zip(A, d, w):
+    for Ab, db, wb in zip(A, d, w, strict=True):
         keep = wb > 0
         Ab, db = Ab[keep], db[keep]
         r = db - Ab @ theta

@@ -67,19 +67,22 @@ class Validation(eqx.Module):
         joints = ("arm", "pendulum")
         pos = self.lags >= 0
         return {
-            "fit_simulation_percent": dict(zip(joints, map(float, self.fit_simulation))),
-            "fit_prediction_percent": dict(zip(joints, map(float, self.fit_prediction))),
+            "fit_simulation_percent": dict(zip(joints, map(float, self.fit_simulation),
+                                               strict=True)),
+            "fit_prediction_percent": dict(zip(joints, map(float, self.fit_prediction),
+                                               strict=True)),
             "horizon_s": self.horizon,
             "horizon_samples": self.horizon_samples,
             "residuals": self.residual_kind,
             "confidence": self.confidence,
             "band": self.band,
             "max_abs_autocorrelation": dict(zip(joints, (
-                float(np.max(np.abs(a[pos & (self.lags > 0)]))) for a in self.autocorrelation))),
+                float(np.max(np.abs(a[pos & (self.lags > 0)]))) for a in self.autocorrelation),
+                strict=True)),
             "max_abs_crosscorrelation": dict(zip(joints, (
-                float(np.max(np.abs(c))) for c in self.crosscorrelation))),
-            "white": dict(zip(joints, map(bool, self.white))),
-            "independent_of_input": dict(zip(joints, map(bool, self.independent))),
+                float(np.max(np.abs(c))) for c in self.crosscorrelation), strict=True)),
+            "white": dict(zip(joints, map(bool, self.white), strict=True)),
+            "independent_of_input": dict(zip(joints, map(bool, self.independent), strict=True)),
             "n_samples": int(self.t.shape[0]),
         }
 
@@ -184,7 +187,9 @@ def validate(
     from ._signals import velocity as estimate
 
     if not isinstance(data, Trajectory) or data.batch_shape:
-        raise ValueError("`data` must be one unbatched Trajectory; validate experiments one by one.")
+        raise ValueError(
+            "`data` must be one unbatched Trajectory; validate experiments one by one."
+        )
     if residuals not in ("prediction", "simulation"):
         raise ValueError(f"`residuals` must be 'prediction' or 'simulation', got {residuals!r}.")
     params, model_delay = _params_of(model)

@@ -1,0 +1,114 @@
+"""Validation: fit % (MATLAB compare), k-step prediction, resid-style correlation tests, figure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import sysid_jax as sj
+from helpers import quantised, reference_rig
+from sysid_jax._validate import (
+    correlations,
+    fit_percent,
+    params_from_json,
+    validate,
+)
+
+
+def test_fit_percent_matches_the_definition():
+    y = np.stack([np.sin(np.linspace(0, 6, 200)), np.linspace(0, 1, 200)], axis=1)
+    assert np.allclose(fit_percent(y, y), 100.0)
+    assert np.allclose(fit_percent(y, np.tile(y.mean(0), (200, 1))), 0.0)
+    y_hat = y + 0.1
+    expect = 100 * (1 - np.linalg.norm(0.1 * np.ones(200)) / np.linalg.norm(y - y.mean(0), axis=0))
+    assert np.allclose(fit_percent(y, y_hat), expect)
+    # Rows with NaN (no prediction yet) are left out.
+    y_hat[:10] = np.nan
+    assert np.all(np.isfinite(fit_percent(y, y_hat)))
+
+
+def test_correlations_of_white_noise_and_a_delayed_input():
+    rng = np.random.default_rng(0)
+    n = 20000
+    u = rng.standard_normal(n)
+    e = rng.standard_normal((n, 1))
+    lags, auto, cross, band = correlations(e, u, lags=25, confidence=0.99)
+    assert lags[0] == -25 and lags[-1] == 25
+    assert band == pytest.approx(2.5758 / np.sqrt(n), rel=1e-4)
+    assert auto[0, 25] == pytest.approx(1.0)
+    # White and independent: at 99 % and 76 lags, a few exceedances at most by chance.
+    assert np.sum(np.abs(auto[0, 26:]) > band) <= 2
+    assert np.sum(np.abs(cross[0]) > band) <= 3
+    # A residual that contains the input 3 samples late shows at lag +3 only.
+    e2 = e[:, 0] + 0.5 * np.concatenate([np.zeros(3), u[:-3]])
+    _, _, cross2, _ = correlations(e2[:, None], u, lags=25)
+    assert np.argmax(np.abs(cross2[0])) == 25 + 3
+    with pytest.raises(ValueError, match="too short"):
+        correlations(e[:40], u[:40], lags=25)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    params, traj = reference_rig(5.0)
+    return params, quantised(traj)
+
+
+def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
+    params, data = rig
+    good = validate(params, data)
+    assert good.horizon == pytest.approx(0.2) and good.horizon_samples == 200
+    # The true model: the k-step prediction error is only the propagated error of the
+    # estimated initial velocities (savgol on quantised angles, ~0.01-0.05 rad/s, growing
+    # over 0.2 s of a swing through upright): measured 99.6 % (arm) and 98.4 % (pendulum).
+    assert np.all(good.fit_prediction > 98.0)
+    # ... and the residual does not correlate with the input.
+    assert np.all(good.independent)
+    # 30 % too much arm damping: worse fit, and residuals correlated with the input.
+    theta = np.asarray(params.to_vector()) * np.array([1, 1, 1, 1, 1.3, 1])
+    bad = validate(sj.FurutaParams.from_vector(theta), data)
+    assert np.all(bad.fit_prediction < good.fit_prediction - 1.0)
+    assert not np.any(bad.independent)
+    s = bad.summary()
+    assert set(s["fit_prediction_percent"]) == {"arm", "pendulum"}
+    assert s["confidence"] == 0.99 and s["horizon_samples"] == 200
+
+
+def test_free_run_and_convention_invariance(rig):
+    params, data = rig
+    val = validate(params, data, residuals="simulation", horizon=0.05)
+    # The free run from a savgol initial velocity tracks the arm for 5 s.
+    assert val.fit_simulation[0] > 50.0
+    assert val.residuals.shape == (data.n_samples, 2)
+    other = data.in_convention(sj.Convention("down", arm_sign=-1, pendulum_sign=-1))
+    val2 = validate(params, other, residuals="simulation", horizon=0.05)
+    assert np.allclose(val2.fit_simulation, val.fit_simulation, atol=1e-6)
+
+
+def test_figure_is_written(rig, tmp_path):
+    from sysid_jax._validate_plot import validation_figure
+
+    params, data = rig
+    path = validation_figure(validate(params, data), tmp_path / "val.png", title="reference")
+    assert path.exists() and path.stat().st_size > 10_000
+
+
+def test_params_from_json_forms():
+    theta = list(np.asarray(sj.qube_servo2().to_vector()))
+    p, d = params_from_json({"theta": theta, "diagnostics": {"delay": 0.003}})
+    assert np.allclose(p.to_vector(), theta) and d == 0.003
+    p, d = params_from_json(dict(zip(sj.PARAM_NAMES, theta, strict=True)))
+    assert d == 0.0
+    with pytest.raises(ValueError, match="lack"):
+        params_from_json({"arm_inertia": 1.0})
+    with pytest.raises(ValueError, match="six parameters"):
+        params_from_json({"theta": [1.0, 2.0]})
+
+
+def test_validate_argument_errors(rig):
+    params, data = rig
+    with pytest.raises(ValueError, match="`residuals`"):
+        validate(params, data, residuals="free")
+    with pytest.raises(TypeError, match="`model`"):
+        validate("params", data)
+    with pytest.raises(ValueError, match="too few"):
+        validate(params, sj.Trajectory(data.t[:50], data.q[:50], data.v[:50]))
