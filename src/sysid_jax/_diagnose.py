@@ -1,0 +1,352 @@
+"""Diagnose the sim-to-real gap: where the nominal model fails, which unmodelled effect causes
+it, and how far the gap shrinks once that effect is in the model, judged on held-out data.
+
+Procedure (`diagnose`):
+
+1. **Split.** Several experiments: every third one (at least one) is held out. One experiment:
+   its last `holdout` fraction (default 1/3) is held out. The diagnosis never sees which
+   effect, if any, the data has.
+2. **Nominal fit.** Multiple shooting (`fit_shooting`) on the fitting part, angles only.
+3. **Gap.** k-step-ahead prediction errors on the held-out part (`sysid_jax._predict`:
+   0.2 s horizon, state estimated from the 50 ms before each prediction). Reported per joint
+   as NRMSE (RMS error / spread of the angle).
+4. **Candidates.** Each effect of the library (`sysid_jax._effects`) extends the model; the
+   extended model is refitted on the fitting part and its held-out gap measured.
+5. **Evidence.** An effect is *real* when (a) the held-out mean squared error falls, per
+   prediction window, by more than chance allows: a one-sided test that the mean log ratio of
+   the windows' errors (before / after) exceeds zero, with a Newey-West standard error
+   (neighbouring windows overlap), at level `alpha` Bonferroni-divided by the number of
+   candidates; (b) the fall is at least `min_reduction` of the gap; and (c)
+   its parameters differ from zero by more than `min_param_z` standard deviations (the shooting
+   fit's HAC covariance). Held-out improvement guards against overfitting better than an
+   in-sample likelihood ratio, whose chi-square calibration fails for serially correlated
+   quantisation residuals.
+6. **Groups.** Effects that pass but whose held-out errors are not significantly worse than the
+   best one's (paired test, z < `group_z`) are reported with it as a group the data cannot tell
+   apart, not as a confident single answer.
+7. **Forward selection.** The best effect joins the model; the others are tried again on top,
+   until no further one passes (at most `max_effects`).
+8. **Where.** Force residuals of the nominal model's k-step predictions (`sysid_jax._where`),
+   by equation, time window, state region and frequency band.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import numpy as np
+from scipy.stats import norm
+
+from ._effects import COULOMB_EPS, EFFECTS, Effect, get_effect
+from ._predict import Windows, cut_windows, kstep_errors, nrmse
+from ._shooting import fit_shooting
+from ._trajectory import Trajectory
+
+JOINTS = ("arm", "pendulum")
+
+
+class Diagnosis(eqx.Module):
+    """Result of `diagnose` (plain Python / NumPy; `to_json()` for the report).
+
+    **Fields:**
+
+    - `verdict`: names of the selected effects, in the order they were added (empty when the
+      nominal model explains the held-out data within noise).
+    - `effects`: every candidate of the first round, ranked by held-out gap reduction, each a
+      dict (`name`, `gap_before`, `gap_after`, `reduction`, `params`, `evidence`, `selected`,
+      `group`, `parameter_shift`).
+    - `rounds`: the forward-selection rounds (candidates tried on top of the model so far).
+    - `groups`: lists of effects the data cannot tell apart.
+    - `where`: the localisation report (`sysid_jax._where.locate`).
+    - `nominal`, `final`: the nominal and the final model (`theta`, delay, effect parameters,
+      held-out gap, free-run fit %).
+    - `conclusion`: the verdict in a sentence, with its uncertainty.
+    - `split`, `settings`, `seconds`.
+    """
+
+    verdict: list
+    effects: list
+    rounds: list
+    groups: list
+    where: dict
+    nominal: dict
+    final: dict
+    conclusion: str
+    split: dict
+    settings: dict
+    seconds: float
+    _series: dict = eqx.field(repr=False)
+
+    def to_json(self) -> dict:
+        return {
+            "verdict": self.verdict, "conclusion": self.conclusion, "effects": self.effects,
+            "groups": self.groups, "rounds": self.rounds, "where": self.where,
+            "nominal": self.nominal, "final": self.final, "split": self.split,
+            "settings": self.settings, "seconds": self.seconds,
+        }
+
+
+def _split(trajs: list[Trajectory], holdout: float) -> tuple[list, list, dict]:
+    if len(trajs) >= 2:
+        held_idx = list(range(2, len(trajs), 3)) or [len(trajs) - 1]
+        fit = [tr for i, tr in enumerate(trajs) if i not in held_idx]
+        held = [trajs[i] for i in held_idx]
+        return fit, held, {"by": "experiment", "held_out": held_idx}
+    tr = trajs[0]
+    n = tr.n_samples
+    cut = int(round((1 - holdout) * n))
+    take = lambda a, b: Trajectory(tr.t[a:b], tr.q[a:b], tr.v[a:b],  # noqa: E731
+                                   None if tr.qd is None else tr.qd[a:b], None, tr.hold,
+                                   tr.convention)
+    return [take(0, cut)], [take(cut, n)], {
+        "by": "time", "held_out_from_s": float(np.asarray(tr.t[cut])),
+        "fraction": holdout}
+
+
+def _theta(fit) -> np.ndarray:
+    return np.concatenate([np.asarray(fit.theta), [float(fit.delay)],
+                           np.asarray(fit.effect_params)])
+
+
+def _hac_z(d: np.ndarray, lags: int = 2) -> float:
+    """Mean of `d` over its Newey-West standard error (Bartlett weights)."""
+    d = np.asarray(d, dtype=float)
+    n = d.size
+    c = d - d.mean()
+    var = np.sum(c * c) / n
+    for lag in range(1, min(lags, n - 1) + 1):
+        var += 2 * (1 - lag / (lags + 1)) * np.sum(c[lag:] * c[:-lag]) / n
+    se = np.sqrt(max(var, 1e-300) / n)
+    return float(d.mean() / se)
+
+
+def _active_names(effect: Effect) -> list[str]:
+    return ["input_delay"] if effect.shifts_input else list(effect.param_names)
+
+
+def _effect_params(fit, effect: Effect) -> dict:
+    names = list(fit.names)
+    std = np.asarray(fit.std_hac)
+    theta = _theta(fit)
+    out = {}
+    for n in _active_names(effect):
+        i = names.index(n)
+        s = float(std[i])
+        out[n] = {"value": float(theta[i]), "std": s if np.isfinite(s) else None}
+    return out
+
+
+def diagnose(
+    data: Trajectory | Sequence[Trajectory],
+    *,
+    candidates: Sequence[str | Effect] | None = None,
+    holdout: float = 1 / 3,
+    horizon: float = 0.2,
+    observe: float = 0.05,
+    alpha: float = 0.01,
+    min_reduction: float = 0.1,
+    min_param_z: float = 3.0,
+    group_z: float = 2.0,
+    max_effects: int = 3,
+    segment: float = 0.25,
+    progress: Callable[[str], None] | None = None,
+) -> Diagnosis:
+    """Find which unmodelled effect, if any, separates the nominal model from the data.
+
+    Needs `jax.config.update("jax_enable_x64", True)`.
+
+    **Arguments:**
+
+    - `data`: one `Trajectory` or a list of experiments of one rig (angles and input; velocities
+      are not used).
+    - `candidates`: effects to consider (names or `Effect` instances); default all built-in
+      ones (`sysid_jax._effects.EFFECTS`).
+    - `holdout`: fraction held out in time when there is one experiment.
+    - `horizon`, `observe`: k-step prediction horizon and state-estimation window [s].
+    - `alpha`, `min_reduction`, `min_param_z`, `group_z`: the evidence thresholds (module doc).
+    - `max_effects`: most effects forward selection adds.
+    - `segment`: the shooting fits' segment length [s].
+    - `progress`: called with a line of text at each step (e.g. `print`).
+
+    **Returns:** a `Diagnosis`.
+    """
+    t_start = time.perf_counter()
+    say = progress or (lambda s: None)
+    trajs = [data] if isinstance(data, Trajectory) and not data.batch_shape else (
+        data.unpad() if isinstance(data, Trajectory) else list(data))
+    if not trajs:
+        raise ValueError("`data` holds no experiments.")
+    if not 0 < holdout < 1:
+        raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
+    cands = [get_effect(c) for c in (candidates if candidates is not None else EFFECTS)]
+    if not cands:
+        raise ValueError("`candidates` is empty: give at least one effect to test.")
+    names = [c.name for c in cands]
+    if len(set(names)) != len(names):
+        raise ValueError(f"`candidates` names repeat: {names}.")
+    effects = tuple(cands)  # the union model: one compiled solver serves every candidate
+    fit_data, held, split = _split(trajs, holdout)
+    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
+    max_delay = 0.05
+    margin = int(np.ceil(max_delay / dt)) + 2
+    windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin)
+    zoh = trajs[0].hold == "zoh"
+    if windows.t.shape[0] < 8:
+        raise ValueError(
+            f"the held-out data gives only {windows.t.shape[0]} prediction windows; the evidence "
+            "test needs at least 8: give a longer record or several experiments."
+        )
+    fit_kw = dict(effects=effects, segment=segment, max_delay=max_delay, throw=False)
+
+    say("fitting the nominal model (multiple shooting) ...")
+    nominal = fit_shooting(fit_data, active=[], **fit_kw)
+    if not nominal.converged:
+        warnings.warn(f"the nominal fit did not converge: {nominal.message}", stacklevel=2)
+
+    def evaluate(fit) -> np.ndarray:
+        return kstep_errors(_theta(fit), windows, effects=effects, zoh=zoh)
+
+    e_nom = evaluate(nominal)
+    z_crit = float(norm.ppf(1 - alpha / len(cands)))
+
+    def try_round(base_fit, base_err, base_active: list[str], pool: list[Effect]) -> list[dict]:
+        rows = []
+        m_base = np.mean(base_err**2, axis=(1, 2))
+        for eff in pool:
+            say(f"  trying {eff.name} ...")
+            active = base_active + _active_names(eff)
+            fit = fit_shooting(fit_data, active=active, start=base_fit.params, warmup=None,
+                               effect_start=_theta(base_fit)[7:] if base_active else None,
+                               delay=float(base_fit.delay), **fit_kw)
+            err = evaluate(fit)
+            m = np.mean(err**2, axis=(1, 2))
+            reduction = 1.0 - m.sum() / m_base.sum()
+            # Per-window log ratio: the windows' errors differ by orders of magnitude (a swing
+            # through upright against a slow stretch), the ratio much less, so the test is
+            # not carried by a few windows.
+            z = _hac_z(np.log(m_base / m))
+            params = _effect_params(fit, eff)
+            pz = min((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
+            passes = bool(fit.converged and z > z_crit and reduction >= min_reduction
+                          and pz >= min_param_z)
+            base_theta = np.asarray(base_fit.theta)
+            rows.append({
+                "name": eff.name,
+                "description": eff.description,
+                "gap_before": dict(zip(JOINTS, map(float, nrmse(base_err, windows)))),
+                "gap_after": dict(zip(JOINTS, map(float, nrmse(err, windows)))),
+                "reduction": float(reduction),
+                "params": params,
+                "evidence": {"z": z, "z_critical": z_crit, "p_value": float(norm.sf(z)),
+                             "param_z": float(pz), "converged": bool(fit.converged),
+                             "passes": passes},
+                "parameter_shift": {
+                    n: float(a / b - 1) for n, a, b in zip(
+                        ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment",
+                         "arm_damping", "pendulum_damping"), np.asarray(fit.theta), base_theta)},
+                "_fit": fit, "_err": err, "_m": m,
+            })
+        return sorted(rows, key=lambda r: -r["reduction"])
+
+    base_fit, base_err, active, selected = nominal, e_nom, [], []
+    rounds, groups, first_round = [], [], None
+    pool = list(cands)
+    for r in range(max_effects):
+        say(f"round {r + 1}: {len(pool)} candidate(s) on top of "
+            f"{'the nominal model' if not selected else ' + '.join(selected)}")
+        rows = try_round(base_fit, base_err, active, pool)
+        if first_round is None:
+            first_round = rows
+        passing = [row for row in rows if row["evidence"]["passes"]]
+        best = passing[0] if passing else None
+        if best is not None:
+            group = [best["name"]]
+            for other in passing[1:]:
+                z_bo = _hac_z(np.log(other["_m"] / best["_m"]))
+                other["evidence"]["z_vs_best"] = z_bo
+                if z_bo < group_z:
+                    group.append(other["name"])
+            best["group"] = group
+            if len(group) > 1:
+                groups.append(group)
+        rounds.append([{k: v for k, v in row.items() if not k.startswith("_")} for row in rows])
+        if best is None:
+            break
+        selected.append(best["name"])
+        active = active + _active_names(next(c for c in cands if c.name == best["name"]))
+        base_fit, base_err = best["_fit"], best["_err"]
+        pool = [c for c in pool if c.name != best["name"]]
+        if not pool:
+            break
+
+    sel = set(selected)
+    effects_out = []
+    for row in first_round:
+        out = {k: v for k, v in row.items() if not k.startswith("_")}
+        out["selected"] = row["name"] in sel
+        out.setdefault("group", next((g for g in groups if row["name"] in g), [row["name"]]))
+        effects_out.append(out)
+
+    from ._where import force_residuals, locate
+
+    # Localise on every experiment, fitting part included: "where" describes the nominal model's
+    # failure, and three times the samples sharpen the state bins.
+    all_windows = cut_windows(trajs, horizon=horizon, observe=observe, margin=margin)
+    e_all = kstep_errors(_theta(nominal), all_windows, effects=effects, zoh=zoh)
+    x = force_residuals(nominal.params, all_windows, e_all)
+    where = locate(x, e_all, all_windows)
+
+    def model_summary(fit, err) -> dict:
+        return {
+            "theta": list(map(float, np.asarray(fit.theta))),
+            "delay": float(fit.delay),
+            "effect_params": {n: float(v) for n, v in zip(fit.names[7:],
+                                                          np.asarray(fit.effect_params))
+                              if v != 0.0},
+            "gap": dict(zip(JOINTS, map(float, nrmse(err, windows)))),
+            "kstep_rms_rad": dict(zip(JOINTS, map(float, np.sqrt(np.mean(err**2, (0, 1)))))),
+            "converged": bool(fit.converged),
+        }
+
+    nominal_out = model_summary(nominal, e_nom)
+    final_out = model_summary(base_fit, base_err)
+    final_out["parameter_shift_from_nominal"] = {
+        n: float(a / b - 1) for n, a, b in zip(
+            ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
+             "pendulum_damping"), np.asarray(base_fit.theta), np.asarray(nominal.theta))}
+    final_out["reduction"] = float(1 - np.mean(base_err**2) / np.mean(e_nom**2))
+    conclusion = _conclude(selected, groups, first_round, final_out)
+    return Diagnosis(
+        verdict=selected, effects=effects_out, rounds=rounds, groups=groups, where=where,
+        nominal=nominal_out, final=final_out, conclusion=conclusion, split=split,
+        settings={"horizon_s": horizon, "observe_s": observe, "alpha": alpha,
+                  "min_reduction": min_reduction, "min_param_z": min_param_z,
+                  "group_z": group_z, "candidates": names, "segment_s": segment,
+                  "coulomb_eps_rad_s": COULOMB_EPS},
+        seconds=time.perf_counter() - t_start,
+        _series={"windows": windows, "e_nominal": e_nom, "e_final": base_err, "force": x},
+    )
+
+
+def _conclude(selected, groups, first_round, final) -> str:
+    if not selected:
+        best = first_round[0]
+        return (f"No candidate effect explains the held-out data better than chance: the best, "
+                f"{best['name']}, reduces the gap by {100 * best['reduction']:.0f} % "
+                f"(z = {best['evidence']['z']:.1f}, needs {best['evidence']['z_critical']:.1f}). "
+                "The nominal model explains the data within noise, as far as these candidates go.")
+    parts = []
+    for name in selected:
+        g = next((g for g in groups if name in g), None)
+        parts.append(name if g is None else f"{name} (or, equally well, "
+                     f"{' or '.join(x for x in g if x != name)})")
+    gap = final["gap"]
+    return (f"The gap is explained by {' + '.join(parts)}: the held-out k-step error falls by "
+            f"{100 * final['reduction']:.0f} % (NRMSE arm {gap['arm']:.2e}, pendulum "
+            f"{gap['pendulum']:.2e} after).")
+
+
+__all__ = ["Diagnosis", "diagnose", "Windows"]

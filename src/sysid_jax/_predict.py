@@ -1,0 +1,124 @@
+"""k-step-ahead prediction with the state estimated from the samples just before it.
+
+For every window of held-out data the model's state at the window's start is estimated from
+its first `observe` samples (Gauss-Newton on the four initial states, angles only), and the
+model then predicts the next `horizon` samples from there. The prediction errors over those
+samples are the *k-step errors*. Estimating the state by fitting the angles, rather than taking
+filtered velocities, keeps the error floor of a right model near the encoder's quantisation
+noise: with Savitzky-Golay velocities on 2048 counts/rev data a 0.2 s prediction of a swinging
+pendulum is off by ~15 mrad from the velocity noise alone, which hides the effects a diagnosis
+looks for; fitted states bring that floor to ~1-2 mrad.
+
+Models may carry effects (`sysid_jax._effects`): the theta vector is that of
+`sysid_jax._segments.simulate_segment` (six parameters, delay, effect parameters).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._segments import simulate_segment
+from ._trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Prediction windows cut from one or more trajectories (NumPy arrays)."""
+
+    t: np.ndarray  # (W, observe + horizon + 1)
+    q: np.ndarray  # (W, observe + horizon + 1, 2)
+    vext: np.ndarray  # (W, margin + observe + horizon + 1)
+    x0: np.ndarray  # (W, 4) initial guess (angles, filtered velocities)
+    experiment: np.ndarray  # (W,) which trajectory
+    dt: float
+    observe: int
+    horizon: int
+    margin: int
+
+
+def cut_windows(trajs: list[Trajectory], *, horizon: float = 0.2, observe: float = 0.05,
+                step: float | None = None, margin: int = 0) -> Windows:
+    """Windows of `observe` + `horizon` seconds every `step` (default horizon / 2) seconds.
+
+    Trajectories are converted to the seed convention. `margin` samples of input before each
+    window are kept for a delayed input.
+    """
+    from ._signals import velocity as estimate
+
+    t_w, q_w, v_w, x_w, e_w = [], [], [], [], []
+    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
+    n_obs = max(int(round(observe / dt)), 5)
+    k = max(int(round(horizon / dt)), 1)
+    s = max(int(round((horizon / 2 if step is None else step) / dt)), 1)
+    length = n_obs + k + 1
+    for i, tr in enumerate(trajs):
+        tr = tr.to_seed()
+        t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
+        if t.size < length:
+            continue
+        qd = estimate(t, q, "savgol")
+        vpad = np.concatenate([np.full(margin, v[0]), v])
+        for s0 in range(0, t.size - length + 1, s):
+            t_w.append(t[s0:s0 + length])
+            q_w.append(q[s0:s0 + length])
+            v_w.append(vpad[s0:s0 + margin + length])
+            x_w.append(np.concatenate([q[s0], qd[s0]]))
+            e_w.append(i)
+    if not t_w:
+        raise ValueError(
+            f"the held-out data is too short for one {observe + horizon:.3g} s prediction window; "
+            "give more data or a shorter `horizon`."
+        )
+    return Windows(np.stack(t_w), np.stack(q_w), np.stack(v_w), np.stack(x_w), np.array(e_w),
+                   dt, n_obs, k, margin)
+
+
+@eqx.filter_jit
+def _predict(theta, t, q, vext, x0, dt, n_obs, margin, zoh, effects, iterations):
+    def one(t, q, vext, x0):
+        obs = {"t": t[: n_obs + 1], "vext": vext[: margin + n_obs + 1], "dt": dt}
+        full = {"t": t, "vext": vext, "dt": dt}
+
+        def angles(x):
+            return simulate_segment(theta, x, obs, margin=margin, zoh=zoh, effects=effects)[:, :2]
+
+        def gn(x, _):
+            r = (angles(x) - q[: n_obs + 1]).reshape(-1)
+            J = jax.jacfwd(angles)(x).reshape(-1, 4)
+            H = J.T @ J
+            # A little Levenberg damping keeps the step sane when the velocity guess is poor.
+            step = jnp.linalg.solve(H + 1e-6 * jnp.diag(jnp.diag(H)) + 1e-12 * jnp.eye(4),
+                                    J.T @ r)
+            return x - step, None
+
+        x, _ = jax.lax.scan(gn, x0, None, length=iterations)
+        return simulate_segment(theta, x, full, margin=margin, zoh=zoh, effects=effects)[:, :2]
+
+    return jax.vmap(one)(t, q, vext, x0)
+
+
+def predict(theta, windows: Windows, *, effects: tuple = (), zoh: bool = True,
+            iterations: int = 6) -> np.ndarray:
+    """Predicted angles (W, observe + horizon + 1, 2) for every window (seed convention)."""
+    w = windows
+    return np.asarray(_predict(jnp.asarray(theta), jnp.asarray(w.t), jnp.asarray(w.q),
+                               jnp.asarray(w.vext), jnp.asarray(w.x0), jnp.asarray(w.dt),
+                               w.observe, w.margin, zoh, tuple(effects), iterations))
+
+
+def kstep_errors(theta, windows: Windows, **kwargs) -> np.ndarray:
+    """k-step errors, measured minus predicted angles over each window's horizon: (W, k, 2)."""
+    pred = predict(theta, windows, **kwargs)
+    return (windows.q - pred)[:, windows.observe + 1:, :]
+
+
+def nrmse(errors: np.ndarray, windows: Windows) -> np.ndarray:
+    """Per-joint RMS of the k-step errors over the spread (std) of the measured angles."""
+    y = windows.q[:, windows.observe + 1:, :].reshape(-1, 2)
+    spread = np.std(y, axis=0)
+    return np.sqrt(np.mean(errors.reshape(-1, 2) ** 2, axis=0)) / np.where(spread > 0, spread, 1)
