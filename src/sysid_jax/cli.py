@@ -147,7 +147,10 @@ def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
             raise CliError("--independent is not supported with --method shooting; run one "
                            "fit per file instead.")
         try:
-            return fit_shooting(trajectories, velocity=args.velocity or "savgol")
+            # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
+            # trust-region step size), for the warm-up and for the main solve.
+            return fit_shooting(trajectories, velocity=args.velocity or "savgol",
+                                progress=not getattr(args, "quiet", False))
         except ConvergenceError as e:
             raise CliError(f"the shooting fit did not converge: {_one_line(e)}") from e
     raise CliError(f"unknown method {method!r}.")
@@ -542,10 +545,83 @@ def _cmd_record(args: argparse.Namespace) -> int:
             device.close()
 
 
+# ---------------------------------------------------------------------------------- validate
+
+
+def _add_validate(subparsers) -> None:
+    p = subparsers.add_parser(
+        "validate",
+        help="compare an identified model with a measurement (fit %%, residual tests, figure)",
+        description="Simulate the model given by --params on the measurement DATA: fit %% as "
+        "MATLAB's compare defines it for the free run and the k-step-ahead prediction "
+        "(--horizon, default 0.2 s), and the residual tests of MATLAB's resid (autocorrelation "
+        "and input cross-correlation, lags +-25, 99 %% band).",
+    )
+    p.add_argument("data", type=Path, metavar="DATA", help="trajectory file (not fitted on)")
+    p.add_argument("--params", required=True, metavar="FIT.json",
+                   help="the JSON that `fit --json` wrote (theta and, for shooting, the delay)")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
+                   help="write the validation figure")
+    p.add_argument("--json", type=Path, default=None, metavar="OUT",
+                   help="write the validation summary as JSON")
+    p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
+    p.add_argument("--residuals", choices=("prediction", "simulation"), default="prediction",
+                   help="residuals the tests use (default: the k-step prediction errors)")
+    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
+                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
+                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
+                     ("--hold", {"choices": ("zoh", "continuous")}),
+                     ("--columns", {"type": _columns, "metavar": "ROLE=COL,..."}),
+                     ("--counts-per-rev", {"type": int, "metavar": "N"}),
+                     ("--velocity", {"choices": VELOCITY_METHODS})):
+        p.add_argument(flag, default=None, help="as for `fit`", **kw)
+    p.add_argument("--degrees", action="store_true", help="as for `fit`")
+    p.set_defaults(func=_cmd_validate)
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from ._validate import params_from_json, validate
+
+    try:
+        obj = json.loads(Path(args.params).read_text())
+        params, delay = params_from_json(obj)
+    except (OSError, json.JSONDecodeError, ValueError, TypeError) as e:
+        raise CliError(f"--params {args.params}: {_one_line(e)}") from e
+    if not args.horizon > 0:
+        raise CliError(f"--horizon must be positive, got {args.horizon}.")
+    args.files = [args.data]
+    (traj,) = _read_all(args)
+    if args.velocity is not None:
+        traj = traj.with_velocities(None)
+    val = validate(params, traj, delay=delay, horizon=args.horizon, residuals=args.residuals,
+                   velocity=args.velocity or "savgol")
+    summary = val.summary()
+    rows = [[joint, f"{summary['fit_simulation_percent'][joint]:.1f}",
+             f"{summary['fit_prediction_percent'][joint]:.1f}",
+             f"{summary['max_abs_autocorrelation'][joint]:.3f}",
+             f"{summary['max_abs_crosscorrelation'][joint]:.3f}",
+             "yes" if summary["white"][joint] else "no",
+             "yes" if summary["independent_of_input"][joint] else "no"]
+            for joint in ("arm", "pendulum")]
+    print(_table(["joint", "free-run fit %", f"{val.horizon:.3g} s-ahead fit %", "max |autocorr|",
+                  "max |xcorr u|", "white", "independent"], rows))
+    print(f"\n{summary['n_samples']} samples; residual tests on the {args.residuals} errors, "
+          f"lags +-25, {100 * val.confidence:g} % band +-{val.band:.3g}")
+    if args.plot is not None:
+        from ._validate_plot import validation_figure
+
+        print(f"wrote {validation_figure(val, args.plot, title=str(args.data))}")
+    if args.json is not None:
+        record = {**summary, "data": str(args.data), "params_file": str(args.params),
+                  "delay_s": delay}
+        print(f"wrote {_write_json_atomic(args.json, record)}")
+    return 0
+
+
 # -------------------------------------------------------------------------------------- main
 
 #: One entry per subcommand, in the order `--help` lists them.
-COMMANDS = [_add_demo, _add_simulate, _add_fit, _add_ports, _add_record]
+COMMANDS = [_add_demo, _add_simulate, _add_fit, _add_ports, _add_record, _add_validate]
 
 
 def _version() -> str:
