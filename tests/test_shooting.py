@@ -170,3 +170,24 @@ def test_standard_deviations_are_honest():
         z_energy.append((boot.theta - true) / boot.std)
     for z in (np.array(z_shoot), np.array(z_energy)):
         assert np.all(np.mean(np.abs(z) <= 2.0, axis=0) >= 0.9), z
+
+
+def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    # Acceptance 6 through the command line: the fit is forced to fail (2 LM steps).
+    import sysid_jax._shooting as shooting
+    from sysid_jax import cli
+
+    params, traj = reference_rig(3.0)
+    path = tmp_path / "data.csv"
+    from sysid_jax._io import write_trajectory
+
+    write_trajectory(path, quantised(traj))
+    original = shooting.fit_shooting
+    monkeypatch.setattr(shooting, "fit_shooting",
+                        lambda *a, **k: original(*a, **{**k, "max_steps": 2, "warmup": None}))
+    out = tmp_path / "fit.json"
+    rc = cli.main(["fit", str(path), "--method", "shooting", "--json", str(out)])
+    assert rc != 0
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert "did not converge" in err and "maximum number of steps" in err

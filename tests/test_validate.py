@@ -112,3 +112,49 @@ def test_validate_argument_errors(rig):
         validate("params", data)
     with pytest.raises(ValueError, match="too few"):
         validate(params, sj.Trajectory(data.t[:50], data.q[:50], data.v[:50]))
+
+
+@pytest.mark.slow
+def test_real_logs_example(tmp_path):
+    # Acceptance 5: fit on two shared real logs, validate on a third, figures and residual
+    # tests end to end (the example's own assertions say what the data shows).
+    import importlib.util
+    from pathlib import Path
+
+    from helpers import DATA
+
+    if not DATA.is_dir():
+        pytest.skip(f"the shared real logs are not at {DATA}")
+    path = Path(__file__).resolve().parents[1] / "examples" / "validate_real_logs.py"
+    spec = importlib.util.spec_from_file_location("validate_real_logs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    report = module.main(tmp_path)
+    assert report["shooting_converged"]
+    assert (tmp_path / "report.json").exists()
+
+
+def test_cli_validate(rig, tmp_path, capsys):
+    import json
+
+    from sysid_jax import cli
+    from sysid_jax._io import write_trajectory
+
+    params, data = rig
+    path = tmp_path / "held_out.csv"
+    write_trajectory(path, data)
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps({"theta": np.asarray(params.to_vector()).tolist()}))
+    rc = cli.main(["validate", str(path), "--params", str(fit), "--plot",
+                   str(tmp_path / "v.png"), "--json", str(tmp_path / "v.json")])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "0.2 s-ahead fit %" in printed and "pendulum" in printed
+    summary = json.loads((tmp_path / "v.json").read_text())
+    assert summary["fit_prediction_percent"]["arm"] > 98.0
+    assert (tmp_path / "v.png").stat().st_size > 10_000
+    # A parameter file that is not one: exit status 2 and a message naming it.
+    bad = tmp_path / "bad.json"
+    bad.write_text("{\"theta\": [1, 2]}")
+    assert cli.main(["validate", str(path), "--params", str(bad)]) == 2
+    assert "bad.json" in capsys.readouterr().err

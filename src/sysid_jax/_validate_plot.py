@@ -34,7 +34,7 @@ def validation_figure(validation, path: str | os.PathLike, title: str | None = N
         ax.plot(t, val.q_simulated[:, j], color="tab:blue", lw=0.9,
                 label=f"free run (fit {val.fit_simulation[j]:.1f} %)")
         ax.plot(t, val.q_predicted[:, j], color="tab:orange", lw=0.9, ls="--",
-                label=f"{val.horizon:g} s ahead (fit {val.fit_prediction[j]:.1f} %)")
+                label=f"{val.horizon:.3g} s ahead (fit {val.fit_prediction[j]:.1f} %)")
         lo, hi = np.nanmin(val.q_measured[:, j]), np.nanmax(val.q_measured[:, j])
         pad = 0.5 * (hi - lo) + 1e-3
         ax.set_ylim(lo - pad, hi + pad)  # a diverging free run must not hide the data
