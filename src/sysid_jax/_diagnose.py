@@ -24,10 +24,10 @@ Procedure (`diagnose`):
 6. **Groups.** Effects that pass but whose held-out errors are not significantly worse than the
    best one's (paired test, z < `group_z`) are reported with it as a group the data cannot tell
    apart, not as a confident single answer.
-7. **Forward selection.** The best effect joins the model; the others are tried again on top,
-   until no further one passes (at most `max_effects`).
-8. **Where.** Force residuals of the nominal model's k-step predictions (`sysid_jax._where`),
-   by equation, time window, state region and frequency band.
+7. **Forward selection.** The best effect joins the model; the next best few (`retry`) are
+   tried again on top, until no further one passes (at most `max_effects`).
+8. **Where.** The nominal model's k-step errors on all the data (`sysid_jax._where`), by
+   joint, time window, state region and frequency band.
 """
 
 from __future__ import annotations
@@ -151,6 +151,7 @@ def diagnose(
     min_param_z: float = 3.0,
     group_z: float = 2.0,
     max_effects: int = 3,
+    retry: int = 3,
     segment: float = 0.25,
     progress: Callable[[str], None] | None = None,
 ) -> Diagnosis:
@@ -168,6 +169,8 @@ def diagnose(
     - `horizon`, `observe`: k-step prediction horizon and state-estimation window [s].
     - `alpha`, `min_reduction`, `min_param_z`, `group_z`: the evidence thresholds (module doc).
     - `max_effects`: most effects forward selection adds.
+    - `retry`: how many of the previous round's best remaining candidates (by held-out
+      reduction) are tried again on top of a selected effect; None tries all of them.
     - `segment`: the shooting fits' segment length [s].
     - `progress`: called with a line of text at each step (e.g. `print`).
 
@@ -278,7 +281,11 @@ def diagnose(
         selected.append(best["name"])
         active = active + _active_names(next(c for c in cands if c.name == best["name"]))
         base_fit, base_err = best["_fit"], best["_err"]
-        pool = [c for c in pool if c.name != best["name"]]
+        # Effects that did nothing on their own rarely start mattering on top of another; the
+        # best few are tried again (`retry`), which halves the cost of a round.
+        ranked = [row["name"] for row in rows if row["name"] != best["name"]]
+        keep = set(ranked if retry is None else ranked[:retry])
+        pool = [c for c in pool if c.name in keep]
         if not pool:
             break
 
@@ -290,14 +297,13 @@ def diagnose(
         out.setdefault("group", next((g for g in groups if row["name"] in g), [row["name"]]))
         effects_out.append(out)
 
-    from ._where import force_residuals, locate
+    from ._where import locate
 
     # Localise on every experiment, fitting part included: "where" describes the nominal model's
     # failure, and three times the samples sharpen the state bins.
     all_windows = cut_windows(trajs, horizon=horizon, observe=observe, margin=margin)
     e_all = kstep_errors(_theta(nominal), all_windows, effects=effects, zoh=zoh)
-    x = force_residuals(nominal.params, all_windows, e_all)
-    where = locate(x, e_all, all_windows)
+    where = locate(e_all, all_windows)
 
     def model_summary(fit, err) -> dict:
         return {
@@ -327,7 +333,8 @@ def diagnose(
                   "group_z": group_z, "candidates": names, "segment_s": segment,
                   "coulomb_eps_rad_s": COULOMB_EPS},
         seconds=time.perf_counter() - t_start,
-        _series={"windows": windows, "e_nominal": e_nom, "e_final": base_err, "force": x},
+        _series={"windows": windows, "e_nominal": e_nom, "e_final": base_err,
+                 "all_windows": all_windows, "e_all": e_all},
     )
 
 

@@ -177,7 +177,11 @@ def fit_energy(
       (a batch of results, computed with `jax.vmap`).
     - `rows`, `window`, `quadrature`, `stride`: see `energy_rows`.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
-      velocities (`sysid_jax.estimate_velocities`); None to require velocities.
+      velocities (`sysid_jax.estimate_velocities`), or "auto" to choose it by held-out
+      prediction (`sysid_jax.choose_velocity`); None to require velocities. The default stays
+      Savitzky-Golay (20 ms, order 3): on 2048 counts/rev data the automatic choice cannot yet
+      separate the good settings (their prediction errors differ by < 1 % at the quantisation
+      floor), see tests/test_signals.py.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
       the parameter combinations the data cannot determine.
@@ -189,8 +193,13 @@ def fit_energy(
     if estimated:
         if velocity is None:
             raise ValueError("the data has no velocities and `velocity=None` was given.")
-        from ._signals import estimate_velocities
+        from ._signals import choose_velocity, estimate_velocities
 
+        if velocity == "auto":
+            # Chosen by held-out prediction (sysid_jax.choose_velocity), not by smoothness.
+            choice = choose_velocity(batch, fit_options=dict(rows=rows, window=window,
+                                                             quadrature=quadrature))
+            velocity, velocity_options = choice.method, choice.options
         batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
     if batch.n_samples < 7:
         raise ValueError(

@@ -1,81 +1,62 @@
-"""Where a model and a measurement disagree: by equation, over time, over state, over frequency.
+"""Where a model and a measurement disagree: by joint, over time, over state, over frequency.
 
-The local measure is the *force residual* of the k-step predictions (`sysid_jax._predict`): over
-each prediction window the angle error r = q_measured - q_predicted is smooth (the model's own
-trajectory is) plus quantisation noise, and M(q) r'' (r'' by Savitzky-Golay along the window) is,
-to first order over a short horizon, the generalised force the model is missing, divided by k,
-so in volts of motor input, for each equation of motion. A missing effect leaves its signature
-there (Coulomb friction: a step with the sign of that joint's speed; an input offset: a constant
-in the arm equation) without the bias that differentiating the measured angles themselves
-twice would add. It is judged in bins of the state: a region is strong when the mean residual
-there is many standard errors from zero (its `z`), and the ranking is by how large that mean is.
+The measure is the gap itself: the k-step prediction errors (`sysid_jax._predict`), measured
+minus predicted angles over each horizon. Each error sample is tagged with the measured state
+and input at its time and the errors are judged in bins of the state: a region is strong when
+its mean error is many standard errors from zero (`z`; errors within a horizon are strongly
+correlated, so a quarter of a horizon counts as one independent sample), and regions are
+ranked by the size of that mean. A missing effect leaves a sign pattern: Coulomb friction on
+the arm, say, makes the measured arm lag the model in whichever direction it turns ("arm,
+low arm speed, both directions, the error opposing the motion").
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy import signal
-
-from ._model import FurutaParams, mass_and_forces
 
 JOINTS = ("arm", "pendulum")
 
 
-def force_residuals(params: FurutaParams, windows, errors: np.ndarray, smooth: float = 0.06
-                    ) -> dict[str, np.ndarray]:
-    """Force residuals along the horizons of prediction windows (`sysid_jax._predict`).
+def gap_series(windows, errors: np.ndarray) -> dict[str, np.ndarray]:
+    """Flatten k-step `errors` (W, k, 2) of `windows` into samples tagged with the state.
 
-    **Arguments:** `params` (the nominal model), `windows` (`Windows`), `errors` (W, k, 2)
-    measured minus predicted angles over each horizon, `smooth` the Savitzky-Golay window [s].
-
-    **Returns:** NumPy arrays `t`, `q`, `qd` (seed convention), `v`, `e` (samples, 2): the force
-    residual of the (arm, pendulum) equation [V], and `window` (which window each sample is
-    from), with the filter's edge samples dropped.
+    **Returns:** NumPy arrays `t`, `q`, `qd` (seed convention, velocities by Savitzky-Golay
+    along each window), `v`, `e` (samples, 2) [rad], and `window` (which window each sample is
+    from), plus `correlation_samples`.
     """
     dt = windows.dt
-    half = max(int(round(smooth / dt / 2)), 3)
-    win = 2 * half + 1
-    k = errors.shape[1]
-    if k <= 2 * win:
-        raise ValueError(f"the horizon ({k} samples) is too short to smooth over {win} samples.")
-    rdd = signal.savgol_filter(errors, win, 3, deriv=2, delta=dt, axis=1)
     sl = slice(windows.observe + 1, None)
+    k = errors.shape[1]
+    win = min(2 * max(int(round(0.01 / dt)), 3) + 1, k - (1 - k % 2))
     q = windows.q[:, sl]
-    qd = signal.savgol_filter(q, win, 3, deriv=1, delta=dt, axis=1)
+    qd = signal.savgol_filter(windows.q, win, 3, deriv=1, delta=dt, axis=1)[:, sl]
     v = windows.vext[:, windows.margin:][:, sl]
-
-    def mass(qk):
-        M, _ = mass_and_forces(params, qk, jnp.zeros(2), 0.0)
-        return M
-
-    M = np.asarray(jax.jit(jax.vmap(mass))(jnp.asarray(q.reshape(-1, 2)))).reshape(*q.shape, 2)
-    e = np.einsum("wkij,wkj->wki", M, rdd)
-    keep = slice(half, k - half)
     widx = np.broadcast_to(np.arange(errors.shape[0])[:, None], errors.shape[:2])
-    take = lambda a: a[:, keep].reshape(-1, *a.shape[2:])  # noqa: E731
+    take = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731
     return {"t": take(windows.t[:, sl]), "q": take(q), "qd": take(qd), "v": take(v),
-            "e": take(e), "window": take(widx), "correlation_samples": win}
+            "e": take(errors), "window": take(widx),
+            "correlation_samples": max(k // 4, 1)}
 
 
 @dataclass(frozen=True)
 class Region:
-    """One bin of the state space and the mean force residual of one equation there."""
+    """One bin of the state space and the mean k-step error of one joint there."""
 
     equation: str
     feature: str
     label: str
     share: float  # fraction of samples in the bin
-    mean: float  # mean residual in the bin [V]
+    mean: float  # mean k-step error in the bin [rad]
     z: float  # mean over its standard error (samples within a filter window counted once)
 
     def words(self) -> str:
         sign = "positive" if self.mean > 0 else "negative"
-        return (f"{self.equation} equation, {self.label} ({100 * self.share:.0f} % of samples; "
-                f"residual {sign}, {abs(self.mean):.3g} V, {abs(self.z):.0f} standard errors)")
+        return (f"{self.equation}, {self.label} ({100 * self.share:.0f} % of samples; "
+                f"error {sign}, {1e3 * abs(self.mean):.3g} mrad, {abs(self.z):.0f} standard "
+                "errors)")
 
 
 def _bins(x: dict[str, np.ndarray]) -> list[tuple[str, str, np.ndarray]]:
@@ -143,25 +124,25 @@ def _merge_directions(regions: list[Region], z: float = 3.0) -> list[str]:
             if twin is not None:
                 used |= {(r.equation, r.label), (r.equation, other)}
                 flips = np.sign(r.mean) != np.sign(twin.mean)
-                tail = (", both directions, the residual opposing the motion"
+                tail = (", both directions, the error opposing the motion"
                         if flips and (r.mean < 0) == direction.startswith("positive")
-                        else ", both directions, the residual changing sign with the direction"
-                        if flips else ", both directions, the residual of one sign")
-                words.append(f"{r.equation} equation, {base}{tail} "
-                             f"(up to {max(abs(r.mean), abs(twin.mean)):.3g} V)")
+                        else ", both directions, the error along the motion"
+                        if flips else ", both directions, the error of one sign")
+                words.append(f"{r.equation}, {base}{tail} "
+                             f"(up to {1e3 * max(abs(r.mean), abs(twin.mean)):.3g} mrad)")
                 continue
         used.add((r.equation, r.label))
         words.append(r.words())
     return words
 
 
-BANDS = ((0.0, 6.0), (6.0, 20.0), (20.0, 60.0), (60.0, np.inf))
+BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 60.0), (60.0, np.inf))
 
 
 def frequency_bands(x: dict[str, np.ndarray], dt: float) -> dict[str, list[dict]]:
-    """Share of each equation's force-residual power per frequency band, and its coherence with
-    the input: periodograms averaged over the prediction windows (a window of ~0.17 s resolves
-    ~6 Hz, hence the coarse bands)."""
+    """Share of each joint's k-step error power per frequency band, and its coherence with the
+    input: periodograms averaged over the prediction windows (a 0.2 s horizon resolves 5 Hz,
+    hence the coarse bands)."""
     ids = x["window"]
     segs = [np.flatnonzero(ids == w) for w in np.unique(ids)]
     n = min(len(s) for s in segs)
@@ -191,21 +172,19 @@ def frequency_bands(x: dict[str, np.ndarray], dt: float) -> dict[str, list[dict]
     return out
 
 
-def locate(x: dict[str, np.ndarray], errors: np.ndarray, windows) -> dict:
-    """The JSON-ready "where" report from force residuals `x` (`force_residuals`) and the
-    k-step `errors` (W, k, 2) of the `windows` they came from."""
+def locate(errors: np.ndarray, windows) -> dict:
+    """The JSON-ready "where" report from k-step `errors` (W, k, 2) of `windows`."""
+    x = gap_series(windows, errors)
     regions = state_regions(x)
-    ms = np.mean(x["e"] ** 2, axis=0)
     w_rms = np.sqrt(np.mean(errors**2, axis=1))  # (W, 2)
     order = np.argsort(-(w_rms**2).sum(axis=1))[:3]
     t_start = windows.t[:, windows.observe + 1]
     t_end = windows.t[:, -1]
     kstep_ms = np.mean(errors**2, axis=(0, 1))
     return {
-        "equations": {
-            eq: {"force_residual_rms": float(np.sqrt(ms[j])),
-                 "kstep_error_rms": float(np.sqrt(kstep_ms[j])),
-                 "share_of_kstep_error": float(kstep_ms[j] / kstep_ms.sum())}
+        "joints": {
+            eq: {"kstep_error_rms_rad": float(np.sqrt(kstep_ms[j])),
+                 "share_of_gap": float(kstep_ms[j] / kstep_ms.sum())}
             for j, eq in enumerate(JOINTS)
         },
         "strongest_regions": _merge_directions(regions)[:6],

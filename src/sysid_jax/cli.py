@@ -618,10 +618,74 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_diagnose(subparsers) -> None:
+    p = subparsers.add_parser(
+        "diagnose",
+        help="find which unmodelled effect separates the model from the data",
+        description="Fit the nominal model on part of the data, then try each candidate effect "
+        "(Coulomb friction, input delay, deadzone, input offset, arm spring, pendulum inertia) "
+        "and keep those that shrink the held-out k-step prediction error beyond chance. "
+        "Several files = several experiments of one rig (every third is held out); one file "
+        "is split in time.",
+    )
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
+    p.add_argument("--json", type=Path, required=True, metavar="OUT", help="the report")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png", help="the figure")
+    p.add_argument("--candidates", default=None, metavar="NAME,...",
+                   help="effects to try (default: all built-in ones)")
+    p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
+    p.add_argument("--holdout", type=float, default=1 / 3,
+                   help="fraction held out in time for a single experiment")
+    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
+                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
+                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
+                     ("--hold", {"choices": ("zoh", "continuous")}),
+                     ("--columns", {"type": _columns, "metavar": "ROLE=COL,..."}),
+                     ("--counts-per-rev", {"type": int, "metavar": "N"})):
+        p.add_argument(flag, default=None, help="as for `fit`", **kw)
+    p.add_argument("--degrees", action="store_true", help="as for `fit`")
+    p.add_argument("--velocity", default=None, help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_diagnose)
+
+
+def _cmd_diagnose(args: argparse.Namespace) -> int:
+    from ._diagnose import diagnose
+
+    if not args.horizon > 0:
+        raise CliError(f"--horizon must be positive, got {args.horizon}.")
+    trajs = _read_all(args)
+    cands = None if args.candidates is None else [c.strip() for c in args.candidates.split(",")]
+    diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
+                    progress=lambda line: print(line, flush=True))
+    rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
+             f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
+             f"{100 * e['reduction']:.0f} %", f"{e['evidence']['z']:.1f}",
+             "selected" if e["selected"] else ("passes" if e["evidence"]["passes"] else "")]
+            for e in diag.effects]
+    print()
+    print(_table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z", ""], rows))
+    print(f"
+verdict: {diag.verdict or 'none'}
+{diag.conclusion}")
+    if diag.where["strongest_regions"]:
+        print("where (nominal model):")
+        for line in diag.where["strongest_regions"][:4]:
+            print(f"  - {line}")
+    print(f"({diag.seconds:.0f} s)")
+    record = {**diag.to_json(), "files": [str(f) for f in args.files]}
+    if args.plot is not None:
+        from ._diagnose_plot import diagnosis_figure
+
+        print(f"wrote {diagnosis_figure(diag, args.plot, title=', '.join(map(str, args.files)))}")
+    print(f"wrote {_write_json_atomic(args.json, record)}")
+    return 0
+
+
 # -------------------------------------------------------------------------------------- main
 
 #: One entry per subcommand, in the order `--help` lists them.
-COMMANDS = [_add_demo, _add_simulate, _add_fit, _add_ports, _add_record, _add_validate]
+COMMANDS = [_add_demo, _add_simulate, _add_fit, _add_ports, _add_record, _add_validate,
+            _add_diagnose]
 
 
 def _version() -> str:

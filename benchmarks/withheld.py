@@ -1,0 +1,52 @@
+"""Data with a withheld effect: what the diagnosis tests and benchmark feed it.
+
+A plant with the effect is simulated, its angles quantised like a 2048 counts/rev encoder
+(with a random sub-count offset, as a real encoder's zero is), and only angles and input are
+kept: the diagnosis never sees the label.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import sysid_jax as sj
+from sysid_jax import _excitation as excitation
+from sysid_jax._effects import EFFECTS
+
+COUNTS_PER_REV = 2048
+# Magnitudes at which each effect makes the nominal model's held-out 0.2 s prediction error
+# about 2.3-3x larger than the true model's, on the reference rig and input (measured by
+# tests/test_diagnose.py::test_reference_magnitudes_double_the_gap).
+REFERENCE_MAGNITUDE = {
+    "coulomb_arm": (0.025,),
+    "coulomb_pendulum": (0.01,),
+    "input_delay": (0.0007,),
+    "deadzone": (0.03,),
+    "input_offset": (0.03,),
+    "arm_spring": (0.01, 0.0),
+    "pendulum_inertia": (0.0001,),
+}
+
+
+def make_input(kind: str, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    if kind == "swing":
+        return excitation.swing(t, f_swing=1.6 + 0.1 * rng.uniform(-1, 1),
+                                f_slow=0.23 + 0.05 * rng.uniform(-1, 1))
+    if kind == "multisine":
+        return excitation.multisine(t, amplitude=3.0, seed=int(rng.integers(1 << 30)))
+    raise ValueError(f"unknown input kind {kind!r}")
+
+
+def withheld(effects: dict[str, tuple] | None = None, *, seed: int = 0, kind: str = "swing",
+             seconds: float = 10.0, rate: float = 1000.0, scale: float = 1.0) -> sj.Trajectory:
+    """Angles-only, quantised data of the QUBE-like rig with `effects` ({name: params})."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(round(seconds * rate)) + 1) / rate
+    v = make_input(kind, t, rng)
+    plant = [(EFFECTS[name], np.asarray(p, dtype=float) * scale)
+             for name, p in (effects or {}).items()]
+    traj = sj.simulate(sj.qube_servo2(), t, v, effects=plant)
+    step = 2 * np.pi / COUNTS_PER_REV
+    offset = rng.uniform(0, step, size=2)
+    q = np.round((np.asarray(traj.q) - offset) / step) * step + offset
+    return sj.Trajectory(traj.t, q, traj.v)
