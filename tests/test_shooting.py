@@ -147,6 +147,25 @@ def test_names():
     assert SHOOTING_NAMES[:6] == sj.PARAM_NAMES and SHOOTING_NAMES[6] == "input_delay"
 
 
+def test_energy_bootstrap_removes_the_velocity_filter_bias():
+    from sysid_jax._uncertainty import energy_bootstrap, quantisation_step
+
+    params, traj = reference_rig(3.0)
+    data = quantised(traj)
+    true = np.asarray(params.to_vector())
+    assert quantisation_step(np.asarray(data.q)) == pytest.approx(QSTEP, rel=1e-9)
+    assert quantisation_step(np.asarray(traj.q)) == 0.0  # exact angles: no grid
+    boot = energy_bootstrap(data, n=8, seed=0)
+    assert boot.replicates.shape == (8, 6) and boot.step == pytest.approx(QSTEP, rel=1e-9)
+    # Savitzky-Golay on quantised angles biases arm inertia and coupling low (by ~2 sigma
+    # here); the bootstrap's bias estimate removes most of it.
+    for i in (0, 2):
+        assert abs(boot.theta[i] - true[i]) < 0.6 * abs(boot.theta_raw[i] - true[i])
+    assert np.all(np.abs(boot.theta - true) < 3 * boot.std)
+    with pytest.raises(ValueError, match="at least 2"):
+        energy_bootstrap(data, n=1)
+
+
 @pytest.mark.slow
 def test_standard_deviations_are_honest():
     # Acceptance 3, both fits: 20 noise seeds (input phase and a random sub-count encoder

@@ -12,6 +12,14 @@ taken in forward mode (`options={"jac": "fwd"}`): LM needs the full Jacobian, wh
 fewer columns (7 + 4 per segment) than rows (2 per sample), and the simulator's custom JVP
 builds those columns from per-segment `jacfwd` over 11 inputs, never the whole problem's.
 
+Solver details (each measured, see the tests and benchmarks/bench_fits.py): the unknowns are
+scaled by the Jacobian's column norms at the start, so LM's isotropic damping acts like
+Marquardt's diag(J^T J); the damped step is solved by Cholesky on the normal equations
+(`lineax.Normal`, ~20x faster than XLA's CPU QR on the tall, thin Jacobian; harmless in float64
+after the scaling); the trust region grows whenever the predicted reduction is half right
+(optimistix's LM asks for 99 %, which quantised data rarely give, and then crawls). A poor
+start first goes through a cheap warm-up on short, unlinked segments (`warmup`).
+
 Parameterisation: theta_i = start_i * exp(z_i) for all six parameters (inertias, coupling and
 gravity moment positive in the seed convention, damping positive); the input delay [s] enters
 linearly (scaled by the sample interval).

@@ -7,10 +7,17 @@ F = H_pp - H_px H_xx^-1 H_xp (the marginal information once the nuisance states 
 out). A Newey-West (Bartlett-kernel) sandwich over each segment's residual series corrects for
 serially correlated angle errors.
 
-Energy fit (`energy_covariance`): the cumulative rows share every error made before them, so the
-OLS formula s^2 (A^T A)^-1 is far too optimistic. Here the estimate is kept as it is and its
-covariance comes from a moving-block bootstrap of its per-interval increments, the
-uncorrelated building blocks of every row: see `energy_covariance`.
+Energy fit (`energy_bootstrap`): the cumulative rows share every error made before them, so the
+OLS formula s^2 (A^T A)^-1 is far too optimistic; and with quantised angles the velocity
+filter biases the estimate by more than its scatter (savgol, 2048 counts/rev, 10 s at 1 kHz:
+-3e-4 arm inertia, -5e-4 coupling, +4e-4 gravity moment against a seed-to-seed scatter of
+1-3e-4), so no variance formula alone can cover the truth. A parametric bootstrap measures
+both: the fitted model is re-measured through the quantiser with random sub-count offsets and
+refitted; the replicates' mean offset is the bias (removed), their spread the uncertainty.
+(Tried and rejected: a Newey-West sandwich over the per-interval increments of the cumulative
+rows, which is valid in theory but its finite bandwidth leaves the local velocity errors'
+cancellation incomplete and overstates the std some 50-fold; and windowed rows with a HAC
+sandwich, which are honest about the scatter but not about the bias.)
 """
 
 from __future__ import annotations
@@ -127,68 +134,6 @@ def marginal_covariance(jt, jx, r_ang, w, link, cscale, free, dtheta, xscale, n_
             cov[free[k], free[k]] = np.inf
         out.append(cov)
     return out[0], out[1], weak
-
-
-def _bartlett(u: np.ndarray, lags: int) -> np.ndarray:
-    """Newey-West long-run covariance sum_l w_l sum_t u_t u_{t+l}^T of a (time, p) series."""
-    omega = u.T @ u
-    for lag in range(1, min(lags, u.shape[0] - 1) + 1):
-        m = u[:-lag].T @ u[lag:]
-        omega += (1.0 - lag / (lags + 1)) * (m + m.T)
-    return omega
-
-
-def energy_covariance(data, theta=None, *, rows="cumulative", window: int = 200,
-                      velocity: str = "savgol", velocity_options: dict | None = None,
-                      quadrature=None, lags: int = 50) -> tuple[np.ndarray, np.ndarray]:
-    """An honest covariance of the energy fit's parameters (sandwich over increments).
-
-    Cumulative rows share every error made before them: row i's error is the sum of the
-    per-interval errors up to i (plus a local error from the velocities at t_i), a random walk,
-    so the rows are nowhere near independent and s^2 (A^T A)^-1 is optimistic by an order of
-    magnitude. Writing the error of row i as e_i = sum_{j <= i} eps_j, the estimate's error is
-    (A^T A)^-1 sum_j B_j eps_j with B_j = sum_{i >= j} A_i; the increments eps_j (differences of
-    consecutive residuals) are only locally correlated (quantisation and the velocity filter's
-    window), so a Newey-West sum with `lags` of the scores B_j eps_j gives the middle of the
-    sandwich. Windowed rows are sums over one window: their scores A_i r_i get a bandwidth of
-    `window + lags`. Experiments are independent and add.
-
-    **Arguments:** as `fit_energy` (`theta`: the estimate, default `fit_energy(data, ...)`);
-    `lags`: bandwidth [samples] for the increments' local correlation.
-
-    **Returns:** (theta (6,), covariance (6, 6)).
-    """
-    import jax
-
-    from ._energy import _as_batch, energy_rows, fit_energy
-    from ._signals import estimate_velocities
-
-    batch = _as_batch(data)
-    estimated = batch.qd is None
-    if estimated:
-        batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
-    quad = quadrature or ("cubic" if estimated else "interval")
-    if theta is None:
-        theta = fit_energy(batch, rows=rows, window=window, quadrature=quad).theta
-    theta = np.asarray(theta, dtype=float)
-    A, d, w = (np.asarray(x) for x in
-               jax.vmap(lambda tr: energy_rows(tr, rows, window, quad))(batch))
-    bread = np.zeros((6, 6))
-    omega = np.zeros((6, 6))
-    for Ab, db, wb in zip(A, d, w, strict=True):
-        keep = wb > 0
-        Ab, db = Ab[keep], db[keep]
-        r = db - Ab @ theta
-        bread += Ab.T @ Ab
-        if rows == "cumulative":
-            eps = np.diff(r, prepend=0.0)
-            B = np.cumsum(Ab[::-1], axis=0)[::-1]
-            omega += _bartlett(B * eps[:, None], lags)
-        else:
-            omega += _bartlett(Ab * r[:, None], window + lags)
-    binv = np.linalg.pinv(bread)
-    cov = binv @ omega @ binv
-    return theta, 0.5 * (cov + cov.T)
 
 
 def quantisation_step(q: np.ndarray) -> float:
