@@ -348,12 +348,15 @@ def _conclude(selected, groups, first_round, final) -> str:
     parts = []
     for name in selected:
         g = next((g for g in groups if name in g), None)
-        parts.append(name if g is None else f"{name} (or, equally well, "
+        parts.append(name if g is None else f"{name} (which this data cannot tell apart from "
                      f"{' or '.join(x for x in g if x != name)})")
     gap = final["gap"]
-    return (f"The gap is explained by {' + '.join(parts)}: the held-out k-step error falls by "
-            f"{100 * final['reduction']:.0f} % (NRMSE arm {gap['arm']:.2e}, pendulum "
-            f"{gap['pendulum']:.2e} after).")
+    red = final["reduction"]
+    tail = ("" if red >= 0.5 else
+            " Most of the gap remains: it has a cause these candidates do not model.")
+    return (f"Best supported: {' + '.join(parts)}. Adding it shrinks the held-out k-step error "
+            f"by {100 * red:.0f} % (NRMSE arm {gap['arm']:.2e}, pendulum {gap['pendulum']:.2e} "
+            f"after).{tail}")
 
 
 __all__ = ["Diagnosis", "diagnose", "Windows"]

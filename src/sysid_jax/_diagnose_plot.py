@@ -44,7 +44,7 @@ def diagnosis_figure(diag, path, title: str = "") -> Path:
         a.barh(range(len(vals)), vals, color=colors)
         a.set_yticks(range(len(vals)), labels, fontsize=7)
     a.axvline(0, color="k", lw=0.8)
-    a.set_xlabel("mean k-step error in the region [mrad] (red: > 3 standard errors)")
+    a.set_xlabel("mean k-step error [mrad] (red: > 3 standard errors)")
     a.set_title("where: nominal model's gap by state region")
     a.grid(alpha=0.3, axis="x")
 
@@ -55,7 +55,8 @@ def diagnosis_figure(diag, path, title: str = "") -> Path:
         x = np.arange(len(rows)) + (j - 0.5) * width
         a.bar(x, [100 * r["power_share"] for r in rows], width, label=joint)
     bands = next(iter(freq.values()))
-    a.set_xticks(range(len(bands)), [f"{b['band_hz'][0]:g}-{b['band_hz'][1] or 'inf'} Hz"
+    a.set_xticks(range(len(bands)), [f"{b['band_hz'][0]:g}-{b['band_hz'][1]:g} Hz"
+                                     if b["band_hz"][1] else f"> {b['band_hz'][0]:g} Hz"
                                      for b in bands])
     a.set_ylabel("share of k-step error power [%]")
     a.set_title("where: frequency")

@@ -136,7 +136,7 @@ def _merge_directions(regions: list[Region], z: float = 3.0) -> list[str]:
     return words
 
 
-BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 60.0), (60.0, np.inf))
+BANDS = ((0.0, 15.0), (15.0, 50.0), (50.0, 150.0), (150.0, np.inf))
 
 
 def frequency_bands(x: dict[str, np.ndarray], dt: float) -> dict[str, list[dict]]:
@@ -162,7 +162,7 @@ def frequency_bands(x: dict[str, np.ndarray], dt: float) -> dict[str, list[dict]
         total = float(np.sum(pee[1:])) or 1.0
         rows = []
         for lo, hi in BANDS:
-            m = (f >= max(lo, f[1])) & (f < hi)
+            m = (f > 0) & (f >= lo) & (f < hi)
             if not m.any():
                 continue
             rows.append({"band_hz": [lo, None if not np.isfinite(hi) else hi],
