@@ -29,9 +29,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
-
 from sysid_jax._diagnose import diagnose  # noqa: E402
+from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
 
 
 def run(effect, scale, seed, kind) -> dict:

@@ -39,8 +39,8 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
     diagnosis_figure(diag, out_dir / "diagnosis.png", title="macstepien sine responses")
     print(f"\nverdict: {diag.verdict}\n{diag.conclusion}")
     for e in diag.effects:
-        print(f"  {e['name']:17s} reduction {100 * e['reduction']:6.1f} %   z {e['evidence']['z']:6.1f}"
-              f"   {'selected' if e['selected'] else ''}")
+        print(f"  {e['name']:17s} reduction {100 * e['reduction']:6.1f} %   "
+              f"z {e['evidence']['z']:6.1f}   {'selected' if e['selected'] else ''}")
     for line in diag.where["strongest_regions"][:4]:
         print("  where:", line)
     # The report is complete whatever the verdict, and the figure was drawn.

@@ -147,8 +147,9 @@ def test_pendulum_never_swings_is_flagged():
     params = sj.qube_servo2()
     t = np.arange(3001) * 1e-3
     traj = sj.simulate(params, t, excitation.swing(t))
-    frozen = sj.Trajectory(traj.t, np.column_stack([np.asarray(traj.q[:, 0]), np.full(3001, np.pi)]),
-                           traj.v, qd=np.column_stack([np.asarray(traj.qd[:, 0]), np.zeros(3001)]))
+    q = np.column_stack([np.asarray(traj.q[:, 0]), np.full(3001, np.pi)])
+    qd = np.column_stack([np.asarray(traj.qd[:, 0]), np.zeros(3001)])
+    frozen = sj.Trajectory(traj.t, q, traj.v, qd=qd)
     with pytest.raises(sj.IdentifiabilityError, match="pendulum_damping"):
         sj.fit_energy(frozen)
 

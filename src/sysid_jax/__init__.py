@@ -69,14 +69,35 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # static checkers and IDEs see the real names
-    from ._energy import (EnergyFit, energy_rows, fit_energy, fit_energy_seed, seed_numpy,
-                          shard_batch)
-    from ._io import (DataQualityWarning, check_arrays, load_macstepien, macstepien_logs,
-                      read_trajectory, write_trajectory)
-    from ._lstsq import IdentifiabilityError, IllConditionedWarning
-    from ._model import (G, PARAM_NAMES, FurutaParams, accelerations, energy, energy_basis,
-                         from_physical, qube_servo2, to_physical)
+    from ._energy import (
+        EnergyFit,
+        energy_rows,
+        fit_energy,
+        fit_energy_seed,
+        seed_numpy,
+        shard_batch,
+    )
     from ._hardware import RecordError, RecordReport, list_ports, record
+    from ._io import (
+        DataQualityWarning,
+        check_arrays,
+        load_macstepien,
+        macstepien_logs,
+        read_trajectory,
+        write_trajectory,
+    )
+    from ._lstsq import IdentifiabilityError, IllConditionedWarning
+    from ._model import (
+        PARAM_NAMES,
+        FurutaParams,
+        G,
+        accelerations,
+        energy,
+        energy_basis,
+        from_physical,
+        qube_servo2,
+        to_physical,
+    )
     from ._protocol import ProtocolError
     from ._signals import VelocityChoice, choose_velocity, estimate_velocities, kalman_smooth
     from ._simdevice import SimDevice

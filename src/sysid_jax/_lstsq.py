@@ -9,8 +9,8 @@ The QR is shifted Cholesky QR with two refinement passes (sCholeskyQR3: Fukaya, 
 Nakatsukasa, Zhang and Yamamoto, "Shifted Cholesky QR for computing the QR factorization of
 ill-conditioned matrices", SIAM J. Sci. Comput. 42(1), 2020), which is backward stable for
 condition numbers up to about 1/eps, like Householder QR, but runs as a few matrix products:
-several times faster than LAPACK's Householder on the tall, six-column matrices here. `qr="householder"`
-selects `jnp.linalg.qr` instead.
+several times faster than LAPACK's Householder on the tall, six-column matrices here.
+`qr="householder"` selects `jnp.linalg.qr` instead.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ import warnings
 
 import equinox as eqx
 import jax.numpy as jnp
-from jax.scipy.linalg import solve_triangular
 import numpy as np
+from jax.scipy.linalg import solve_triangular
 from jaxtyping import Array, Float
 
 from ._model import PARAM_NAMES

@@ -144,13 +144,13 @@ def energy(
 
 def mass_and_forces(
     params: FurutaParams,
-    q: Float[ArrayLike, "2"],
-    qd: Float[ArrayLike, "2"],
+    q: Float[ArrayLike, 2],
+    qd: Float[ArrayLike, 2],
     v: Float[ArrayLike, ""],
     arm_torque: Float[ArrayLike, ""] = 0.0,
     pendulum_torque: Float[ArrayLike, ""] = 0.0,
     extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
-) -> tuple[Float[Array, "2 2"], Float[Array, "2"]]:
+) -> tuple[Float[Array, "2 2"], Float[Array, 2]]:
     """The equations of motion as M(q) qdd = f(q, qd, v): the mass matrix and the right side.
 
     Extra generalised forces (divided by k) and extra q2d^2 inertia (a thick pendulum) are the
@@ -177,13 +177,13 @@ def mass_and_forces(
 
 def accelerations(
     params: FurutaParams,
-    q: Float[ArrayLike, "2"],
-    qd: Float[ArrayLike, "2"],
+    q: Float[ArrayLike, 2],
+    qd: Float[ArrayLike, 2],
     v: Float[ArrayLike, ""],
     arm_torque: Float[ArrayLike, ""] = 0.0,
     pendulum_torque: Float[ArrayLike, ""] = 0.0,
     extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
-) -> Float[Array, "2"]:
+) -> Float[Array, 2]:
     """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations (seed convention).
 
     Arguments as `mass_and_forces`.

@@ -68,7 +68,7 @@ def default_solver() -> diffrax.AbstractSolver:
     return diffrax.Tsit5(scan_kind="lax")
 
 
-def delayed_input(theta: Float[Array, "7"], data: dict, margin: int) -> Float[Array, " steps1"]:
+def delayed_input(theta: Float[Array, 7], data: dict, margin: int) -> Float[Array, " steps1"]:
     """The segment's input at its sample points, delayed by theta[6] seconds.
 
     `data["vext"]` holds the input from `margin` samples before the segment's start; linear
@@ -81,7 +81,7 @@ def delayed_input(theta: Float[Array, "7"], data: dict, margin: int) -> Float[Ar
     return jnp.interp(idx, jnp.arange(vext.shape[0], dtype=vext.dtype), vext)
 
 
-def simulate_segment(theta: Float[Array, " p"], x0: Float[Array, "4"], data: dict, *,
+def simulate_segment(theta: Float[Array, " p"], x0: Float[Array, 4], data: dict, *,
                      margin: int = 0, solver=None, zoh: bool = True,
                      effects: tuple = ()) -> Float[Array, "steps1 4"]:
     """States at the segment's sample times (`data["t"]`), from `x0` at its first sample.

@@ -174,7 +174,7 @@ class Trajectory(eqx.Module):
         for b in range(self.batch_shape[0]):
             n = self.n_samples if self.mask is None else int(np.sum(np.asarray(self.mask[b])))
             one = self[b]
-            sl = lambda x: None if x is None else x[:n]  # noqa: E731
+            sl = lambda x, n=n: None if x is None else x[:n]  # noqa: E731
             out.append(Trajectory(sl(one.t), sl(one.q), sl(one.v), sl(one.qd), None,
                                   self.hold, self.convention))
         return out
@@ -210,7 +210,8 @@ def stack(trajectories: Sequence[Trajectory], length: int | None = None) -> Traj
         dt = t[-1] - t[-2] if m > 1 else 1.0
         pad = n - m
         ts.append(np.concatenate([t, t[-1] + dt * np.arange(1, pad + 1)]))
-        edge = lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[-1:], pad, 0)])  # noqa: E731
+        edge = lambda x, pad=pad: np.concatenate(  # noqa: E731
+            [np.asarray(x), np.repeat(np.asarray(x)[-1:], pad, 0)])
         qs.append(edge(tr.q))
         vs.append(edge(tr.v))
         if tr.qd is not None:

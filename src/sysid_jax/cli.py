@@ -664,9 +664,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
             for e in diag.effects]
     print()
     print(_table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z", ""], rows))
-    print(f"
-verdict: {diag.verdict or 'none'}
-{diag.conclusion}")
+    print(f"\nverdict: {diag.verdict or 'none'}\n{diag.conclusion}")
     if diag.where["strongest_regions"]:
         print("where (nominal model):")
         for line in diag.where["strongest_regions"][:4]:
