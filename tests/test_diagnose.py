@@ -115,3 +115,27 @@ def test_bad_arguments():
         diagnose(data, candidates=["backlash"])
     with pytest.raises(ValueError, match="prediction windows"):
         diagnose(data)
+
+
+def test_cli_refuses_short_data_and_writes_nothing(tmp_path, capsys):
+    from sysid_jax.cli import main
+
+    path = sj.write_trajectory(tmp_path / "short.csv", withheld(None, seconds=1.0))
+    out = tmp_path / "d.json"
+    assert main(["diagnose", str(path), "--json", str(out)]) == 2
+    assert "prediction windows" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_end_to_end(tmp_path):
+    from sysid_jax.cli import main
+
+    path = sj.write_trajectory(tmp_path / "run.csv",
+                               withheld({"input_delay": REFERENCE_MAGNITUDE["input_delay"]},
+                                        scale=SCALE))
+    out, fig = tmp_path / "d.json", tmp_path / "d.png"
+    assert main(["diagnose", str(path), "--json", str(out), "--plot", str(fig)]) == 0
+    report = json.loads(out.read_text())
+    assert report["verdict"] == ["input_delay"]
+    assert fig.stat().st_size > 10_000
