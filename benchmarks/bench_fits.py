@@ -13,8 +13,9 @@ steady-state wall time (min of repeats, `jax.block_until_ready`). Methods:
 - `scipy/energy-start`: the baseline a user would write: `scipy.optimize.least_squares`
   (trust-region reflective, finite differences with the block sparsity of the Jacobian) over
   `scipy.integrate.solve_ivp` (RK45, rtol 1e-8, at most one sample interval per step,
-  vectorised over the segments), on the same data, the same 0.25 s segments, the same
-  unknowns, residuals and penalty, from the same start; at most 60 function evaluations.
+  vectorised over the segments; finite differences with relative step 1e-6), on the same
+  data, the same 0.25 s segments, the same unknowns, residuals and penalty, from the same
+  start, given 20x the steady-state time of our fit (the best point reached is reported).
 
 Run: `python benchmarks/bench_fits.py [--quick] [--out results.jsonl]`. `--quick` uses 4 s
 records and one repeat (a few minutes on 2 cores); the full run uses 10 s records.
@@ -160,8 +161,11 @@ def scipy_shooting(traj: sj.Trajectory, start: np.ndarray, segment: float = 0.25
         rows = slice(n_ang + 4 * j, n_ang + 4 * j + 4)
         sp[rows, 6 + 4 * j: 14 + 4 * j] = 1
     try:
+        # diff_step: finite-difference steps of 1e-6 (relative) sit well above the integrator's
+        # noise (rtol 1e-8); scipy's default (~1.5e-8) would differentiate that noise.
         sol = least_squares(residuals, np.zeros(6 + 4 * S), jac_sparsity=sp, method="trf",
-                            x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+                            x_scale="jac", xtol=1e-8, ftol=1e-8, gtol=1e-8, max_nfev=max_nfev,
+                            diff_step=1e-6)
         y = sol.x
     except _OutOfTime:
         sol, y = None, best["y"]
