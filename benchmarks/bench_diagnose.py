@@ -2,7 +2,8 @@
 
 For each effect of the library, data with that effect withheld (`withheld.py`: 10 s at 1 kHz,
 2048 counts/rev, angles only) at magnitudes 0.5x, 1x and 2x its reference magnitude (the one
-that makes the nominal model's held-out k-step error about 2.5x the true model's), several
+that makes the nominal model's held-out k-step error about 2.5x the true model's; `--quick`
+drops 2x), several
 seeds (encoder offset and input). A run *detects* the effect when the verdict is exactly that
 effect. With nothing withheld, over seeds and two input kinds, the verdict should be empty.
 
@@ -55,10 +56,15 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="2 seeds per case, 5 per kind for FP")
     ap.add_argument("--out", type=Path, default=None, help="also append the JSON lines here")
     ap.add_argument("--effects", default=None, help="comma-separated subset")
+    ap.add_argument("--scales", default=None,
+                    help="comma-separated magnitudes relative to the reference (default "
+                    "0.5,1,2; --quick: 0.5,1)")
     args = ap.parse_args(argv)
     seeds = range(2) if args.quick else range(5)
     fp_seeds = range(5) if args.quick else range(10)
     effects = args.effects.split(",") if args.effects else list(REFERENCE_MAGNITUDE)
+    scales = (tuple(float(x) for x in args.scales.split(",")) if args.scales
+              else (0.5, 1.0) if args.quick else (0.5, 1.0, 2.0))
     sink = open(args.out, "a") if args.out else None
 
     def emit(obj):
@@ -75,7 +81,7 @@ def main(argv=None):
             results.append(r)
             emit(r)
     for effect in effects:
-        for scale in (0.5, 1.0, 2.0):
+        for scale in scales:
             for seed in seeds:
                 r = run(effect, scale, seed, "swing")
                 results.append(r)
@@ -89,7 +95,7 @@ def main(argv=None):
     per = {}
     for effect in effects:
         rates = {}
-        for scale in (0.5, 1.0, 2.0):
+        for scale in scales:
             rs = [r for r in results if r["effect"] == effect and r["scale"] == scale]
             rates[scale] = float(np.mean([r["correct"] for r in rs]))
         ok = [s for s, rate in rates.items() if rate >= 0.8]

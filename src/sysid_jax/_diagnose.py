@@ -10,15 +10,18 @@ Procedure (`diagnose`):
 3. **Gap.** k-step-ahead prediction errors on the held-out part (`sysid_jax._predict`:
    0.2 s horizon, state estimated from the 50 ms before each prediction). Reported per joint
    as NRMSE (RMS error / spread of the angle).
+   The *gap* is the k-step MSE above the noise floor, which is measured by letting the model
+   simulate the held-out experiments itself, quantising like the data and predicting those
+   (`_noise_floor`); "reduction" is the fraction of that gap an effect removes.
 4. **Candidates.** Each effect of the library (`sysid_jax._effects`) extends the model; the
    extended model is refitted on the fitting part and its held-out gap measured.
 5. **Evidence.** An effect is *real* when (a) the held-out mean squared error falls, per
    prediction window, by more than chance allows: a one-sided test that the mean log ratio of
    the windows' errors (before / after) exceeds zero, with a Newey-West standard error
    (neighbouring windows overlap), at level `alpha` Bonferroni-divided by the number of
-   candidates; (b) the fall is at least `min_reduction` of the gap; and (c)
-   its parameters differ from zero by more than `min_param_z` standard deviations (the shooting
-   fit's HAC covariance). Held-out improvement guards against overfitting better than an
+   candidates; (b) the held-out mean squared error falls by at least `min_reduction`; and (c)
+   one of its parameters differs from zero by more than `min_param_z` standard deviations (the
+   shooting fit's HAC covariance). Held-out improvement guards against overfitting better than an
    in-sample likelihood ratio, whose chi-square calibration fails for serially correlated
    quantisation residuals.
 6. **Groups.** Effects that pass but whose held-out errors are not significantly worse than the
@@ -111,7 +114,37 @@ def _theta(fit) -> np.ndarray:
                            np.asarray(fit.effect_params)])
 
 
-def _hac_z(d: np.ndarray, lags: int = 2) -> float:
+def _noise_floor(theta, held, windows: Windows, effects, zoh, horizon, observe, margin) -> float:
+    """k-step MSE [rad^2] that a perfect model would leave: the model simulates the held-out
+    experiments itself (same input, a start from the data), its angles are quantised with the
+    data's encoder step and a random offset, and the same predictor is scored on them."""
+    import jax.numpy as jnp
+
+    from ._segments import simulate_segment
+    from ._signals import velocity as estimate
+    from ._uncertainty import quantisation_step
+
+    rng = np.random.default_rng(0)
+    synthetic = []
+    for tr in held:
+        tr = tr.to_seed()
+        t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
+        step = quantisation_step(q)
+        x0 = np.concatenate([q[0], estimate(t[:200], q[:200], "savgol")[0]])
+        data = {"t": jnp.asarray(t), "vext": jnp.asarray(np.concatenate([np.full(margin, v[0]),
+                                                                          v])),
+                "dt": jnp.asarray(windows.dt)}
+        qs = np.asarray(simulate_segment(jnp.asarray(theta), jnp.asarray(x0), data,
+                                         margin=margin, zoh=zoh, effects=effects))[:, :2]
+        if step > 0:
+            off = rng.uniform(0, step, 2)
+            qs = np.round((qs - off) / step) * step + off
+        synthetic.append(Trajectory(t, qs, v, hold=tr.hold))
+    w = cut_windows(synthetic, horizon=horizon, observe=observe, margin=margin)
+    return float(np.mean(kstep_errors(theta, w, effects=effects, zoh=zoh) ** 2))
+
+
+def _hac_z(d: np.ndarray, lags: int = 4) -> float:
     """Mean of `d` over its Newey-West standard error (Bartlett weights)."""
     d = np.asarray(d, dtype=float)
     n = d.size
@@ -146,7 +179,7 @@ def diagnose(
     holdout: float = 1 / 3,
     horizon: float = 0.2,
     observe: float = 0.05,
-    alpha: float = 0.01,
+    alpha: float = 0.05,
     min_reduction: float = 0.1,
     min_param_z: float = 3.0,
     group_z: float = 2.0,
@@ -195,7 +228,10 @@ def diagnose(
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
     max_delay = 0.05
     margin = int(np.ceil(max_delay / dt)) + 2
-    windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin)
+    # Predictions every quarter horizon: more windows, more power; the overlap is accounted for
+    # by the Newey-West standard error.
+    windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin,
+                          step=horizon / 4)
     zoh = trajs[0].hold == "zoh"
     if windows.t.shape[0] < 8:
         raise ValueError(
@@ -214,6 +250,15 @@ def diagnose(
 
     e_nom = evaluate(nominal)
     z_crit = float(norm.ppf(1 - alpha / len(cands)))
+    floor = _noise_floor(_theta(nominal), held, windows, effects, zoh, horizon, observe, margin)
+    m_nom = float(np.mean(e_nom**2))
+
+    def gap_reduction(before: float, after: float) -> float:
+        """Fraction of the gap (the k-step MSE above the noise floor) that is removed."""
+        excess = before - floor
+        if excess <= 0.05 * floor:  # nothing above noise to explain
+            return 0.0
+        return float(1.0 - max(after - floor, 0.0) / excess)
 
     def try_round(base_fit, base_err, base_active: list[str], pool: list[Effect]) -> list[dict]:
         rows = []
@@ -226,14 +271,17 @@ def diagnose(
                                delay=float(base_fit.delay), **fit_kw)
             err = evaluate(fit)
             m = np.mean(err**2, axis=(1, 2))
-            reduction = 1.0 - m.sum() / m_base.sum()
+            mse_reduction = 1.0 - m.sum() / m_base.sum()
+            reduction = gap_reduction(float(m_base.mean()), float(m.mean()))
             # Per-window log ratio: the windows' errors differ by orders of magnitude (a swing
             # through upright against a slow stretch), the ratio much less, so the test is
             # not carried by a few windows.
             z = _hac_z(np.log(m_base / m))
             params = _effect_params(fit, eff)
-            pz = min((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
-            passes = bool(fit.converged and z > z_crit and reduction >= min_reduction
+            # At least one of the effect's parameters clearly non-zero (a spring's rest angle,
+            # say, may well be zero while its stiffness is not).
+            pz = max((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
+            passes = bool(fit.converged and z > z_crit and mse_reduction >= min_reduction
                           and pz >= min_param_z)
             base_theta = np.asarray(base_fit.theta)
             rows.append({
@@ -244,8 +292,8 @@ def diagnose(
                 "reduction": float(reduction),
                 "params": params,
                 "evidence": {"z": z, "z_critical": z_crit, "p_value": float(norm.sf(z)),
-                             "param_z": float(pz), "converged": bool(fit.converged),
-                             "passes": passes},
+                             "mse_reduction": float(mse_reduction), "param_z": float(pz),
+                             "converged": bool(fit.converged), "passes": passes},
                 "parameter_shift": {
                     n: float(a / b - 1) for n, a, b in zip(
                         ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment",
@@ -323,7 +371,9 @@ def diagnose(
         n: float(a / b - 1) for n, a, b in zip(
             ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
              "pendulum_damping"), np.asarray(base_fit.theta), np.asarray(nominal.theta))}
-    final_out["reduction"] = float(1 - np.mean(base_err**2) / np.mean(e_nom**2))
+    final_out["reduction"] = gap_reduction(m_nom, float(np.mean(base_err**2)))
+    final_out["mse_reduction"] = float(1 - np.mean(base_err**2) / m_nom)
+    nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(floor))
     conclusion = _conclude(selected, groups, first_round, final_out)
     return Diagnosis(
         verdict=selected, effects=effects_out, rounds=rounds, groups=groups, where=where,
