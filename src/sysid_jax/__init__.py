@@ -50,6 +50,22 @@ _EXPORTS = {
     "RecordError": "_hardware",
     "SimDevice": "_simdevice",
     "ProtocolError": "_protocol",
+    "fit_shooting": "_shooting",
+    "ShootingFit": "_shooting",
+    "ConvergenceError": "_shooting",
+    "SHOOTING_NAMES": "_shooting",
+    "validate": "_validate",
+    "Validation": "_validate",
+    "fit_percent": "_validate",
+    "validation_figure": "_validate_plot",
+    "energy_bootstrap": "_uncertainty",
+    "EnergyBootstrap": "_uncertainty",
+    "diagnose": "_diagnose",
+    "Diagnosis": "_diagnose",
+    "diagnosis_figure": "_diagnose_plot",
+    "Effect": "_effects",
+    "EffectTerms": "_effects",
+    "EFFECTS": "_effects",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -69,6 +85,9 @@ def __dir__():
 
 
 if TYPE_CHECKING:  # static checkers and IDEs see the real names
+    from ._diagnose import Diagnosis, diagnose
+    from ._diagnose_plot import diagnosis_figure
+    from ._effects import EFFECTS, Effect, EffectTerms
     from ._energy import (
         EnergyFit,
         energy_rows,
@@ -99,10 +118,14 @@ if TYPE_CHECKING:  # static checkers and IDEs see the real names
         to_physical,
     )
     from ._protocol import ProtocolError
+    from ._shooting import SHOOTING_NAMES, ConvergenceError, ShootingFit, fit_shooting
     from ._signals import VelocityChoice, choose_velocity, estimate_velocities, kalman_smooth
     from ._simdevice import SimDevice
     from ._simulate import simulate
     from ._trajectory import SEED, Convention, Trajectory, stack
+    from ._uncertainty import EnergyBootstrap, energy_bootstrap
+    from ._validate import Validation, fit_percent, validate
+    from ._validate_plot import validation_figure
 
 try:
     __version__ = version("sysid_jax")
