@@ -300,7 +300,7 @@ def diagnose(
                          "arm_damping", "pendulum_damping"), np.asarray(fit.theta), base_theta)},
                 "_fit": fit, "_err": err, "_m": m,
             })
-        return sorted(rows, key=lambda r: -r["reduction"])
+        return sorted(rows, key=lambda r: (-r["reduction"], -r["evidence"]["mse_reduction"]))
 
     base_fit, base_err, active, selected = nominal, e_nom, [], []
     rounds, groups, first_round = [], [], None
