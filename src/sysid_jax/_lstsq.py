@@ -5,11 +5,13 @@ scaled matrix is QR-factorised, and the small triangular factor is inverted thro
 its SVD, so that a rank-deficient problem returns the minimum-norm solution and its singular
 values instead of infinities. No normal equations, no explicit inverse of A^T A.
 
-The QR is shifted Cholesky QR with two refinement passes (sCholeskyQR3: Fukaya, Kannan,
-Nakatsukasa, Zhang and Yamamoto, "Shifted Cholesky QR for computing the QR factorization of
-ill-conditioned matrices", SIAM J. Sci. Comput. 42(1), 2020), which is backward stable for
-condition numbers up to about 1/eps, like Householder QR, but runs as a few matrix products:
-several times faster than LAPACK's Householder on the tall, six-column matrices here.
+The QR is Cholesky QR applied twice (CholeskyQR2: Yamamoto, Nakatsukasa, Yanagisawa and
+Fukaya, "Roundoff error analysis of the CholeskyQR2 algorithm", ETNA 44, 2015), which gives an
+orthogonal factor and a backward stable R like Householder QR whenever the condition number
+is below about 1/sqrt(eps), but runs as a few matrix products: several times faster than
+LAPACK's Householder on the tall, six-column matrices here. Above that bound (data that
+cannot determine the parameters anyway) the Cholesky factorisation breaks down, which is
+detected and answered with an eigen-decomposition that names the undetermined directions.
 `qr="householder"` selects `jnp.linalg.qr` instead.
 """
 
@@ -48,10 +50,8 @@ def thin_qr(M: Float[Array, "rows k"], method: str = "cholesky") -> tuple[Array,
     Returns (Q, R, ok); ok is False when M is numerically rank deficient and the Cholesky
     refinement broke down (then R is the shifted first pass and must not be trusted).
 
-    `method="cholesky"`: shifted Cholesky QR, then two Cholesky QR passes (sCholeskyQR3).
-    The shift makes the first Cholesky factorisation succeed whatever the conditioning; each
-    pass multiplies by the inverse of a small triangular factor (k x k) and re-orthogonalises.
-    When M is numerically rank deficient (a column of zeros, say) the refinement cannot run.
+    `method="cholesky"`: Cholesky QR applied twice (CholeskyQR2): each pass factors the small
+    Gram matrix and multiplies by the inverse of its triangular factor (k x k).
     `method="householder"`: LAPACK's Householder QR (`jnp.linalg.qr`).
     """
     if method == "householder":
@@ -61,17 +61,19 @@ def thin_qr(M: Float[Array, "rows k"], method: str = "cholesky") -> tuple[Array,
         raise ValueError(f"`qr` must be 'cholesky' or 'householder', got {method!r}.")
     n, k = M.shape
     eye = jnp.eye(k, dtype=M.dtype)
-    G = M.T @ M
-    shift = 11.0 * (n * k + k * (k + 1)) * jnp.finfo(M.dtype).eps * jnp.trace(G)
-    R1 = _upper_cholesky(G + shift * eye)
+    # Cholesky QR twice (CholeskyQR2): orthogonal to working precision whenever the first
+    # Cholesky factorisation succeeds, i.e. for condition numbers below ~1/sqrt(eps) (~7e7),
+    # far beyond what the column-scaled regressor of a usable experiment has (tens to
+    # thousands). Beyond that the factorisation breaks down, `ok` turns False and the caller
+    # falls back to an eigen-decomposition that reports the rank deficiency.
+    R1 = _upper_cholesky(M.T @ M)
     Q1 = M @ solve_triangular(R1, eye, lower=False)
-    Q, R = Q1, R1
-    for _ in range(2):
-        Ri = _upper_cholesky(Q.T @ Q)
-        Q = Q @ solve_triangular(Ri, eye, lower=False)
-        R = Ri @ R
-    ok = jnp.all(jnp.isfinite(R))
-    return jnp.where(ok, Q, Q1), jnp.where(ok, R, R1), ok
+    R2 = _upper_cholesky(Q1.T @ Q1)
+    Q = Q1 @ solve_triangular(R2, eye, lower=False)
+    R = R2 @ R1
+    ok = jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(Q))
+    safe_r = jnp.where(jnp.isfinite(R), R, 0.0)
+    return jnp.where(ok, Q, 0.0), jnp.where(ok, safe_r, 0.0), ok
 
 
 def solve_lstsq(
