@@ -1,0 +1,81 @@
+"""Render the README's benchmark tables (Markdown) from the JSON lines the scripts wrote.
+
+    python benchmarks/table.py fits benchmarks/results/bench_fits_full.jsonl
+    python benchmarks/table.py energy benchmarks/results/bench_energy.jsonl
+    python benchmarks/table.py diagnose benchmarks/results/diagnose_quick.jsonl
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def rows(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def fits(path):
+    print("| data | method | worst rel. error | held-out 0.2 s fit % (arm, pend.) | "
+          "steady s | compile s | converged |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows(path):
+        if "method" not in r:
+            continue
+        fit = r.get("heldout_kstep_fit_percent") or ["", ""]
+        print(f"| {r['data']} | {r['method']} | {r['worst_rel_error']:.2g} | "
+              f"{fit[0]}, {fit[1]} | {r['steady_s']:.3g} | {r.get('compile_s', 0):.3g} | "
+              f"{'' if 'converged' not in r else ('yes' if r['converged'] else 'no')} |")
+
+
+def energy(path):
+    print("| batch B x 10,000 samples | rows every | JAX steady s | compile s | NumPy loop s | "
+          "speed-up | JAX worst rel. err | NumPy (seed) worst rel. err |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows(path):
+        if r.get("summary"):
+            print(f"\nMeasured {r['date']} on {r['machine']}, JAX {r['jax']}.")
+            continue
+        print(f"| {r['batch']} | {r['stride']} | {r['jax_steady_s']:.3g} | "
+              f"{r['jax_compile_s']:.2g} | {r['numpy_loop_s']:.3g} | "
+              f"{r['speedup_vs_numpy']:.1f}x | {r['jax_worst_rel_err']:.1e} | "
+              f"{r['numpy_worst_rel_err']:.1e} |")
+
+
+def diagnose(path):
+    data = rows(path)
+    summary = next((r for r in data if r.get("summary")), None)
+    runs = [r for r in data if not r.get("summary")]
+    fp = [r for r in runs if r["effect"] is None]
+    print(f"Nothing withheld: {sum(r['correct'] for r in fp)} of {len(fp)} verdicts empty "
+          f"({', '.join(sorted({r['input'] for r in fp}))} inputs).\n")
+    scales = sorted({r["scale"] for r in runs if r["effect"]})
+    print("| effect | reference magnitude | " + " | ".join(
+        f"detected at {s:g}x" for s in scales) + " | smallest detected in 80 % |")
+    print("|---|---|" + "---|" * len(scales) + "---|")
+    from withheld import REFERENCE_MAGNITUDE
+
+    for effect in REFERENCE_MAGNITUDE:
+        rs = [r for r in runs if r["effect"] == effect]
+        if not rs:
+            continue
+        cells, first = [], None
+        for s in scales:
+            sel = [r for r in rs if r["scale"] == s]
+            ok = sum(r["correct"] for r in sel)
+            cells.append(f"{ok}/{len(sel)}")
+            if first is None and sel and ok / len(sel) >= 0.8:
+                first = s
+        mag = REFERENCE_MAGNITUDE[effect]
+        print(f"| {effect} | {mag[0]:g} | " + " | ".join(cells) + " | "
+              + (f"{first * mag[0]:g}" if first is not None else "not reached") + " |")
+    secs = sorted(r["seconds"] for r in runs)
+    print(f"\nRun time per diagnosis (10 s, 1 kHz): median {secs[len(secs) // 2]:.0f} s, "
+          f"max {secs[-1]:.0f} s" + (f"; measured {summary['date']} on {summary['machine']}."
+                                     if summary else "."))
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, __file__.rsplit("/", 1)[0])
+    {"fits": fits, "energy": energy, "diagnose": diagnose}[sys.argv[1]](sys.argv[2])
