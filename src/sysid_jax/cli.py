@@ -548,6 +548,23 @@ def _cmd_record(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------- validate
 
 
+def _add_reading_options(p, velocity: bool) -> None:
+    """The file-reading flags of `fit`, for the commands that read trajectories after it."""
+    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
+                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
+                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
+                     ("--hold", {"choices": ("zoh", "continuous")}),
+                     ("--columns", {"type": _columns, "metavar": "ROLE=COL,..."}),
+                     ("--counts-per-rev", {"type": int, "metavar": "N"})):
+        p.add_argument(flag, default=None, help="as for `fit`", **kw)
+    p.add_argument("--degrees", action="store_true", help="as for `fit`")
+    if velocity:
+        p.add_argument("--velocity", default=None, choices=VELOCITY_METHODS,
+                       help="as for `fit`")
+    else:  # angles only: the file's velocities are never read
+        p.add_argument("--velocity", default=None, help=argparse.SUPPRESS)
+
+
 def _add_validate(subparsers) -> None:
     p = subparsers.add_parser(
         "validate",
@@ -567,15 +584,7 @@ def _add_validate(subparsers) -> None:
     p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
     p.add_argument("--residuals", choices=("prediction", "simulation"), default="prediction",
                    help="residuals the tests use (default: the k-step prediction errors)")
-    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
-                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
-                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
-                     ("--hold", {"choices": ("zoh", "continuous")}),
-                     ("--columns", {"type": _columns, "metavar": "ROLE=COL,..."}),
-                     ("--counts-per-rev", {"type": int, "metavar": "N"}),
-                     ("--velocity", {"choices": VELOCITY_METHODS})):
-        p.add_argument(flag, default=None, help="as for `fit`", **kw)
-    p.add_argument("--degrees", action="store_true", help="as for `fit`")
+    _add_reading_options(p, velocity=True)
     p.set_defaults(func=_cmd_validate)
 
 
@@ -636,15 +645,7 @@ def _add_diagnose(subparsers) -> None:
     p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
     p.add_argument("--holdout", type=float, default=1 / 3,
                    help="fraction held out in time for a single experiment")
-    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
-                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
-                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
-                     ("--hold", {"choices": ("zoh", "continuous")}),
-                     ("--columns", {"type": _columns, "metavar": "ROLE=COL,..."}),
-                     ("--counts-per-rev", {"type": int, "metavar": "N"})):
-        p.add_argument(flag, default=None, help="as for `fit`", **kw)
-    p.add_argument("--degrees", action="store_true", help="as for `fit`")
-    p.add_argument("--velocity", default=None, help=argparse.SUPPRESS)
+    _add_reading_options(p, velocity=False)
     p.set_defaults(func=_cmd_diagnose)
 
 
