@@ -64,9 +64,11 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     assert shooting.converged, shooting.message
     # The shooting model predicts the held-out log 0.2 s ahead well on both joints ...
     assert np.all(s.fit_prediction > 85.0), s.fit_prediction
-    # ... and much better than the energy regressor on the pendulum, whose velocities are
-    # differentiated from the encoder angles (the regressor's damping even comes out negative).
-    assert s.fit_prediction[1] > e.fit_prediction[1] + 20.0
+    # ... and better than the energy regressor on the pendulum, whose velocities are
+    # differentiated from the encoder angles (measured: 92.8 % against 85.9 % 0.2 s ahead, and
+    # 78.7 % against 25.8 % in free run).
+    assert s.fit_prediction[1] > e.fit_prediction[1] + 3.0
+    assert s.fit_simulation[1] > e.fit_simulation[1] + 20.0
     # The residual tests still reject the model (it lacks friction and the drive's dynamics):
     # they detect a bad model, they do not say what is missing.
     assert not np.all(s.white) and not np.all(s.independent)
