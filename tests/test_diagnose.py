@@ -79,6 +79,7 @@ def test_nothing_withheld_gives_empty_verdict(tmp_path):
     for key in ("verdict", "effects", "where", "nominal"):
         assert key in report
     assert len(report["nominal"]["theta"]) == 6
+    assert set(report["nominal"]["free_run_fit_percent"]) == {"arm", "pendulum"}
     assert {e["name"] for e in report["effects"]} == set(EFFECTS)
     for e in report["effects"]:
         assert {"name", "gap_before", "gap_after", "reduction", "params", "evidence"} <= set(e)

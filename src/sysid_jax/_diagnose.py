@@ -65,7 +65,8 @@ class Diagnosis(eqx.Module):
     - `groups`: lists of effects the data cannot tell apart.
     - `where`: the localisation report (`sysid_jax._where.locate`).
     - `nominal`, `final`: the nominal and the final model (`theta`, delay, effect parameters,
-      held-out gap, free-run fit %).
+      held-out gap as k-step NRMSE per joint, free-run fit % per joint from the state fitted
+      to the first `observe` seconds of each held-out experiment).
     - `conclusion`: the verdict in a sentence, with its uncertainty.
     - `split`, `settings`, `seconds`.
     """
@@ -353,8 +354,26 @@ def diagnose(
     e_all = kstep_errors(_theta(nominal), all_windows, effects=effects, zoh=zoh)
     where = locate(e_all, all_windows)
 
+    def free_run_fit(fit) -> dict:
+        """MATLAB-compare fit % of a free run over each held-out experiment, from the state
+        fitted to its first `observe` seconds (pooled over experiments, per joint)."""
+        from ._predict import predict
+        from ._validate import fit_percent
+
+        ys, yh = [], []
+        for tr in held:
+            n_obs = windows.observe
+            length = tr.n_samples
+            whole = cut_windows([tr], horizon=(length - n_obs - 2) * dt, observe=observe,
+                                step=length * dt, margin=margin)
+            pred = predict(_theta(fit), whole, effects=effects, zoh=zoh)[0]
+            ys.append(whole.q[0, n_obs + 1:])
+            yh.append(pred[n_obs + 1:])
+        return dict(zip(JOINTS, map(float, fit_percent(np.concatenate(ys), np.concatenate(yh)))))
+
     def model_summary(fit, err) -> dict:
         return {
+            "free_run_fit_percent": free_run_fit(fit),
             "theta": list(map(float, np.asarray(fit.theta))),
             "delay": float(fit.delay),
             "effect_params": {n: float(v) for n, v in zip(fit.names[7:],
