@@ -25,8 +25,9 @@ Procedure (`diagnose`):
    in-sample likelihood ratio, whose chi-square calibration fails for serially correlated
    quantisation residuals.
 6. **Groups.** Effects that pass but whose held-out errors are not significantly worse than the
-   best one's (paired test, z < `group_z`) are reported with it as a group the data cannot tell
-   apart, not as a confident single answer.
+   best one's (paired test, z < `group_z`, or less than 5 % worse) are reported with it as a
+   group the data cannot tell apart, not as a confident single answer. Within a group the
+   effect with the fewest parameters is the one selected (parsimony).
 7. **Forward selection.** The best effect joins the model; the next best few (`retry`) are
    tried again on top, until no further one passes (at most `max_effects`).
 8. **Where.** The nominal model's k-step errors on all the data (`sysid_jax._where`), by
@@ -315,15 +316,27 @@ def diagnose(
         passing = [row for row in rows if row["evidence"]["passes"]]
         best = passing[0] if passing else None
         if best is not None:
-            group = [best["name"]]
+            top = best
+            group = [top]
             for other in passing[1:]:
-                z_bo = _hac_z(np.log(other["_m"] / best["_m"]))
+                z_bo = _hac_z(np.log(other["_m"] / top["_m"]))
+                worse = float(other["_m"].sum() / top["_m"].sum() - 1.0)
                 other["evidence"]["z_vs_best"] = z_bo
-                if z_bo < group_z:
-                    group.append(other["name"])
-            best["group"] = group
-            if len(group) > 1:
-                groups.append(group)
+                other["evidence"]["mse_vs_best"] = worse
+                # Not significantly worse, or worse by a practically nil margin (a consistent
+                # but microscopic difference is "significant" over many windows).
+                if z_bo < group_z or worse < 0.05:
+                    group.append(other)
+            # Within a group the data cannot tell apart, the simplest effect (fewest
+            # parameters) is the answer: an arm spring's constant term is an input offset, so
+            # the spring always fits an offset at least as well, with one parameter more.
+            n_par = {c.name: max(len(_active_names(c)), 1) for c in cands}
+            best = min(group, key=lambda r: (n_par[r["name"]], -r["reduction"]))
+            names_in = [best["name"]] + [r["name"] for r in group if r is not best]
+            for r in group:
+                r["group"] = names_in
+            if len(names_in) > 1:
+                groups.append(names_in)
         rounds.append([{k: v for k, v in row.items() if not k.startswith("_")} for row in rows])
         if best is None:
             break
