@@ -45,6 +45,7 @@ import numpy as np
 from scipy.stats import norm
 
 from ._effects import COULOMB_EPS, EFFECTS, Effect, get_effect
+from ._model import PARAM_NAMES
 from ._predict import Windows, cut_windows, kstep_errors, nrmse
 from ._shooting import fit_shooting
 from ._trajectory import Trajectory
@@ -144,6 +145,12 @@ def _noise_floor(theta, held, windows: Windows, effects, zoh, horizon, observe, 
         synthetic.append(Trajectory(t, qs, v, hold=tr.hold))
     w = cut_windows(synthetic, horizon=horizon, observe=observe, margin=margin)
     return float(np.mean(kstep_errors(theta, w, effects=effects, zoh=zoh) ** 2))
+
+
+def _shift(fit, reference) -> dict:
+    """Relative change of each of the six parameters from `reference` to `fit`."""
+    return {n: float(a / b - 1) for n, a, b in
+            zip(PARAM_NAMES, np.asarray(fit.theta), np.asarray(reference.theta))}
 
 
 def _hac_z(d: np.ndarray, lags: int = 4) -> float:
@@ -285,7 +292,6 @@ def diagnose(
             pz = max((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
             passes = bool(fit.converged and z > z_crit and mse_reduction >= min_reduction
                           and pz >= min_param_z)
-            base_theta = np.asarray(base_fit.theta)
             rows.append({
                 "name": eff.name,
                 "description": eff.description,
@@ -296,10 +302,7 @@ def diagnose(
                 "evidence": {"z": z, "z_critical": z_crit, "p_value": float(norm.sf(z)),
                              "mse_reduction": float(mse_reduction), "param_z": float(pz),
                              "converged": bool(fit.converged), "passes": passes},
-                "parameter_shift": {
-                    n: float(a / b - 1) for n, a, b in zip(
-                        ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment",
-                         "arm_damping", "pendulum_damping"), np.asarray(fit.theta), base_theta)},
+                "parameter_shift": _shift(fit, base_fit),
                 "_fit": fit, "_err": err, "_m": m,
             })
         return sorted(rows, key=lambda r: (-r["reduction"], -r["evidence"]["mse_reduction"]))
@@ -399,10 +402,7 @@ def diagnose(
 
     nominal_out = model_summary(nominal, e_nom)
     final_out = model_summary(base_fit, base_err)
-    final_out["parameter_shift_from_nominal"] = {
-        n: float(a / b - 1) for n, a, b in zip(
-            ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
-             "pendulum_damping"), np.asarray(base_fit.theta), np.asarray(nominal.theta))}
+    final_out["parameter_shift_from_nominal"] = _shift(base_fit, nominal)
     final_out["reduction"] = gap_reduction(m_nom, float(np.mean(base_err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(base_err**2) / m_nom)
     nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(floor))
