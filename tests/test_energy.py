@@ -113,6 +113,79 @@ def test_row_stride():
         sj.fit_energy(traj, stride=0)
 
 
+def _random_problem(rng, batch=3, rows=400, cond=1e2):
+    """Column-major least-squares problems with a chosen condition number and a mean offset."""
+    M = []
+    for _ in range(batch):
+        U, _ = np.linalg.qr(rng.standard_normal((rows, 6)))
+        V, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+        X = (U * np.geomspace(1.0, 1.0 / cond, 6)) @ V.T * np.geomspace(1e-3, 1e2, 6) + 5.0
+        y = X @ rng.standard_normal(6) + 1e-3 * rng.standard_normal(rows)
+        M.append(np.vstack([X.T, y]))
+    w = np.ones((batch, rows))
+    w[:, -7:] = 0.0  # padding rows
+    return np.array(M), w
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_gram_solver_matches_qr(joint):
+    # The fast path (Gram matrix, Cholesky, one refinement step) against the CholeskyQR2 path
+    # on the same centred problems. At condition number 1e3 unrefined normal equations would
+    # lose ~eps * cond^2 ~ 1e-10 relative; refined, both agree to ~1e-12.
+    from sysid_jax._lstsq import solve_lstsq, solve_normal
+
+    M, w = _random_problem(np.random.default_rng(0), cond=1e3)
+    fast, ok = solve_normal(M, w, joint=joint, center=True)
+    assert np.all(np.asarray(ok))
+    mu = (M * w[:, None]).sum(-1, keepdims=True) / w.sum(-1)[:, None, None]
+    Mc = M - mu
+    A, d = np.swapaxes(Mc[:, :6], 1, 2), Mc[:, 6]
+    if joint:
+        qr = solve_lstsq(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
+    else:
+        qr = jax.vmap(solve_lstsq)(A, d, w)
+    np.testing.assert_allclose(np.asarray(fast.theta), np.asarray(qr.theta), rtol=1e-10)
+    for field in ("residual_rms", "condition_number", "singular_values", "n_rows"):
+        np.testing.assert_allclose(np.asarray(getattr(fast, field)),
+                                   np.asarray(getattr(qr, field)), rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(fast.covariance), np.asarray(qr.covariance),
+                               rtol=1e-6, atol=1e-12 * np.abs(np.asarray(qr.covariance)).max())
+
+
+def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
+    # Above `fast_condition` the fast path says so; fit_energy then re-solves those experiments
+    # with the QR, so the reported condition number is the QR's, not the Gram's.
+    from sysid_jax._lstsq import solve_lstsq, solve_normal
+
+    M, w = _random_problem(np.random.default_rng(1), cond=1e5)
+    _, ok = solve_normal(M, w, center=True)
+    assert not np.any(np.asarray(ok))
+    # An experiment whose pendulum turns with the arm (q2d = q1d up to 1e-4) has two nearly
+    # equal damping columns (condition number ~5e4). Batched with a good experiment, it must be
+    # re-solved by the QR alone, leaving the good one's fast answer untouched.
+    from scipy.integrate import cumulative_trapezoid
+
+    params, good = reference_rig(seconds=2.0)
+    t, qd = np.asarray(good.t), np.array(good.qd)
+    w2 = qd[:, 0] * (1 + 1e-4 * np.sin(2 * np.pi * 0.7 * t))
+    q = np.column_stack([np.asarray(good.q[:, 0]), np.pi + cumulative_trapezoid(w2, t, initial=0)])
+    weak = sj.Trajectory(good.t, q, good.v, qd=np.column_stack([qd[:, 0], w2]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sj.IllConditionedWarning)
+        both = sj.fit_energy([good, weak], joint=False)
+        alone = sj.fit_energy(weak)
+    cond = np.asarray(both.solution.condition_number)
+    assert 1e4 < cond[1] < 1e6 and cond[0] < 1e2
+    A, d, w = sj.energy_rows(weak)
+    qr = solve_lstsq(A, d, w)
+    np.testing.assert_allclose(cond[1], float(qr.condition_number), rtol=1e-10)
+    # Same QR on a batch and alone: different rounding, forward error ~cond * eps ~ 1e-11.
+    np.testing.assert_allclose(np.asarray(both.theta)[1], np.asarray(alone.theta), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(alone.theta), np.asarray(qr.theta), rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(both.theta)[0], np.asarray(sj.fit_energy(good).theta),
+                               rtol=1e-12)
+
+
 SHARD_SCRIPT = r"""
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)

@@ -21,14 +21,101 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
-from ._lstsq import LstsqSolution, check_identifiable, solve_lstsq
+from ._lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
 from ._model import PARAM_NAMES, FurutaParams, energy_basis
 from ._quadrature import Rule, interval_integrals
 from ._trajectory import Trajectory, stack
 
 Rows = Literal["cumulative", "windowed"]
+
+
+def _prefix_sum(x: Float[Array, "... n"]) -> Float[Array, "... n"]:
+    """Inclusive cumulative sum along the last axis, as two small matrix products.
+
+    The length is split into ~sqrt(n) blocks: a product with a triangular matrix of ones sums
+    within each block, a second one adds the block totals before it. On a CPU this is 1.5-2.5x
+    faster than XLA's `cumsum` (a log-depth scan) for the lengths here, and as accurate
+    (float64 sums of at most ~2 sqrt(n) terms each).
+    """
+    n = x.shape[-1]
+    b = max(int(np.ceil(np.sqrt(n))), 1)
+    m = -(-n // b)
+    pad = [(0, 0)] * (x.ndim - 1) + [(0, m * b - n)]
+    xb = jnp.pad(x, pad).reshape(x.shape[:-1] + (m, b))
+    inner = xb @ jnp.asarray(np.triu(np.ones((b, b))), x.dtype)
+    before = inner[..., -1] @ jnp.asarray(np.triu(np.ones((m, m)), 1), x.dtype)
+    return (inner + before[..., None]).reshape(x.shape[:-1] + (m * b,))[..., :n]
+
+
+def energy_columns(
+    traj: Trajectory, quadrature: Rule | None = None, stride: int = 1
+) -> tuple[Float[Array, "7 grid"], Bool[Array, " grid"]]:
+    """The energy balance from t0 to every `stride`-th sample, column by column (seed convention).
+
+    **Returns:** `C` (7, grid) with rows [the four energy basis functions at the grid sample,
+    int q1d^2, int q2d^2 and int v q1d from t0 to it], and the grid samples' validity. Row k of
+    the seed's regressor is C[:6, k] - C[:6, 0] with right-hand side C[6, k]; `energy_rows`
+    builds rows from these columns. The long axis is last, which keeps every pass over it a
+    contiguous loop.
+    """
+    if traj.qd is None:
+        raise ValueError(
+            "the energy regressor needs velocities: estimate them first "
+            "(sysid_jax.estimate_velocities) or pass `velocity=` to fit_energy."
+        )
+    if traj.batch_shape:
+        raise ValueError("`energy_rows` takes one trajectory; use jax.vmap for a batch.")
+    if stride < 1:
+        raise ValueError(f"`stride` must be a positive integer, got {stride}.")
+    tr = traj.to_seed()
+    if quadrature is None:
+        quadrature = "interval"
+    valid = tr.valid()
+    inc = interval_integrals(tr.t, tr.q, tr.qd, tr.v, tr.hold, quadrature, jnp.sum(valid))
+    inc = jnp.where(valid[None, 1:], inc, 0.0)
+    # Integrals from t0 to each grid point: sum each block of `stride` intervals, then a short
+    # cumulative sum. The trigonometric basis is only evaluated where a row needs it.
+    m = (tr.n_samples - 1) // stride
+    blocks = inc[:, : m * stride].reshape(3, m, stride).sum(axis=-1)
+    cum = jnp.concatenate([jnp.zeros((3, 1), blocks.dtype), _prefix_sum(blocks)], axis=1)
+    end = m * stride + 1
+    basis = jnp.moveaxis(energy_basis(tr.q[:end:stride], tr.qd[:end:stride]), -1, 0)
+    C = jnp.concatenate([basis, cum[1:], cum[:1]], axis=0)
+    return C, valid[:end:stride]
+
+
+def balance_columns(
+    traj: Trajectory,
+    rows: Rows = "cumulative",
+    window: int = 200,
+    quadrature: Rule | None = None,
+    stride: int = 1,
+) -> tuple[Float[Array, "6 rows"], Float[Array, " rows"], Float[Array, " rows"]]:
+    """`energy_rows` transposed: the regressor column-major (6, rows), d and weights."""
+    C, vg = energy_columns(traj, quadrature, stride)
+    if rows == "cumulative":
+        # Balances from one common reference time to every sample. The seed takes the energy
+        # at t0 from the data, so the error of the first sample's velocity estimate (the
+        # filter's least reliable, at the edge) enters every row; here the reference energy is
+        # fitted instead (rows centred on their mean, the least-squares intercept), which takes
+        # the worst error at 2048 counts/rev from 0.33 % to 0.15 % over random encoder offsets.
+        w = vg.astype(C.dtype)
+        total = jnp.maximum(jnp.sum(w), 1.0)  # an all-padding experiment has no rows
+        C = C - jnp.sum(C * w[None, :], axis=1, keepdims=True) / total
+    elif rows == "windowed":
+        if not 0 < window < traj.n_samples or window % stride:
+            raise ValueError(
+                f"`window` must be a multiple of `stride` ({stride}) between 1 and the number "
+                f"of samples - 1 ({traj.n_samples - 1}), got {window}."
+            )
+        k = window // stride
+        C = C[:, k:] - C[:, :-k]
+        w = vg[k:].astype(C.dtype)
+    else:
+        raise ValueError(f"`rows` must be 'cumulative' or 'windowed', got {rows!r}.")
+    return C[:6], C[6], w
 
 
 def energy_rows(
@@ -46,69 +133,21 @@ def energy_rows(
     - `rows`: "cumulative" (from t0, the seed's) or "windowed" (`window` samples long).
     - `quadrature`: "trapezoid" (the seed's), "cubic" or "interval" (see `sysid_jax._quadrature`);
       default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
-    - `stride`: one row every `stride` samples (the integrals still use every sample). Rows
-      `stride` apart share almost all their error when velocities come from a filter whose
-      window is longer than `stride`, so a stride up to the filter length loses little
-      information while the least-squares work shrinks by `stride`. The last
-      (time-1) % stride samples end no row. With windowed rows, `window` must be a multiple.
+    - `stride`: one row every `stride` samples (the integrals still use every sample), which
+      cuts the work after the integrals by `stride`. With exact or smooth velocities (simulated
+      data) neighbouring rows carry the same information and stride 10 loses nothing. With
+      velocities estimated from quantised angles it does: their error decorrelates within a
+      few samples, so sparser rows average less of it (on 2048 counts/rev at 1 kHz the worst
+      error is 0.1-0.2 % for strides 1-10 but 0.3-1 % for 15-50), so keep stride 1 there.
+      The last (time-1) % stride samples end no row. With windowed rows, `window` must be a
+      multiple.
 
     **Returns:** `A` (rows, 6), `d` (rows,), and `weights` (rows,): 1 for real rows, 0 for rows
     touching padding. With cumulative rows there is one row per grid sample ((time-1)//stride
-    + 1; centred, see the comment in the code), with windowed (time-1-window)//stride + 1.
+    + 1; centred, see `balance_columns`), with windowed (time-1-window)//stride + 1.
     """
-    if traj.qd is None:
-        raise ValueError(
-            "the energy regressor needs velocities: estimate them first "
-            "(sysid_jax.estimate_velocities) or pass `velocity=` to fit_energy."
-        )
-    if traj.batch_shape:
-        raise ValueError("`energy_rows` takes one trajectory; use jax.vmap for a batch.")
-    tr = traj.to_seed()
-    if quadrature is None:
-        quadrature = "interval"
-    valid = tr.valid()
-    n_valid = jnp.sum(valid)
-    inc = interval_integrals(tr.t, tr.q, tr.qd, tr.v, tr.hold, quadrature, n_valid)
-    inc = inc * valid[1:, None]
-    if stride < 1:
-        raise ValueError(f"`stride` must be a positive integer, got {stride}.")
-    grid = np.arange(0, tr.n_samples, stride)  # static: sample indices where rows end
-    # Integrals from t0 to each grid point: sum each block of `stride` intervals, then a short
-    # cumulative sum (a long cumsum is one of the slower XLA operations on a CPU).
-    m = grid.size - 1
-    blocks = inc[: m * stride].reshape(m, stride, 3).sum(axis=1)
-    cum = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(blocks, axis=0)], axis=0)
-    # Columns of the cumulative balance on the grid: [H basis, int q1d^2, int q2d^2]. The
-    # trigonometric basis is only evaluated where a row needs it.
-    basis = energy_basis(tr.q[grid], tr.qd[grid])  # (grid, 4)
-    C = jnp.concatenate([basis, cum[:, 1:]], axis=1)
-    P = cum[:, 0]
-    vg = valid[grid]
-    if rows == "cumulative":
-        # Balances from one common reference time to every sample. The seed takes the energy
-        # at t0 from the data, so the error of the first sample's velocity estimate (the
-        # filter's least reliable, at the edge) enters every row; here the reference energy is
-        # fitted instead (rows centred on their mean, the least-squares intercept), which takes
-        # the worst error at 2048 counts/rev from 0.33 % to 0.15 % over random encoder offsets.
-        wg = vg.astype(C.dtype)
-        total = jnp.maximum(jnp.sum(wg), 1.0)  # an all-padding experiment has no rows
-        mean = lambda x: jnp.sum(x * wg.reshape((-1,) + (1,) * (x.ndim - 1)), 0) / total  # noqa: E731
-        A = C - mean(C)[None, :]
-        d = P - mean(P)
-        w = wg
-    elif rows == "windowed":
-        if not 0 < window < tr.n_samples or window % stride:
-            raise ValueError(
-                f"`window` must be a multiple of `stride` ({stride}) between 1 and the number "
-                f"of samples - 1 ({tr.n_samples - 1}), got {window}."
-            )
-        k = window // stride
-        A = C[k:] - C[:-k]
-        d = P[k:] - P[:-k]
-        w = vg[k:].astype(A.dtype)
-    else:
-        raise ValueError(f"`rows` must be 'cumulative' or 'windowed', got {rows!r}.")
-    return A, d, w
+    X, d, w = balance_columns(traj, rows, window, quadrature, stride)
+    return X.T, d, w
 
 
 class EnergyFit(eqx.Module):
@@ -150,10 +189,39 @@ class EnergyFit(eqx.Module):
 
 @eqx.filter_jit
 def _fit_batch(batch: Trajectory, rows, window, quadrature, joint, stride=1):
+    """Fast path: the Gram matrices of the column-major regressors (`solve_normal`)."""
+    if rows == "cumulative":
+        # The raw columns; centring (the fitted reference energy) happens on the Gram matrix.
+        C, w = jax.vmap(lambda tr: energy_columns(tr, quadrature, stride))(batch)
+        return solve_normal(C, w.astype(C.dtype), joint=joint, center=True)
+    X, d, w = jax.vmap(lambda tr: balance_columns(tr, rows, window, quadrature, stride))(batch)
+    return solve_normal(jnp.concatenate([X, d[:, None]], axis=1), w, joint=joint)
+
+
+@eqx.filter_jit
+def _fit_batch_qr(batch: Trajectory, rows, window, quadrature, joint, stride=1):
+    """QR path (`solve_lstsq`), for the problems the fast path declines."""
     A, d, w = jax.vmap(lambda tr: energy_rows(tr, rows, window, quadrature, stride))(batch)
     if joint:
         return solve_lstsq(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
     return jax.vmap(solve_lstsq)(A, d, w)
+
+
+def _solve_batch(batch: Trajectory, rows, window, quadrature, joint, stride) -> LstsqSolution:
+    sol, ok = _fit_batch(batch, rows, window, quadrature, joint, stride)
+    ok = np.asarray(ok)
+    if ok.all():
+        return sol
+    if joint:
+        return _fit_batch_qr(batch, rows, window, quadrature, joint, stride)
+    redo = np.flatnonzero(~ok)
+    sub = jax.tree_util.tree_map(lambda x: x[redo], batch)
+    fixed = _fit_batch_qr(sub, rows, window, quadrature, joint, stride)
+    return jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), sol, fixed)
+
+
+# One compiled call instead of six eager slices (which cost more than a batch's fit).
+_params = eqx.filter_jit(FurutaParams.from_vector)
 
 
 def _as_batch(data: Trajectory | Sequence[Trajectory]) -> Trajectory:
@@ -217,7 +285,7 @@ def fit_energy(
     # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
     # velocities are integrated with the four-point rule instead.
     quad = quadrature or ("cubic" if estimated else "interval")
-    sol = _fit_batch(batch, rows, window, quad, joint, stride)
+    sol = _solve_batch(batch, rows, window, quad, joint, stride)
     if not joint:
         real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
         if not real.all():
@@ -228,7 +296,7 @@ def fit_energy(
         max_condition=max_condition,
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
-    return EnergyFit(FurutaParams.from_vector(sol.theta), sol, rows, quad, joint)
+    return EnergyFit(_params(sol.theta), sol, rows, quad, joint)
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:

@@ -13,6 +13,14 @@ LAPACK's Householder on the tall, six-column matrices here. Above that bound (da
 cannot determine the parameters anyway) the Cholesky factorisation breaks down, which is
 detected and answered with an eigen-decomposition that names the undetermined directions.
 `qr="householder"` selects `jnp.linalg.qr` instead.
+
+`solve_normal` is the fast path for the energy fit's batches: it never forms the tall matrix's
+QR factors, only the small Gram matrix of the (column-major) regressor, solved by Cholesky and
+one step of iterative refinement with the true residual. Its rounding error is of order
+eps * cond^2 before refinement and (eps * cond^2)^2 after, i.e. as accurate as the QR for
+condition numbers up to `fast_condition` (1e4: eps * cond^2 ~ 2e-8, refined to ~1e-16); it
+reports `ok = False` above that (or when a column vanishes), and the caller re-solves those
+problems with `solve_lstsq`.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import warnings
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
+from jax.scipy.linalg import cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
 from ._model import PARAM_NAMES
@@ -123,6 +131,91 @@ def solve_lstsq(
         right_vectors=Vt,
         n_rows=n_rows.astype(A.dtype),
     )
+
+
+def solve_normal(
+    M: Float[Array, "*batch k rows"],
+    w: Float[Array, "*batch rows"],
+    *,
+    joint: bool = False,
+    center: bool = False,
+    fast_condition: float = 1e4,
+) -> tuple[LstsqSolution, Array]:
+    """The problem of `solve_lstsq` from the Gram matrix of its column-major regressor.
+
+    `M` stacks the regressor's p = k - 1 columns as rows and the right-hand side as its last
+    row. Minimises sum_i w_i (y_i - theta . X[:, i])^2 (w is 0 or 1: row in or out) for each
+    batch element, or one problem over all of them when `joint`. With `center`, each batch
+    element's rows are centred on their (weighted) mean first, i.e. each gets a free
+    intercept, which is done on the small Gram matrix (after a shift by the first row, see
+    the code) rather than by another pass over the data.
+
+    Each pass over the rows is a single reduction (the Gram matrix; then the residual and its
+    projection for the refinement), so a batch of long experiments costs two streaming passes
+    instead of a QR's several. Returns the solution and `ok`: False where the condition number
+    exceeds `fast_condition`, a column vanishes or the factorisation failed; re-solve those
+    with `solve_lstsq` (see the module docstring for the error bound).
+    """
+    p = M.shape[-2] - 1
+    if center:
+        # Centring on the Gram matrix (G - s mu^T) cancels (|mean| / spread)^2 digits; shifting
+        # by the first row first (a constant, which the centring removes anyway) keeps the
+        # values of the order of their spread.
+        M = M - M[..., :, :1]
+    Mw = M * w[..., None, :]
+    G = jnp.einsum("...ir,...jr->...ij", Mw, M)
+    n_rows = jnp.sum(w, axis=-1)
+    if center:
+        s = jnp.sum(Mw, axis=-1)
+        mu = s / jnp.maximum(n_rows, 1.0)[..., None]
+        G = G - s[..., :, None] * mu[..., None, :]
+    else:
+        mu = jnp.zeros(M.shape[:-1], M.dtype)
+    axes = tuple(range(M.ndim - 2))
+    Gj = G.sum(axes) if joint else G
+    n_tot = n_rows.sum(axes) if joint else n_rows
+    scale = jnp.sqrt(jnp.clip(jnp.diagonal(Gj[..., :p, :p], axis1=-2, axis2=-1), 0.0, None))
+    negligible = scale <= jnp.finfo(M.dtype).eps * M.shape[-1] * jnp.max(scale, -1, keepdims=True)
+    safe = jnp.where(negligible, 1.0, scale)
+    Gs = Gj[..., :p, :p] / (safe[..., :, None] * safe[..., None, :])
+    L = jnp.linalg.cholesky(Gs)
+    solve = jnp.vectorize(lambda L, r: cho_solve((L, True), r), signature="(p,p),(p)->(p)")
+    x = solve(L, Gj[..., :p, p] / safe)
+
+    # The true residual, from the data: r = y - theta . X (centred), and X^T r, in one pass.
+    theta0 = x / safe
+    coef = jnp.concatenate([-theta0, jnp.ones(theta0.shape[:-1] + (1,), M.dtype)], axis=-1)
+    if joint:
+        coef = jnp.broadcast_to(coef, M.shape[:-1])
+    offset = jnp.sum(coef * mu, axis=-1)
+    r = (jnp.sum(coef[..., :, None] * M, axis=-2) - offset[..., None]) * w
+    Mr = jnp.einsum("...ir,...r->...i", M, r) - mu * jnp.sum(r, -1, keepdims=True)
+    if joint:
+        Mr = Mr.sum(axes)
+    # One refinement step with the true residual. `resid2` (y.r at the unrefined solution)
+    # differs from the refined one's in the second order of a step of size eps * cond^2.
+    x = x + solve(L, Mr[..., :p] / safe)
+    resid2 = Mr[..., p] + jnp.sum(theta0 * Mr[..., :p], -1)
+    evals, evecs = jnp.linalg.eigh(Gs)
+    S = jnp.sqrt(jnp.clip(evals[..., ::-1], 0.0, None))
+    Vt = jnp.swapaxes(evecs[..., ::-1], -1, -2)
+    cond = S[..., 0] / jnp.where(S[..., -1] > 0, S[..., -1], jnp.nan)
+    ok = (jnp.all(jnp.isfinite(L), (-2, -1)) & jnp.all(jnp.isfinite(x), -1)
+          & ~jnp.any(negligible, -1) & (cond < fast_condition))
+    Sinv2 = 1.0 / jnp.where(S > 0, S, 1.0) ** 2
+    dof = jnp.maximum(n_tot - p, 1)
+    cov_x = jnp.einsum("...ki,...k,...kj->...ij", Vt, Sinv2, Vt)
+    cov = (resid2 / dof)[..., None, None] * cov_x / (safe[..., :, None] * safe[..., None, :])
+    sol = LstsqSolution(
+        theta=x / safe,
+        covariance=cov,
+        residual_rms=jnp.sqrt(jnp.clip(resid2, 0.0, None) / jnp.maximum(n_tot, 1)),
+        condition_number=jnp.where(ok, cond, jnp.inf),
+        singular_values=S,
+        right_vectors=Vt,
+        n_rows=n_tot.astype(M.dtype),
+    )
+    return sol, ok
 
 
 class IdentifiabilityError(ValueError):

@@ -125,12 +125,15 @@ def energy_basis(
     """
     q = jnp.asarray(q)
     qd = jnp.asarray(qd)
-    s = jnp.sin(q[..., 1])
     c = jnp.cos(q[..., 1])
+    # sin^2 as 1 - cos^2: one transcendental per sample instead of two (they dominate the
+    # energy regressor's cost on a CPU); the absolute error stays ~eps, which is what the
+    # regressor column (s^2 q1d^2) sees.
+    s2 = 1.0 - c * c
     w1 = qd[..., 0]
     w2 = qd[..., 1]
     return jnp.stack(
-        [0.5 * w1**2, 0.5 * (s**2 * w1**2 + w2**2), c * w1 * w2, G * c],
+        [0.5 * w1**2, 0.5 * (s2 * w1**2 + w2**2), c * w1 * w2, G * c],
         axis=-1,
     )
 

@@ -59,33 +59,38 @@ def interval_integrals(
     hold: str,
     rule: Rule,
     n_valid=None,
-) -> Float[Array, "time-1 3"]:
-    """Per-interval integrals of (v q1d, q1d^2, q2d^2); `n_valid` as in `cubic_weights`."""
+) -> Float[Array, "3 time-1"]:
+    """Per-interval integrals of (v q1d, q1d^2, q2d^2), one row each (columns are intervals:
+    the long axis stays contiguous, which keeps XLA's loops over it fast); `n_valid` as in
+    `cubic_weights`."""
     h = jnp.diff(t)
     if rule == "trapezoid":
-        f = jnp.stack([v * qd[:, 0], qd[:, 0] ** 2, qd[:, 1] ** 2], axis=1)
+        f = jnp.stack([v * qd[:, 0], qd[:, 0] ** 2, qd[:, 1] ** 2])
         # The seed integrated the held voltage with the trapezoid too; kept faithfully.
-        return 0.5 * h[:, None] * (f[1:] + f[:-1])
+        return 0.5 * h[None, :] * (f[:, 1:] + f[:, :-1])
     if rule == "cubic":
         idx, w = cubic_weights(t, n_valid)
-        f = jnp.stack([v * qd[:, 0], qd[:, 0] ** 2, qd[:, 1] ** 2], axis=1)
-        out = jnp.einsum("kj,kjc->kc", w, f[idx])
+        f = jnp.stack([v * qd[:, 0], qd[:, 0] ** 2, qd[:, 1] ** 2])
+        out = jnp.einsum("kj,ckj->ck", w, f[:, idx])
         if hold == "zoh":
-            out = out.at[:, 0].set(v[:-1] * jnp.diff(q[:, 0]))
+            out = out.at[0].set(v[:-1] * jnp.diff(q[:, 0]))
         return out
     if rule == "interval":
-        a = qd[:-1]
-        b = qd[1:]
-        mean = jnp.diff(q, axis=0) / h[:, None]
-        c = 6.0 * (mean - 0.5 * (a + b))
-        sq = h[:, None] * ((a * a + a * b + b * b) / 3.0 + c * (a + b) / 6.0 + c * c / 30.0)
+        def quadratic(angle, rate):
+            # End velocities a, b and the curvature term c of the quadratic whose integral
+            # over the interval is the measured angle change.
+            a, b = rate[:-1], rate[1:]
+            c = 6.0 * (jnp.diff(angle) / h - 0.5 * (a + b))
+            return a, b, c, h * ((a * a + a * b + b * b) / 3.0 + c * (a + b) / 6.0 + c * c / 30.0)
+
+        a1, b1, c1, sq1 = quadratic(q[:, 0], qd[:, 0])
+        *_, sq2 = quadratic(q[:, 1], qd[:, 1])
         if hold == "zoh":
             power = v[:-1] * jnp.diff(q[:, 0])
         else:
-            a1, b1, c1 = a[:, 0], b[:, 0], c[:, 0]
             power = h * (
                 v[:-1] * (a1 / 3.0 + b1 / 6.0 + c1 / 12.0)
                 + v[1:] * (a1 / 6.0 + b1 / 3.0 + c1 / 12.0)
             )
-        return jnp.stack([power, sq[:, 0], sq[:, 1]], axis=1)
+        return jnp.stack([power, sq1, sq2])
     raise ValueError(f"`quadrature` must be 'trapezoid', 'cubic' or 'interval', got {rule!r}.")
