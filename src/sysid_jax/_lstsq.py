@@ -1,9 +1,12 @@
 """Closed-form weighted least squares, solved stably, with identifiability diagnostics.
 
-Columns are scaled to unit norm (the six regressor columns differ by orders of magnitude), the
-scaled matrix is QR-factorised, and the small triangular factor is inverted through
-its SVD, so that a rank-deficient problem returns the minimum-norm solution and its singular
-values instead of infinities. No normal equations, no explicit inverse of A^T A.
+Two solvers for one problem. `solve_lstsq` (the reference): columns are scaled to unit norm
+(the six regressor columns differ by orders of magnitude), the scaled matrix is
+QR-factorised, and the small triangular factor is inverted through its SVD, so that a
+rank-deficient problem returns the minimum-norm solution and its singular values instead of
+infinities; no explicit inverse of A^T A. `solve_normal` (the energy fit's fast path, below)
+works from the Gram matrix with iterative refinement and hands anything it cannot solve to
+QR accuracy back to `solve_lstsq`.
 
 The QR is Cholesky QR applied twice (CholeskyQR2: Yamamoto, Nakatsukasa, Yanagisawa and
 Fukaya, "Roundoff error analysis of the CholeskyQR2 algorithm", ETNA 44, 2015), which gives an
