@@ -155,12 +155,14 @@ def test_energy_bootstrap_removes_the_velocity_filter_bias():
     true = np.asarray(params.to_vector())
     assert quantisation_step(np.asarray(data.q)) == pytest.approx(QSTEP, rel=1e-9)
     assert quantisation_step(np.asarray(traj.q)) == 0.0  # exact angles: no grid
-    boot = energy_bootstrap(data, n=8, seed=0)
-    assert boot.replicates.shape == (8, 6) and boot.step == pytest.approx(QSTEP, rel=1e-9)
-    # Savitzky-Golay on quantised angles biases arm inertia and coupling low (by ~2 sigma
-    # here); the bootstrap's bias estimate removes most of it.
+    boot = energy_bootstrap(data, n=20, seed=0)
+    assert boot.replicates.shape == (20, 6) and boot.step == pytest.approx(QSTEP, rel=1e-9)
+    # Savitzky-Golay on quantised angles biases arm inertia and coupling low; the bootstrap
+    # detects it (a bias over twice the uncertainty of its estimate, std / sqrt(n)). Whether
+    # removing it helps is a matter of averages (one recording's own error departs from the
+    # mean bias by about one std): the 20-seed test below checks the coverage.
     for i in (0, 2):
-        assert abs(boot.theta[i] - true[i]) < 0.6 * abs(boot.theta_raw[i] - true[i])
+        assert boot.bias[i] < -2 * boot.std[i] / np.sqrt(20)
     assert np.all(np.abs(boot.theta - true) < 3 * boot.std)
     with pytest.raises(ValueError, match="at least 2"):
         energy_bootstrap(data, n=1)

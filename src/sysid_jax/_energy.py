@@ -160,6 +160,8 @@ class EnergyFit(eqx.Module):
       ignores the correlation of cumulative rows, so it is optimistic), `residual_rms`,
       `condition_number` (of the column-scaled regressor), singular values and directions.
     - `rows`, `quadrature`: how the regressor was built. `joint`: one fit over all experiments.
+    - `velocity`: where the velocities came from: "given", or the estimator and its options
+      (with the automatic choice's reason when it chose).
     """
 
     params: FurutaParams
@@ -167,6 +169,7 @@ class EnergyFit(eqx.Module):
     rows: str = eqx.field(static=True)
     quadrature: str = eqx.field(static=True)
     joint: bool = eqx.field(static=True)
+    velocity: str = eqx.field(static=True, default="given")
 
     @property
     def theta(self) -> Float[Array, "*batch 6"]:
@@ -184,6 +187,7 @@ class EnergyFit(eqx.Module):
             "rows": self.rows,
             "quadrature": self.quadrature,
             "joint": self.joint,
+            "velocity": self.velocity,
         }
 
 
@@ -238,7 +242,7 @@ def fit_energy(
     window: int = 200,
     quadrature: Rule | None = None,
     stride: int = 1,
-    velocity: str | None = "savgol",
+    velocity: str | None = "auto",
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
     max_condition: float = 1e12,
@@ -253,11 +257,10 @@ def fit_energy(
       (a batch of results, computed with `jax.vmap`).
     - `rows`, `window`, `quadrature`, `stride`: see `energy_rows`.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
-      velocities (`sysid_jax.estimate_velocities`), or "auto" to choose it by held-out
-      prediction (`sysid_jax.choose_velocity`); None to require velocities. The default stays
-      Savitzky-Golay (20 ms, order 3): on 2048 counts/rev data the automatic choice cannot yet
-      separate the good settings (their prediction errors differ by < 1 % at the quantisation
-      floor), see tests/test_signals.py.
+      velocities (`sysid_jax.estimate_velocities`); "auto" (the default) chooses it by held-out
+      prediction (`sysid_jax.choose_velocity`: Savitzky-Golay 20 ms unless the held-out data
+      show another candidate to predict significantly better; about 1.5 s for 10 s at 1 kHz);
+      None to require velocities. What was used is in `EnergyFit.velocity`.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
       the parameter combinations the data cannot determine.
@@ -276,7 +279,12 @@ def fit_energy(
             choice = choose_velocity(batch, fit_options=dict(rows=rows, window=window,
                                                              quadrature=quadrature))
             velocity, velocity_options = choice.method, choice.options
+            source = f"{velocity} {velocity_options} (auto: {choice.reason})"
+        else:
+            source = f"{velocity} {velocity_options}" if velocity_options else velocity
         batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
+    else:
+        source = "given"
     if batch.n_samples < 7:
         raise ValueError(
             f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
@@ -296,7 +304,7 @@ def fit_energy(
         max_condition=max_condition,
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
-    return EnergyFit(_params(sol.theta), sol, rows, quad, joint)
+    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source)
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:

@@ -255,7 +255,8 @@ def _start_vector(start, data) -> np.ndarray:
     if start is None:
         from ._energy import fit_energy
 
-        start = fit_energy(data)
+        # A start only needs to be near: the default estimator, without the automatic choice.
+        start = fit_energy(data, velocity="savgol")
     if hasattr(start, "params"):
         start = start.params
     if not isinstance(start, FurutaParams):
@@ -308,7 +309,8 @@ def fit_shooting(
     - `data`: one `Trajectory`, a batched one, or a list of experiments of one rig (fitted
       jointly: shared parameters, own segment states). Velocities are not needed; `qd`, when
       present, only initialises the segment states.
-    - `start`: starting parameters (`FurutaParams` or an `EnergyFit`); default `fit_energy(data)`.
+    - `start`: starting parameters (`FurutaParams` or an `EnergyFit`); default
+      `fit_energy(data, velocity="savgol")`.
     - `segment`: segment length [s]; None fits each experiment by single shooting.
     - `fixed`: names (from `SHOOTING_NAMES`) held at their start values.
     - `delay`, `estimate_delay`, `max_delay`: input delay [s], whether to estimate it (an extra

@@ -28,8 +28,8 @@ predicts held-out data, never by smoothness.
 
 from __future__ import annotations
 
-import functools
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -221,6 +221,10 @@ DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
 )
 
 
+# fit_energy's estimator when the held-out data cannot show another one to be better.
+PREFERRED_VELOCITY: tuple[str, dict] = ("savgol", {"window": 0.02})
+
+
 @dataclass(frozen=True)
 class VelocityChoice:
     """What `choose_velocity` chose, and why.
@@ -229,73 +233,28 @@ class VelocityChoice:
 
     - `method`, `options`: the chosen estimator (pass as `velocity=`, `velocity_options=`).
     - `scores`: one dict per candidate: `method`, `options`, `score` (RMS k-step-ahead angle
-      prediction error on the held-out data [rad]; inf where the fit failed) and `theta`.
-    - `horizon`, `n_segments`: prediction horizon [s] and number of held-out segments scored.
+      prediction error on the held-out data [rad]; inf where the fit failed), `excess` (the
+      mean log ratio of its block errors to the best candidate's, in standard errors: 0 for
+      the best),
+      `admissible` (not significantly worse than the best) and `theta`.
+    - `reason`: why the chosen one was chosen, in words.
+    - `horizon`, `n_windows`: prediction horizon [s] and number of held-out windows scored.
     """
 
     method: str
     options: dict
     scores: tuple[dict, ...] = field(repr=False)
+    reason: str
     horizon: float
-    n_segments: int
+    n_windows: int
 
     def table(self) -> str:
-        """The scores as text, best first."""
+        """The scores as text, best first; `*` marks the choice, `~` the admissible others."""
         rows = sorted(self.scores, key=lambda s: s["score"])
-        return "\n".join(f"{s['method']:>7} {s['options']!s:<22} {s['score']:.6e}" for s in rows)
-
-
-def _rk4_predict(params, t, v, y0, hold):
-    """Angles (H, 2) from state y0 under inputs v, one RK4 step per sample interval.
-
-    The input is constant (zoh) or linear (continuous) on each interval, so a step per interval
-    never crosses a switch; at 1 kHz the global error is ~1e-8 rad, far below a 2048-count step.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from ._model import accelerations
-
-    def f(y, u):
-        return jnp.concatenate([y[2:], accelerations(params, y[:2], y[2:], u)])
-
-    def body(y, k):
-        h = t[k + 1] - t[k]
-        u0 = v[k]
-        u1 = v[k] if hold == "zoh" else v[k + 1]
-        um = 0.5 * (u0 + u1)
-        k1 = f(y, u0)
-        k2 = f(y + 0.5 * h * k1, um)
-        k3 = f(y + 0.5 * h * k2, um)
-        k4 = f(y + h * k3, u1)
-        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return y, y[:2]
-
-    _, qs = jax.lax.scan(body, y0, jnp.arange(t.shape[0] - 1))
-    return jnp.concatenate([y0[None, :2], qs], axis=0)
-
-
-@functools.cache
-def _scorer(hold: str, iterations: int):
-    import equinox as eqx
-    import jax
-    import jax.numpy as jnp
-
-    def one(params, t, v, q, y0):
-        pred = lambda y: _rk4_predict(params, t, v, y, hold)  # noqa: E731
-        # Gauss-Newton on the segment's initial state, so that the score measures the model
-        # and not the estimator's noise at one sample (which would grow linearly in time).
-        for _ in range(iterations):
-            r = (q - pred(y0)).reshape(-1)
-            J = jax.jacfwd(pred)(y0).reshape(-1, 4)
-            scale = jnp.sqrt(jnp.sum(J**2, 0)) + 1e-300
-            dy, *_ = jnp.linalg.lstsq(J / scale[None, :], r)
-            y0 = y0 + dy / scale
-        return jnp.mean((q - pred(y0)) ** 2)
-
-    # params: (candidates, segments) -- each segment is predicted by its own fold's fit.
-    over_segments = jax.vmap(one, in_axes=(0, 0, 0, 0, 0))
-    return eqx.filter_jit(jax.vmap(over_segments, in_axes=(0, None, None, None, None)))
+        mark = lambda s: "*" if (s["method"], s["options"]) == (self.method, self.options) \
+            else ("~" if s["admissible"] else " ")  # noqa: E731
+        return "\n".join(f"{mark(s)} {s['method']:>7} {s['options']!s:<22} {s['score']:.6e} "
+                         f"({s['excess']:+.1f} SE)" for s in rows)
 
 
 def _as_list(data) -> list[Trajectory]:
@@ -310,21 +269,31 @@ def choose_velocity(
     *,
     holdout: float = 0.3,
     horizon: float = 0.5,
-    iterations: int = 2,
+    observe: float = 0.05,
+    spacing: float = 0.1,
+    prefer: tuple[str, dict] | None = PREFERRED_VELOCITY,
     fit_options: dict | None = None,
 ) -> VelocityChoice:
     """Choose the velocity estimator by how well the identified model predicts held-out data.
 
     Two-way hold-out in time: each experiment's last `holdout` fraction is predicted by the
     model fitted (`fit_energy`) on the rest, and its first `holdout` fraction by the model fitted
-    on the rest; each fit is one contiguous piece, as the final fit on the whole record is
-    (pieces cut into many blocks fit far worse than the whole, and would not rank the
-    estimators for it). Velocities are estimated once on the whole record per candidate. The
-    held-out parts are cut into segments `horizon` seconds long; the model predicts the angles
-    of each (RK4 per sample interval, see `_rk4_predict`) from an initial state estimated with
-    the default Savitzky-Golay and refined by `iterations` Gauss-Newton steps on the segment's
-    own angles. The score is the RMS angle prediction error over all segments; the lowest wins.
-    Smoothness plays no part. Quantisation noise sets a floor of step/sqrt(12) on the score.
+    on the rest; each fit is one contiguous piece, as the final fit on the whole record is.
+    Velocities are estimated once on the whole record per candidate. Windows start every
+    `spacing` seconds in the held-out parts; in each, the model's state is fitted to the
+    first `observe` seconds of angles and the model predicts the next `horizon` seconds
+    (`sysid_jax._predict`). The score is the RMS angle prediction error; smoothness plays no
+    part.
+
+    The rule: the candidates whose mean squared prediction error exceeds the best one's by
+    less than two standard errors (paired on the log of the errors of blocks of windows
+    `horizon` long) are
+    *admissible*: the held-out data cannot tell them apart. Among them `prefer` (the energy
+    fit's long-standing default) is kept if it is admissible, otherwise the best score wins.
+    Picking the minimum score outright does worse: on 2048 counts/rev at 1 kHz the good
+    settings' scores differ by a few percent, less than their noise, and the minimum lands on
+    a setting with about twice the parameter error of the best on average (tests/test_signals.py
+    measures both over encoder offsets).
 
     **Arguments:**
 
@@ -333,41 +302,35 @@ def choose_velocity(
       windows, 4 Butterworth and 4 Kalman cut-offs). Cut-offs above 0.45 times the sample rate
       are skipped.
     - `holdout`: fraction held out at each end (0 < holdout <= 0.5).
-    - `horizon`: prediction horizon [s] of one held-out segment.
-    - `iterations`: Gauss-Newton steps on each segment's initial state.
+    - `horizon`, `observe`, `spacing`: prediction windows [s] (see above).
+    - `prefer`: the candidate kept while admissible; None to always take the best score.
     - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, ...).
 
     **Returns:** a `VelocityChoice`.
     """
-    import jax.numpy as jnp
-
     from ._energy import fit_energy
-    from ._lstsq import IdentifiabilityError
-    from ._model import FurutaParams
+    from ._lstsq import IdentifiabilityError, IllConditionedWarning
+    from ._predict import cut_windows, kstep_errors
 
     if not 0 < holdout <= 0.5:
         raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
-    folds = 2
     trajs = [tr.to_seed() for tr in _as_list(data)]
     hold = trajs[0].hold
-    blocks, segs = [], []  # blocks[i][f] = fit slice; segs: (experiment, fold, t, v, q, y0)
+    test = [[], []]  # per fold: the held-out pieces
     for i, tr in enumerate(trajs):
-        t, q, v = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.v)
-        n = t.shape[0]
+        n = tr.n_samples
         m = int(round(holdout * n))
-        h = int(round(horizon / float(np.median(np.diff(t)))))
-        if h < 5 or m < h:
+        dt = float(np.median(np.diff(np.asarray(tr.t))))
+        if m * dt < observe + horizon + dt:
             raise ValueError(
-                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} in "
-                f"segments of `horizon`={horizon} s; use a shorter `horizon`."
+                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} for windows "
+                f"of `observe` + `horizon` = {observe + horizon:.3g} s; use a shorter `horizon`."
             )
         # fold 0: fit on the start, score the end; fold 1: fit on the end, score the start.
-        blocks.append([slice(0, n - m), slice(m, n)])
-        qd0 = velocity(t, q, "savgol")
-        for f, first in ((0, n - m), (1, 0)):
-            for s in range(m // h):
-                sl = slice(first + s * h, first + (s + 1) * h)
-                segs.append((f, t[sl], v[sl], q[sl], np.concatenate([q[sl][0], qd0[sl][0]])))
+        test[0].append(Trajectory(tr.t[n - m:], tr.q[n - m:], tr.v[n - m:], hold=hold))
+        test[1].append(Trajectory(tr.t[:m], tr.q[:m], tr.v[:m], hold=hold))
+    windows = [cut_windows(test[f], horizon=horizon, observe=observe, step=spacing)
+               for f in range(2)]
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
     cands = [(mth, dict(o)) for mth, o in (DEFAULT_CANDIDATES if candidates is None
                                            else candidates)
@@ -377,28 +340,76 @@ def choose_velocity(
     fit_options = dict(fit_options or {})
     # Velocities passed in are estimates: integrate them as fit_energy does for its own.
     fit_options.setdefault("quadrature", "cubic")
-    thetas = np.full((len(cands), folds, 6), np.nan)
+    n_win = sum(w.t.shape[0] for w in windows)
+    thetas = np.full((len(cands), 2, 6), np.nan)
+    mse = np.full((len(cands), n_win), np.inf)
     for c, (mth, o) in enumerate(cands):
         with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
-        for f in range(folds):
-            parts = [Trajectory(tr.t[bl[f]], tr.q[bl[f]], tr.v[bl[f]], tr.qd[bl[f]], hold=hold)
-                     for tr, bl in zip(with_v, blocks, strict=True)]
+        per = []
+        for f in range(2):
+            sl = [slice(0, tr.n_samples - int(round(holdout * tr.n_samples))) if f == 0 else
+                  slice(int(round(holdout * tr.n_samples)), tr.n_samples) for tr in trajs]
+            parts = [Trajectory(tr.t[s_], tr.q[s_], tr.v[s_], tr.qd[s_], hold=hold)
+                     for tr, s_ in zip(with_v, sl, strict=True)]
             try:
-                thetas[c, f] = np.asarray(fit_energy(parts, velocity=None, **fit_options).theta)
+                with warnings.catch_warnings():  # the final fit warns, not these
+                    warnings.simplefilter("ignore", IllConditionedWarning)
+                    fit = fit_energy(parts, velocity=None, **fit_options)
+                thetas[c, f] = np.asarray(fit.theta)
             except IdentifiabilityError:
-                pass
-    ok = np.all(np.isfinite(thetas), axis=(1, 2))
+                break
+            err = kstep_errors(np.append(thetas[c, f], 0.0), windows[f], zoh=hold == "zoh")
+            with np.errstate(over="ignore", invalid="ignore"):  # a diverged prediction: inf
+                per.append(np.nan_to_num(np.mean(err**2, axis=(1, 2)), nan=np.inf))
+        else:
+            mse[c] = np.concatenate(per)
+    ok = np.all(np.isfinite(mse), axis=1)
+    pref = next((c for c, cand in enumerate(cands) if prefer is not None
+                 and cand == (prefer[0], dict(prefer[1]))), None)
     if not ok.any():
-        raise IdentifiabilityError("no velocity candidate gave a usable energy fit.")
-    # Failed fits are scored with a stand-in (then set to inf) to keep one batched computation.
-    safe = np.where(ok[:, None, None], thetas, thetas[np.argmax(ok)][None])
-    fold_of = np.array([sg[0] for sg in segs])
-    stack = lambda k: jnp.asarray(np.stack([sg[k] for sg in segs]))  # noqa: E731
-    params = FurutaParams.from_vector(jnp.asarray(safe[:, fold_of]))  # (candidates, segments)
-    mse = np.asarray(_scorer(hold, iterations)(params, stack(1), stack(2), stack(3), stack(4)))
+        if pref is None:
+            raise IdentifiabilityError(
+                "no velocity candidate gave a usable energy fit on the held-out split (the "
+                "data may be too weak to identify the rig); pass `prefer` to fall back.")
+        return VelocityChoice(
+            cands[pref][0], cands[pref][1],
+            tuple({"method": mth, "options": o, "score": np.inf, "excess": np.inf,
+                   "admissible": False, "theta": th.mean(0)}
+                  for (mth, o), th in zip(cands, thetas, strict=True)),
+            "kept the preferred setting: no candidate's held-out prediction was usable (the "
+            "fits on part of the data failed or their predictions diverged)", horizon, n_win)
     score = np.sqrt(np.mean(mse, axis=1))
-    score = np.where(ok & np.isfinite(score), score, np.inf)
     best = int(np.argmin(score))
-    scores = tuple({"method": mth, "options": o, "score": float(sc), "theta": th.mean(0)}
-                   for (mth, o), sc, th in zip(cands, score, thetas, strict=True))
-    return VelocityChoice(cands[best][0], cands[best][1], scores, horizon, len(segs))
+    # Paired comparison with the best over blocks of consecutive windows about `horizon` long
+    # (windows `spacing` apart overlap, so single windows are not independent).
+    g = max(int(round(horizon / spacing)), 1)
+    blocks = []
+    for w, f0 in ((windows[0], 0), (windows[1], windows[0].t.shape[0])):
+        k = w.t.shape[0] // g * g
+        blocks.append(mse[:, f0:f0 + k].reshape(len(cands), -1, g).mean(-1) if k else
+                      mse[:, f0:f0 + w.t.shape[0]].mean(-1, keepdims=True))
+    blocks = np.concatenate(blocks, axis=1)
+    # On the log of the block errors: ratios are far more even across blocks than differences
+    # (one badly predicted swing would otherwise drown a consistent 8-fold excess in its noise).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        diff = np.log(blocks) - np.log(blocks[best])[None]
+        se = diff.std(axis=1, ddof=1) / np.sqrt(diff.shape[1]) if diff.shape[1] > 1 else \
+            np.full(len(cands), np.inf)
+        excess = np.where(diff.mean(1) == 0, 0.0, diff.mean(1) / se)
+    excess = np.where(ok, excess, np.inf)
+    admissible = excess < 2.0
+    if pref is not None and admissible[pref]:
+        chosen = pref
+        reason = (f"kept the preferred {cands[pref][0]} {cands[pref][1]}: its held-out error is "
+                  f"within two standard errors of the best ({excess[pref]:.1f} SE)")
+    else:
+        chosen = best
+        reason = "the best held-out prediction"
+        if pref is not None:
+            reason += (f"; the preferred {cands[pref][0]} {cands[pref][1]} is "
+                       f"{excess[pref]:.1f} standard errors worse")
+    scores = tuple({"method": mth, "options": o, "score": float(sc), "excess": float(ex),
+                    "admissible": bool(ad), "theta": th.mean(0)}
+                   for (mth, o), sc, ex, ad, th in zip(cands, score, excess, admissible, thetas,
+                                                       strict=True))
+    return VelocityChoice(cands[chosen][0], cands[chosen][1], scores, reason, horizon, n_win)

@@ -22,6 +22,9 @@ sandwich, which are honest about the scatter but not about the bias.)
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import numpy as np
 
 from ._lstsq import weak_directions
@@ -168,6 +171,13 @@ class EnergyBootstrap:
         return np.sqrt(np.diag(self.covariance))
 
 
+@functools.partial(jax.jit, static_argnums=3)
+def _simulate_many(theta, x0s, seg, zoh):
+    from ._segments import simulate_segment
+
+    return jax.vmap(lambda x0: simulate_segment(theta, x0, seg, margin=1, zoh=zoh))(x0s)
+
+
 def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std: float = 0.0,
                      seed: int = 0, **fit_options) -> EnergyBootstrap:
     """Parametric bootstrap of the energy fit: bias-corrected estimate and honest spread.
@@ -194,7 +204,6 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     import jax.numpy as jnp
 
     from ._energy import fit_energy
-    from ._segments import simulate_segment
     from ._signals import velocity as estimate
     from ._trajectory import Trajectory
 
@@ -205,24 +214,54 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     tr = data.to_seed()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     step = quantisation_step(q) if step is None else float(step)
+    if fit_options.get("velocity", "auto") == "auto":
+        # Chosen once, on the data; the replicates are refitted with that choice.
+        from ._signals import choose_velocity
+
+        choice = choose_velocity(tr)
+        fit_options = {**fit_options, "velocity": choice.method,
+                       "velocity_options": choice.options}
     fit = fit_energy(tr, **fit_options)
     theta_hat = np.asarray(fit.theta, dtype=float)
-    qd0 = estimate(t, q, fit_options.get("velocity", "savgol") or "savgol",
-                   **(fit_options.get("velocity_options") or {}))[0]
+    method = fit_options["velocity"] or "savgol"
+    vopts = fit_options.get("velocity_options") or {}
+    qd0 = estimate(t, q, method, **vopts)[0]
     seg = {"t": jnp.asarray(t), "vext": jnp.asarray(np.append(v[:1], v)),
            "dt": jnp.asarray(np.mean(np.diff(t)))}
-    xs = simulate_segment(jnp.asarray(np.append(theta_hat, 0.0)),
-                          jnp.asarray(np.concatenate([q[0], qd0])), seg, margin=1,
-                          zoh=tr.hold == "zoh")
-    q_model = np.asarray(xs[:, :2])
+    zoh = tr.hold == "zoh"
+    theta_sim = jnp.asarray(np.append(theta_hat, 0.0))
+
+    def simulate(x0s):
+        return np.asarray(_simulate_many(theta_sim, jnp.asarray(np.asarray(x0s)), seg, zoh))
+
+    base = simulate(np.concatenate([q[0], qd0])[None])[0]
     rng = np.random.default_rng(seed)
-    reps = []
-    for _ in range(n):
-        qb = q_model + noise_std * rng.standard_normal(q_model.shape)
+
+    def measure(qm):
+        qb = qm + noise_std * rng.standard_normal(qm.shape)
         if step > 0:
             off = rng.uniform(-0.5, 0.5, 2) * step
             qb = np.round((qb + off) / step) * step - off
-        rep = Trajectory(t, qb, v, hold=tr.hold)
+        return qb
+
+    # Each replicate starts from its own initial state: ours plus a fresh draw of the initial
+    # velocity's estimation error (the estimator's error at the first sample of a re-measured
+    # base trajectory, whose true velocity is known). Over 10 s the swinging pendulum forgets
+    # its start, so one simulated trajectory is a single draw from the trajectories the data
+    # could have come from, and its quantisation bias is not the data's; replicates that share
+    # one trajectory under-spread (coverage 80 % for pendulum_inertia and coupling in the
+    # 20-seed test), replicates on their own trajectories spread like the data.
+    # (The angle starts likewise, from its own quantisation error.)
+    head = min(len(t), 500)
+    starts = []
+    for _ in range(n):
+        qb = measure(base[:head, :2])
+        err = estimate(t[:head], qb, method, **vopts)[0] - base[0, 2:]
+        starts.append(np.concatenate([q[0] + qb[0] - base[0, :2], qd0 + err]))
+    trajectories = simulate(starts)
+    reps = []
+    for xs in trajectories:
+        rep = Trajectory(t, measure(xs[:, :2]), v, hold=tr.hold)
         reps.append(np.asarray(fit_energy(rep, **fit_options).theta))
     reps = np.array(reps)
     bias = reps.mean(axis=0) - theta_hat

@@ -134,7 +134,7 @@ def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
         from ._energy import fit_energy
 
         return fit_energy(trajectories, joint=not args.independent, rows=args.rows,
-                          velocity=args.velocity or "savgol")
+                          velocity=args.velocity or "auto")
     if method == "shooting":
         try:
             from ._shooting import ConvergenceError, fit_shooting
@@ -149,7 +149,9 @@ def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
         try:
             # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
             # trust-region step size), for the warm-up and for the main solve.
-            return fit_shooting(trajectories, velocity=args.velocity or "savgol",
+            # (Its velocities only start the segment states: "auto" means the default.)
+            velocity = "savgol" if args.velocity in (None, "auto") else args.velocity
+            return fit_shooting(trajectories, velocity=velocity,
                                 progress=not getattr(args, "quiet", False))
         except ConvergenceError as e:
             raise CliError(f"the shooting fit did not converge: {_one_line(e)}") from e
@@ -378,8 +380,10 @@ def _add_fit(subparsers) -> None:
     p.add_argument("--rows", choices=("cumulative", "windowed"), default="cumulative",
                    help="energy-balance rows from t0 or over sliding windows (default "
                    "cumulative)")
-    p.add_argument("--velocity", choices=VELOCITY_METHODS, default=None,
-                   help="estimate velocities with this method, ignoring any in the files")
+    p.add_argument("--velocity", choices=("auto", *VELOCITY_METHODS), default=None,
+                   help="estimate velocities with this method, ignoring any in the files; "
+                   "files without velocities get 'auto' (energy: chosen by held-out "
+                   "prediction, see the printed choice; shooting: savgol)")
     p.add_argument("--independent", action="store_true",
                    help="fit each file on its own instead of one joint fit")
     p.set_defaults(func=_cmd_fit)
@@ -440,12 +444,18 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         if key in diag:
             summary.append(f"{label} " + ", ".join(
                 format(x, fmt) for x in np.atleast_1d(np.asarray(diag[key], dtype=float))))
+    if diag.get("velocity", "given") != "given":
+        summary.append(f"velocities {diag['velocity']}")
     summary.append(f"wall time {wall:.2f} s")
     print("\n" + "; ".join(summary))
     if args.json is not None:
-        vel = "from file" if args.velocity is None and all(
-            tr.qd is not None for tr in trajectories) else (args.velocity or "savgol")
-        record = _fit_record(fit, args.method, names, {"wall_time_s": wall, "velocity": vel})
+        extra = {"wall_time_s": wall}
+        if diag.get("velocity") == "given":
+            extra["velocity"] = "from file"
+        elif "velocity" not in diag:
+            extra["velocity"] = "from file" if args.velocity is None and all(
+                tr.qd is not None for tr in trajectories) else (args.velocity or "savgol")
+        record = _fit_record(fit, args.method, names, extra)
         print(f"wrote {_write_json_atomic(args.json, record)}")
     return 0
 
