@@ -25,7 +25,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
 from ._model import PARAM_NAMES, FurutaParams, energy_basis
-from ._quadrature import Rule, interval_integrals
+from ._quadrature import Rule, block_integrals
 from ._trajectory import Trajectory, stack
 
 Rows = Literal["cumulative", "windowed"]
@@ -73,12 +73,10 @@ def energy_columns(
     if quadrature is None:
         quadrature = "interval"
     valid = tr.valid()
-    inc = interval_integrals(tr.t, tr.q, tr.qd, tr.v, tr.hold, quadrature, jnp.sum(valid))
-    inc = jnp.where(valid[None, 1:], inc, 0.0)
-    # Integrals from t0 to each grid point: sum each block of `stride` intervals, then a short
-    # cumulative sum. The trigonometric basis is only evaluated where a row needs it.
+    # Integrals from t0 to each grid point: sums over each block of `stride` intervals, then a
+    # short cumulative sum. The trigonometric basis is only evaluated where a row needs it.
     m = (tr.n_samples - 1) // stride
-    blocks = inc[:, : m * stride].reshape(3, m, stride).sum(axis=-1)
+    blocks = block_integrals(tr.t, tr.q, tr.qd, tr.v, valid, tr.hold, quadrature, stride)
     cum = jnp.concatenate([jnp.zeros((3, 1), blocks.dtype), _prefix_sum(blocks)], axis=1)
     end = m * stride + 1
     basis = jnp.moveaxis(energy_basis(tr.q[:end:stride], tr.qd[:end:stride]), -1, 0)
