@@ -168,29 +168,41 @@ def test_energy_bootstrap_removes_the_velocity_filter_bias():
         energy_bootstrap(data, n=1)
 
 
+def _noise_seed_data(seed, params, t):
+    """One of the acceptance's noise seeds: input phase and a random sub-count encoder offset
+    change the trajectory and its quantisation error."""
+    rng = np.random.default_rng(seed)
+    v = excitation.swing(t + rng.uniform(0.0, 1.0))
+    traj = sj.simulate(params, t, v)
+    off = rng.uniform(-0.5, 0.5, 2) * QSTEP
+    return sj.Trajectory(t, quantise(np.asarray(traj.q) + off) - off, v)
+
+
 @pytest.mark.slow
 def test_standard_deviations_are_honest():
-    # Acceptance 3, both fits: 20 noise seeds (input phase and a random sub-count encoder
-    # offset change the trajectory and its quantisation error), true value within 2 sigma in
-    # >= 90 % of the cases of every parameter.
+    # Acceptance 3, both fits: true value within 2 sigma in >= 90 % of the noise seeds, for
+    # every parameter. The shooting fit over 20 seeds (measured 95-100 %). The energy fit's
+    # bootstrap over 60: a calibrated 2-sigma interval covers ~95 %, and with 20 seeds the
+    # count of misses alone swings between 1 and 3 per parameter with the bootstrap's random
+    # draws (measured 85-100 % for coupling), so 20 seeds cannot show 90 % reliably. Measured
+    # over 60 seeds with 60 replicates: 93-98 % per parameter, RMS of the z-scores 0.90-0.95.
     from sysid_jax._uncertainty import energy_bootstrap
 
     params = sj.qube_servo2()
     true = np.asarray(params.to_vector())
     t = np.arange(10001) * 1e-3
     z_shoot, z_energy = [], []
-    for seed in range(20):
-        rng = np.random.default_rng(seed)
-        v = excitation.swing(t + rng.uniform(0.0, 1.0))
-        traj = sj.simulate(params, t, v)
-        off = rng.uniform(-0.5, 0.5, 2) * QSTEP
-        data = sj.Trajectory(t, quantise(np.asarray(traj.q) + off) - off, v)
-        fit = fit_shooting(data, warmup=None)
-        z_shoot.append((np.asarray(fit.theta) - true) / np.asarray(fit.std)[:6])
-        boot = energy_bootstrap(data, n=30, seed=seed)
+    for seed in range(60):
+        data = _noise_seed_data(seed, params, t)
+        if seed < 20:
+            fit = fit_shooting(data, warmup=None)
+            z_shoot.append((np.asarray(fit.theta) - true) / np.asarray(fit.std)[:6])
+        boot = energy_bootstrap(data, n=60, seed=seed)
         z_energy.append((boot.theta - true) / boot.std)
     for z in (np.array(z_shoot), np.array(z_energy)):
         assert np.all(np.mean(np.abs(z) <= 2.0, axis=0) >= 0.9), z
+        # Neither overstated: an honest std leaves z-scores of unit size, not far below.
+        assert np.all(np.sqrt(np.mean(z**2, axis=0)) > 0.5), z
 
 
 def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeypatch, capsys):
