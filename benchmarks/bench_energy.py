@@ -68,8 +68,14 @@ def run_case(B: int, repeats: int, stride: int) -> dict:
     t0 = time.perf_counter()
     theta = jax_fit()
     first_call = time.perf_counter() - t0
-    jax_s = time_min(jax_fit, repeats)
-    np_s = time_min(lambda: [sj.seed_numpy(*a) for a in arrays], repeats)
+    # Rounds of `repeats` back-to-back calls of each side, minimum over all: a slow spell of
+    # the (shared) machine then hits both sides alike. (Alternating single calls instead lets
+    # XLA's worker threads fall asleep during the NumPy loop, which costs the JAX side 30 %:
+    # what a first call after other work sees, included in neither side's steady state.)
+    jax_s = np_s = np.inf
+    for _ in range(3):
+        jax_s = min(jax_s, time_min(jax_fit, repeats))
+        np_s = min(np_s, time_min(lambda: [sj.seed_numpy(*a) for a in arrays], repeats))
     seed_theta = np.stack([sj.seed_numpy(*a) for a in arrays])
     return {
         "case": f"B={B} stride={stride}",
