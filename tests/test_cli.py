@@ -157,6 +157,24 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
     assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.05
 
 
+def test_fit_bootstrap_reports_an_honest_std(tmp_path, capsys):
+    # --bootstrap: the table's std becomes the bootstrap's, and the JSON carries std, bias and
+    # the bias-corrected estimate.
+    path = _simulate(tmp_path / "enc.csv", "--counts-per-rev", "2048", "--no-velocities")
+    out = tmp_path / "fit.json"
+    rc, stdout, _ = _fit(capsys, str(path), "--velocity", "savgol", "--bootstrap", "4",
+                         "--json", str(out))
+    assert rc == 0 and "std (bootstrap)" in stdout
+    diag = json.loads(out.read_text())["diagnostics"]
+    boot = diag["bootstrap"]
+    assert boot["replicates"] == 4 and len(boot["std"]) == len(boot["bias"]) == 6
+    assert np.all(np.array(boot["std"]) > 0) and np.all(np.isfinite(boot["bias"]))
+    true = np.asarray(sj.qube_servo2().to_vector())
+    assert np.max(np.abs(np.asarray(boot["theta_bias_corrected"]) / true - 1)) < 0.05
+    rc, _, err = _fit(capsys, str(path), str(path), "--bootstrap", "4")
+    assert rc == 2 and "one file" in err
+
+
 # ---------------------------------------------------------------------------------- failures
 
 

@@ -168,6 +168,15 @@ class EnergyFit(eqx.Module):
     quadrature: str = eqx.field(static=True)
     joint: bool = eqx.field(static=True)
     velocity: str = eqx.field(static=True, default="given")
+    velocity_choice: tuple = eqx.field(static=True, default=())
+
+    @property
+    def velocity_kwargs(self) -> dict:
+        """`velocity=`, `velocity_options=` that repeat this fit's estimator ({} if given)."""
+        if not self.velocity_choice:
+            return {}
+        method, options = self.velocity_choice
+        return {"velocity": method, "velocity_options": dict(options)}
 
     @property
     def theta(self) -> Float[Array, "*batch 6"]:
@@ -281,8 +290,9 @@ def fit_energy(
         else:
             source = f"{velocity} {velocity_options}" if velocity_options else velocity
         batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
+        choice_key = (velocity, tuple(sorted((velocity_options or {}).items())))
     else:
-        source = "given"
+        source, choice_key = "given", ()
     if batch.n_samples < 7:
         raise ValueError(
             f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
@@ -302,7 +312,7 @@ def fit_energy(
         max_condition=max_condition,
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
-    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source)
+    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source, choice_key)
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:

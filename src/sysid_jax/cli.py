@@ -386,6 +386,10 @@ def _add_fit(subparsers) -> None:
                    "prediction, see the printed choice; shooting: savgol)")
     p.add_argument("--independent", action="store_true",
                    help="fit each file on its own instead of one joint fit")
+    p.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                   help="energy fit of one file: an honest std (and the velocity filter's "
+                   "bias) from N re-simulated, re-quantised replicates (sysid_jax."
+                   "energy_bootstrap; 60 gives a stable std, ~1 s per replicate per 10 s of data)")
     p.set_defaults(func=_cmd_fit)
 
 
@@ -413,25 +417,52 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from ._lstsq import IdentifiabilityError
     from ._model import PARAM_NAMES, PARAM_UNITS
 
+    if args.bootstrap is not None:
+        if args.method != "energy" or len(args.files) != 1 or args.independent:
+            raise CliError("--bootstrap works with the energy fit of one file (the shooting "
+                           "fit reports its own std); drop it or fit one file.")
+        if args.bootstrap < 2:
+            raise CliError(f"--bootstrap needs at least 2 replicates, got {args.bootstrap}.")
     trajectories = _read_all(args)
     names = [str(p) for p in args.files]
     start = time.perf_counter()
     try:
         fit = _run_fit(args.method, trajectories, args)
         theta = np.asarray(fit.params.to_vector())  # blocks until the fit is done
+        diag = fit.diagnostics()
+        if args.bootstrap is not None:
+            from ._uncertainty import energy_bootstrap
+
+            if not fit.velocity_kwargs:
+                raise CliError(f"--bootstrap models velocities estimated from the angles, but "
+                               f"{names[0]} has velocities; add --velocity auto to estimate "
+                               "them instead.")
+            print(f"bootstrap: {args.bootstrap} replicates ...", file=sys.stderr, flush=True)
+            # The fit's own velocity choice, so that the replicates repeat this analysis.
+            boot = energy_bootstrap(trajectories[0], n=args.bootstrap, rows=args.rows,
+                                    **fit.velocity_kwargs)
+            diag["bootstrap"] = {"replicates": args.bootstrap, "std": boot.std.tolist(),
+                                 "bias": boot.bias.tolist(),
+                                 "theta_bias_corrected": boot.theta.tolist()}
     except IdentifiabilityError as e:
         raise CliError(f"fit of {', '.join(names)} failed: {_one_line(e)}") from e
     wall = time.perf_counter() - start
-    diag = fit.diagnostics()
 
     if theta.ndim == 1:
-        std = diag.get("std_ols", diag.get("std"))
+        if "bootstrap" in diag:
+            std, label = diag["bootstrap"]["std"], "std (bootstrap)"
+        elif "std_ols" in diag:
+            # The least-squares formula ignores the correlation of cumulative rows and the
+            # velocity filter's bias: --bootstrap measures both.
+            std, label = diag["std_ols"], "std (OLS)"
+        else:
+            std, label = diag.get("std"), "std"
         if isinstance(std, dict):
             std = [std.get(n) for n in PARAM_NAMES]
         std = std or [None] * 6
         rows = [[n, f"{x:.6e}", "-" if s is None else f"{s:.1e}", u]
                 for n, x, s, u in zip(PARAM_NAMES, theta, std, PARAM_UNITS, strict=True)]
-        print(_table(["parameter", "value", "std", "unit"], rows))
+        print(_table(["parameter", "value", label, "unit"], rows))
     else:
         heads = [Path(n).name for n in names]
         rows = [[n, *(f"{x:.6e}" for x in theta[:, i]), PARAM_UNITS[i]]
@@ -450,6 +481,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     print("\n" + "; ".join(summary))
     if args.json is not None:
         extra = {"wall_time_s": wall}
+        if "bootstrap" in diag:
+            extra["bootstrap"] = diag["bootstrap"]
         if diag.get("velocity") == "given":
             extra["velocity"] = "from file"
         elif "velocity" not in diag:
