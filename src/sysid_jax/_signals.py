@@ -317,6 +317,7 @@ def choose_velocity(
     trajs = [tr.to_seed() for tr in _as_list(data)]
     hold = trajs[0].hold
     test = [[], []]  # per fold: the held-out pieces
+    fit_slices = [[], []]  # per fold: each experiment's fitted piece
     for i, tr in enumerate(trajs):
         n = tr.n_samples
         m = int(round(holdout * n))
@@ -327,8 +328,10 @@ def choose_velocity(
                 f"of `observe` + `horizon` = {observe + horizon:.3g} s; use a shorter `horizon`."
             )
         # fold 0: fit on the start, score the end; fold 1: fit on the end, score the start.
-        test[0].append(Trajectory(tr.t[n - m:], tr.q[n - m:], tr.v[n - m:], hold=hold))
-        test[1].append(Trajectory(tr.t[:m], tr.q[:m], tr.v[:m], hold=hold))
+        for f, (fitted, held) in enumerate(((slice(0, n - m), slice(n - m, n)),
+                                            (slice(m, n), slice(0, m)))):
+            fit_slices[f].append(fitted)
+            test[f].append(Trajectory(tr.t[held], tr.q[held], tr.v[held], hold=hold))
     windows = [cut_windows(test[f], horizon=horizon, observe=observe, step=spacing)
                for f in range(2)]
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
@@ -347,10 +350,8 @@ def choose_velocity(
         with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
         per = []
         for f in range(2):
-            sl = [slice(0, tr.n_samples - int(round(holdout * tr.n_samples))) if f == 0 else
-                  slice(int(round(holdout * tr.n_samples)), tr.n_samples) for tr in trajs]
             parts = [Trajectory(tr.t[s_], tr.q[s_], tr.v[s_], tr.qd[s_], hold=hold)
-                     for tr, s_ in zip(with_v, sl, strict=True)]
+                     for tr, s_ in zip(with_v, fit_slices[f], strict=True)]
             try:
                 with warnings.catch_warnings():  # the final fit warns, not these
                     warnings.simplefilter("ignore", IllConditionedWarning)
