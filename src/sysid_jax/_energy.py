@@ -92,6 +92,12 @@ def balance_columns(
     stride: int = 1,
 ) -> tuple[Float[Array, "6 rows"], Float[Array, " rows"], Float[Array, " rows"]]:
     """`energy_rows` transposed: the regressor column-major (6, rows), d and weights."""
+    M, w = _balance(traj, rows, window, quadrature, stride)
+    return M[:6], M[6], w
+
+
+def _balance(traj, rows, window, quadrature, stride) -> tuple[Array, Array]:
+    """The regressor's six columns and d stacked (7, rows), and the row weights."""
     C, vg = energy_columns(traj, quadrature, stride)
     if rows == "cumulative":
         # Balances from one common reference time to every sample. The seed takes the energy
@@ -113,7 +119,7 @@ def balance_columns(
         w = vg[k:].astype(C.dtype)
     else:
         raise ValueError(f"`rows` must be 'cumulative' or 'windowed', got {rows!r}.")
-    return C[:6], C[6], w
+    return C, w
 
 
 def energy_rows(
@@ -205,8 +211,8 @@ def _fit_batch(batch: Trajectory, rows, window, quadrature, joint, stride=1):
         # The raw columns; centring (the fitted reference energy) happens on the Gram matrix.
         C, w = jax.vmap(lambda tr: energy_columns(tr, quadrature, stride))(batch)
         return solve_normal(C, w.astype(C.dtype), joint=joint, center=True)
-    X, d, w = jax.vmap(lambda tr: balance_columns(tr, rows, window, quadrature, stride))(batch)
-    return solve_normal(jnp.concatenate([X, d[:, None]], axis=1), w, joint=joint)
+    M, w = jax.vmap(lambda tr: _balance(tr, rows, window, quadrature, stride))(batch)
+    return solve_normal(M, w, joint=joint)
 
 
 @eqx.filter_jit

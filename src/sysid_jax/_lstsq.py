@@ -87,6 +87,22 @@ def thin_qr(M: Float[Array, "rows k"], method: str = "cholesky") -> tuple[Array,
     return jnp.where(ok, Q, 0.0), jnp.where(ok, safe_r, 0.0), ok
 
 
+def _column_scale(norms, n_rows: int):
+    """(negligible, safe) for columns of these norms over `n_rows` rows.
+
+    A column that is zero up to round-off (sin(pi) ~ 1e-16 when the pendulum never moves) must
+    stay zero, not be blown up to unit norm: it carries no information.
+    """
+    negligible = norms <= jnp.finfo(norms.dtype).eps * n_rows * jnp.max(norms, -1, keepdims=True)
+    return negligible, jnp.where(negligible, 1.0, norms)
+
+
+def _covariance(s2, Vt, sinv2, safe):
+    """s^2 (As^T As)^+ = s^2 V S^-2 V^T, unscaled to theta coordinates (batched)."""
+    cov_x = jnp.einsum("...ki,...k,...kj->...ij", Vt, sinv2, Vt)
+    return jnp.asarray(s2)[..., None, None] * cov_x / (safe[..., :, None] * safe[..., None, :])
+
+
 def solve_lstsq(
     A: Float[Array, "rows p"],
     d: Float[Array, " rows"],
@@ -96,11 +112,7 @@ def solve_lstsq(
     """Minimise sum_i w_i^2 (d_i - A_i theta)^2 (rows with w = 0 are ignored)."""
     Aw = A * w[:, None]
     dw = d * w
-    scale = jnp.linalg.norm(Aw, axis=0)
-    # A column that is zero up to round-off (sin(pi) ~ 1e-16 when the pendulum never moves)
-    # must stay zero, not be blown up to unit norm: it carries no information.
-    negligible = scale <= jnp.finfo(A.dtype).eps * A.shape[0] * jnp.max(scale)
-    safe = jnp.where(negligible, 1.0, scale)
+    negligible, safe = _column_scale(jnp.linalg.norm(Aw, axis=0), A.shape[0])
     As = jnp.where(negligible[None, :], 0.0, Aw / safe[None, :])
     Q, R, ok = thin_qr(As, qr)
     U, S, Vt = jnp.linalg.svd(R)
@@ -121,9 +133,7 @@ def solve_lstsq(
     n_rows = jnp.sum(w > 0)
     dof = jnp.maximum(n_rows - A.shape[1], 1)
     s2 = resid2 / dof
-    # (As^T As)^+ = V S^-2 V^T; unscale to theta coordinates.
-    cov_x = (Vt.T * Sinv[None, :] ** 2) @ Vt
-    cov = s2 * cov_x / (safe[:, None] * safe[None, :])
+    cov = _covariance(s2, Vt, Sinv**2, safe)
     cond = jnp.where(S[-1] > tol, S[0] / jnp.where(S[-1] > 0, S[-1], 1.0), jnp.inf)
     return LstsqSolution(
         theta=theta,
@@ -177,9 +187,8 @@ def solve_normal(
     axes = tuple(range(M.ndim - 2))
     Gj = G.sum(axes) if joint else G
     n_tot = n_rows.sum(axes) if joint else n_rows
-    scale = jnp.sqrt(jnp.clip(jnp.diagonal(Gj[..., :p, :p], axis1=-2, axis2=-1), 0.0, None))
-    negligible = scale <= jnp.finfo(M.dtype).eps * M.shape[-1] * jnp.max(scale, -1, keepdims=True)
-    safe = jnp.where(negligible, 1.0, scale)
+    norms = jnp.sqrt(jnp.clip(jnp.diagonal(Gj[..., :p, :p], axis1=-2, axis2=-1), 0.0, None))
+    negligible, safe = _column_scale(norms, M.shape[-1])
     Gs = Gj[..., :p, :p] / (safe[..., :, None] * safe[..., None, :])
     L = jnp.linalg.cholesky(Gs)
     solve = jnp.vectorize(lambda L, r: cho_solve((L, True), r), signature="(p,p),(p)->(p)")
@@ -207,8 +216,7 @@ def solve_normal(
           & ~jnp.any(negligible, -1) & (cond < fast_condition))
     Sinv2 = 1.0 / jnp.where(S > 0, S, 1.0) ** 2
     dof = jnp.maximum(n_tot - p, 1)
-    cov_x = jnp.einsum("...ki,...k,...kj->...ij", Vt, Sinv2, Vt)
-    cov = (resid2 / dof)[..., None, None] * cov_x / (safe[..., :, None] * safe[..., None, :])
+    cov = _covariance(resid2 / dof, Vt, Sinv2, safe)
     sol = LstsqSolution(
         theta=x / safe,
         covariance=cov,
