@@ -78,9 +78,11 @@ def test_energy_fit_recovers_parameters(clean_recording):
     path, _, _ = clean_recording
     tr = sj.read_trajectory(path)
     true = sj.qube_servo2().to_vector()
-    err = np.abs(rel_err(sj.fit_energy(tr).theta, true)).max()
+    fit = sj.fit_energy(tr)
+    err = np.abs(rel_err(fit.theta, true)).max()
     late = clean_recording[1].late
-    assert err <= 2e-3, (err, late)  # the foundation tolerance at 2048 counts/rev, 1 kHz
+    # the foundation tolerance at 2048 counts/rev, 1 kHz
+    assert err <= 2e-3, (err, late, fit.velocity)
 
 
 @pytest.mark.slow
