@@ -3,6 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig, rel_err
@@ -76,3 +78,37 @@ def test_trajectory_shape_errors():
         sj.Trajectory(t, jnp.zeros((10, 2)), jnp.zeros(9))
     with pytest.raises(ValueError, match="`q` must have shape"):
         sj.Trajectory(t, jnp.zeros((10, 3)), jnp.zeros(10))
+
+
+# --- the vectorisable float64 cosine (sysid_jax._fastmath) ----------------------------------
+# Its range reduction is exact for |x| < 2^20 pi/2 (~1.6e6), so the only errors left are the
+# polynomials' roundings: within two ulps of 1 (4.4e-16) of the correctly rounded libm value.
+COS_ATOL = 4.5e-16
+
+
+def test_fast_cos_matches_numpy_over_many_revolutions():
+    from sysid_jax._fastmath import cos
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([
+        rng.uniform(-10, 10, 100_000),
+        rng.uniform(-1e6, 1e6, 100_000),
+        np.arange(-64, 65) * (np.pi / 4),  # octant boundaries, where the quadrant flips
+        np.nextafter(np.arange(-64, 65) * (np.pi / 2), np.inf),
+        [0.0, -0.0, 1e-300, np.pi, -np.pi],
+    ])
+    np.testing.assert_allclose(np.asarray(cos(x)), np.cos(x), rtol=0, atol=COS_ATOL)
+    assert np.all(np.isnan(np.asarray(cos(np.array([np.nan, np.inf, -np.inf])))))
+    # float32 goes to jnp.cos unchanged
+    x32 = np.linspace(-5, 5, 101, dtype=np.float32)
+    out = cos(x32)
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(out), np.cos(x32), atol=1e-6)
+
+
+@given(st.floats(-1.6e6, 1.6e6, allow_nan=False))
+@settings(max_examples=300, deadline=None)
+def test_fast_cos_property(x):
+    from sysid_jax._fastmath import cos
+
+    assert abs(float(cos(np.float64(x))) - np.cos(x)) <= COS_ATOL

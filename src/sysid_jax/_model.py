@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _fastmath as fastmath
+
 #: Gravitational acceleration [m/s^2] used everywhere in the package.
 G = 9.81
 
@@ -125,7 +127,7 @@ def energy_basis(
     """
     q = jnp.asarray(q)
     qd = jnp.asarray(qd)
-    c = jnp.cos(q[..., 1])
+    c = fastmath.cos(q[..., 1])  # XLA's float64 cos is scalar on a CPU (see _fastmath)
     # sin^2 as 1 - cos^2: one transcendental per sample instead of two (they dominate the
     # energy regressor's cost on a CPU); the absolute error stays ~eps, which is what the
     # regressor column (s^2 q1d^2) sees.

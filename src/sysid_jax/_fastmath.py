@@ -1,0 +1,51 @@
+"""A float64 cosine that XLA can vectorise on a CPU.
+
+XLA's CPU backend evaluates a float64 `cos` one element at a time (a call into the C math
+library), about 5-10 ns each on the 2-core machine the benchmarks run on; it was the largest
+cost of the energy regressor's trigonometric basis. Written as plain arithmetic (range
+reduction, two polynomials, a select) the same function fuses with its neighbours into one
+vectorised loop, about ten times faster, and stays within an ulp or two of `numpy.cos`.
+
+- Range reduction: x = k pi/2 + r with |r| <= pi/4, k = rint(2x / pi), pi/2 split into three
+  33-bit pieces (Cody and Waite, "Software Manual for the Elementary Functions", 1980), so
+  that each product k * piece is exact for |k| < 2^20, i.e. |x| up to ~1.6e6 rad.
+- cos(r) and sin(r): Taylor polynomials to r^16 and r^17; the first omitted terms are below
+  3e-18 on |r| <= pi/4, far under float64 rounding.
+
+Beyond that (over 250,000 revolutions: no rig's angle) the reduction's error grows like
+|x| eps, the uncertainty float64 x itself carries. float32 input goes to `jnp.cos`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+# pi/2 = _PIO2[0] + _PIO2[1] + _PIO2[2] (+ ~8e-32), each with at most 33 significant bits.
+_PIO2 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21)
+_COS = tuple((-1) ** k / math.factorial(2 * k) for k in range(9))
+_SIN = tuple((-1) ** k / math.factorial(2 * k + 1) for k in range(9))
+
+
+def _horner(coefficients, z):
+    acc = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        acc = acc * z + c
+    return acc
+
+
+def cos(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
+    """cos(x) elementwise; float64 through vectorisable arithmetic (module docstring)."""
+    x = jnp.asarray(x)
+    if x.dtype != jnp.float64:
+        return jnp.cos(x)
+    k = jnp.round(x * (2.0 / math.pi))
+    r = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
+    z = r * r
+    c = _horner(_COS, z)
+    s = r * _horner(_SIN, z)
+    quadrant = k.astype(jnp.int64) & 3
+    odd = jnp.where(quadrant == 1, -s, s)
+    return jnp.where(quadrant == 0, c, jnp.where(quadrant == 2, -c, odd))
