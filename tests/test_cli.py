@@ -132,7 +132,9 @@ def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     assert rc == 0 and "(joint)" in stdout
     record = json.loads(joint.read_text())
     assert record["files"] == [str(a), str(b)]
-    assert record["diagnostics"]["n_rows"] == 2 * (int(SECONDS) * 1000 + 1)  # one row per sample
+    # stride "auto": a row every 10 ms, i.e. every 10th sample at 1 kHz
+    assert record["diagnostics"]["stride"] == 10
+    assert record["diagnostics"]["n_rows"] == 2 * (int(SECONDS) * 1000 // 10 + 1)
     # Exact velocities as in the round trip above (measured 3e-8).
     assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
     indep = tmp_path / "indep.json"

@@ -111,6 +111,34 @@ def test_row_stride():
     assert int(fit.solution.n_rows) == (traj.n_samples - 1) // 10 + 1
     with pytest.raises(ValueError, match="`stride` must be a positive integer"):
         sj.fit_energy(traj, stride=0)
+    with pytest.raises(ValueError, match="`stride` must be a positive integer or 'auto', got 'x'"):
+        sj.fit_energy(traj, stride="x")
+
+
+def test_auto_stride_spaces_rows_10_ms_apart():
+    def traj(rate, seconds=10.0):
+        t = np.arange(int(seconds * rate)) / rate
+        return sj.Trajectory(t, np.zeros((t.size, 2)), np.zeros(t.size))
+
+    assert sj.auto_stride(traj(1000)) == 10
+    assert sj.auto_stride(traj(2000)) == 20
+    assert sj.auto_stride(traj(100)) == 1 and sj.auto_stride(traj(30)) == 1
+    # at least 200 rows: 1 s at 1 kHz gets a row every 4th sample
+    assert sj.auto_stride(traj(1000, 1.0)) == 4
+    # windowed rows need a divisor of the window
+    assert sj.auto_stride(traj(1000), rows="windowed", window=200) == 10
+    assert sj.auto_stride(traj(1000), rows="windowed", window=55) == 5
+    # padding (a shorter first experiment) does not enter the sample interval
+    padded = sj.stack([traj(1000, 0.5), traj(1000)])
+    assert padded.mask is not None and sj.auto_stride(padded) == 2
+    # estimated velocities: a row at every sample
+    assert sj.auto_stride(traj(1000), estimated=True) == 1
+    # fit_energy records what it used
+    params, exact = reference_rig(seconds=2.0)
+    fit = sj.fit_energy(exact)
+    assert fit.stride == 10 and fit.diagnostics()["stride"] == 10
+    assert int(fit.solution.n_rows) == (exact.n_samples - 1) // 10 + 1
+    assert sj.fit_energy(quantised(exact), velocity="savgol").stride == 1
 
 
 def _random_problem(rng, batch=3, rows=400, cond=1e2):
@@ -176,7 +204,8 @@ def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
         alone = sj.fit_energy(weak)
     cond = np.asarray(both.solution.condition_number)
     assert 1e4 < cond[1] < 1e6 and cond[0] < 1e2
-    A, d, w = sj.energy_rows(weak)
+    assert both.stride == alone.stride == 10  # stride="auto" at 1 kHz
+    A, d, w = sj.energy_rows(weak, stride=both.stride)
     qr = solve_lstsq(A, d, w)
     np.testing.assert_allclose(cond[1], float(qr.condition_number), rtol=1e-10)
     # Same QR on a batch and alone: different rounding, forward error ~cond * eps ~ 1e-11.

@@ -29,6 +29,7 @@ _EXPORTS = {
     "EnergyFit": "_energy",
     "energy_rows": "_energy",
     "fit_energy": "_energy",
+    "auto_stride": "_energy",
     "fit_energy_seed": "_energy",
     "seed_numpy": "_energy",
     "shard_batch": "_energy",
@@ -90,6 +91,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the real names
     from ._effects import EFFECTS, Effect, EffectTerms
     from ._energy import (
         EnergyFit,
+        auto_stride,
         energy_rows,
         fit_energy,
         fit_energy_seed,

@@ -138,11 +138,9 @@ def energy_rows(
     - `quadrature`: "trapezoid" (the seed's), "cubic" or "interval" (see `sysid_jax._quadrature`);
       default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
     - `stride`: one row every `stride` samples (the integrals still use every sample), which
-      cuts the work after the integrals by `stride`. With exact or smooth velocities (simulated
-      data) neighbouring rows carry the same information and stride 10 loses nothing. With
-      velocities estimated from quantised angles it does: their error decorrelates within a
-      few samples, so sparser rows average less of it (on 2048 counts/rev at 1 kHz the worst
-      error is 0.1-0.2 % for strides 1-10 but 0.3-1 % for 15-50), so keep stride 1 there.
+      cuts the work after the integrals by `stride`. With exact or smooth velocities rows up
+      to ~10 ms apart lose nothing; with velocities estimated from quantised angles every row
+      helps (figures in `auto_stride`, which `fit_energy` uses by default).
       The last (time-1) % stride samples end no row. With windowed rows, `window` must be a
       multiple.
 
@@ -166,6 +164,7 @@ class EnergyFit(eqx.Module):
     - `rows`, `quadrature`: how the regressor was built. `joint`: one fit over all experiments.
     - `velocity`: where the velocities came from: "given", or the estimator and its options
       (with the automatic choice's reason when it chose).
+    - `stride`: a row every `stride` samples (what `stride="auto"` resolved to).
     """
 
     params: FurutaParams
@@ -175,6 +174,7 @@ class EnergyFit(eqx.Module):
     joint: bool = eqx.field(static=True)
     velocity: str = eqx.field(static=True, default="given")
     velocity_choice: tuple = eqx.field(static=True, default=())
+    stride: int = eqx.field(static=True, default=1)
 
     @property
     def velocity_kwargs(self) -> dict:
@@ -200,6 +200,7 @@ class EnergyFit(eqx.Module):
             "rows": self.rows,
             "quadrature": self.quadrature,
             "joint": self.joint,
+            "stride": self.stride,
             "velocity": self.velocity,
         }
 
@@ -237,6 +238,55 @@ def _solve_batch(batch: Trajectory, rows, window, quadrature, joint, stride) -> 
     return jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), sol, fixed)
 
 
+#: Time between the energy fit's rows with `stride="auto"` [s].
+ROW_SPACING = 0.01
+
+#: `stride="auto"` keeps at least this many rows.
+MIN_AUTO_ROWS = 200
+
+
+def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
+                estimated: bool = False) -> int:
+    """`fit_energy`'s default stride: a row every `ROW_SPACING` (10 ms) of the first
+    experiment's time with given velocities, a row at every sample with estimated ones.
+
+    Given velocities (exact, as from a simulation, or smooth): rows 10 ms apart carry what
+    the data hold, since consecutive rows differ only by the integrals over the samples
+    between them (which every row still includes) and by a smoothly varying energy basis. At
+    1 kHz that is stride 10, a tenth of the solve's work (`benchmarks/bench_energy.py`), and
+    the noiseless error stays at the quadrature's (~1e-7). At 100 Hz or slower it is 1.
+
+    Estimated velocities: stride 1. Their error decorrelates within a few samples, so every
+    row averages more of it away, and the estimator choice interacts with the row spacing: on
+    the reference rig (10 s at 1 kHz, 2048 counts/rev) over 20 encoder offsets, Savitzky-Golay
+    20 ms gave a worst error of 0.22 % at stride 1 and 0.14 % at stride 10, but with the
+    automatic choice at stride 10 one offset chose Savitzky-Golay 10 ms, whose noisier
+    velocities with sparser rows gave 1.7 %. The estimate and its choice dominate that fit's
+    time anyway. (Sparser rows lose accuracy either way: 0.3-1 % at strides 15-50.)
+
+    Never fewer than `MIN_AUTO_ROWS` rows in the shortest experiment, and for windowed rows a
+    divisor of `window`.
+    """
+    if estimated:
+        return 1
+    # On the host (np.asarray of a CPU array is a view): eager JAX slicing would cost more
+    # than the fit of a small batch.
+    head = 2 * MIN_AUTO_ROWS + 1
+    t = np.asarray(batch.t).reshape(-1, batch.n_samples)[0, :head]
+    shortest = batch.n_samples
+    if batch.mask is not None:
+        mask = np.asarray(batch.mask).reshape(-1, batch.n_samples)
+        t = t[mask[0, :head]]
+        lengths = mask.sum(-1)
+        shortest = int(lengths[lengths > 0].min(initial=batch.n_samples))
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    stride = max(1, int(round(ROW_SPACING / dt)) if dt > 0 else 1)
+    stride = max(1, min(stride, (shortest - 1) // MIN_AUTO_ROWS))
+    if rows == "windowed":
+        stride = max(d for d in range(1, stride + 1) if window % d == 0)
+    return stride
+
+
 # One compiled call instead of six eager slices (which cost more than a batch's fit).
 _params = eqx.filter_jit(FurutaParams.from_vector)
 
@@ -254,7 +304,7 @@ def fit_energy(
     rows: Rows = "cumulative",
     window: int = 200,
     quadrature: Rule | None = None,
-    stride: int = 1,
+    stride: int | Literal["auto"] = "auto",
     velocity: str | None = "auto",
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
@@ -268,7 +318,9 @@ def fit_energy(
       of different lengths: they are padded and masked).
     - `joint`: True fits one parameter set to all experiments; False fits each independently
       (a batch of results, computed with `jax.vmap`).
-    - `rows`, `window`, `quadrature`, `stride`: see `energy_rows`.
+    - `rows`, `window`, `quadrature`, `stride`: see `energy_rows`; `stride="auto"` (the
+      default, `auto_stride`) puts a row every 10 ms when the data has velocities and a row
+      at every sample when they are estimated.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
       velocities (`sysid_jax.estimate_velocities`); "auto" (the default) chooses it by held-out
       prediction (`sysid_jax.choose_velocity`: Savitzky-Golay 20 ms unless the held-out data
@@ -307,6 +359,10 @@ def fit_energy(
     # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
     # velocities are integrated with the four-point rule instead.
     quad = quadrature or ("cubic" if estimated else "interval")
+    if isinstance(stride, str) and stride == "auto":
+        stride = auto_stride(batch, rows, window, estimated)
+    elif isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
     sol = _solve_batch(batch, rows, window, quad, joint, stride)
     if not joint:
         real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
@@ -318,7 +374,7 @@ def fit_energy(
         max_condition=max_condition,
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
-    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source, choice_key)
+    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source, choice_key, stride)
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:
@@ -376,5 +432,5 @@ def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
     return jax.device_put(batch, sharding), n
 
 
-__all__ = ["EnergyFit", "energy_rows", "fit_energy", "fit_energy_seed", "seed_numpy", "shard_batch",
-           "PARAM_NAMES"]
+__all__ = ["EnergyFit", "auto_stride", "energy_rows", "fit_energy", "fit_energy_seed", "seed_numpy",
+           "shard_batch", "PARAM_NAMES"]
