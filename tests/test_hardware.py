@@ -38,11 +38,11 @@ def test_hardware_module_does_not_import_jax():
 @pytest.fixture(scope="module")
 def clean_recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("rec") / "clean.csv"
-    # 5x real time: 10 s in 2 s. Commands are scheduled per tick, 0.25 s ahead, so the input is
-    # the excitation sampled at every tick unless the host stalls for 50 ms of wall time (on a
-    # loaded machine at 10x, 25 ms stalls happened and the staircase they leave costs the
-    # energy fit up to 4e-3).
-    with SimDevice(speed=5.0) as dev:
+    # 2.5x real time: 10 s in 4 s. Commands are scheduled per tick, 0.25 s ahead, so the input
+    # is the excitation sampled at every tick unless the host stalls for 100 ms of wall time
+    # (stalls of 25 ms at 10x happened on a loaded machine, and once at 5x four late ticks
+    # came with a worst energy-fit error of 3.2e-3, over this test's 2e-3).
+    with SimDevice(speed=2.5) as dev:
         report = record(dev.port, 10.0, path)
         sent = list(dev.sent)
     return path, report, sent
