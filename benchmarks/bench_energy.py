@@ -4,11 +4,14 @@ Both sides get the same B trajectories of 10,000 samples with velocities (so the
 times the regressor, not the velocity filter). The NumPy side is the seed's algorithm as a user
 would write it: cumulative trapezoid rows (scipy.integrate.cumulative_trapezoid) and
 numpy.linalg.lstsq, one trajectory at a time. The JAX side is `sysid_jax.fit_energy(batch,
-joint=False)`: one jitted, vmapped call for the whole batch, interval quadrature, QR solve,
-identifiability checks included. Compile time is reported apart from the steady state (min of
-several repeats).
+joint=False)`: one jitted, vmapped call for the whole batch, interval quadrature, the Gram
+solver (QR fallback), identifiability checks included. It runs as a user gets it
+(`stride="auto"`: a row every 10 ms, every 10th sample here) and with a row at every sample
+(`stride=1`, the seed's row count). Compile time is reported apart from the steady state (min
+of several repeats).
 
-One JSON line per case; the last line is a summary with "speedup_vs_numpy" (largest batch).
+One JSON line per case; the last line is a summary with "speedup_vs_numpy" (largest batch, the
+default stride) and "speedup_vs_numpy_stride1".
 
     python benchmarks/bench_energy.py [--quick]
 """
@@ -55,7 +58,7 @@ def time_min(fn, repeats: int) -> float:
     return best
 
 
-def run_case(B: int, repeats: int, stride: int) -> dict:
+def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
     params, exps = make_batch(B)
     batch = sj.stack(exps)
     true = np.asarray(params.to_vector())
@@ -66,26 +69,38 @@ def run_case(B: int, repeats: int, stride: int) -> dict:
         return jax.block_until_ready(sj.fit_energy(batch, joint=False, stride=stride).theta)
 
     t0 = time.perf_counter()
-    theta = jax_fit()
+    fit = sj.fit_energy(batch, joint=False, stride=stride)
+    theta = jax.block_until_ready(fit.theta)
     first_call = time.perf_counter() - t0
-    # Rounds of `repeats` back-to-back calls of each side, minimum over all: a slow spell of
-    # the (shared) machine then hits both sides alike. (Alternating single calls instead lets
-    # XLA's worker threads fall asleep during the NumPy loop, which costs the JAX side 30 %:
-    # what a first call after other work sees, included in neither side's steady state.)
-    jax_s = np_s = np.inf
-    for _ in range(3):
-        jax_s = min(jax_s, time_min(jax_fit, repeats))
-        np_s = min(np_s, time_min(lambda: [sj.seed_numpy(*a) for a in arrays], repeats))
+    used = fit.stride
+    # Paired rounds: in each, `repeats` back-to-back JAX calls (the first wakes XLA's worker
+    # threads, which sleep during the NumPy loop; the minimum is the steady state), then the
+    # NumPy loop (minimum of a few passes for small batches). This machine's speed drifts by a
+    # third over tens of seconds, so the speed-up is the median of the rounds' own ratios,
+    # each taken from the two sides measured within a fraction of a second of each other.
+    def numpy_loop():
+        return [sj.seed_numpy(*a) for a in arrays]
+
+    np_repeats = max(1, 16 // B)
+    jax_t, np_t = [], []
+    for _ in range(rounds):
+        jax_t.append(time_min(jax_fit, repeats))
+        np_t.append(time_min(numpy_loop, np_repeats))
+    ratios = np.asarray(np_t) / np.asarray(jax_t)
+    jax_s, np_s = min(jax_t), min(np_t)
     seed_theta = np.stack([sj.seed_numpy(*a) for a in arrays])
     return {
-        "case": f"B={B} stride={stride}",
+        "case": f"B={B} stride={stride}" + (f" ({used})" if stride == "auto" else ""),
         "batch": B,
         "samples": exps[0].n_samples,
-        "stride": stride,
+        "stride": used,
         "jax_compile_s": round(first_call - jax_s, 4),
         "jax_steady_s": round(jax_s, 5),
         "numpy_loop_s": round(np_s, 5),
-        "speedup_vs_numpy": round(np_s / jax_s, 2),
+        "speedup_vs_numpy": round(float(np.median(ratios)), 2),
+        "speedup_quartiles": [round(float(x), 2) for x in np.percentile(ratios, [25, 75])],
+        "speedup_best_times": round(np_s / jax_s, 2),  # the two sides' fastest rounds
+        "rounds": rounds,
         "jax_worst_rel_err": float(np.max(np.abs(np.asarray(theta) / true - 1))),
         "numpy_worst_rel_err": float(np.max(np.abs(seed_theta / true - 1))),
     }
@@ -96,11 +111,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small batches, finishes in < 1 min")
     args = ap.parse_args(argv)
     sizes = (1, 16, 64) if args.quick else (1, 16, 64, 256)
-    repeats = 5 if args.quick else 10
+    repeats, rounds = (5, 12) if args.quick else (5, 30)
     results = []
-    for stride in (1, 10):
+    for stride in ("auto", 1):
         for B in sizes:
-            r = run_case(B, repeats, stride)
+            r = run_case(B, repeats, stride, rounds)
             results.append(r)
             print(json.dumps(r), flush=True)
     largest = [r for r in results if r["batch"] == sizes[-1]]
@@ -110,8 +125,10 @@ def main(argv=None):
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "jax": jax.__version__,
         "batch": sizes[-1],
+        "stride": largest[0]["stride"],
         "speedup_vs_numpy": largest[0]["speedup_vs_numpy"],
-        "speedup_vs_numpy_stride10": largest[1]["speedup_vs_numpy"],
+        "speedup_quartiles": largest[0]["speedup_quartiles"],
+        "speedup_vs_numpy_stride1": largest[1]["speedup_vs_numpy"],
     }
     print(json.dumps(summary), flush=True)
 

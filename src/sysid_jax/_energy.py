@@ -245,6 +245,14 @@ ROW_SPACING = 0.01
 MIN_AUTO_ROWS = 200
 
 
+def _on_host(x) -> np.ndarray:
+    """`x` as NumPy: a view for a CPU array (eager JAX slicing would cost more than the fit
+    of a small batch), only the first experiment of an accelerator's."""
+    if isinstance(x, jax.Array) and any(d.platform != "cpu" for d in x.devices()):
+        x = x.reshape(-1, x.shape[-1])[:1]
+    return np.asarray(x)
+
+
 def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
                 estimated: bool = False) -> int:
     """`fit_energy`'s default stride: a row every `ROW_SPACING` (10 ms) of the first
@@ -269,15 +277,12 @@ def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
     """
     if estimated:
         return 1
-    # On the host (np.asarray of a CPU array is a view): eager JAX slicing would cost more
-    # than the fit of a small batch.
     head = 2 * MIN_AUTO_ROWS + 1
-    t = np.asarray(batch.t).reshape(-1, batch.n_samples)[0, :head]
+    t = _on_host(batch.t).reshape(-1, batch.n_samples)[0, :head]
     shortest = batch.n_samples
     if batch.mask is not None:
-        mask = np.asarray(batch.mask).reshape(-1, batch.n_samples)
-        t = t[mask[0, :head]]
-        lengths = mask.sum(-1)
+        t = t[_on_host(batch.mask).reshape(-1, batch.n_samples)[0, :head]]
+        lengths = np.asarray(jnp.sum(batch.mask, -1)).ravel()
         shortest = int(lengths[lengths > 0].min(initial=batch.n_samples))
     dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
     stride = max(1, int(round(ROW_SPACING / dt)) if dt > 0 else 1)
