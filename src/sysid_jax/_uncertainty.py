@@ -215,10 +215,13 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     step = quantisation_step(q) if step is None else float(step)
     if fit_options.get("velocity", "auto") == "auto":
-        # Chosen once, on the data; the replicates are refitted with that choice.
+        # Chosen once, on the data, scored with the same fit settings as the fits it serves
+        # (as fit_energy does); the replicates are refitted with that choice.
         from ._signals import choose_velocity
 
-        choice = choose_velocity(tr)
+        settings = {k: o for k, o in fit_options.items() if k not in ("velocity",
+                                                                        "velocity_options")}
+        choice = choose_velocity(tr, fit_options=settings)
         fit_options = {**fit_options, "velocity": choice.method,
                        "velocity_options": choice.options}
     fit = fit_energy(tr, **fit_options)
