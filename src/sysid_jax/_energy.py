@@ -211,9 +211,13 @@ def _fit_batch(batch: Trajectory, rows, window, quadrature, joint, stride=1):
     if rows == "cumulative":
         # The raw columns; centring (the fitted reference energy) happens on the Gram matrix.
         C, w = jax.vmap(lambda tr: energy_columns(tr, quadrature, stride))(batch)
-        return solve_normal(C, w.astype(C.dtype), joint=joint, center=True)
-    M, w = jax.vmap(lambda tr: _balance(tr, rows, window, quadrature, stride))(batch)
-    return solve_normal(M, w, joint=joint)
+        sol, ok = solve_normal(C, w.astype(C.dtype), joint=joint, center=True)
+    else:
+        M, w = jax.vmap(lambda tr: _balance(tr, rows, window, quadrature, stride))(batch)
+        sol, ok = solve_normal(M, w, joint=joint)
+    # The parameter module in the same call: six eager slices afterwards would cost more
+    # than the fit of a small batch.
+    return sol, ok, FurutaParams.from_vector(sol.theta)
 
 
 @eqx.filter_jit
@@ -225,17 +229,19 @@ def _fit_batch_qr(batch: Trajectory, rows, window, quadrature, joint, stride=1):
     return jax.vmap(solve_lstsq)(A, d, w)
 
 
-def _solve_batch(batch: Trajectory, rows, window, quadrature, joint, stride) -> LstsqSolution:
-    sol, ok = _fit_batch(batch, rows, window, quadrature, joint, stride)
+def _solve_batch(batch: Trajectory, rows, window, quadrature, joint, stride
+                 ) -> tuple[LstsqSolution, FurutaParams | None]:
+    """The solution, and its parameters when they were computed with it (fast path)."""
+    sol, ok, params = _fit_batch(batch, rows, window, quadrature, joint, stride)
     ok = np.asarray(ok)
     if ok.all():
-        return sol
+        return sol, params
     if joint:
-        return _fit_batch_qr(batch, rows, window, quadrature, joint, stride)
+        return _fit_batch_qr(batch, rows, window, quadrature, joint, stride), None
     redo = np.flatnonzero(~ok)
     sub = jax.tree_util.tree_map(lambda x: x[redo], batch)
     fixed = _fit_batch_qr(sub, rows, window, quadrature, joint, stride)
-    return jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), sol, fixed)
+    return jax.tree_util.tree_map(lambda a, b: a.at[redo].set(b), sol, fixed), None
 
 
 #: Time between the energy fit's rows with `stride="auto"` [s].
@@ -292,7 +298,7 @@ def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
     return stride
 
 
-# One compiled call instead of six eager slices (which cost more than a batch's fit).
+# One compiled call instead of six eager slices (see `_fit_batch`).
 _params = eqx.filter_jit(FurutaParams.from_vector)
 
 
@@ -368,18 +374,19 @@ def fit_energy(
         stride = auto_stride(batch, rows, window, estimated)
     elif isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
-    sol = _solve_batch(batch, rows, window, quad, joint, stride)
+    sol, params = _solve_batch(batch, rows, window, quad, joint, stride)
     if not joint:
         real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
         if not real.all():
-            sol = jax.tree_util.tree_map(lambda x: x[real], sol)
+            sol, params = jax.tree_util.tree_map(lambda x: x[real], sol), None
     check_identifiable(
         sol,
         warn_condition=warn_condition,
         max_condition=max_condition,
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
-    return EnergyFit(_params(sol.theta), sol, rows, quad, joint, source, choice_key, stride)
+    params = _params(sol.theta) if params is None else params
+    return EnergyFit(params, sol, rows, quad, joint, source, choice_key, stride)
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:
