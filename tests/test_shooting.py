@@ -166,6 +166,8 @@ def test_energy_bootstrap_removes_the_velocity_filter_bias():
     assert np.all(np.abs(boot.theta - true) < 3 * boot.std)
     with pytest.raises(ValueError, match="at least 2"):
         energy_bootstrap(data, n=1)
+    with pytest.raises(ValueError, match=r"has velocities.*with_velocities\(None\)"):
+        energy_bootstrap(traj, n=4)
 
 
 def _noise_seed_data(seed, params, t):

@@ -193,7 +193,8 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
 
     **Arguments:**
 
-    - `data`: one unbatched `Trajectory` (angles; velocities are estimated as in `fit_energy`).
+    - `data`: one unbatched `Trajectory` of angles without velocities (they are estimated as in
+      `fit_energy`).
     - `n`: number of replicates; `seed`: of the offsets and noise.
     - `step`: quantisation step [rad]; default detected from the angles (`quantisation_step`).
     - `noise_std`: additional white angle noise [rad] per replicate.
@@ -211,6 +212,13 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
         raise ValueError("`data` must be one unbatched Trajectory.")
     if n < 2:
         raise ValueError(f"`n` must be at least 2 replicates, got {n}.")
+    if data.qd is not None:
+        # The replicates are angles only; fitting the data with its own velocities would
+        # compare two different analyses.
+        raise ValueError(
+            "`data` has velocities, but energy_bootstrap models velocities estimated from the "
+            "angles; pass `data.with_velocities(None)` to bootstrap that fit."
+        )
     tr = data.to_seed()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     step = quantisation_step(q) if step is None else float(step)
