@@ -10,10 +10,14 @@ solver (QR fallback), identifiability checks included. It runs as a user gets it
 (`stride=1`, the seed's row count). Compile time is reported apart from the steady state (min
 of several repeats).
 
-One JSON line per case; the last line is a summary with "speedup_vs_numpy" (largest batch, the
-default stride) and "speedup_vs_numpy_stride1".
+One JSON line per case; the last line is a summary with "speedup_vs_numpy" (the largest
+batch, 256 experiments by default, at the default stride), "speedup_by_batch" (every batch size
+at the default stride) and "speedup_vs_numpy_stride1" (the largest batch run at stride 1: 64
+with --quick, whose stride-1 case at 256 would take it past a minute). The speed-up grows with
+the batch, as the call's fixed cost (about 0.5 ms: dispatch, checks, the small solves) is
+shared by more experiments.
 
-    python benchmarks/bench_energy.py [--quick]
+    python benchmarks/bench_energy.py [--quick] [--sizes 1,16,64,256] [--rounds N]
 """
 
 from __future__ import annotations
@@ -106,29 +110,50 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
     }
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(sorted({int(b) for b in text.split(",")}))
+    except ValueError:
+        sizes = ()
+    if not sizes or sizes[0] < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected positive batch sizes like 1,16,64, got {text!r}")
+    return sizes
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small batches, finishes in < 1 min")
+    ap.add_argument("--quick", action="store_true", help="fewer rounds, no stride-1 case at "
+                    "the largest batch; finishes in under a minute")
+    ap.add_argument("--sizes", type=_sizes, default=(1, 16, 64, 256), metavar="B,B,...",
+                    help="batch sizes (default 1,16,64,256)")
+    ap.add_argument("--rounds", type=int, default=None, help="paired rounds per case "
+                    "(default 12 with --quick, else 30)")
     args = ap.parse_args(argv)
-    sizes = (1, 16, 64) if args.quick else (1, 16, 64, 256)
-    repeats, rounds = (5, 12) if args.quick else (5, 30)
-    results = []
-    for stride in ("auto", 1):
-        for B in sizes:
+    sizes = args.sizes
+    sizes_stride1 = sizes[:-1] if args.quick and len(sizes) > 1 else sizes
+    repeats, rounds = 5, args.rounds or (12 if args.quick else 30)
+    if rounds < 1:
+        ap.error(f"--rounds must be at least 1, got {rounds}")
+    results = {}
+    for stride, batches in (("auto", sizes), (1, sizes_stride1)):
+        for B in batches:
             r = run_case(B, repeats, stride, rounds)
-            results.append(r)
+            results[stride, B] = r
             print(json.dumps(r), flush=True)
-    largest = [r for r in results if r["batch"] == sizes[-1]]
+    head, head1 = results["auto", sizes[-1]], results[1, sizes_stride1[-1]]
     summary = {
         "summary": True,
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "jax": jax.__version__,
         "batch": sizes[-1],
-        "stride": largest[0]["stride"],
-        "speedup_vs_numpy": largest[0]["speedup_vs_numpy"],
-        "speedup_quartiles": largest[0]["speedup_quartiles"],
-        "speedup_vs_numpy_stride1": largest[1]["speedup_vs_numpy"],
+        "stride": head["stride"],
+        "speedup_vs_numpy": head["speedup_vs_numpy"],
+        "speedup_quartiles": head["speedup_quartiles"],
+        "speedup_by_batch": {str(B): results["auto", B]["speedup_vs_numpy"] for B in sizes},
+        "speedup_vs_numpy_stride1": head1["speedup_vs_numpy"],
+        "stride1_batch": sizes_stride1[-1],
     }
     print(json.dumps(summary), flush=True)
 

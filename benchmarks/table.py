@@ -31,7 +31,7 @@ def fits(path):
 
 def energy(path):
     print("| batch B x 10,000 samples | rows every | JAX steady s | compile s | NumPy loop s | "
-          "speed-up | JAX worst rel. err | NumPy (seed) worst rel. err |")
+          "speed-up (quartiles) | JAX worst rel. err | NumPy (seed) worst rel. err |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows(path):
         if r.get("summary"):
@@ -39,7 +39,8 @@ def energy(path):
             continue
         print(f"| {r['batch']} | {r['stride']} | {r['jax_steady_s']:.3g} | "
               f"{r['jax_compile_s']:.2g} | {r['numpy_loop_s']:.3g} | "
-              f"{r['speedup_vs_numpy']:.1f}x | {r['jax_worst_rel_err']:.1e} | "
+              f"{r['speedup_vs_numpy']:.1f}x ({r['speedup_quartiles'][0]:.1f}-"
+              f"{r['speedup_quartiles'][1]:.1f}) | {r['jax_worst_rel_err']:.1e} | "
               f"{r['numpy_worst_rel_err']:.1e} |")
 
 
