@@ -159,6 +159,17 @@ def test_choose_velocity_scores_and_speed():
     assert "standard errors worse" in overruled.reason
 
 
+def test_choose_velocity_scores_with_a_row_at_every_sample():
+    # The choice serves a fit on estimated velocities, which has a row at every sample; the
+    # automatic row spacing of given velocities (10 ms) must not leak into its scoring.
+    _, exact = reference_rig(3.0)
+    data = quantised(exact)
+    cands = S.DEFAULT_CANDIDATES[:3]
+    scores = [[s["score"] for s in S.choose_velocity(data, cands, fit_options=o).scores]
+              for o in (None, {"stride": 1}, {"stride": 10})]
+    assert scores[0] == scores[1] != scores[2]
+
+
 def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # Acceptance 4 on 2048 counts/rev at 1 kHz, over 10 random encoder offsets: the automatic
     # choice's mean worst parameter error is within 10 % of the best fixed setting's mean.

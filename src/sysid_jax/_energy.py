@@ -353,7 +353,8 @@ def fit_energy(
         if velocity == "auto":
             # Chosen by held-out prediction (sysid_jax.choose_velocity), not by smoothness.
             choice = choose_velocity(batch, fit_options=dict(rows=rows, window=window,
-                                                             quadrature=quadrature))
+                                                             quadrature=quadrature,
+                                                             stride=stride))
             velocity, velocity_options = choice.method, choice.options
             source = f"{velocity} {velocity_options} (auto: {choice.reason})"
         else:

@@ -304,7 +304,8 @@ def choose_velocity(
     - `holdout`: fraction held out at each end (0 < holdout <= 0.5).
     - `horizon`, `observe`, `spacing`: prediction windows [s] (see above).
     - `prefer`: the candidate kept while admissible; None to always take the best score.
-    - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, ...).
+    - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, stride, ...),
+      as for the fit the choice serves; by default those of a fit on estimated velocities.
 
     **Returns:** a `VelocityChoice`.
     """
@@ -341,8 +342,14 @@ def choose_velocity(
     if not cands:
         raise ValueError("no velocity candidate is usable at this sample rate; pass `candidates`.")
     fit_options = dict(fit_options or {})
-    # Velocities passed in are estimates: integrate them as fit_energy does for its own.
+    # The candidates' velocities are estimates: fit them as fit_energy fits its own (four-point
+    # quadrature, a row at every sample), not as given velocities, whose automatic row spacing
+    # is 10 ms. Scored with rows 10 ms apart the choice drifts to noisier settings (on 2048
+    # counts/rev, 1 kHz, one of 20 encoder offsets chose Savitzky-Golay 10 ms, and the final
+    # fit, with a row at every sample, ended at 0.5 % instead of 0.1 %).
     fit_options.setdefault("quadrature", "cubic")
+    if fit_options.get("stride", "auto") == "auto":
+        fit_options["stride"] = 1
     n_win = sum(w.t.shape[0] for w in windows)
     thetas = np.full((len(cands), 2, 6), np.nan)
     mse = np.full((len(cands), n_win), np.inf)
