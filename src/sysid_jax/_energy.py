@@ -343,6 +343,10 @@ def fit_energy(
 
     **Returns:** an `EnergyFit`, parameters in the seed convention whatever the data's.
     """
+    # Checked before the velocity estimate and its automatic choice (seconds of work).
+    if not (isinstance(stride, str) and stride == "auto") and (
+            isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1):
+        raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
     batch = _as_batch(data)
     estimated = batch.qd is None
     if estimated:
@@ -371,10 +375,8 @@ def fit_energy(
     # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
     # velocities are integrated with the four-point rule instead.
     quad = quadrature or ("cubic" if estimated else "interval")
-    if isinstance(stride, str) and stride == "auto":
+    if stride == "auto":
         stride = auto_stride(batch, rows, window, estimated)
-    elif isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
-        raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
     sol, params = _solve_batch(batch, rows, window, quad, joint, stride)
     if not joint:
         real = np.asarray(sol.n_rows) > 0  # drop all-padding experiments (see shard_batch)
