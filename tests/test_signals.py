@@ -159,15 +159,20 @@ def test_choose_velocity_scores_and_speed():
     assert "standard errors worse" in overruled.reason
 
 
-def test_choose_velocity_scores_with_a_row_at_every_sample():
-    # The choice serves a fit on estimated velocities, which has a row at every sample; the
-    # automatic row spacing of given velocities (10 ms) must not leak into its scoring.
+def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
+    # The choice serves a fit on estimated velocities, which has a row at every sample and the
+    # four-point rule; the automatic settings of given velocities (rows 10 ms apart, the
+    # interval rule) must not leak into its scoring, also when the caller passes the defaults
+    # explicitly, as fit_energy does.
     _, exact = reference_rig(3.0)
     data = quantised(exact)
     cands = S.DEFAULT_CANDIDATES[:3]
+    options = (None, {"stride": 1, "quadrature": "cubic"}, {"stride": "auto", "quadrature": None},
+               {"stride": 10}, {"quadrature": "interval"})
     scores = [[s["score"] for s in S.choose_velocity(data, cands, fit_options=o).scores]
-              for o in (None, {"stride": 1}, {"stride": 10})]
-    assert scores[0] == scores[1] != scores[2]
+              for o in options]
+    assert scores[0] == scores[1] == scores[2]
+    assert scores[3] != scores[0] and scores[4] != scores[0]
 
 
 def test_acceptance_4_auto_within_10_percent_of_best_fixed():

@@ -298,6 +298,16 @@ def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
     return stride
 
 
+def default_quadrature(estimated: bool) -> Rule:
+    """`fit_energy`'s rule: "interval" for given velocities, "cubic" for estimated ones.
+
+    The interval rule reads the angle change over each sample interval; with quantised angles
+    that change is noise-dominated and biases the damping columns, so smoothed (estimated)
+    velocities are integrated with the four-point rule instead.
+    """
+    return "cubic" if estimated else "interval"
+
+
 # One compiled call instead of six eager slices (see `_fit_batch`).
 _params = eqx.filter_jit(FurutaParams.from_vector)
 
@@ -371,10 +381,7 @@ def fit_energy(
         raise ValueError(
             f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
         )
-    # The interval rule reads the angle change over each sample interval; with quantised angles
-    # that change is noise-dominated and biases the damping columns, so smoothed (estimated)
-    # velocities are integrated with the four-point rule instead.
-    quad = quadrature or ("cubic" if estimated else "interval")
+    quad = quadrature or default_quadrature(estimated)
     if stride == "auto":
         stride = auto_stride(batch, rows, window, estimated)
     sol, params = _solve_batch(batch, rows, window, quad, joint, stride)

@@ -309,7 +309,7 @@ def choose_velocity(
 
     **Returns:** a `VelocityChoice`.
     """
-    from ._energy import fit_energy
+    from ._energy import auto_stride, default_quadrature, fit_energy
     from ._lstsq import IdentifiabilityError, IllConditionedWarning
     from ._predict import cut_windows, kstep_errors
 
@@ -347,9 +347,10 @@ def choose_velocity(
     # is 10 ms. Scored with rows 10 ms apart the choice drifts to noisier settings (on 2048
     # counts/rev, 1 kHz, one of 20 encoder offsets chose Savitzky-Golay 10 ms, and the final
     # fit, with a row at every sample, ended at 0.5 % instead of 0.1 %).
-    fit_options.setdefault("quadrature", "cubic")
+    if fit_options.get("quadrature") is None:
+        fit_options["quadrature"] = default_quadrature(estimated=True)
     if fit_options.get("stride", "auto") == "auto":
-        fit_options["stride"] = 1
+        fit_options["stride"] = auto_stride(trajs[0], estimated=True)
     n_win = sum(w.t.shape[0] for w in windows)
     thetas = np.full((len(cands), 2, 6), np.nan)
     mse = np.full((len(cands), n_win), np.inf)
