@@ -48,7 +48,7 @@ def test_noiseless_zoh_accuracy():
 def test_quantised_accuracy(seed):
     # Acceptance 2: 2048 counts/rev, no velocities, the automatic velocity choice (zero-phase
     # filters), with the encoders zeroed at a random sub-count offset (as a real encoder is).
-    # Over offsets 0-19 the worst error is 0.05-0.22 % (0.202 and 0.217 % at offsets 5 and 15,
+    # Over offsets 0-19 the worst error is 0.04-0.22 % (0.202 and 0.217 % at offsets 5 and 15,
     # both pendulum_damping); the bound is 0.2 %. Offset 19 is the one whose choice drifted to
     # Savitzky-Golay 10 ms (0.5 %) while it was scored with rows 10 ms apart.
     params, traj = reference_rig()
