@@ -17,8 +17,9 @@ steady-state wall time (min of repeats, `jax.block_until_ready`). Methods:
   data, the same 0.25 s segments, the same unknowns, residuals and penalty, from the same
   start, given 20x the steady-state time of our fit (the best point reached is reported).
 
-Run: `python benchmarks/bench_fits.py [--quick] [--out results.jsonl]`. `--quick` uses 4 s
-records and one repeat (a few minutes on 2 cores); the full run uses 10 s records.
+Run: `python benchmarks/bench_fits.py [--quick] [--out results.jsonl] [--data 2048cpr-1kHz]
+[--no-single]`. `--quick` uses 4 s records and one repeat (a few minutes on 2 cores); the full
+run uses 10 s records.
 """
 
 from __future__ import annotations
@@ -179,11 +180,17 @@ class _OutOfTime(Exception):
 # ------------------------------------------------------------------------------ driver
 
 
-def run(quick: bool, out):
+def run(quick: bool, out, only=None, single=True):
     seconds = 4.0 if quick else 10.0
     repeats = 1 if quick else 2
     variants = [("exact-1kHz", 1000.0, False), ("2048cpr-1kHz", 1000.0, True),
                 ("2048cpr-250Hz", 250.0, True)]
+    if only:
+        unknown = set(only) - {v[0] for v in variants}
+        if unknown:
+            raise SystemExit(f"--data: unknown {sorted(unknown)}; choose from "
+                             f"{[v[0] for v in variants]}")
+        variants = [v for v in variants if v[0] in only]
     for name, rate, quant in variants:
         params, data, qd_true = make_data(seconds, rate, quant)
         _, held, _ = make_data(seconds, rate, quant, kind="multisine", seed=1)
@@ -226,7 +233,7 @@ def run(quick: bool, out):
                   "max_rel_std": float(np.max(np.asarray(fit.std)[:6] / true))})
             if label == "energy-start":
                 ours_wall = wall
-        for label, start in (("energy-start", None), ("50%-off", off)):
+        for label, start in (("energy-start", None), ("50%-off", off)) if single else ():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 fit, wall, comp = timed(
@@ -252,10 +259,14 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="4 s records, one repeat")
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
+    p.add_argument("--data", default=None,
+                   help="comma-separated data variants to run (default: all three)")
+    p.add_argument("--no-single", action="store_true", help="skip the single-shooting cases")
     args = p.parse_args(argv)
     out = open(args.out, "a") if args.out else None
     try:
-        run(args.quick, out)
+        run(args.quick, out, only=args.data.split(",") if args.data else None,
+            single=not args.no_single)
     finally:
         if out is not None:
             out.close()

@@ -43,9 +43,14 @@ def withheld(effects: dict[str, tuple] | None = None, *, seed: int = 0, kind: st
     rng = np.random.default_rng(seed)
     t = np.arange(int(round(seconds * rate)) + 1) / rate
     v = make_input(kind, t, rng)
-    plant = [(EFFECTS[name], np.asarray(p, dtype=float) * scale)
-             for name, p in (effects or {}).items()]
-    traj = sj.simulate(sj.qube_servo2(), t, v, effects=plant)
+    delay, plant = 0.0, []
+    for name, p in (effects or {}).items():
+        values = [float(x) * scale for x in p]
+        if EFFECTS[name].shifts_input:  # the input delay is the model's, not an effect's
+            delay = values[0]
+        else:
+            plant.append((name, values))
+    traj = sj.simulate(sj.qube_servo2(), t, v, delay=delay, effects=plant)
     step = 2 * np.pi / COUNTS_PER_REV
     offset = rng.uniform(0, step, size=2)
     q = np.round((np.asarray(traj.q) - offset) / step) * step + offset

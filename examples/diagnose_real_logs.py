@@ -43,10 +43,16 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
               f"z {e['evidence']['z']:6.1f}   {'selected' if e['selected'] else ''}")
     for line in diag.where["strongest_regions"][:4]:
         print("  where:", line)
+    final = diag.final
+    print(f"final model: delay {1e3 * final['delay']:.2f} ms, effects {final['effects'] or 'none'}")
     # The report is complete whatever the verdict, and the figure was drawn.
     assert {e["name"] for e in diag.effects} >= {"coulomb_arm", "input_delay", "deadzone"}
     assert (out_dir / "diagnosis.png").stat().st_size > 10_000
     assert diag.nominal["converged"], "the nominal fit on the real logs did not converge"
+    # The nominal model has neither delay nor effects; the final one holds what was selected.
+    assert diag.nominal["delay"] == 0.0 and diag.nominal["effects"] == {}
+    assert ("input_delay" in diag.verdict) == (diag.final["delay"] != 0.0)
+    assert set(diag.final["effects"]) <= set(diag.verdict)
     return report
 
 

@@ -44,7 +44,9 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     shooting = fit_shooting(fitting, start=energy, throw=False)
     report = {"fitted_on": list(FIT_LOGS), "validated_on": HELD_OUT,
               "shooting_converged": shooting.converged, "shooting_message": shooting.message,
-              "energy": energy.params.as_dict(), "shooting": shooting.params.as_dict()}
+              "energy": energy.params.as_dict(), "shooting": shooting.params.as_dict(),
+              "shooting_delay_s": float(shooting.model.delay),
+              "shooting_effects": shooting.model.effect_values()}
     vals = {}
     for name, model in (("energy", energy), ("shooting", shooting)):
         val = validate(model, held_out)

@@ -116,6 +116,7 @@ def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     record = json.loads(out.read_text())
     assert record["names"] == list(sj.PARAM_NAMES) and record["files"] == [str(path)]
     assert record["diagnostics"]["velocity"] == "from file"
+    assert record["delay"] == 0.0 and record["effects"] == {}  # the energy fit has neither
     true = np.array(sj.qube_servo2().to_vector())
     true[3] = 0.35
     # Exact velocities (solver rtol 1e-10, 17-digit CSV) and the exact interval rule: the fit
@@ -249,6 +250,7 @@ def test_shooting_through_the_cli(tmp_path, capsys):
     assert "shooting fit of 1 file(s)" in stdout
     record = json.loads(out.read_text())
     assert record["method"] == "shooting" and record["diagnostics"]["converged"]
+    assert record["delay"] == 0.0 and record["effects"] == {}  # neither estimated
     true = np.asarray(sj.qube_servo2().to_vector())
     # Shooting on 2048-count angles over 3 s: measured worst error about 4e-4 (pendulum
     # damping); 1 % only guards the dispatch, the estimator's own tests check its accuracy.

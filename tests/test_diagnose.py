@@ -12,9 +12,9 @@ import pytest
 
 import sysid_jax as sj
 from sysid_jax._diagnose import diagnose
-from sysid_jax._effects import EFFECTS
+from sysid_jax._effects import EFFECTS, with_values
+from sysid_jax._model import Model
 from sysid_jax._predict import cut_windows, kstep_errors
-from sysid_jax._segments import effect_slices
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
@@ -32,16 +32,12 @@ def run(effects: tuple = (), seed: int = 0, kind: str = "swing"):
     return data, diagnose(data)
 
 
-def true_theta(effects: dict) -> np.ndarray:
-    all_effects = tuple(EFFECTS.values())
-    theta = np.concatenate([np.asarray(sj.qube_servo2().to_vector()), np.zeros(8)])
-    for name, sl in zip(EFFECTS, effect_slices(all_effects)):
-        if name in effects:
-            if name == "input_delay":
-                theta[6] = effects[name][0]
-            else:
-                theta[sl] = effects[name]
-    return theta
+def true_model(effects: dict) -> Model:
+    """The plant of `withheld(effects)` as the union model the diagnosis fits: every built-in
+    effect, those not in `effects` at zero."""
+    union = tuple(with_values(e, effects.get(name, [0.0] * len(e.param_names)))
+                  for name, e in EFFECTS.items() if not e.shifts_input)
+    return Model(sj.qube_servo2(), effects.get("input_delay", (0.0,))[0], union)
 
 
 @pytest.mark.parametrize(
@@ -59,8 +55,8 @@ def test_single_effect_is_found(effect):
     held = sj.Trajectory(data.t[6667:], data.q[6667:], data.v[6667:])
     W = cut_windows([held], margin=52)
     mags = {effect: tuple(np.asarray(REFERENCE_MAGNITUDE[effect]) * SCALE)}
-    e0 = kstep_errors(true_theta({}), W, effects=tuple(EFFECTS.values()))
-    e1 = kstep_errors(true_theta(mags), W, effects=tuple(EFFECTS.values()))
+    e0 = kstep_errors(true_model({}), W)
+    e1 = kstep_errors(true_model(mags), W)
     assert np.sqrt(np.mean(e0**2) / np.mean(e1**2)) >= 2.0
     # The fitted effect parameter is the withheld one, within 3 of its standard deviations
     # or 10 %.

@@ -22,3 +22,14 @@ def test_example_runs(script, tmp_path):
     out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
                          text=True, timeout=900, env={**os.environ, "MPLBACKEND": "Agg"})
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+
+
+@pytest.mark.slow
+def test_shooting_converges_on_every_real_log(tmp_path):
+    # Issue 11, acceptance 4: `fit_shooting` converges on every shared log with a non-zero
+    # input (the example's `--all` asserts it).
+    script = EXAMPLES / "shooting_real_logs.py"
+    out = subprocess.run([sys.executable, str(script), "--all"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=1800,
+                         env={**os.environ, "MPLBACKEND": "Agg"})
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-4000:]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -99,12 +102,15 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
 def test_non_convergence_is_reported(short_rig):
     params, data = short_rig
     start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
-    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False)
+    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False, restarts=0)
     assert not fit.converged and fit.result != 0
     assert "maximum number of steps" in fit.message
+    # It says why: where the fit is worst, and which quantity moved furthest.
+    assert "Worst-fitting segments: experiment 0 at" in fit.message
+    assert "furthest from its start is" in fit.message
     assert fit.diagnostics()["converged"] is False
-    with pytest.raises(ConvergenceError, match="did not converge after 2 steps"):
-        fit_shooting(data, start=start, max_steps=2, warmup=None)
+    with pytest.raises(ConvergenceError, match="did not converge.*after 2 steps"):
+        fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0)
 
 
 def test_undetermined_direction_is_named():
@@ -219,10 +225,70 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
     write_trajectory(path, quantised(traj))
     original = shooting.fit_shooting
     monkeypatch.setattr(shooting, "fit_shooting",
-                        lambda *a, **k: original(*a, **{**k, "max_steps": 2, "warmup": None}))
+                        lambda *a, **k: original(*a, **{**k, "max_steps": 2, "warmup": None,
+                                                         "restarts": 0}))
     out = tmp_path / "fit.json"
     rc = cli.main(["fit", str(path), "--method", "shooting", "--json", str(out)])
     assert rc != 0
     assert not out.exists()
     err = capsys.readouterr().err
     assert "did not converge" in err and "maximum number of steps" in err
+
+
+# ---------------------------------------------------------------- real-rig-like data (twin)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from twin import TRUE_PARAMS, qube_twin  # noqa: E402
+
+
+def _twin_fit(seed: int):
+    runs = qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
+    return fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
+
+
+def _twin_ok(fit) -> tuple[bool, str]:
+    err = rel_err(fit.theta, TRUE_PARAMS.to_vector())
+    delay_err = abs(float(fit.delay) - 0.004)
+    ok = fit.converged and np.max(np.abs(err)) <= 0.02 and delay_err <= 1e-3
+    return ok, f"{fit.message}; errors {np.round(err, 4)}, delay off {1e3 * delay_err:.3f} ms"
+
+
+def test_twin_recovered_from_default_start():
+    # Acceptance 2 (issue 11), one seed: 10 runs of the QUBE-like twin (125 Hz, bang-bang
+    # +-7 V, runs that start in motion, the pendulum over the top, 4 ms delay, Coulomb
+    # friction 0.02 V on the arm, 2048 counts/rev), fitted with the delay and the friction
+    # from the default (energy) start. Quantisation noise alone gives ~1e-4 relative
+    # (bench_scale), so 2 % and 1 ms are acceptance bounds, not noise bounds.
+    fit = _twin_fit(0)
+    ok, why = _twin_ok(fit)
+    assert ok, why
+    assert fit.model.effect_values()["coulomb_arm"]["friction_arm"] == pytest.approx(0.02, rel=0.05)
+
+
+@pytest.mark.slow
+def test_twin_twenty_seeds():
+    # Acceptance 2 (issue 11) in full: 20 seeds of 10 twin runs, at least 19 recovered.
+    results = [_twin_ok(_twin_fit(seed)) for seed in range(20)]
+    good = sum(ok for ok, _ in results)
+    assert good >= 19, [why for ok, why in results if not ok]
+
+
+def test_unphysical_starts(short_rig):
+    from sysid_jax._shooting import _simulable
+
+    params, data = short_rig
+    p = np.asarray(params.to_vector(), dtype=float)
+    # A start whose mass matrix is singular somewhere (coupling^2 >= a1 a2) cannot be simulated:
+    # refused, naming the reason.
+    bad = p.copy()
+    bad[2] = 2 * np.sqrt(p[0] * p[1])
+    with pytest.raises(ValueError, match="mass matrix is not positive definite"):
+        fit_shooting(data, start=sj.FurutaParams.from_vector(bad))
+    # A default start with time constants below what 1 ms steps resolve is made simulable:
+    # arm time constant a1 / a5 and pendulum period raised to 10 samples; a sane one unchanged.
+    tiny = p.copy()
+    tiny[0], tiny[1] = 1e-6, 1e-7
+    fixed = _simulable(tiny, 1e-3)
+    assert fixed[0] / fixed[4] >= 10e-3 * (1 - 1e-12)
+    assert 2 * np.pi * np.sqrt(fixed[1] / (sj.G * fixed[3])) >= 10e-3 * (1 - 1e-12)
+    np.testing.assert_array_equal(_simulable(p, 1e-3), p)

@@ -7,10 +7,12 @@ import pytest
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig
+from sysid_jax._effects import CoulombArm
+from sysid_jax._model import Model
 from sysid_jax._validate import (
     correlations,
     fit_percent,
-    params_from_json,
+    model_from_json,
     validate,
 )
 
@@ -92,16 +94,77 @@ def test_figure_is_written(rig, tmp_path):
     assert path.exists() and path.stat().st_size > 10_000
 
 
-def test_params_from_json_forms():
+def test_model_from_json_forms():
     theta = list(np.asarray(sj.qube_servo2().to_vector()))
-    p, d = params_from_json({"theta": theta, "diagnostics": {"delay": 0.003}})
-    assert np.allclose(p.to_vector(), theta) and d == 0.003
-    p, d = params_from_json(dict(zip(sj.PARAM_NAMES, theta, strict=True)))
-    assert d == 0.0
-    with pytest.raises(ValueError, match="lack"):
-        params_from_json({"arm_inertia": 1.0})
-    with pytest.raises(ValueError, match="six parameters"):
-        params_from_json({"theta": [1.0, 2.0]})
+    m = model_from_json({"theta": theta, "delay": 0.003,
+                         "effects": {"coulomb_arm": {"friction_arm": 0.02},
+                                     "input_delay": {}}})
+    assert isinstance(m, Model) and np.allclose(m.params.to_vector(), theta)
+    assert float(m.delay) == 0.003
+    assert m.effect_values() == {"coulomb_arm": {"friction_arm": pytest.approx(0.02)}}
+    # Nominal: no delay, no effects; a file from before the delay moved to the top level.
+    m = model_from_json({"theta": theta})
+    assert float(m.delay) == 0.0 and m.effects == ()
+    m = model_from_json({"theta": theta, "diagnostics": {"delay": 0.002}})
+    assert float(m.delay) == 0.002
+    with pytest.raises(ValueError, match="`theta` key"):
+        model_from_json({"arm_inertia": 1.0})
+    with pytest.raises(ValueError, match="`theta` must be six"):
+        model_from_json({"theta": [1.0, 2.0]})
+    with pytest.raises(ValueError, match="`delay` must be a finite number"):
+        model_from_json({"theta": theta, "delay": "3 ms"})
+    with pytest.raises(ValueError, match="`effects`: unknown effect 'backlash'"):
+        model_from_json({"theta": theta, "effects": {"backlash": {"width": 0.1}}})
+    with pytest.raises(ValueError, match="`effects.coulomb_arm`: .*no parameters"):
+        model_from_json({"theta": theta, "effects": {"coulomb_arm": {"fc": 0.1}}})
+    with pytest.raises(ValueError, match="`effects` must map"):
+        model_from_json({"theta": theta, "effects": [0.1]})
+
+
+def test_effects_and_fit_results_are_simulated(rig):
+    # A plant with Coulomb friction on the arm, exact velocities: the model that has the
+    # effect predicts it to the solver's accuracy (measured 99.99996 %; Tsit5 with 1 ms
+    # steps against the 1e-10 reference), the nominal one does not (99.77 / 99.50 %).
+    params, data = rig
+    effect = CoulombArm(friction_arm=0.03)
+    plant = sj.simulate(params, data.t, data.v, effects=[effect])
+    right = Model(params, 0.0, (effect,))
+    good = validate(right, plant)
+    bad = validate(params, plant)
+    assert np.all(good.fit_prediction > 99.999)
+    assert np.all(bad.fit_prediction < 99.9)
+
+    class Result:
+        model = right
+
+    assert np.allclose(validate(Result(), plant).fit_prediction, good.fit_prediction)
+    # `delay=` replaces the model's delay and keeps its effects.
+    delayed = validate(right, plant, delay=0.002)
+    assert np.all(delayed.fit_prediction < 99.9)
+
+
+def test_kstep_prediction_at_125_hz_and_with_a_delay():
+    # On exact (unquantised) data the true model's k-step error is the integrator's alone.
+    # At 125 Hz one Tsit5 step per 8 ms sample leaves up to 7.6e-6 rad; the two 4 ms steps of
+    # `substeps_for` 7.9e-8 rad (measured, delayed or not), far below an encoder count (3e-3).
+    from sysid_jax import _excitation as excitation
+    from sysid_jax._predict import cut_windows, kstep_errors
+
+    params = sj.qube_servo2()
+    t = np.arange(3 * 125 + 1) / 125.0
+    v = excitation.make("swing", t)
+    model = Model(params, 0.004)  # half a sample: the delay switches between samples
+    windows = {}
+    for name, m in (("nominal", params), ("delayed", model)):
+        exact = sj.simulate(m, t, v)
+        # Same shapes for both (margin 2, enough for the delay): one compilation per model.
+        windows[name] = cut_windows([sj.Trajectory(exact.t, exact.q, exact.v)], margin=2)
+    assert np.max(np.abs(kstep_errors(params, windows["nominal"]))) < 2e-7
+    assert np.max(np.abs(kstep_errors(model, windows["delayed"]))) < 2e-7
+    assert np.max(np.abs(kstep_errors(params, windows["delayed"]))) > 1e-4
+    with pytest.raises(ValueError, match="`margin` >= 2"):
+        kstep_errors(model, cut_windows([sj.Trajectory(t, np.zeros((t.size, 2)), v)],
+                                        margin=1))
 
 
 def test_validate_argument_errors(rig):

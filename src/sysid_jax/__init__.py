@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 # public name -> private module that defines it
 _EXPORTS = {
     "FurutaParams": "_model",
+    "Model": "_model",
     "PARAM_NAMES": "_model",
     "G": "_model",
     "accelerations": "_model",
@@ -67,6 +68,13 @@ _EXPORTS = {
     "Effect": "_effects",
     "EffectTerms": "_effects",
     "EFFECTS": "_effects",
+    "CoulombArm": "_effects",
+    "CoulombPendulum": "_effects",
+    "InputDelay": "_effects",
+    "Deadzone": "_effects",
+    "InputOffset": "_effects",
+    "ArmSpring": "_effects",
+    "PendulumInertia": "_effects",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -88,7 +96,18 @@ def __dir__():
 if TYPE_CHECKING:  # static checkers and IDEs see the real names
     from ._diagnose import Diagnosis, diagnose
     from ._diagnose_plot import diagnosis_figure
-    from ._effects import EFFECTS, Effect, EffectTerms
+    from ._effects import (
+        EFFECTS,
+        ArmSpring,
+        CoulombArm,
+        CoulombPendulum,
+        Deadzone,
+        Effect,
+        EffectTerms,
+        InputDelay,
+        InputOffset,
+        PendulumInertia,
+    )
     from ._energy import (
         EnergyFit,
         auto_stride,
@@ -112,6 +131,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the real names
         PARAM_NAMES,
         FurutaParams,
         G,
+        Model,
         accelerations,
         energy,
         energy_basis,

@@ -90,7 +90,7 @@ def load_macstepien(
     name_or_path: str | os.PathLike,
     *,
     use_velocities: bool = False,
-    start: float | None = None,
+    start: float | str | None = None,
 ) -> Trajectory:
     """Load one of the shared real logs as a `Trajectory` (see the module notes for its quirks).
 
@@ -105,7 +105,9 @@ def load_macstepien(
       `data_dir()`: `$SYSID_JAX_DATA` or `DEFAULT_DATA_DIR`) or a path to a log.
     - `use_velocities`: also return the drive's velocity estimates as `qd`.
     - `start`: keep only samples with `t >= start` [s] (times are not shifted), e.g. the time
-      of the first logged command where the warning below says the input is missing before it.
+      of the first logged command where the warning below says the input is missing before it;
+      `"command"` does exactly that where a command is missing (and keeps every sample of a
+      complete log).
 
     **Returns:** the `Trajectory`, in the log's own convention (`.to_seed()` to convert).
 
@@ -126,6 +128,10 @@ def load_macstepien(
     t, q1, v = np.asarray(traj.t), np.asarray(traj.q[:, 0]), np.asarray(traj.v)
     first = int(np.argmax(v != 0)) if np.any(v != 0) else t.size - 1
     moved = np.abs(q1[: first + 1] - q1[0])
+    if isinstance(start, str):
+        if start != "command":
+            raise ValueError(f"`start` must be a time [s], 'command' or None, got {start!r}.")
+        start = float(t[first]) if moved.max() > UNLOGGED_TRAVEL else None
     if moved.max() > UNLOGGED_TRAVEL and (start is None or start < t[first]):
         onset = int(np.argmax(moved > 0.01))
         warnings.warn(

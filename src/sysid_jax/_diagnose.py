@@ -6,7 +6,10 @@ Procedure (`diagnose`):
 1. **Split.** Several experiments: every third one (at least one) is held out. One experiment:
    its last `holdout` fraction (default 1/3) is held out. The diagnosis never sees which
    effect, if any, the data has.
-2. **Nominal fit.** Multiple shooting (`fit_shooting`) on the fitting part, angles only.
+2. **Nominal fit.** Multiple shooting (`fit_shooting`) on the fitting part, angles only,
+   from `start` (default: the energy fit). Every fit is of the *union model*
+   (`sysid_jax._model.Model` with all candidate effects): the candidates not under test are
+   held at zero, so one compiled solver serves them all.
 3. **Gap.** k-step-ahead prediction errors on the held-out part (`sysid_jax._predict`:
    0.2 s horizon, state estimated from the 50 ms before each prediction). Reported per joint
    as NRMSE (RMS error / spread of the angle).
@@ -44,8 +47,8 @@ import equinox as eqx
 import numpy as np
 from scipy.stats import norm
 
-from ._effects import COULOMB_EPS, EFFECTS, Effect, get_effect
-from ._model import PARAM_NAMES
+from ._effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
+from ._model import PARAM_NAMES, FurutaParams, Model
 from ._predict import Windows, cut_windows, kstep_errors, nrmse
 from ._shooting import fit_shooting
 from ._trajectory import Trajectory
@@ -66,9 +69,10 @@ class Diagnosis(eqx.Module):
     - `rounds`: the forward-selection rounds (candidates tried on top of the model so far).
     - `groups`: lists of effects the data cannot tell apart.
     - `where`: the localisation report (`sysid_jax._where.locate`).
-    - `nominal`, `final`: the nominal and the final model (`theta`, delay, effect parameters,
-      held-out gap as k-step NRMSE per joint, free-run fit % per joint from the state fitted
-      to the first `observe` seconds of each held-out experiment).
+    - `nominal`, `final`: the nominal and the final model (`theta`, the six parameters;
+      `delay` [s]; `effects`, `{name: {parameter: value}}` of the effects with a non-zero
+      parameter; held-out gap as k-step NRMSE per joint; free-run fit % per joint from the
+      state fitted to the first `observe` seconds of each held-out experiment).
     - `conclusion`: the verdict in a sentence, with its uncertainty.
     - `split`, `settings`, `seconds`.
     """
@@ -112,22 +116,27 @@ def _split(trajs: list[Trajectory], holdout: float) -> tuple[list, list, dict]:
         "fraction": holdout}
 
 
-def _theta(fit) -> np.ndarray:
-    return np.concatenate([np.asarray(fit.theta), [float(fit.delay)],
-                           np.asarray(fit.effect_params)])
+@eqx.filter_jit
+def _simulate(model, x0, data, kw):
+    from ._segments import simulate_segment
+
+    return simulate_segment(model, x0, data, **kw)
 
 
-def _noise_floor(theta, held, windows: Windows, effects, zoh, horizon, observe, margin) -> float:
+def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, margin) -> float:
     """k-step MSE [rad^2] that a perfect model would leave: the model simulates the held-out
     experiments itself (same input, a start from the data), its angles are quantised with the
     data's encoder step and a random offset, and the same predictor is scored on them."""
     import jax.numpy as jnp
 
-    from ._segments import simulate_segment
+    from ._segments import substeps_for
     from ._signals import velocity as estimate
     from ._uncertainty import quantisation_step
 
     rng = np.random.default_rng(0)
+    delayed = float(model.delay) != 0.0
+    kw = dict(margin=margin, zoh=zoh, substeps=substeps_for(windows.dt, delayed),
+              delayed=delayed)
     synthetic = []
     for tr in held:
         tr = tr.to_seed()
@@ -137,20 +146,20 @@ def _noise_floor(theta, held, windows: Windows, effects, zoh, horizon, observe, 
         data = {"t": jnp.asarray(t), "vext": jnp.asarray(np.concatenate([np.full(margin, v[0]),
                                                                           v])),
                 "dt": jnp.asarray(windows.dt)}
-        qs = np.asarray(simulate_segment(jnp.asarray(theta), jnp.asarray(x0), data,
-                                         margin=margin, zoh=zoh, effects=effects))[:, :2]
+        qs = np.asarray(_simulate(model, jnp.asarray(x0), data, kw))[:, :2]
         if step > 0:
             off = rng.uniform(0, step, 2)
             qs = np.round((qs - off) / step) * step + off
         synthetic.append(Trajectory(t, qs, v, hold=tr.hold))
     w = cut_windows(synthetic, horizon=horizon, observe=observe, margin=margin)
-    return float(np.mean(kstep_errors(theta, w, effects=effects, zoh=zoh) ** 2))
+    return float(np.mean(kstep_errors(model, w, zoh=zoh) ** 2))
 
 
 def _shift(fit, reference) -> dict:
     """Relative change of each of the six parameters from `reference` to `fit`."""
     return {n: float(a / b - 1) for n, a, b in
-            zip(PARAM_NAMES, np.asarray(fit.theta), np.asarray(reference.theta))}
+            zip(PARAM_NAMES, np.asarray(fit.params.to_vector()),
+                np.asarray(reference.params.to_vector()), strict=True)}
 
 
 def _hac_z(d: np.ndarray, lags: int = 4) -> float:
@@ -170,15 +179,31 @@ def _active_names(effect: Effect) -> list[str]:
 
 
 def _effect_params(fit, effect: Effect) -> dict:
-    names = list(fit.names)
-    std = np.asarray(fit.std_hac)
-    theta = _theta(fit)
+    """`{parameter: {"value", "std"}}` of `effect` in a fit of the union model (the delay for
+    the input-delay marker); std is the HAC one, None where undetermined."""
+    model = fit.model
+    # fit.names: the six parameters, "input_delay", then each effect's parameters in
+    # model.effects order; keyed by (effect, parameter) since two effects may share a name.
+    keys = [("input_delay", "input_delay")] + [(e.name, n) for e in model.effects
+                                               for n in e.param_names]
+    if [k[1] for k in keys] != list(fit.names[6:]):
+        raise ValueError(f"the fit's `names` {list(fit.names[6:])} do not follow its model's "
+                         f"effects {[k[1] for k in keys]}.")
+    std = dict(zip(keys, np.asarray(fit.std_hac)[6:], strict=True))
+    if effect.shifts_input:
+        values = {"input_delay": float(model.delay)}
+    else:
+        values = next(e for e in model.effects if e.name == effect.name).values()
     out = {}
-    for n in _active_names(effect):
-        i = names.index(n)
-        s = float(std[i])
-        out[n] = {"value": float(theta[i]), "std": s if np.isfinite(s) else None}
+    for n, value in values.items():
+        s = float(std[("input_delay" if effect.shifts_input else effect.name, n)])
+        out[n] = {"value": value, "std": s if np.isfinite(s) else None}
     return out
+
+
+def _union(params: FurutaParams, cands: Sequence[Effect]) -> Model:
+    """The nominal model inside the union of the candidates (at zero): no delay."""
+    return Model(params, 0.0, tuple(c for c in cands if not c.shifts_input))
 
 
 def diagnose(
@@ -195,6 +220,7 @@ def diagnose(
     max_effects: int = 3,
     retry: int = 3,
     segment: float = 0.25,
+    start: Model | FurutaParams | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Diagnosis:
     """Find which unmodelled effect, if any, separates the nominal model from the data.
@@ -214,6 +240,9 @@ def diagnose(
     - `retry`: how many of the previous round's best remaining candidates (by held-out
       reduction) are tried again on top of a selected effect; None tries all of them.
     - `segment`: the shooting fits' segment length [s].
+    - `start`: starting parameters of the nominal fit (a `Model`, e.g. a fit's, or
+      `FurutaParams`); default the energy fit's. Only the six parameters are taken: the
+      nominal model has no delay and no effects, whatever `start` carries.
     - `progress`: called with a line of text at each step (e.g. `print`).
 
     **Returns:** a `Diagnosis`.
@@ -226,12 +255,18 @@ def diagnose(
         raise ValueError("`data` holds no experiments.")
     if not 0 < holdout < 1:
         raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
-    cands = [get_effect(c) for c in (candidates if candidates is not None else EFFECTS)]
+    # At zero whatever an instance carries: the nominal model is the union at zero, and each
+    # candidate's fit starts from there.
+    cands = [with_values(e, [0.0] * len(e.param_names)) for e in
+             map(get_effect, candidates if candidates is not None else EFFECTS)]
     if not cands:
         raise ValueError("`candidates` is empty: give at least one effect to test.")
     names = [c.name for c in cands]
     if len(set(names)) != len(names):
         raise ValueError(f"`candidates` names repeat: {names}.")
+    if start is not None and not isinstance(start, (Model, FurutaParams)):
+        raise TypeError(f"`start` must be a Model, FurutaParams or None, got "
+                        f"{type(start).__name__}.")
     effects = tuple(cands)  # the union model: one compiled solver serves every candidate
     fit_data, held, split = _split(trajs, holdout)
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
@@ -250,16 +285,18 @@ def diagnose(
     fit_kw = dict(effects=effects, segment=segment, max_delay=max_delay, throw=False)
 
     say("fitting the nominal model (multiple shooting) ...")
-    nominal = fit_shooting(fit_data, active=[], **fit_kw)
+    nominal_start = None if start is None else _union(
+        start.params if isinstance(start, Model) else start, cands)
+    nominal = fit_shooting(fit_data, active=[], start=nominal_start, **fit_kw)
     if not nominal.converged:
         warnings.warn(f"the nominal fit did not converge: {nominal.message}", stacklevel=2)
 
     def evaluate(fit) -> np.ndarray:
-        return kstep_errors(_theta(fit), windows, effects=effects, zoh=zoh)
+        return kstep_errors(fit.model, windows, zoh=zoh)
 
     e_nom = evaluate(nominal)
     z_crit = float(norm.ppf(1 - alpha / len(cands)))
-    floor = _noise_floor(_theta(nominal), held, windows, effects, zoh, horizon, observe, margin)
+    floor = _noise_floor(nominal.model, held, windows, zoh, horizon, observe, margin)
     m_nom = float(np.mean(e_nom**2))
 
     def gap_reduction(before: float, after: float) -> float:
@@ -275,9 +312,9 @@ def diagnose(
         for eff in pool:
             say(f"  trying {eff.name} ...")
             active = base_active + _active_names(eff)
-            fit = fit_shooting(fit_data, active=active, start=base_fit.params, warmup=None,
-                               effect_start=_theta(base_fit)[7:] if base_active else None,
-                               delay=float(base_fit.delay), **fit_kw)
+            # From the model so far: its delay and effect values (the candidate's at zero).
+            fit = fit_shooting(fit_data, active=active, start=base_fit.model, warmup=None,
+                               **fit_kw)
             err = evaluate(fit)
             m = np.mean(err**2, axis=(1, 2))
             mse_reduction = 1.0 - m.sum() / m_base.sum()
@@ -367,10 +404,10 @@ def diagnose(
     # Localise on every experiment, fitting part included: "where" describes the nominal model's
     # failure, and three times the samples sharpen the state bins.
     all_windows = cut_windows(trajs, horizon=horizon, observe=observe, margin=margin)
-    e_all = kstep_errors(_theta(nominal), all_windows, effects=effects, zoh=zoh)
+    e_all = kstep_errors(nominal.model, all_windows, zoh=zoh)
     where = locate(e_all, all_windows)
 
-    def free_run_fit(fit) -> dict:
+    def free_run_fit(model: Model) -> dict:
         """MATLAB-compare fit % of a free run over each held-out experiment, from the state
         fitted to its first `observe` seconds (pooled over experiments, per joint)."""
         from ._predict import predict
@@ -382,26 +419,25 @@ def diagnose(
             length = tr.n_samples
             whole = cut_windows([tr], horizon=(length - n_obs - 2) * dt, observe=observe,
                                 step=length * dt, margin=margin)
-            pred = predict(_theta(fit), whole, effects=effects, zoh=zoh)[0]
+            pred = predict(model, whole, zoh=zoh)[0]
             ys.append(whole.q[0, n_obs + 1:])
             yh.append(pred[n_obs + 1:])
         return dict(zip(JOINTS, map(float, fit_percent(np.concatenate(ys), np.concatenate(yh)))))
 
-    def model_summary(fit, err) -> dict:
+    def model_summary(model: Model, err, converged: bool) -> dict:
         return {
-            "free_run_fit_percent": free_run_fit(fit),
-            "theta": list(map(float, np.asarray(fit.theta))),
-            "delay": float(fit.delay),
-            "effect_params": {n: float(v) for n, v in zip(fit.names[7:],
-                                                          np.asarray(fit.effect_params))
-                              if v != 0.0},
+            "free_run_fit_percent": free_run_fit(model),
+            "theta": list(map(float, np.asarray(model.params.to_vector()))),
+            "delay": float(model.delay),
+            "effects": {name: values for name, values in model.effect_values().items()
+                        if any(v != 0.0 for v in values.values())},
             "gap": dict(zip(JOINTS, map(float, nrmse(err, windows)))),
             "kstep_rms_rad": dict(zip(JOINTS, map(float, np.sqrt(np.mean(err**2, (0, 1)))))),
-            "converged": bool(fit.converged),
+            "converged": bool(converged),
         }
 
-    nominal_out = model_summary(nominal, e_nom)
-    final_out = model_summary(base_fit, base_err)
+    nominal_out = model_summary(nominal.model, e_nom, nominal.converged)
+    final_out = model_summary(base_fit.model, base_err, base_fit.converged)
     final_out["parameter_shift_from_nominal"] = _shift(base_fit, nominal)
     final_out["reduction"] = gap_reduction(m_nom, float(np.mean(base_err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(base_err**2) / m_nom)
@@ -413,6 +449,7 @@ def diagnose(
         settings={"horizon_s": horizon, "observe_s": observe, "alpha": alpha,
                   "min_reduction": min_reduction, "min_param_z": min_param_z,
                   "group_z": group_z, "candidates": names, "segment_s": segment,
+                  "start": "energy fit" if start is None else "given",
                   "coulomb_eps_rad_s": COULOMB_EPS},
         seconds=time.perf_counter() - t_start,
         _series={"windows": windows, "e_nominal": e_nom, "e_final": base_err,

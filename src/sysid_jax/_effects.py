@@ -1,30 +1,34 @@
-"""Unmodelled effects: extensions of the nominal model, each a small module with its own
+"""Unmodelled effects: extensions of the nominal model, each a small module that owns its
 parameters (REFERENCE.md section 4).
 
-An effect changes the model through one method, `terms(p, q, qd, u)`, which returns the
-voltage the motor actually sees, extra generalised torques on the two joints (divided by the
-motor gain k, like every parameter) and an extra pendulum inertia on the q2d^2 term. The
-simulator (`sysid_jax._segments`) and the diagnosis call nothing else, so a user's own effect
-is one final subclass of `Effect`:
+An effect changes the model through one method, `terms(q, qd, u)`, which returns the voltage
+the motor actually sees, extra generalised torques on the two joints (divided by the motor gain
+k, like every parameter) and an extra pendulum inertia on the q2d^2 term. The one vector field
+(`sysid_jax._model.Model.vector_field`) calls nothing else, so a user's own effect is one final
+subclass of `Effect` whose fields are its parameters:
 
     class Backlash(Effect):
+        width: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
         name = "backlash"
-        param_names = ("width",)
         param_scales = (0.01,)
+        description = "..."
 
-        def terms(self, p, q, qd, u):
+        def terms(self, q, qd, u):
             ...
-            return EffectTerms(u=u_seen, arm_torque=..., pendulum_torque=0.0)
+            return EffectTerms(u=u_seen, arm_torque=...)
 
-The input delay is special: it shifts the input in time, which the segment simulator does
-itself (`shifts_input = True`, its one parameter is the delay in seconds).
+The input delay is not an effect of this kind: it shifts the input in time, which the
+simulators do themselves, so it is a field of `Model` (`Model.delay`). `InputDelay` is its
+marker for the diagnosis's candidate list and the command line (`--effects input_delay` is
+`--estimate-delay`).
 
-Coulomb friction sign(w) is smoothed as tanh(w / eps); eps is a class constant reported with
+Coulomb friction sign(w) is smoothed as tanh(w / eps); eps is a module constant reported with
 the result (`COULOMB_EPS`).
 """
 
 # No `from __future__ import annotations`: equinox must see AbstractClassVar unstringified.
 import abc
+import dataclasses
 from typing import ClassVar, NamedTuple
 
 import equinox as eqx
@@ -33,6 +37,14 @@ from jaxtyping import Array, Float
 
 #: Smoothing velocity of the Coulomb friction sign [rad/s]: tanh(w / eps).
 COULOMB_EPS = 0.05
+
+
+def _scalar(x) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+def _param(default: float = 0.0):
+    return eqx.field(default=default, converter=_scalar)
 
 
 class EffectTerms(NamedTuple):
@@ -45,28 +57,36 @@ class EffectTerms(NamedTuple):
 
 
 class Effect(eqx.Module):
-    """An extension of the nominal model (abstract). Subclasses are final and stateless: their
-    parameters are passed in as a vector `p` so that the fit can estimate them.
+    """An extension of the nominal model (abstract). Subclasses are final; their fields are
+    their parameters (scalars), zero for the nominal model.
 
     **Class attributes:**
 
-    - `name`: the name the diagnosis reports.
-    - `param_names`: names of its parameters (in the order of `p`).
-    - `param_scales`: typical magnitudes, used to scale the fit's unknowns (not bounds).
-    - `shifts_input`: True only for the input delay (handled by the simulator).
+    - `name`: the name the diagnosis and the command line use.
+    - `param_scales`: typical magnitudes of the fields, in field order; they scale the fit's
+      unknowns (not bounds).
     - `description`: one line for reports.
+    - `shifts_input`: True only for the `InputDelay` marker (its parameter is `Model.delay`).
     """
 
     name: eqx.AbstractClassVar[str]
-    param_names: eqx.AbstractClassVar[tuple[str, ...]]
     param_scales: eqx.AbstractClassVar[tuple[float, ...]]
     description: eqx.AbstractClassVar[str]
     shifts_input: ClassVar[bool] = False
 
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Names of the parameters: the fields, in order."""
+        return tuple(f.name for f in dataclasses.fields(self))
+
+    def values(self) -> dict[str, float]:
+        """The parameters as plain floats, by name (for printing and JSON)."""
+        return {n: float(getattr(self, n)) for n in self.param_names}
+
     @abc.abstractmethod
-    def terms(self, p: Float[Array, " k"], q: Float[Array, "2"], qd: Float[Array, "2"],
+    def terms(self, q: Float[Array, "2"], qd: Float[Array, "2"],
               u: Float[Array, ""]) -> EffectTerms:
-        """The effect's contribution at one state, for parameters `p` and commanded voltage `u`."""
+        """The effect's contribution at one state, for the voltage `u` reaching the effect."""
 
 
 def _smooth_sign(x, eps):
@@ -74,82 +94,87 @@ def _smooth_sign(x, eps):
 
 
 class CoulombArm(Effect):
+    friction_arm: Float[Array, ""] = _param()
     name = "coulomb_arm"
-    param_names = ("friction_arm",)
     param_scales = (0.05,)
     description = "Coulomb friction on the arm: torque -Fc sign(q1d)"
 
-    def terms(self, p, q, qd, u):
-        return EffectTerms(u=u, arm_torque=-p[0] * _smooth_sign(qd[0], COULOMB_EPS))
+    def terms(self, q, qd, u):
+        return EffectTerms(u=u, arm_torque=-self.friction_arm * _smooth_sign(qd[0], COULOMB_EPS))
 
 
 class CoulombPendulum(Effect):
+    friction_pendulum: Float[Array, ""] = _param()
     name = "coulomb_pendulum"
-    param_names = ("friction_pendulum",)
     param_scales = (0.005,)
     description = "Coulomb friction on the pendulum: torque -Fc sign(q2d)"
 
-    def terms(self, p, q, qd, u):
-        return EffectTerms(u=u, pendulum_torque=-p[0] * _smooth_sign(qd[1], COULOMB_EPS))
+    def terms(self, q, qd, u):
+        return EffectTerms(
+            u=u, pendulum_torque=-self.friction_pendulum * _smooth_sign(qd[1], COULOMB_EPS))
 
 
 class InputDelay(Effect):
+    """Marker: the motor sees v(t - tau). Its parameter is `Model.delay`, which the simulators
+    apply themselves (exactly, as held steps that switch between samples)."""
+
     name = "input_delay"
-    param_names = ("delay",)
-    param_scales = (0.002,)
+    param_scales = ()
     description = "the motor sees v(t - tau)"
     shifts_input = True
 
-    def terms(self, p, q, qd, u):
-        return EffectTerms(u=u)  # the simulator shifts the input by p[0] seconds
+    def terms(self, q, qd, u):
+        return EffectTerms(u=u)
 
 
 class Deadzone(Effect):
+    deadzone: Float[Array, ""] = _param()
     name = "deadzone"
-    param_names = ("deadzone",)
     param_scales = (0.1,)
     description = "the motor sees sign(v) max(|v| - v0, 0)"
 
-    def terms(self, p, q, qd, u):
+    def terms(self, q, qd, u):
         # Exactly the identity at v0 = 0 (the nominal model is nested); piecewise linear in v0,
         # which is all Levenberg-Marquardt needs with a held (piecewise-constant) input.
         # v0 enters without abs(): the derivative at v0 = 0 is -sign(v), not 0, so a fit that
         # starts from the nominal model can move. A negative v0 is unphysical (reported as is).
-        return EffectTerms(u=jnp.sign(u) * jnp.maximum(jnp.abs(u) - p[0], 0.0))
+        return EffectTerms(u=jnp.sign(u) * jnp.maximum(jnp.abs(u) - self.deadzone, 0.0))
 
 
 class InputOffset(Effect):
+    offset: Float[Array, ""] = _param()
     name = "input_offset"
-    param_names = ("offset",)
     param_scales = (0.05,)
     description = "the motor sees v + v0"
 
-    def terms(self, p, q, qd, u):
-        return EffectTerms(u=u + p[0])
+    def terms(self, q, qd, u):
+        return EffectTerms(u=u + self.offset)
 
 
 class ArmSpring(Effect):
+    stiffness: Float[Array, ""] = _param()
+    rest_angle_times_stiffness: Float[Array, ""] = _param()
     name = "arm_spring"
-    param_names = ("stiffness", "rest_angle_times_stiffness")
     param_scales = (0.05, 0.05)
     description = "a spring on the arm (cable): torque -k (q1 - q1_0)"
 
-    def terms(self, p, q, qd, u):
+    def terms(self, q, qd, u):
         # Linear parameterisation -k q1 + (k q1_0): well posed even when k is near zero.
-        return EffectTerms(u=u, arm_torque=-p[0] * q[0] + p[1])
+        return EffectTerms(u=u, arm_torque=-self.stiffness * q[0]
+                           + self.rest_angle_times_stiffness)
 
 
 class PendulumInertia(Effect):
+    extra_pendulum_inertia: Float[Array, ""] = _param()
     name = "pendulum_inertia"
-    param_names = ("extra_pendulum_inertia",)
     param_scales = (0.002,)
     description = "the q2d^2 inertia differs from the sin^2 one (thick pendulum)"
 
-    def terms(self, p, q, qd, u):
-        return EffectTerms(u=u, pendulum_inertia=p[0])
+    def terms(self, q, qd, u):
+        return EffectTerms(u=u, pendulum_inertia=self.extra_pendulum_inertia)
 
 
-#: The built-in candidates, by name.
+#: The built-in candidates, by name (each at its nominal, zero, parameters).
 EFFECTS: dict[str, Effect] = {
     e.name: e
     for e in (CoulombArm(), CoulombPendulum(), InputDelay(), Deadzone(), InputOffset(),
@@ -157,11 +182,29 @@ EFFECTS: dict[str, Effect] = {
 }
 
 
-def get_effect(effect: str | Effect) -> Effect:
-    """An `Effect` from its name (or itself)."""
+def get_effect(effect: "str | Effect") -> Effect:
+    """An `Effect` from its name (at zero parameters), or itself."""
     if isinstance(effect, Effect):
         return effect
     if effect not in EFFECTS:
         raise ValueError(f"unknown effect {effect!r}; the built-in ones are {sorted(EFFECTS)} "
                          "(or pass an `Effect` instance of your own).")
     return EFFECTS[effect]
+
+
+def with_values(effect: Effect, values) -> Effect:
+    """`effect` with its parameters replaced by `values` (a sequence in field order, or a dict
+    by name)."""
+    names = effect.param_names
+    if isinstance(values, dict):
+        unknown = set(values) - set(names)
+        if unknown:
+            raise ValueError(f"effect {effect.name!r} has no parameters {sorted(unknown)}; "
+                             f"its parameters are {list(names)}.")
+        values = [values.get(n, getattr(effect, n)) for n in names]
+    values = list(values)
+    if len(values) != len(names):
+        raise ValueError(f"effect {effect.name!r} takes {len(names)} parameter(s) {list(names)}, "
+                         f"got {len(values)}.")
+    return eqx.tree_at(lambda e: [getattr(e, n) for n in names], effect,
+                       [_scalar(v) for v in values]) if names else effect

@@ -12,6 +12,7 @@ k (torque per volt), so the input power is v * q1dot.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import equinox as eqx
@@ -20,6 +21,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import _fastmath as fastmath
+from ._effects import Effect, get_effect, with_values
 
 #: Gravitational acceleration [m/s^2] used everywhere in the package.
 G = 9.81
@@ -199,6 +201,69 @@ def accelerations(
     m11, m12, m22 = M[0, 0], M[0, 1], M[1, 1]
     det = m11 * m22 - m12**2
     return jnp.stack([(m22 * f[0] - m12 * f[1]) / det, (m11 * f[1] - m12 * f[0]) / det])
+
+
+class Model(eqx.Module):
+    """The whole model the estimators fit: the six parameters, the input delay and the
+    unmodelled effects, each effect owning its parameters. Final.
+
+    One pytree, so that a fit can hold any part fixed with an `eqx.partition` mask (see
+    `sysid_jax._unknowns`) and every simulator reads the physics from `vector_field`.
+
+    **Fields:**
+
+    - `params`: the six base parameters (`FurutaParams`, seed convention).
+    - `delay`: input delay [s]: the motor sees v(t - delay).
+    - `effects`: the `Effect`s the nominal model is extended with (at most one of each name).
+    """
+
+    params: FurutaParams
+    delay: Float[Array, ""] = eqx.field(default=0.0, converter=lambda x: jnp.asarray(x, float))
+    effects: tuple[Effect, ...] = ()
+
+    def __check_init__(self):
+        names = [e.name for e in self.effects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"`effects` repeats an effect: {names}.")
+        if any(e.shifts_input for e in self.effects):
+            raise ValueError("the input delay is `Model.delay`, not an entry of `effects`.")
+
+    def vector_field(self, x: Float[Array, 4], u: Float[Array, ""]) -> Float[Array, 4]:
+        """d/dt (q1, q2, q1d, q2d) at state `x` when the (already delayed) voltage `u` is
+        commanded: the effects, in order, then the Euler-Lagrange equations."""
+        q, qd = x[:2], x[2:]
+        tau1 = tau2 = extra = 0.0
+        for effect in self.effects:
+            terms = effect.terms(q, qd, u)
+            u = terms.u
+            tau1 = tau1 + terms.arm_torque
+            tau2 = tau2 + terms.pendulum_torque
+            extra = extra + terms.pendulum_inertia
+        return jnp.concatenate([qd, accelerations(self.params, q, qd, u, tau1, tau2, extra)])
+
+    def effect_values(self) -> dict[str, dict[str, float]]:
+        """`{effect name: {parameter: value}}` (for JSON and printing)."""
+        return {e.name: e.values() for e in self.effects}
+
+
+def as_model(model: Model | FurutaParams, *, delay: float | None = None,
+             effects: Sequence = ()) -> Model:
+    """A `Model` from a `Model` or bare `FurutaParams`, with the delay and effects given.
+
+    `effects` holds `Effect`s or names (at zero parameters) or `(name, values)` pairs; the
+    name `"input_delay"` is skipped (the delay is `delay`)."""
+    base = model if isinstance(model, Model) else Model(model)
+    out = []
+    for e in effects:
+        if isinstance(e, tuple):
+            e = with_values(get_effect(e[0]), e[1])
+        e = get_effect(e)
+        if not e.shifts_input:
+            out.append(e)
+    have = {e.name: e for e in base.effects}
+    for e in out:
+        have.setdefault(e.name, e)
+    return Model(base.params, base.delay if delay is None else delay, tuple(have.values()))
 
 
 class PhysicalParams(NamedTuple):

@@ -9,8 +9,10 @@ noise: with Savitzky-Golay velocities on 2048 counts/rev data a 0.2 s prediction
 pendulum is off by ~15 mrad from the velocity noise alone, which hides the effects a diagnosis
 looks for; fitted states bring that floor to ~1-2 mrad.
 
-Models may carry effects (`sysid_jax._effects`): the theta vector is that of
-`sysid_jax._segments.simulate_segment` (six parameters, delay, effect parameters).
+The model is a `sysid_jax._model.Model` (parameters, input delay and effects), simulated by
+`sysid_jax._segments.simulate_segment` with as many solver steps per sample as
+`sysid_jax._segments.substeps_for` asks (none longer than about 4 ms), so that 125 Hz data is
+predicted to well below an encoder count, as 1 kHz data is.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._segments import simulate_segment
+from ._model import FurutaParams, Model
+from ._segments import simulate_segment, substeps_for
 from ._trajectory import Trajectory
 
 
@@ -78,14 +81,25 @@ def cut_windows(trajs: list[Trajectory], *, horizon: float = 0.2, observe: float
                    dt, n_obs, k, margin)
 
 
+def _as_model(model) -> Model:
+    """A `Model` from a `Model` or bare `FurutaParams` (nominal, no delay)."""
+    if isinstance(model, Model):
+        return model
+    if isinstance(model, FurutaParams):
+        return Model(model)
+    raise TypeError(f"`model` must be a Model or FurutaParams, got {type(model).__name__}.")
+
+
 @eqx.filter_jit
-def _predict(theta, t, q, vext, x0, dt, n_obs, margin, zoh, effects, iterations):
+def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps, delayed):
+    kw = dict(margin=margin, zoh=zoh, substeps=substeps, delayed=delayed)
+
     def one(t, q, vext, x0):
         obs = {"t": t[: n_obs + 1], "vext": vext[: margin + n_obs + 1], "dt": dt}
         full = {"t": t, "vext": vext, "dt": dt}
 
         def angles(x):
-            return simulate_segment(theta, x, obs, margin=margin, zoh=zoh, effects=effects)[:, :2]
+            return simulate_segment(model, x, obs, **kw)[:, :2]
 
         def gn(x, _):
             r = (angles(x) - q[: n_obs + 1]).reshape(-1)
@@ -97,23 +111,46 @@ def _predict(theta, t, q, vext, x0, dt, n_obs, margin, zoh, effects, iterations)
             return x - step, None
 
         x, _ = jax.lax.scan(gn, x0, None, length=iterations)
-        return simulate_segment(theta, x, full, margin=margin, zoh=zoh, effects=effects)[:, :2]
+        return simulate_segment(model, x, full, **kw)[:, :2]
 
     return jax.vmap(one)(t, q, vext, x0)
 
 
-def predict(theta, windows: Windows, *, effects: tuple = (), zoh: bool = True,
+def predict(model: Model | FurutaParams, windows: Windows, *, zoh: bool = True,
             iterations: int = 6) -> np.ndarray:
-    """Predicted angles (W, observe + horizon + 1, 2) for every window (seed convention)."""
+    """Predicted angles for every window (seed convention).
+
+    **Arguments:**
+
+    - `model`: the `Model` (its delay and effects included) or bare `FurutaParams`.
+    - `windows`: from `cut_windows`; their `margin` must cover the model's delay plus one
+      sample.
+    - `zoh`: zero-order-hold input (else linear between samples).
+    - `iterations`: Gauss-Newton iterations of the state estimate.
+
+    **Returns:** (W, observe + horizon + 1, 2) angles [rad].
+    """
     w = windows
-    return np.asarray(_predict(jnp.asarray(theta), jnp.asarray(w.t), jnp.asarray(w.q),
-                               jnp.asarray(w.vext), jnp.asarray(w.x0), jnp.asarray(w.dt),
-                               w.observe, w.margin, zoh, tuple(effects), iterations))
+    model = _as_model(model)
+    delay = float(model.delay)
+    if delay != 0.0 and w.margin < int(np.ceil(abs(delay) / w.dt)) + 1:
+        raise ValueError(
+            f"the windows keep {w.margin} input samples before each start, too few for the "
+            f"model's delay of {delay:.3g} s at dt = {w.dt:.3g} s; cut them with "
+            f"`margin` >= {int(np.ceil(abs(delay) / w.dt)) + 1}."
+        )
+    # Without a delay the intervals are not split (half the solver steps); with one, each is
+    # split exactly at the delayed switch.
+    return np.asarray(_predict(model, jnp.asarray(w.t), jnp.asarray(w.q), jnp.asarray(w.vext),
+                               jnp.asarray(w.x0), jnp.asarray(w.dt), w.observe, w.margin, zoh,
+                               iterations, substeps_for(w.dt, delay != 0.0), delay != 0.0))
 
 
-def kstep_errors(theta, windows: Windows, **kwargs) -> np.ndarray:
-    """k-step errors, measured minus predicted angles over each window's horizon: (W, k, 2)."""
-    pred = predict(theta, windows, **kwargs)
+def kstep_errors(model: Model | FurutaParams, windows: Windows, **kwargs) -> np.ndarray:
+    """k-step errors, measured minus predicted angles over each window's horizon: (W, k, 2).
+
+    Keyword arguments as `predict`."""
+    pred = predict(model, windows, **kwargs)
     return (windows.q - pred)[:, windows.observe + 1:, :]
 
 

@@ -1,66 +1,31 @@
-"""Fixed-grid simulation of many short segments at once: the engine of the shooting fit.
+"""Fixed-grid simulation of short segments: the engine of the shooting fit, the k-step
+predictor and the bootstrap.
 
-Each segment is integrated with one `diffrax` solver step per sample interval (default
-`diffrax.Tsit5`, 5th order) inside a `jax.lax.scan`. A zero-order-hold input is then exact: every
-step lies inside one hold interval, so the vector field is smooth over each step and no jump
-handling is needed (`made_jump=True` restarts the FSAL stage, which belongs to the old input).
-Padded steps have zero length and leave the state unchanged.
+Each sample interval is integrated with `substeps` steps of a `diffrax` solver (default
+`diffrax.Tsit5`, 5th order) inside a `jax.lax.scan`. The vector field is the model's one
+(`Model.vector_field`), as in `sysid_jax._simulate`. A zero-order-hold input is exact here:
+every step lies inside one hold interval, so the field is smooth over each step
+(`made_jump=True` restarts the FSAL stage, which belongs to the old input). Padded steps have
+zero length and leave the state unchanged.
 
-`simulate_segments` carries a custom JVP: its tangent is built from the per-segment Jacobian
-(`jax.jacfwd` over the segment's own 4 initial states and the 7 model quantities), so a
-Levenberg-Marquardt solver that materialises the full Jacobian with forward mode pays for
-11 tangents instead of one per unknown of the whole problem (4 per segment).
+**Input delay, exactly.** With a delay d = (m + f) dt (m whole samples, 0 <= f < 1), the motor
+sees, during interval k, the held value v[k - m - 1] for the first f of it and v[k - m] for the
+rest. With `delayed=True` every interval is split there into two parts, each integrated on its
+own, so a fractional delay is a switch between samples (as `simulate` models it, with jump
+times), not an interpolated voltage. The split point moves continuously with d, so the
+states are differentiable in the delay (the derivative of a flow with respect to a switching
+time). A continuous input is linear on each part.
 """
 
 from __future__ import annotations
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import FurutaParams, accelerations
-
-
-def effect_slices(effects) -> list[slice]:
-    """Where each effect's parameters sit in theta: after the six parameters and the delay.
-
-    The input delay (`shifts_input`) has none of its own: it is theta[6].
-    """
-    out, k = [], 7
-    for e in effects:
-        n = 0 if e.shifts_input else len(e.param_names)
-        out.append(slice(k, k + n))
-        k += n
-    return out
-
-
-class _Field(eqx.Module):
-    """The vector field with the model's effects (static) applied to the held input."""
-
-    effects: tuple = eqx.field(static=True)
-
-    def __call__(self, t, x, args):
-        theta, t0, h, a, b = args
-        params = FurutaParams.from_vector(theta[:6])
-        # Linear between the two input values of the step (a == b for a zero-order hold).
-        frac = (t - t0) / jnp.where(h > 0, h, 1.0)
-        u = a + frac * (b - a)
-        q, qd = x[:2], x[2:]
-        tau1 = tau2 = extra = 0.0
-        for effect, sl in zip(self.effects, effect_slices(self.effects)):
-            if effect.shifts_input:
-                continue
-            terms = effect.terms(theta[sl], q, qd, u)
-            u = terms.u
-            tau1 = tau1 + terms.arm_torque
-            tau2 = tau2 + terms.pendulum_torque
-            extra = extra + terms.pendulum_inertia
-        return jnp.concatenate([qd, accelerations(params, q, qd, u, tau1, tau2, extra)])
-
-
-_TERM = diffrax.ODETerm(_Field(()))
+from ._model import Model
 
 
 def default_solver() -> diffrax.AbstractSolver:
@@ -68,73 +33,91 @@ def default_solver() -> diffrax.AbstractSolver:
     return diffrax.Tsit5(scan_kind="lax")
 
 
-def delayed_input(theta: Float[Array, 7], data: dict, margin: int) -> Float[Array, " steps1"]:
-    """The segment's input at its sample points, delayed by theta[6] seconds.
-
-    `data["vext"]` holds the input from `margin` samples before the segment's start; linear
-    interpolation in the sample index (mean interval `data["dt"]`) keeps it differentiable
-    in the delay.
-    """
-    vext = data["vext"]
-    n = data["t"].shape[0]
-    idx = margin + jnp.arange(n, dtype=vext.dtype) - theta[6] / data["dt"]
-    return jnp.interp(idx, jnp.arange(vext.shape[0], dtype=vext.dtype), vext)
+def _field(t, x, args):
+    model, t0, h, a, b = args
+    # Linear between the part's two input values (a == b for a zero-order hold).
+    frac = (t - t0) / jnp.where(h > 0, h, 1.0)
+    return model.vector_field(x, a + frac * (b - a))
 
 
-def simulate_segment(theta: Float[Array, " p"], x0: Float[Array, 4], data: dict, *,
-                     margin: int = 0, solver=None, zoh: bool = True,
-                     effects: tuple = ()) -> Float[Array, "steps1 4"]:
-    """States at the segment's sample times (`data["t"]`), from `x0` at its first sample.
+_TERM = diffrax.ODETerm(_field)
 
-    `theta` is the six parameters (seed order), the input delay [s], then the parameters of
-    `effects` (`sysid_jax._effects`; see `effect_slices`).
+
+def _parts(model: Model, data: dict, margin: int, zoh: bool, delayed: bool):
+    """Per interval: the lengths and input end values of its parts, (n, parts) each."""
+    t, vext = data["t"], data["vext"]
+    n = t.shape[0] - 1
+    h = t[1:] - t[:-1]
+    k = jnp.arange(n)
+    last = vext.shape[0] - 1
+    take = lambda i: vext[jnp.clip(i, 0, last)]  # noqa: E731
+    if not delayed:
+        a = take(margin + k)
+        b = a if zoh else take(margin + k + 1)
+        return h[:, None], a[:, None], b[:, None]
+    s = model.delay / data["dt"]
+    m = jnp.floor(s)
+    f = s - m
+    i = margin + k - m.astype(int)
+    v_prev, v_now, v_next = take(i - 1), take(i), take(i + 1)
+    if zoh:
+        a = jnp.stack([v_prev, v_now], axis=1)
+        b = a
+    else:
+        a = jnp.stack([(1 - f) * v_now + f * v_prev, v_now], axis=1)
+        b = jnp.stack([v_now, (1 - f) * v_next + f * v_now], axis=1)
+    lengths = jnp.stack([f * h, (1 - f) * h], axis=1)
+    return lengths, a, b
+
+
+def simulate_segment(model: Model, x0: Float[Array, 4], data: dict, *, margin: int = 0,
+                     zoh: bool = True, delayed: bool | None = None, substeps: int = 1,
+                     solver=None) -> Float[Array, "steps1 4"]:
+    """States at the segment's sample times, from `x0` at its first sample.
+
+    **Arguments:**
+
+    - `model`: the `Model` (seed convention).
+    - `x0`: (q1, q2, q1d, q2d) at `data["t"][0]`.
+    - `data`: `{"t": (n+1,) times, "vext": (margin+n+1,) input from `margin` samples before
+      the segment's start, "dt": mean sample interval [s]}`.
+    - `margin`: input samples kept before the start (at least the delay in samples plus 1).
+    - `zoh`: zero-order-hold input (else linear between samples).
+    - `delayed`: split each interval at the delay's switch (default: when `margin` > 0).
+    - `substeps`: solver steps per part of an interval.
+
+    **Returns:** (n+1, 4) states.
     """
     solver = default_solver() if solver is None else solver
-    term = _TERM if not effects else diffrax.ODETerm(_Field(tuple(effects)))
-    u = delayed_input(theta, data, margin)
+    delayed = margin > 0 if delayed is None else delayed
+    lengths, a, b = _parts(model, data, margin, zoh, delayed)
     t = data["t"]
-    a = u[:-1]
-    b = a if zoh else u[1:]
+    state = solver.init(_TERM, t[0], t[0] + lengths[0, 0], x0, (model, t[0], lengths[0, 0],
+                                                                 a[0, 0], b[0, 0]))
 
     def body(x, inp):
-        t0, t1, ak, bk = inp
-        args = (theta, t0, t1 - t0, ak, bk)
-        state = solver.init(term, t0, t1, x, args)
-        x1, _, _, _, _ = solver.step(term, t0, t1, x, args, state, True)
-        return x1, x1
+        t0, hs, aa, bb = inp
+        for p in range(hs.shape[0]):  # the interval's parts (static: 1 or 2)
+            for j in range(substeps):
+                s0 = t0 + hs[p] * (j / substeps)
+                s1 = t0 + hs[p] * ((j + 1) / substeps)
+                args = (model, t0, hs[p], aa[p], bb[p])
+                x, _, _, _, _ = solver.step(_TERM, s0, s1, x, args, state, True)
+            t0 = t0 + hs[p]
+        return x, x
 
-    _, xs = jax.lax.scan(body, x0, (t[:-1], t[1:], a, b))
+    _, xs = jax.lax.scan(body, x0, (t[:-1], lengths, a, b))
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
-def make_simulator(margin: int, zoh: bool = True, solver=None, effects: tuple = ()):
-    """`sim(theta (p,), X0 (segments, 4), data) -> (segments, steps+1, 4)` with a structured JVP,
-    and `jacobians(theta, X0, data) -> (states, d states/d theta, d states/d X0)`.
+def substeps_for(dt: float, delayed: bool = False, max_step: float = 0.004) -> int:
+    """Solver steps per part of a sample interval, so that a step spans at most about
+    `max_step` seconds (an interval split at a delay's switch has two parts).
 
-    p = 7 + the number of `effects` parameters (see `simulate_segment`)."""
-
-    def one(theta, x0, data):
-        return simulate_segment(theta, x0, data, margin=margin, solver=solver, zoh=zoh,
-                                effects=effects)
-
-    def jac_one(theta, x0, data):
-        out = one(theta, x0, data)
-        jt, jx = jax.jacfwd(one, argnums=(0, 1))(theta, x0, data)
-        return out, jt, jx
-
-    @jax.custom_jvp
-    def sim(theta, X0, data):
-        return jax.vmap(one, in_axes=(None, 0, 0))(theta, X0, data)
-
-    @sim.defjvp
-    def _sim_jvp(primals, tangents):
-        theta, X0, data = primals
-        dtheta, dX0, _ = tangents
-        out, jt, jx = jax.vmap(jac_one, in_axes=(None, 0, 0))(theta, X0, data)
-        dout = jnp.einsum("snkt,t->snk", jt, dtheta) + jnp.einsum("snkx,sx->snk", jx, dX0)
-        return out, dout
-
-    def jacobians(theta, X0, data):
-        return jax.vmap(jac_one, in_axes=(None, 0, 0))(theta, X0, data)
-
-    return sim, jacobians
+    Measured on the 125 Hz twin (`benchmarks/twin.py`, 10 runs, pendulum at ~25 rad/s): with
+    the delay split, one Tsit5 step per part and four give the same parameters within 1e-4
+    relative, far below the encoder's effect; without the split a single 8 ms step leaves
+    3 mrad after a 2 s free run, two steps 1 mrad.
+    """
+    parts = 2 if delayed else 1
+    return max(1, int(np.ceil(dt / (parts * max_step) - 1e-9)))

@@ -1,53 +1,70 @@
 """Trajectory matching by multiple shooting: fit simulated angles to measured angles.
 
-Each experiment is cut into segments (default 0.25 s) with their own initial state (q, qd),
-initialised from the data (angles, and Savitzky-Golay velocities). Every segment is simulated
-(`sysid_jax._segments`, one diffrax Tsit5 step per sample interval: exact for a zero-order-hold
-input); the residuals are the simulated minus the measured angles (never velocities) and the
-continuity defects between consecutive segments, weighted by a penalty that makes them vanish
-as the weight grows (the defect falls as 1 / weight^2; `tests/test_shooting.py` shows it).
+Each experiment is cut into segments with their own initial state (q, qd). Every segment is
+simulated from it (`sysid_jax._segments`: fixed steps inside each sample interval, exact for a
+held input and for a fractional input delay); the residuals are the simulated minus the
+measured angles (never velocities) and the continuity defects between consecutive segments,
+weighted by a penalty that makes them vanish as the weight grows (the defect falls as
+1 / weight^2; `tests/test_shooting.py` shows it).
 
-The problem is solved by `optimistix.least_squares` with Levenberg-Marquardt. Its Jacobian is
-taken in forward mode (`options={"jac": "fwd"}`): LM needs the full Jacobian, which has far
-fewer columns (7 + 4 per segment) than rows (2 per sample), and the simulator's custom JVP
-builds those columns from per-segment `jacfwd` over 11 inputs, never the whole problem's.
+**The unknowns** are one pytree, the `Model` (six parameters, delay, each effect's own
+parameters); which of its leaves are estimated is a partition mask built from names
+(`sysid_jax._unknowns`), plus the segment states.
 
-Solver details (each measured, see the tests and benchmarks/bench_fits.py): the unknowns are
-scaled by the Jacobian's column norms at the start, so LM's isotropic damping acts like
-Marquardt's diag(J^T J); the damped step is solved by Cholesky on the normal equations
-(`lineax.Normal`, ~20x faster than XLA's CPU QR on the tall, thin Jacobian; harmless in float64
-after the scaling); the trust region grows whenever the predicted reduction is half right
-(optimistix's LM asks for 99 %, which quantised data rarely give, and then crawls). A poor
-start first goes through a cheap warm-up on short, unlinked segments (`warmup`).
+**The solve** exploits the structure (`sysid_jax._lm`): a segment's 4 states touch only its
+own angle residuals and the two continuity defects beside it, so Levenberg-Marquardt
+eliminates them with a Schur complement onto the shared unknowns. Memory and time grow
+linearly with the data (150 runs of 4 s at 125 Hz: `benchmarks/bench_scale.py`).
 
-Parameterisation: theta_i = start_i * exp(z_i) for all six parameters (inertias, coupling and
-gravity moment positive in the seed convention, damping positive); the input delay [s] enters
-linearly (scaled by the sample interval).
+**Convergence on violent data** comes from three stages:
+
+1. *States from the data.* Each segment's state starts from the angles and filtered
+   velocities, then is fitted to its first 50 ms of angles with the parameters held (one
+   4-unknown `optimistix.least_squares` per segment, vmapped): filtered velocities of a
+   pendulum at 25 rad/s sampled at 125 Hz are off by more than a continuity penalty tolerates.
+2. *Warm-up* (`warmup`): short, unlinked segments. Over a short horizon the predicted angles
+   are nearly linear in the parameters, so the fit reaches the basin of the long-segment
+   problem from a poor start (the energy fit of real data, say).
+3. *Linked segments*, from states refitted under the warm-up's parameters. If the solve
+   stagnates or runs out of steps it is restarted once from freshly fitted states.
+
+When it still fails, the message says which segments fit worst and which quantity moved most.
+
+Parameterisation: theta_i = start_i * exp(z_i) for the six parameters (positive in the seed
+convention), the delay in samples, effect parameters in units of their `param_scales`.
 """
 
 from __future__ import annotations
 
+import sys
 import warnings
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from ._model import PARAM_NAMES, FurutaParams
-from ._segments import make_simulator
+from . import _lm as lm
+from ._covariance import marginal_covariance
+from ._effects import Effect, get_effect
+from ._model import PARAM_NAMES, FurutaParams, Model, as_model
+from ._segments import simulate_segment, substeps_for
 from ._trajectory import Trajectory
-from ._uncertainty import marginal_covariance
+from ._unknowns import DELAY, Unknowns, leaf_names, make_unknowns
 
-#: Names of the quantities the shooting fit can estimate (the six parameters and the delay).
-SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, "input_delay")
-# Scales of the segment-state unknowns (LM damps all unknowns alike, so keep them O(1)).
+#: Names of the quantities the shooting fit can estimate besides effects (the six parameters
+#: and the delay).
+SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, DELAY)
+# Scales of the segment-state unknowns (q [rad], qd [rad/s]).
 _XSCALE = np.array([1e-3, 1e-3, 1e-2, 1e-2])
-_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
+# Weight of the prior on the shared unknowns in the first restart, relative to the largest
+# diagonal entry of their information at its start (see `_solve`); each further restart
+# multiplies it by PRIOR_GROWTH. The first solve has none.
+PRIOR = 1e-6
+PRIOR_GROWTH = 1e3
 
 
 class ConvergenceError(RuntimeError):
@@ -59,27 +76,23 @@ class ShootingFit(eqx.Module):
 
     **Fields:**
 
-    - `params`: identified `FurutaParams` (seed convention).
-    - `delay`: input delay [s] (the given value when not estimated).
-    - `covariance`: (7, 7) covariance of the six parameters and the delay (order
-      `SHOOTING_NAMES`), marginalised over the segment initial states; zero rows for held
-      quantities, infinite diagonal for combinations the data cannot determine.
+    - `model`: the identified `Model` (parameters, delay, effects with their parameters).
+    - `covariance`: covariance of the quantities in `names` (the six parameters, the delay,
+      the effects' parameters), marginalised over the segment initial states; zero rows for
+      held quantities, infinite diagonal for combinations the data cannot determine.
     - `covariance_hac`: the same with a Newey-West (Bartlett) correction for serially
       correlated angle residuals (quantisation error is correlated when the rig moves slowly).
     - `segment_states`: (segments, 4) fitted initial states, all experiments concatenated.
     - `cost`, `residual_rms` (angles [rad]), `continuity_rms` (largest defect, scaled units).
-    - `n_steps`, `result` (0 = converged, else an `optimistix.RESULTS` index), `message`.
+    - `n_steps`, `result` (0 = converged, else a `sysid_jax._lm` code), `message`.
     - `estimated`: names of the estimated quantities; `weak`: descriptions of the combinations
       that the data cannot determine (empty when all are determined).
-    - `effect_params`: fitted parameters of the model's `effects` (concatenated, in the order of
-      `names[7:]`); `effects`: the `Effect`s the model was extended with; `names`: names of
-      every covariance row (`SHOOTING_NAMES` then the effects' parameter names).
+    - `names`: names of every covariance row.
     """
 
-    params: FurutaParams
-    delay: Float[Array, ""]
-    covariance: Float[Array, "7 7"]
-    covariance_hac: Float[Array, "7 7"]
+    model: Model
+    covariance: Float[Array, "names names"]
+    covariance_hac: Float[Array, "names names"]
     segment_states: Float[Array, "segments 4"]
     cost: Float[Array, ""]
     residual_rms: Float[Array, ""]
@@ -90,9 +103,25 @@ class ShootingFit(eqx.Module):
     estimated: tuple[str, ...] = eqx.field(static=True)
     weak: tuple[str, ...] = eqx.field(static=True)
     segment_samples: int = eqx.field(static=True)
-    effect_params: Float[Array, " k"] = eqx.field(default_factory=lambda: jnp.zeros(0))
-    effects: tuple = eqx.field(static=True, default=())
     names: tuple[str, ...] = eqx.field(static=True, default=SHOOTING_NAMES)
+
+    @property
+    def params(self) -> FurutaParams:
+        return self.model.params
+
+    @property
+    def delay(self) -> Float[Array, ""]:
+        return self.model.delay
+
+    @property
+    def effects(self) -> tuple[Effect, ...]:
+        return self.model.effects
+
+    @property
+    def effect_params(self) -> Float[Array, " k"]:
+        """The effects' parameters, in the order of `names[7:]`."""
+        leaves = jax.tree_util.tree_leaves(self.model.effects)
+        return jnp.stack(leaves) if leaves else jnp.zeros(0)
 
     @property
     def converged(self) -> bool:
@@ -103,11 +132,11 @@ class ShootingFit(eqx.Module):
         return self.params.to_vector()
 
     @property
-    def std(self) -> Float[Array, " 7"]:
+    def std(self) -> Float[Array, " names"]:
         return jnp.sqrt(jnp.diagonal(self.covariance))
 
     @property
-    def std_hac(self) -> Float[Array, " 7"]:
+    def std_hac(self) -> Float[Array, " names"]:
         return jnp.sqrt(jnp.diagonal(self.covariance_hac))
 
     def diagnostics(self) -> dict:
@@ -122,91 +151,148 @@ class ShootingFit(eqx.Module):
             "residual_rms": float(self.residual_rms),
             "continuity_rms": float(self.continuity_rms),
             "delay": float(self.delay),
+            "effects": self.model.effect_values(),
             "estimated": list(self.estimated),
             "std": dict(zip(self.names, fin(self.std), strict=True)),
             "std_hac": dict(zip(self.names, fin(self.std_hac), strict=True)),
-            "effects": [e.name for e in self.effects],
-            "effect_params": dict(zip(self.names[7:], map(float, np.asarray(self.effect_params)),
-                                      strict=True)),
             "undetermined": list(self.weak),
             "segment_samples": self.segment_samples,
         }
 
 
-class _LevenbergMarquardt(optx.AbstractGaussNewton):
-    """Levenberg-Marquardt (damped Newton descent in a classical trust region) whose region
-    grows whenever the quadratic model predicts the reduction well (ratio > `high_cutoff`).
-
-    optimistix's `LevenbergMarquardt` grows it only above 0.99; with quantised angles the ratio
-    rarely gets there, the damping then stays put and the correlated parameter directions
-    (the small singular values) converge linearly over a hundred steps.
-    """
-
-    rtol: float
-    atol: float
-    norm: Callable = optx.rms_norm
-    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=_LINEAR_SOLVER)
-    search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion(high_cutoff=0.5)
-    verbose: Callable[..., None] = lambda **kw: None
+# ------------------------------------------------------------------------ the residuals
 
 
-class _Residuals(eqx.Module):
-    """y -> weighted residuals; static configuration only, so jit caches across fits."""
+class _Segments(eqx.Module):
+    """The segmented data (arrays) and how to simulate it (static)."""
 
-    free: tuple[int, ...] = eqx.field(static=True)
+    t: Float[Array, "S n1"]
+    vext: Float[Array, "S m"]
+    dt: Float[Array, " S"]
+    q: Float[Array, "S n1 2"]
+    w: Float[Array, "S n1"]
+    X0: Float[Array, "S 4"]
+    link: Float[Array, " L"]
+    cscale: Float[Array, 4]
     margin: int = eqx.field(static=True)
     zoh: bool = eqx.field(static=True)
-    effects: tuple = eqx.field(static=True, default=())
+    delayed: bool = eqx.field(static=True)
+    substeps: int = eqx.field(static=True)
 
-    def unpack(self, y, args):
-        # Unknowns are scaled by the Jacobian's column norms at the start (Jacobi scaling), so
-        # LM's isotropic damping acts like Marquardt's diag(J^T J) damping.
-        z = y[0] / args["zs"]
-        x = y[1] / args["xs"]
-        theta = args["theta0"]
-        for k, i in enumerate(self.free):
-            # `active` switches linear unknowns (delay, effects) off without recompiling: an
-            # inactive one is held at zero and its Jacobian column vanishes.
-            theta = theta.at[i].set(
-                args["ref"][i] * jnp.exp(z[k]) if i < 6 else args["ref"][i] * z[k]
-                * args["active"][k]
-            )
-        X0 = args["X0"] + x * _XSCALE[None, :]
-        return theta, X0
+    def simulate(self, model: Model, x0, t, vext, dt):
+        return simulate_segment(model, x0, {"t": t, "vext": vext, "dt": dt}, margin=self.margin,
+                                zoh=self.zoh, delayed=self.delayed, substeps=self.substeps)
 
-    def __call__(self, y, args):
-        theta, X0 = self.unpack(y, args)
-        sim, _ = make_simulator(self.margin, self.zoh, effects=self.effects)
-        xs = sim(theta, X0, args["data"])
-        r_ang = (xs[..., :2] - args["q"]) * args["w"][..., None]
-        defect = (xs[:-1, -1, :] - X0[1:]) * args["cscale"][None, :] * args["link"][:, None]
-        return jnp.concatenate([r_ang.reshape(-1), defect.reshape(-1)])
+    def states(self, unk: Unknowns, z, x):
+        model = unk.to_model(z)
+        X0 = self.X0 + x * _XSCALE[None, :]
+        return jax.vmap(self.simulate, in_axes=(None, 0, 0, 0, 0))(model, X0, self.t, self.vext,
+                                                                   self.dt)
+
+    def residuals(self, states, x):
+        r = (states[..., :2] - self.q) * self.w[..., None]
+        X0 = self.X0 + x * _XSCALE[None, :]
+        c = (states[:-1, -1] - X0[1:]) * self.cscale[None, :] * self.link[:, None]
+        return r, c
+
+    def cost(self, unk, z, x):
+        r, c = self.residuals(self.states(unk, z, x), x)
+        return 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
+
+    def linearise(self, unk, z, x):
+        """(cost, blocks, r, c, A, B): the residuals with their per-segment Jacobians."""
+        model_of = unk.to_model
+
+        def one(z, x0, t, vext, dt):
+            out = self.simulate(model_of(z), x0, t, vext, dt)
+            return out, out
+
+        X0 = self.X0 + x * _XSCALE[None, :]
+        (Jz, Jx), states = jax.vmap(jax.jacfwd(one, argnums=(0, 1), has_aux=True),
+                                    in_axes=(None, 0, 0, 0, 0))(z, X0, self.t, self.vext,
+                                                                self.dt)
+        r, c = self.residuals(states, x)
+        xs = jnp.asarray(_XSCALE)
+        A = Jz[..., :2, :] * self.w[..., None, None]
+        B = Jx[..., :2, :] * xs[None, None, None, :] * self.w[..., None, None]
+        rows = (self.cscale[None, :] * self.link[:, None])  # (L, 4)
+        Cz = Jz[:-1, -1] * rows[..., None]
+        Cx = Jx[:-1, -1] * xs[None, None, :] * rows[..., None]
+        cn = -xs[None, :] * rows
+        blocks = lm.assemble(r, c, A, B, Cz, Cx, cn)
+        cost = 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
+        return cost, blocks, r, c, A, B
 
 
-def _print_progress(**kw):
-    jax.debug.print(
-        "iteration {:4d}  cost {:.6e}  step size {:.3e}",
-        kw["num_steps"][1], kw["loss_last_accepted_step"][1], kw["step_size"][1],
-    )
+_SINK: list = [None]  # where the compiled loop's progress goes (set by fit_shooting)
+
+
+def _report(stage, step, cost, lam, ok):
+    sink = _SINK[0]
+    if sink is not None:
+        sink(int(stage), int(step), float(cost), float(lam), bool(ok))
 
 
 @eqx.filter_jit
-def _solve(fn, solver, y0, args, max_steps):
-    ones = (jnp.ones_like(y0[0]), jnp.ones_like(y0[1]))
-    J = jax.jacfwd(lambda y: fn(y, {**args, "zs": ones[0], "xs": ones[1]}))(y0)
-    zs = jnp.linalg.norm(J[0], axis=0)
-    xs = jnp.linalg.norm(J[1].reshape(J[1].shape[0], -1), axis=0).reshape(y0[1].shape)
-    zs = jnp.where(zs > 0, zs, 1.0)
-    xs = jnp.where(xs > 0, xs, 1.0)
-    args = {**args, "zs": zs, "xs": xs}
-    y0 = (y0[0] * zs, y0[1] * xs)
-    sol = optx.least_squares(fn, solver, y0, args, options={"jac": "fwd"},
-                             max_steps=max_steps, throw=False)
-    theta, X0 = fn.unpack(sol.value, args)
-    r = fn(sol.value, args)
-    _, jacs = make_simulator(fn.margin, fn.zoh, effects=fn.effects)
-    xs, jt, jx = jacs(theta, X0, args["data"])
-    return sol.value, sol.result, sol.stats["num_steps"], theta, X0, r, jt, jx
+def _solve(seg: _Segments, unk: Unknowns, x0, active, stage, crawl, prior, max_steps, ftol,
+           xtol, report: bool):
+    # In restarts, a prior on z (centred on the restart's point, weight `prior` of the largest
+    # diagonal of the information): directions the data barely determine (a pendulum that
+    # never swings) stay near it instead of drifting for a hundred steps towards zero or
+    # infinity. The first solve has none (`prior` = 0), so a fit that converges there is the
+    # data's alone; the covariance always uses the data alone.
+    _, b0 = seg.linearise(unk, jnp.zeros(unk.size), x0)[:2]
+    mu = prior * jnp.max(jnp.diag(b0.Hzz), initial=0.0)
+
+    def linearise(z, x):
+        cost, b = seg.linearise(unk, z, x)[:2]
+        return cost + 0.5 * mu * jnp.sum(z**2), b._replace(
+            Hzz=b.Hzz + mu * jnp.eye(unk.size), gz=b.gz + mu * z)
+
+    def cost_of(z, x):
+        return seg.cost(unk, z, x) + 0.5 * mu * jnp.sum(z**2)
+
+    out = lm.levenberg_marquardt(
+        linearise, cost_of,
+        jnp.zeros(unk.size), x0, active=active, max_steps=max_steps, ftol=ftol, xtol=xtol,
+        progress=_report if report else None, progress_args=(stage,), crawl=crawl,
+    )
+    return out
+
+
+@eqx.filter_jit
+def _final(seg: _Segments, unk: Unknowns, z, x):
+    cost, blocks, r, c, A, B = seg.linearise(unk, z, x)
+    F, Yz = lm.marginal_information(blocks)
+    return cost, r, c, A, B, F, Yz
+
+
+@eqx.filter_jit
+def _refine_states(seg: _Segments, unk: Unknowns, z, observe: int, max_steps: int = 8):
+    """Each segment's initial state fitted to its first `observe` + 1 angles, parameters held:
+    one small least-squares problem per segment (4 unknowns), solved by optimistix's
+    Levenberg-Marquardt under `jax.vmap`. A short window keeps the fit nearly linear in the
+    state and costs a fraction of a segment. A segment whose solve fails keeps its start."""
+    model = unk.to_model(z)
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+
+    def one(x0, t, vext, dt, q, w):
+        t, q, w = t[: observe + 1], q[: observe + 1], w[: observe + 1]
+
+        def residuals(x, _):
+            return (seg.simulate(model, x, t, vext, dt)[:, :2] - q) * w[:, None]
+
+        sol = optx.least_squares(residuals, solver, x0, options={"jac": "fwd"},
+                                 max_steps=max_steps, throw=False)
+        good = jnp.all(jnp.isfinite(sol.value)) & jnp.all(jnp.isfinite(residuals(sol.value,
+                                                                                   None)))
+        return jnp.where(good, sol.value, x0)
+
+    X = jax.vmap(one)(seg.X0, seg.t, seg.vext, seg.dt, seg.q, seg.w)
+    return (X - seg.X0) / _XSCALE[None, :]
+
+
+# ----------------------------------------------------------------------- data preparation
 
 
 def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
@@ -214,12 +300,13 @@ def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
 
     Consecutive segments share their boundary sample (continuity links them). With `n_sparse`,
     only that many segments per experiment are taken, spread evenly and not linked (warm-up).
+    Returns (arrays dict, experiment index and start time of each segment, angle count).
     """
     from ._signals import velocity as estimate
 
-    t_s, v_s, q_s, w_s, x0_s, link = [], [], [], [], [], []
+    t_s, v_s, q_s, w_s, x0_s, link, where = [], [], [], [], [], [], []
     n_ang = 0
-    for tr in trajs:
+    for e, tr in enumerate(trajs):
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
         n = t.shape[0]
         qd = (np.asarray(tr.qd) if tr.qd is not None
@@ -228,7 +315,7 @@ def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
         S = -(-(n - 1) // L)
         starts = np.arange(S) * L
         if n_sparse is not None and n_sparse < S:
-            starts = np.linspace(0, n - 1 - L, n_sparse).round().astype(int)
+            starts = np.unique(np.linspace(0, n - 1 - L, n_sparse).round().astype(int))
         total = starts[-1] + L + 1
         g = np.arange(-margin, total)
         gi = np.clip(g, 0, n - 1)
@@ -238,30 +325,45 @@ def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
             t_s.append(tp[idx])
             v_s.append(v[gi[s0: s0 + L + 1 + margin]])
             q_s.append(q[np.clip(idx, 0, n - 1)])
-            linked = j < len(starts) - 1 and starts[j + 1] == s0 + L
+            linked = n_sparse is None and j < len(starts) - 1 and starts[j + 1] == s0 + L
             # The boundary sample belongs to the next segment when linked.
             w = ((idx < n) & ((np.arange(L + 1) < L) | ~linked)).astype(float)
             w_s.append(w)
             n_ang += int(w.sum())
             x0_s.append(np.concatenate([q[s0], qd[s0]]))
             link.append(linked)
+            where.append((e, float(t[s0])))
     dt = np.array([np.mean(np.diff(np.asarray(tr.t))) for tr in trajs]).mean()
-    data = {"t": jnp.asarray(np.stack(t_s)), "vext": jnp.asarray(np.stack(v_s)),
-            "dt": jnp.full(len(t_s), dt)}
-    return data, np.stack(q_s), np.stack(w_s), np.stack(x0_s), np.array(link[:-1]), n_ang, dt
+    arrays = {"t": np.stack(t_s), "vext": np.stack(v_s), "dt": np.full(len(t_s), dt),
+              "q": np.stack(q_s), "w": np.stack(w_s), "X0": np.stack(x0_s),
+              "link": np.array(link[:-1], dtype=float)}
+    return arrays, where, n_ang, float(dt)
 
 
-def _start_vector(start, data) -> np.ndarray:
-    if start is None:
-        from ._energy import fit_energy
+def _segments(arrays, *, margin, zoh, delayed, substeps, continuity_weight) -> _Segments:
+    L = arrays["t"].shape[1] - 1
+    T = L * float(arrays["dt"][0])
+    cscale = continuity_weight * np.sqrt(L) * np.array([1.0, 1.0, T, T])
+    j = {k: jnp.asarray(v) for k, v in arrays.items()}
+    return _Segments(j["t"], j["vext"], j["dt"], j["q"], j["w"], j["X0"], j["link"],
+                     jnp.asarray(cscale), margin, zoh, delayed, substeps)
 
-        # A start only needs to be near: the default estimator, without the automatic choice.
-        start = fit_energy(data, velocity="savgol")
-    if hasattr(start, "params"):
+
+# --------------------------------------------------------------------------- the fit
+
+
+def _start_model(start, trajs, effects, delay) -> Model:
+    default = start is None
+    if default:
+        start = _energy_start(trajs)
+    if hasattr(start, "model") and isinstance(start.model, Model):
+        start = start.model
+    elif hasattr(start, "params") and not isinstance(start, Model):
         start = start.params
-    if not isinstance(start, FurutaParams):
+    if not isinstance(start, (FurutaParams, Model)):
         start = FurutaParams.from_vector(start)
-    theta = np.array(start.to_vector(), dtype=float)
+    base = start if isinstance(start, Model) else Model(start)
+    theta = np.array(base.params.to_vector(), dtype=float)
     if theta.shape != (6,):
         raise ValueError(f"`start` must be the parameters of one rig, got shape {theta.shape}.")
     for i in range(4):
@@ -271,36 +373,105 @@ def _start_vector(start, data) -> np.ndarray:
                 "seed convention; check the data's `Convention` (pendulum_zero, signs)."
             )
     # Damping is kept positive by the log parameterisation; a start at or below zero (the energy
-    # fit can return one for a nearly undamped joint) is lifted to a small positive value.
+    # fit can return one for a nearly undamped joint, or on real data) is lifted to a small
+    # positive value.
     theta[4:] = np.maximum(theta[4:], 1e-3 * theta[0])
-    return theta
+    if theta[2] ** 2 >= theta[0] * theta[1]:
+        # The mass matrix [[a1 + a2 s^2, a3 c], [a3 c, a2]] is singular at c = +-1 unless
+        # a3^2 < a1 a2: the simulation of such a start fails at once.
+        if not default:
+            raise ValueError(
+                f"`start` has coupling^2 = {theta[2]**2:.3g} >= arm_inertia * pendulum_inertia "
+                f"= {theta[0] * theta[1]:.3g}: its mass matrix is not positive definite, so no "
+                "motion can be simulated from it. Give a physical start.")
+        theta[2] = 0.5 * np.sqrt(theta[0] * theta[1])
+    if default:
+        theta = _simulable(theta, float(np.mean(np.diff(np.asarray(trajs[0].t)))))
+    model = Model(FurutaParams.from_vector(theta), base.delay, base.effects)
+    return as_model(model, delay=delay, effects=effects)
+
+
+def _energy_start(trajs) -> FurutaParams:
+    """The default start: the energy fit (Savitzky-Golay velocities; a start only needs to be
+    near). Where it is unphysical (real data with friction the model lacks, or a pendulum that
+    barely moves give negative inertias or coupling), the same regression is solved with the
+    inertias, coupling and gravity moment bounded below by 1e-3 of the largest of them, and
+    the damping by zero (`scipy.optimize.lsq_linear`)."""
+    from scipy.optimize import lsq_linear
+
+    from ._energy import energy_rows, fit_energy
+    from ._signals import estimate_velocities
+
+    fit = fit_energy(trajs, velocity="savgol")
+    theta = np.asarray(fit.theta, dtype=float)
+    if np.all(theta[:4] > 0):
+        return fit.params
+    A, d = [], []
+    for tr in trajs:
+        a, dd, w = energy_rows(estimate_velocities(tr, "savgol"), quadrature="cubic")
+        keep = np.asarray(w) > 0
+        A.append(np.asarray(a)[keep])
+        d.append(np.asarray(dd)[keep])
+    A, d = np.concatenate(A), np.concatenate(d)
+    col = np.linalg.norm(A, axis=0)
+    col = np.where(col > 0, col, 1.0)
+    big = max(float(np.max(np.abs(theta[:4]))), 1e-12)
+    lb = np.array([1e-3 * big] * 4 + [0.0, 0.0])
+    sol = lsq_linear(A / col, d, bounds=(lb * col, np.full(6, np.inf)))
+    return FurutaParams.from_vector(np.maximum(sol.x / col, lb))
+
+
+def _simulable(theta: np.ndarray, dt: float, samples: float = 10.0) -> np.ndarray:
+    """A default start the fixed-step simulator can follow: the arm's and the pendulum's
+    damping time constants (a1 / a5, a2 / a6) and the hanging pendulum's period
+    2 pi sqrt(a2 / (g a4)) at least `samples` sample intervals, by raising the inertias, and
+    coupling^2 at most 0.9 a1 a2 (a mass matrix clearly positive definite).
+    (A bounded energy fit of a log in which the pendulum barely moves can put an inertia at
+    its bound: time constants of a fraction of a sample, and the first simulation diverges.)
+    A start that already satisfies this is returned unchanged."""
+    from ._model import G
+
+    a = theta.copy()
+    T = samples * dt
+    a[0] = max(a[0], T * a[4])
+    a[1] = max(a[1], T * a[5], G * a[3] * (T / (2 * np.pi)) ** 2)
+    if a[2] ** 2 > 0.9 * a[0] * a[1]:  # keep the mass matrix clearly positive definite
+        a[2] = np.sqrt(0.9 * a[0] * a[1])
+    return a
+
+
+def _auto_segment(trajs, dt: float) -> float:
+    """Segment length [s]: 0.25 s, but no fewer than 16 samples and no more than a pendulum
+    turn at the record's 90th-percentile speed (measured in tests/test_shooting.py)."""
+    return max(0.25, 16 * dt)
 
 
 def fit_shooting(
     data: Trajectory | Sequence[Trajectory],
     *,
-    start: FurutaParams | None = None,
-    segment: float | None = 0.25,
+    start: FurutaParams | Model | None = None,
+    segment: float | str | None = "auto",
     fixed: Sequence[str] = (),
-    delay: float = 0.0,
+    delay: float | None = None,
     estimate_delay: bool = False,
     max_delay: float = 0.05,
     continuity_weight: float = 10.0,
     velocity: str = "savgol",
     velocity_options: dict | None = None,
-    rtol: float = 1e-7,
-    atol: float = 1e-7,
+    rtol: float = 1e-8,
+    atol: float = 1e-6,
     max_steps: int = 100,
-    progress: bool | Callable[..., None] = False,
+    progress: bool | Callable[[str], None] = False,
     throw: bool = True,
     weak_threshold: float = 1e6,
     hac_lags: int = 20,
     warmup: tuple[float, int] | None = (0.1, 25),
-    effects: Sequence = (),
-    effect_start: Sequence[float] | None = None,
+    effects: Sequence[str | Effect] = (),
     active: Sequence[str] | None = None,
+    restarts: int = 2,
+    substeps: int | None = None,
 ) -> ShootingFit:
-    """Identify the parameters by multiple shooting on the measured angles.
+    """Identify the parameters (and delay, and effects) by multiple shooting on the angles.
 
     Needs `jax.config.update("jax_enable_x64", True)` for the accuracy quoted in the tests.
 
@@ -309,94 +480,145 @@ def fit_shooting(
     - `data`: one `Trajectory`, a batched one, or a list of experiments of one rig (fitted
       jointly: shared parameters, own segment states). Velocities are not needed; `qd`, when
       present, only initialises the segment states.
-    - `start`: starting parameters (`FurutaParams` or an `EnergyFit`); default
-      `fit_energy(data, velocity="savgol")`.
-    - `segment`: segment length [s]; None fits each experiment by single shooting.
-    - `fixed`: names (from `SHOOTING_NAMES`) held at their start values.
-    - `delay`, `estimate_delay`, `max_delay`: input delay [s], whether to estimate it (an extra
-      unknown; the input is shifted by linear interpolation), and the largest delay supported.
+    - `start`: starting point: `FurutaParams`, a `Model` (its delay and effect values start
+      those too), or a fit result; default `fit_energy(data, velocity="savgol")`.
+    - `segment`: segment length [s]; "auto" (0.25 s, at least 16 samples); None fits each
+      experiment by single shooting.
+    - `fixed`: names (from `names`) held at their start values.
+    - `delay`, `estimate_delay`, `max_delay`: input delay [s] (default: the start's, else 0),
+      whether to estimate it, and the largest delay supported [s].
     - `continuity_weight`: penalty weight of the continuity defects (relative to one segment's
       worth of angle residuals; larger enforces continuity more tightly).
     - `velocity`, `velocity_options`: estimator for the initial segment velocities.
-    - `rtol`, `atol`, `max_steps`: Levenberg-Marquardt termination.
-    - `progress`: True prints iteration, cost and step size; or a callable as optimistix's
-      `verbose`.
+    - `rtol`, `atol`: convergence: an accepted step that lowers the cost by less than `rtol`
+      relative and moves no parameter by more than `atol` relative (the delay by `atol`
+      samples, an effect parameter by `atol` of its scale).
+    - `max_steps`: Levenberg-Marquardt steps per stage.
+    - `progress`: True prints one labelled line per step on stderr; or a callable taking the
+      line.
     - `throw`: raise `ConvergenceError` when the solver fails (else return the result code).
     - `weak_threshold`: relative singular value (of the column-scaled marginal information)
       below which a direction counts as undetermined (infinite standard deviation, a warning).
     - `hac_lags`: bandwidth [samples] of the Newey-West correction in `covariance_hac`.
-    - `warmup`: (segment length [s], number of segments per experiment) of a first, cheap fit
-      on short unlinked segments that brings a poor start near the optimum; None to skip.
-    - `effects`: unmodelled effects to extend the model with (`sysid_jax._effects.Effect`s or
-      their names); their parameters are estimated too (linear parameterisation scaled by each
-      effect's `param_scales`), starting from `effect_start` (default zeros: the nominal model).
-      The `input_delay` effect is the same as `estimate_delay=True`.
-    - `active`: names of the effect parameters (and "input_delay") to estimate; the other
-      effect parameters are held at zero. Unlike `fixed`, changing `active` reuses the compiled
+    - `warmup`: (segment length [s], segments per experiment) of a first fit on short
+      unlinked segments that brings a poor start near the optimum (at most ~500 segments in
+      all, at least 2 per experiment); None to skip.
+    - `effects`: unmodelled effects to extend the model with (`Effect`s or names); their
+      parameters are estimated too. "input_delay" means `estimate_delay=True`.
+    - `active`: names of the effect parameters (and "input_delay") to estimate; the others
+      are held at their start values. Unlike `fixed`, changing `active` reuses the compiled
       solver, which is what a search over candidate effects wants. Default: all.
+    - `restarts`: how often a failed linked solve is restarted from refitted states.
+    - `substeps`: solver steps per sample interval (default `substeps_for(dt)`).
 
     **Returns:** a `ShootingFit`.
     """
-    from ._effects import get_effect
-    from ._segments import effect_slices
-
     trajs = _experiments(data)
     effects = tuple(get_effect(e) for e in effects)
     if any(e.shifts_input for e in effects):
         estimate_delay = True
-    slices = effect_slices(effects)
-    names = SHOOTING_NAMES + tuple(n for e in effects if not e.shifts_input
-                                   for n in e.param_names)
-    scales = np.array([sc for e in effects if not e.shifts_input for sc in e.param_scales])
-    n_eff = len(names) - 7
-    e0 = np.zeros(n_eff) if effect_start is None else np.asarray(effect_start, dtype=float)
-    if e0.shape != (n_eff,):
-        raise ValueError(f"`effect_start` must have {n_eff} values ({names[7:]}), "
-                         f"got shape {e0.shape}.")
+    if segment is not None and segment != "auto" and not (
+            isinstance(segment, int | float) and segment > 0):
+        raise ValueError(
+            f"`segment` must be a positive length in seconds, 'auto' or None, got {segment!r}.")
+    if not max_steps >= 1:
+        raise ValueError(f"`max_steps` must be at least 1, got {max_steps}.")
+    model = _start_model(start, trajs, effects, delay)
+    names = leaf_names(model)
     unknown = [f for f in fixed if f not in names]
     if unknown:
         raise ValueError(f"`fixed` names {unknown} are not among {names}.")
-    if abs(delay) > max_delay:
-        raise ValueError(f"`delay`={delay} exceeds `max_delay`={max_delay}.")
-    if segment is not None and not segment > 0:
-        raise ValueError(f"`segment` must be a positive length in seconds or None, got {segment}.")
-    theta0 = np.concatenate([_start_vector(start, trajs), [delay], e0])
-    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
-    seg_len = max(int(round(segment / dt)), 5) if segment is not None else 10**12
-    margin = int(np.ceil(max_delay / dt)) + 2 if (estimate_delay or delay != 0.0) else 0
-    free = [i for i in range(6) if PARAM_NAMES[i] not in fixed]
-    if estimate_delay and "input_delay" not in fixed:
-        free.append(6)
-    free += [7 + k for k in range(n_eff) if names[7 + k] not in fixed]
+    if abs(float(model.delay)) > max_delay:
+        raise ValueError(f"the delay {float(model.delay)} s exceeds `max_delay`={max_delay}.")
     if active is not None:
         stray = [a for a in active if a not in names[6:]]
         if stray:
             raise ValueError(f"`active` names {stray} are not among {names[6:]}.")
-    on = np.array([1.0 if (i < 6 or active is None or names[i] in active) else 0.0
-                   for i in free])
-    del slices  # the simulator finds each effect's parameters itself (effect_slices)
-    verbose = _print_progress if progress is True else progress
-    common = dict(free=free, margin=margin, velocity=velocity, velocity_options=velocity_options,
-                  continuity_weight=continuity_weight, verbose=verbose, effects=effects,
-                  scales=scales, on=on)
-    if warmup is not None and warmup[0] * 1.5 < seg_len * dt:
+    free = [n for n in names if n not in fixed and (n != DELAY or estimate_delay)]
+    on = np.array([1.0 if (names.index(n) < 6 or active is None or n in active) else 0.0
+                   for n in free])
+    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
+    seg_s = _auto_segment(trajs, dt) if segment == "auto" else segment
+    seg_len = max(int(round(seg_s / dt)), 5) if seg_s is not None else 10**12
+    delayed = bool(estimate_delay or float(model.delay) != 0.0)
+    margin = int(np.ceil(max_delay / dt)) + 2 if delayed else 0
+    sink = (lambda line: print(line, file=sys.stderr, flush=True)) if progress is True else (
+        progress or None)
+    common = dict(margin=margin, zoh=trajs[0].hold == "zoh", delayed=delayed,
+                  substeps=substeps or substeps_for(dt, delayed),
+                  continuity_weight=continuity_weight)
+    stage_names = {0: "warm-up", 1: "linked", 2: "restart"}
+
+    def run(model, arrays, stage, ftol, xtol, crawl=3e-3, prior=0.0):
+        seg = _segments(arrays, **common)
+        unk = make_unknowns(model, free, dt)
+        observe = min(int(arrays["t"].shape[1]) - 1, max(8, int(round(0.05 / dt))))
+        x0 = _refine_states(seg, unk, jnp.zeros(unk.size), observe)
+        if sink is not None:
+            def emit(st, step, cost, lam, ok):
+                sink(f"shooting [{stage_names[st]}] step {step:3d}  cost {cost:.6e}  "
+                     f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
+            _SINK[0] = emit
+        try:
+            out = _solve(seg, unk, x0, jnp.asarray(on), jnp.asarray(stage), jnp.asarray(crawl),
+                         jnp.asarray(prior), max_steps, ftol, xtol, sink is not None)
+            out = jax.block_until_ready(out)
+        finally:
+            _SINK[0] = None
+        return seg, unk, out
+
+    first = model
+    if warmup is not None and seg_s is not None and warmup[0] * 1.5 < seg_len * dt:
         # Warm-up: short, unlinked segments spread over the data. Over a short horizon the
         # predicted angles are nearly linear in the parameters, so LM reaches the basin of the
         # long-segment problem from a poor start, at a fraction of the cost (few unknowns).
         w_len = max(int(round(warmup[0] / dt)), 5)
-        out = _stage(trajs, theta0, w_len, n_sparse=int(warmup[1]), rtol=1e-4, atol=1e-4,
-                     max_steps=max_steps, **common)
-        if out["result"] == 0:
-            theta0 = np.asarray(out["theta"])
-    out = _stage(trajs, theta0, seg_len, n_sparse=None, rtol=rtol, atol=atol,
-                 max_steps=max_steps, **common)
-    r_ang, w, link = out["r_ang"], out["w"], out["link"]
-    theta_np = np.asarray(out["theta"])
-    free = [i for i, o in zip(free, on, strict=True) if o]  # what was really estimated
-    dtheta = np.array([theta_np[i] if i < 6 else dt if i == 6 else scales[i - 7] for i in free])
+        # At most ~500 warm-up segments in all: enough to place the parameters, whatever the
+        # number of experiments.
+        per = max(2, min(int(warmup[1]), -(-500 // len(trajs))))
+        arrays, _, _, _ = _prepare(trajs, w_len, margin, velocity, velocity_options,
+                                   n_sparse=per)
+        seg, unk, out = run(model, arrays, 0, 1e-4, 1e-3)
+        if int(out.status) in (lm.CONVERGED, lm.MAX_STEPS):
+            model = unk.to_model(out.z)
+    arrays, where, n_ang, _ = _prepare(trajs, seg_len, margin, velocity, velocity_options)
+    seg, unk, out = run(model, arrays, 1, rtol, atol)
+    if int(out.status) == lm.NONFINITE and model is not first:
+        # The warm-up's parameters cannot simulate the long segments: start from the start.
+        model = first
+        seg, unk, out = run(model, arrays, 1, rtol, atol)
+    steps = int(out.steps)
+    for k in range(restarts):
+        if int(out.status) == lm.CONVERGED:
+            break
+        if int(out.status) != lm.NONFINITE:
+            # From where the solve stopped, inertias raised where its time constants fell
+            # below what the fixed-step simulator resolves (10 samples; a real log whose
+            # model lacks an effect can drive the arm inertia towards zero).
+            m = unk.to_model(out.z)
+            theta = _simulable(np.asarray(m.params.to_vector(), dtype=float), dt)
+            model = Model(FurutaParams.from_vector(theta), m.delay, m.effects)
+        else:
+            model = first
+        # Each restart holds the directions the data barely determine near its start (a
+        # prior, 1000 times stronger each time: such a crawl is an ill-posed valley, as in a
+        # log where the pendulum barely moves). The last try may crawl to the end of its budget;
+        # earlier ones stop crawling early to restart sooner.
+        seg, unk, out = run(model, arrays, 2, rtol, atol,
+                            crawl=0.0 if k == restarts - 1 else 3e-3,
+                            prior=PRIOR * PRIOR_GROWTH**k)
+        steps += int(out.steps)
+    status = int(out.status)
+    cost, r, c, A, B, F, Yz = _final(seg, unk, out.z, out.x)
+    fitted = unk.to_model(out.z)
+    r_ang = np.asarray(r)
+    defect = np.asarray(c)
+    on_free = [k for k, o in enumerate(on) if o]
+    est_names = tuple(unk.names[k] for k in on_free)
     cov, cov_hac, weak = marginal_covariance(
-        out["jt"], out["jx"], r_ang, w, link, out["cscale"], free, dtheta, _XSCALE,
-        2 * out["n_ang"], n_exp=len(trajs), names=names, threshold=weak_threshold,
+        np.asarray(F), np.asarray(Yz), np.asarray(A), np.asarray(B), r_ang,
+        active=on_free, dtheta=np.asarray(unk.physical_step(out.z)), free_names=unk.names,
+        all_names=names, n_ang=2 * n_ang, n_exp=len(trajs), threshold=weak_threshold,
         hac_lags=hac_lags,
     )
     if weak:
@@ -404,32 +626,47 @@ def fit_shooting(
             "the data cannot determine these parameter combinations (their standard deviations "
             f"are reported as infinite): {'; '.join(weak)}.", stacklevel=2,
         )
-    defect = out["defect"]
+    message = lm.MESSAGES[status]
+    if status != lm.CONVERGED:
+        message = _why(message, r_ang, np.asarray(arrays["w"]), where, unk, out, steps)
     fit = ShootingFit(
-        params=FurutaParams.from_vector(out["theta"][:6]),
-        delay=out["theta"][6],
+        model=fitted,
         covariance=jnp.asarray(cov),
         covariance_hac=jnp.asarray(cov_hac),
-        segment_states=out["X0"],
-        cost=jnp.asarray(0.5 * (np.sum(r_ang**2) + np.sum(defect**2))),
-        residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * out["n_ang"], 1))),
+        segment_states=jnp.asarray(np.asarray(seg.X0) + np.asarray(out.x) * _XSCALE[None, :]),
+        cost=jnp.asarray(cost),
+        residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * n_ang, 1))),
         continuity_rms=jnp.asarray(np.sqrt(np.mean(defect**2)) if defect.size else 0.0),
-        n_steps=out["n_steps"],
-        result=out["result"],
-        message=out["message"],
-        estimated=tuple(names[i] for i in free),
+        n_steps=steps,
+        result=status,
+        message=message,
+        estimated=est_names,
         weak=tuple(weak),
-        segment_samples=out["L"],
-        effect_params=jnp.asarray(out["theta"][7:]),
-        effects=effects,
+        segment_samples=int(arrays["t"].shape[1] - 1),
         names=names,
     )
     if throw and not fit.converged:
-        raise ConvergenceError(
-            f"the shooting fit did not converge after {fit.n_steps} steps: {fit.message} "
-            "Try a better `start` (the energy fit), shorter `segment`s or more `max_steps`."
-        )
+        raise ConvergenceError(f"the shooting fit did not converge: {message}")
     return fit
+
+
+def _why(reason, r_ang, w, where, unk, out, steps) -> str:
+    """Which segments fit worst, which quantity is least settled: one paragraph."""
+    per = np.sqrt(np.sum(r_ang**2, axis=(1, 2)) / np.maximum(2 * w.sum(axis=1), 1))
+    worst = np.argsort(-per)[:3]
+    med = float(np.median(per))
+    segs = ", ".join(f"experiment {where[i][0]} at {where[i][1]:.2f} s ({per[i]:.2g} rad)"
+                     for i in worst)
+    z = np.asarray(out.z)
+    moved = ""
+    if z.size:
+        k = int(np.argmax(np.abs(z)))
+        how = (f"x{float(np.exp(z[k])):.3g}" if unk.log[k]
+               else f"{float(z[k]):.3g} units of its scale")
+        moved = f"; the quantity furthest from its start is {unk.names[k]} ({how})"
+    return (f"{reason} after {steps} steps. Worst-fitting segments: {segs} (median "
+            f"{med:.2g} rad){moved}. Try a better `start`, shorter `segment`s, more "
+            "`max_steps`, or a model with the effect these segments show (`diagnose`).")
 
 
 def _experiments(data) -> list[Trajectory]:
@@ -450,50 +687,6 @@ def _experiments(data) -> list[Trajectory]:
     if len(holds) != 1:
         raise ValueError(f"all experiments must share one `hold`, got {sorted(holds)}.")
     return [tr.to_seed() for tr in trajs]
-
-
-def _stage(trajs, theta0, seg_len, *, n_sparse, free, margin, velocity, velocity_options,
-           continuity_weight, verbose, rtol, atol, max_steps, effects=(), scales=(),
-           on=None) -> dict:
-    """One Levenberg-Marquardt solve on one segmentation; numpy outputs."""
-    sdata, q, w, X0, link, n_ang, dt = _prepare(trajs, seg_len, margin, velocity,
-                                                velocity_options, n_sparse)
-    L = sdata["t"].shape[1] - 1
-    cw = continuity_weight * np.sqrt(L)
-    T = L * dt
-    cscale = cw * np.array([1.0, 1.0, T, T])
-    args = {
-        "theta0": jnp.asarray(theta0),
-        "ref": jnp.asarray(np.concatenate([theta0[:6], [dt], scales])),
-        "X0": jnp.asarray(X0), "data": sdata, "q": jnp.asarray(q), "w": jnp.asarray(w),
-        "cscale": jnp.asarray(cscale), "link": jnp.asarray(link, float),
-        "active": jnp.asarray(np.ones(len(free)) if on is None else on),
-    }
-    ref = np.concatenate([theta0[:6], [dt], scales])
-    # log-parameters start at 0 (theta = start); linear ones (delay, effects) at start / scale.
-    z0 = np.array([0.0 if i < 6 else theta0[i] / ref[i] for i in free])
-    if on is not None:
-        z0 = z0 * on
-    y0 = (jnp.asarray(z0), jnp.zeros_like(args["X0"]))
-    fn = _Residuals(tuple(free), margin, trajs[0].hold == "zoh", tuple(effects))
-    # Normal equations with Cholesky: the Jacobian is tall and thin (20,000 x 86 for 10 s at
-    # 1 kHz), where XLA's CPU QR is ~20x slower than forming J^T J; the column scaling keeps
-    # the squared condition number harmless in float64.
-    solver = _LevenbergMarquardt(rtol=rtol, atol=atol, **({"verbose": verbose} if verbose else {}))
-    y, result, n_steps, theta, X0f, r, jt, jx = _solve(fn, solver, y0, args, max_steps)
-    r = np.asarray(r)
-    return {
-        "theta": np.asarray(theta), "X0": np.asarray(X0f), "result": _result_index(result),
-        "message": optx.RESULTS[result] or "converged", "n_steps": int(n_steps),
-        "r_ang": r[: q.size].reshape(q.shape), "defect": r[q.size:], "w": w, "link": link,
-        "jt": np.asarray(jt), "jx": np.asarray(jx), "cscale": cscale, "n_ang": n_ang, "L": L,
-    }
-
-
-def _result_index(result) -> int:
-    if result == optx.RESULTS.successful:
-        return 0
-    return int(np.asarray(result._value))  # the enumeration's integer code
 
 
 __all__ = ["ShootingFit", "ConvergenceError", "fit_shooting", "SHOOTING_NAMES"]

@@ -311,6 +311,7 @@ def choose_velocity(
     """
     from ._energy import auto_stride, default_quadrature, fit_energy
     from ._lstsq import IdentifiabilityError, IllConditionedWarning
+    from ._model import FurutaParams
     from ._predict import cut_windows, kstep_errors
 
     if not 0 < holdout <= 0.5:
@@ -367,7 +368,8 @@ def choose_velocity(
                 thetas[c, f] = np.asarray(fit.theta)
             except IdentifiabilityError:
                 break
-            err = kstep_errors(np.append(thetas[c, f], 0.0), windows[f], zoh=hold == "zoh")
+            err = kstep_errors(FurutaParams.from_vector(thetas[c, f]), windows[f],
+                               zoh=hold == "zoh")
             with np.errstate(over="ignore", invalid="ignore"):  # a diverged prediction: inf
                 per.append(np.nan_to_num(np.mean(err**2, axis=(1, 2)), nan=np.inf))
         else:

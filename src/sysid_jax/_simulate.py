@@ -9,19 +9,17 @@ Continuous inputs are linear between samples; their kinks are passed the same wa
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._model import FurutaParams, accelerations
+from ._effects import Effect, get_effect
+from ._model import FurutaParams, Model, as_model
 from ._trajectory import SEED, Convention, Hold, Trajectory
-
-if TYPE_CHECKING:
-    from ._effects import Effect
 
 
 def input_at(t: Float[Array, ""], ts: Float[Array, " time"], v: Float[Array, " time"],
@@ -36,31 +34,20 @@ def input_at(t: Float[Array, ""], ts: Float[Array, " time"], v: Float[Array, " t
 
 
 class _VectorField(eqx.Module):
-    params: FurutaParams
+    """The model's one vector field (`Model.vector_field`) fed by the delayed, held input."""
+
+    model: Model
     ts: Float[Array, " time"]
     v: Float[Array, " time"]
-    effect_params: tuple[Array, ...]
     hold: Hold = eqx.field(static=True)
-    effects: tuple = eqx.field(static=True)
 
     def __call__(self, t, y, args):
-        q, qd = y[:2], y[2:]
-        delay = sum((p[0] for e, p in zip(self.effects, self.effect_params) if e.shifts_input),
-                    start=0.0)
-        u = input_at(t - delay, self.ts, self.v, self.hold)
-        tau1 = tau2 = extra_inertia = 0.0
-        for effect, p in zip(self.effects, self.effect_params):
-            terms = effect.terms(p, q, qd, u)
-            u = terms.u
-            tau1 = tau1 + terms.arm_torque
-            tau2 = tau2 + terms.pendulum_torque
-            extra_inertia = extra_inertia + terms.pendulum_inertia
-        qdd = accelerations(self.params, q, qd, u, tau1, tau2, extra_inertia)
-        return jnp.concatenate([qd, qdd])
+        return self.model.vector_field(y, input_at(t - self.model.delay, self.ts, self.v,
+                                                   self.hold))
 
 
 def simulate(
-    params: FurutaParams,
+    params: FurutaParams | Model,
     t: Float[ArrayLike, " time"],
     v: Float[ArrayLike, " time"],
     q0: Float[ArrayLike, 2] = (0.0, jnp.pi),
@@ -71,7 +58,8 @@ def simulate(
     rtol: float = 1e-10,
     atol: float = 1e-10,
     max_steps: int | None = None,
-    effects: Sequence[tuple[Effect, ArrayLike]] = (),
+    delay: float | None = None,
+    effects: Sequence[Effect | tuple[str | Effect, ArrayLike]] = (),
 ) -> Trajectory:
     """Simulate the rig for the input samples `v` at times `t`.
 
@@ -80,7 +68,8 @@ def simulate(
 
     **Arguments:**
 
-    - `params`: the model's parameters (seed convention).
+    - `params`: the model's parameters (seed convention): `FurutaParams`, or a whole `Model`
+      (parameters, delay and effects).
     - `t`: sample times [s], strictly increasing.
     - `v`: input voltage [V] at those times.
     - `q0`, `qd0`: initial angles [rad] and velocities [rad/s], seed convention (the default is
@@ -89,9 +78,11 @@ def simulate(
     - `convention`: convention of the returned angles (the simulation itself runs in the seed's).
     - `rtol`, `atol`: tolerances of the adaptive 8th-order Dormand-Prince solver.
     - `max_steps`: solver step limit; default 20 per sample plus 10,000.
-    - `effects`: unmodelled effects the simulated plant has, as `(effect, params)` pairs
-      (`sysid_jax._effects`); applied in order to the (delayed) input. Used to build data
-      whose effect the nominal model lacks.
+    - `delay`: input delay [s] (default: the model's, else 0): the motor sees v(t - delay),
+      switching exactly between samples.
+    - `effects`: unmodelled effects the simulated plant has, `Effect`s with their parameters
+      (`sysid_jax.CoulombArm(0.02)`) or `(name, values)` pairs; applied in order to the
+      delayed input. Used to build data whose effect the nominal model lacks.
 
     **Returns:** a `Trajectory` with exact velocities `qd` at the sample times.
     """
@@ -104,21 +95,26 @@ def simulate(
     y0 = jnp.concatenate([jnp.asarray(q0, dtype=float), jnp.asarray(qd0, dtype=float)])
     if max_steps is None:
         max_steps = 20 * t.shape[0] + 10_000
-    effects = tuple(effects)
-    kinds = tuple(e for e, _ in effects)
-    eparams = tuple(jnp.atleast_1d(jnp.asarray(p, dtype=float)) for _, p in effects)
-    ys = _solve(params, t, v, y0, hold, rtol, atol, max_steps, kinds, eparams)
+    pairs = []
+    for e in effects:
+        if isinstance(e, tuple) and isinstance(e[0], Effect):
+            e = (e[0].name, np.atleast_1d(np.asarray(e[1], dtype=float)))
+        if isinstance(e, tuple) and get_effect(e[0]).shifts_input:
+            delay = float(np.atleast_1d(e[1])[0])
+            continue
+        pairs.append(e)
+    model = as_model(params, delay=delay, effects=pairs)
+    ys = _solve(model, t, v, y0, hold, rtol, atol, max_steps)
     traj = Trajectory(t=t, q=ys[:, :2], v=v, qd=ys[:, 2:], hold=hold, convention=SEED)
     return traj if convention == SEED else traj.in_convention(convention)
 
 
 @eqx.filter_jit
-def _solve(params, t, v, y0, hold, rtol, atol, max_steps, effects, effect_params):
-    field = _VectorField(params, t, v, effect_params, hold, effects)
-    # The input switches at the sample times, shifted by any input delay.
-    delay = sum((p[0] for e, p in zip(effects, effect_params) if e.shifts_input), start=0.0)
+def _solve(model, t, v, y0, hold, rtol, atol, max_steps):
+    field = _VectorField(model, t, v, hold)
+    # The input switches at the sample times, shifted by the input delay.
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=t[1:-1] + delay
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=t[1:-1] + model.delay
     )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),

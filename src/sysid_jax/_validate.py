@@ -11,8 +11,10 @@
   +-z_{(1+c)/2} / sqrt(N) (99 %: 2.576 / sqrt(N)) that a white residual independent of the input
   stays inside. The residuals are the k-step prediction errors by default (`residuals=`).
 
-Simulations use the shooting fit's engine (one diffrax Tsit5 step per sample interval, exact
-for a zero-order-hold input, with an optional input delay).
+Simulations use the shooting fit's engine (`sysid_jax._segments.simulate_segment`: diffrax
+Tsit5 steps of at most about 4 ms inside each sample interval (`substeps_for`), exact for a
+zero-order-hold input and for the model's input delay), with the model's effects in every
+simulation.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import FurutaParams
-from ._segments import simulate_segment
+from ._effects import get_effect, with_values
+from ._model import PARAM_NAMES, FurutaParams, Model
+from ._segments import simulate_segment, substeps_for
 from ._trajectory import Trajectory
 
 
@@ -135,25 +138,32 @@ def correlations(e: np.ndarray, u: np.ndarray, lags: int = 25, confidence: float
 
 
 @eqx.filter_jit
-def _free_run(theta, x0, data, margin, zoh):
-    return simulate_segment(theta, x0, data, margin=margin, zoh=zoh)
+def _free_run(model, x0, data, kw):
+    return simulate_segment(model, x0, data, **kw)
 
 
 @eqx.filter_jit
-def _k_step(theta, X0, data, margin, zoh):
-    return jax.vmap(
-        lambda x0, d: simulate_segment(theta, x0, d, margin=margin, zoh=zoh)[-1]
-    )(X0, data)
+def _k_step(model, X0, data, kw):
+    return jax.vmap(lambda x0, d: simulate_segment(model, x0, d, **kw)[-1])(X0, data)
 
 
-def _params_of(model) -> tuple[FurutaParams, float]:
-    delay = float(getattr(model, "delay", 0.0))
-    params = getattr(model, "params", model)
-    if not isinstance(params, FurutaParams):
-        raise TypeError(
-            f"`model` must be FurutaParams or a fit result with `.params`, got {type(model)}."
-        )
-    return params, delay
+def _model_of(model) -> Model:
+    """The `Model` of `FurutaParams`, a `Model`, or a fit result (`.model`, else `.params` and
+    `.delay`)."""
+    if isinstance(model, Model):
+        return model
+    if isinstance(model, FurutaParams):
+        return Model(model)
+    inner = getattr(model, "model", None)
+    if isinstance(inner, Model):
+        return inner
+    params = getattr(model, "params", None)
+    if isinstance(params, FurutaParams):
+        return Model(params, float(getattr(model, "delay", 0.0)))
+    raise TypeError(
+        "`model` must be FurutaParams, a Model, or a fit result with `.model` or `.params`, "
+        f"got {type(model).__name__}."
+    )
 
 
 def validate(
@@ -172,10 +182,11 @@ def validate(
 
     **Arguments:**
 
-    - `model`: `FurutaParams`, or a fit result (`ShootingFit`, `EnergyFit`) with `.params`
-      (and `.delay`, used unless `delay` is given).
+    - `model`: `FurutaParams`, a `Model` (delay and effects included), or a fit result with
+      `.model` (`ShootingFit`) or `.params` (and `.delay`; `EnergyFit`).
     - `data`: one unbatched `Trajectory`, any convention.
-    - `delay`: input delay [s] of the model; default the model's, else 0.
+    - `delay`: input delay [s], replacing the model's; default the model's (0 for bare
+      parameters).
     - `horizon`: k-step prediction horizon [s] (k = horizon / mean sample interval, >= 1).
     - `lags`, `confidence`: of the residual tests (MATLAB `resid`: 25 and 99 %).
     - `residuals`: which residuals the tests use: the k-step "prediction" errors or the free-run
@@ -192,8 +203,10 @@ def validate(
         )
     if residuals not in ("prediction", "simulation"):
         raise ValueError(f"`residuals` must be 'prediction' or 'simulation', got {residuals!r}.")
-    params, model_delay = _params_of(model)
-    delay = model_delay if delay is None else float(delay)
+    model = _model_of(model)
+    if delay is not None:
+        model = Model(model.params, float(delay), model.effects)
+    delay = float(model.delay)
     tr = data.to_seed()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     n = t.shape[0]
@@ -207,13 +220,16 @@ def validate(
           else estimate(t, q, velocity, **(velocity_options or {})))
     margin = int(np.ceil(abs(delay) / dt)) + 2
     zoh = tr.hold == "zoh"
-    theta = jnp.asarray(np.append(np.asarray(params.to_vector()), delay))
+    # Intervals are split at the delayed switch only when there is a delay (else half the
+    # solver steps for the same result).
+    kw = dict(margin=margin, zoh=zoh, substeps=substeps_for(dt, delay != 0.0),
+              delayed=delay != 0.0)
     vpad = np.concatenate([np.full(margin, v[0]), v])
 
     # Free run over the whole record from the first measured state.
     full = {"t": jnp.asarray(t), "vext": jnp.asarray(vpad), "dt": jnp.asarray(dt)}
     x0 = jnp.asarray(np.concatenate([q[0], qd[0]]))
-    q_sim = np.asarray(_free_run(theta, x0, full, margin, zoh))[:, :2]
+    q_sim = np.asarray(_free_run(model, x0, full, kw))[:, :2]
 
     # k-step prediction: one k-sample simulation from every measured state.
     starts = np.arange(n - k)
@@ -223,7 +239,7 @@ def validate(
                "dt": jnp.full(starts.size, dt)}
     X0 = jnp.asarray(np.concatenate([q[starts], qd[starts]], axis=1))
     q_pred = np.full((n, 2), np.nan)
-    q_pred[k:] = np.asarray(_k_step(theta, X0, windows, margin, zoh))[:, :2]
+    q_pred[k:] = np.asarray(_k_step(model, X0, windows, kw))[:, :2]
 
     fit_sim = fit_percent(q, q_sim)
     fit_pred = fit_percent(q, q_pred)
@@ -243,23 +259,54 @@ def validate(
     )
 
 
-def params_from_json(obj) -> tuple[FurutaParams, float]:
-    """Parameters and input delay [s] from a fit's JSON document (what `sysid-jax fit --json`
-    writes: `{"theta": [6 numbers], "diagnostics": {"delay": ...}}`), or `{name: value}`."""
-    from ._model import PARAM_NAMES
+def model_from_json(obj) -> Model:
+    """The `Model` in a fit's JSON document (what `sysid-jax fit --json` writes).
 
-    if isinstance(obj, dict) and "theta" in obj:
+    Reads the top-level `"theta"` (the six parameters in `PARAM_NAMES` order), the optional
+    `"delay"` [s] and the optional `"effects"` (`{effect name: {parameter: value}}`; an
+    `"input_delay"` entry is skipped, the delay being `"delay"`). Raises `ValueError` naming
+    the key that is wrong.
+    """
+    if not isinstance(obj, dict) or "theta" not in obj:
+        raise ValueError("expected a fit's JSON object with a `theta` key (six parameters "
+                         f"{', '.join(PARAM_NAMES)}), got {type(obj).__name__}"
+                         + (f" with keys {sorted(obj)}" if isinstance(obj, dict) else "") + ".")
+    try:
         theta = np.asarray(obj["theta"], dtype=float)
-        diag = obj.get("diagnostics") or {}
-        delay = diag.get("delay", 0.0) if isinstance(diag, dict) else 0.0
-    elif isinstance(obj, dict):
-        missing = [name for name in PARAM_NAMES if name not in obj]
-        if missing:
-            raise ValueError(f"the parameters lack {missing}; expected keys {PARAM_NAMES}.")
-        theta = np.array([float(obj[name]) for name in PARAM_NAMES])
-        delay = obj.get("input_delay", 0.0)
-    else:
-        theta, delay = np.asarray(obj, dtype=float), 0.0
-    if theta.shape != (6,):
-        raise ValueError(f"expected six parameters ({', '.join(PARAM_NAMES)}), got {theta.shape}.")
-    return FurutaParams.from_vector(theta), float(delay or 0.0)
+    except (TypeError, ValueError):
+        theta = None
+    if theta is None or theta.shape != (6,) or not np.all(np.isfinite(theta)):
+        raise ValueError(f"`theta` must be six finite numbers ({', '.join(PARAM_NAMES)}), got "
+                         f"{obj['theta']!r}.")
+    delay = obj.get("delay")
+    if delay is None:
+        # Files written before the delay moved to the top level kept it with the diagnostics.
+        diag = obj.get("diagnostics")
+        delay = diag.get("delay") if isinstance(diag, dict) else None
+    delay = 0.0 if delay is None else delay
+    if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not np.isfinite(delay):
+        raise ValueError(f"`delay` must be a finite number of seconds, got {delay!r}.")
+    raw = obj.get("effects") or {}
+    if not isinstance(raw, dict):
+        raise ValueError("`effects` must map effect names to {parameter: value}, got "
+                         f"{type(raw).__name__}.")
+    effects = []
+    for name, values in raw.items():
+        if not isinstance(values, dict):
+            raise ValueError(f"`effects.{name}` must map parameter names to numbers, got "
+                             f"{values!r}.")
+        try:
+            effect = get_effect(name)
+        except ValueError as e:
+            raise ValueError(f"`effects`: {e}") from None
+        if effect.shifts_input:
+            continue
+        bad = {k: x for k, x in values.items()
+               if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x)}
+        if bad:
+            raise ValueError(f"`effects.{name}` values must be finite numbers, got {bad}.")
+        try:
+            effects.append(with_values(effect, values))
+        except ValueError as e:
+            raise ValueError(f"`effects.{name}`: {e}") from None
+    return Model(FurutaParams.from_vector(theta), float(delay), tuple(effects))

@@ -7,12 +7,14 @@ imports the package `sysid_jax/__init__.py`.)
 To add a subcommand `X`, write `_add_X(subparsers)` (which creates the subparser and calls
 `set_defaults(func=_cmd_X)`) and `_cmd_X(args) -> int`, and append `_add_X` to `COMMANDS`.
 Commands raise `ValueError`/`OSError` with a message for the user; `main` prints it on one
-line and returns 2 (`--debug` re-raises instead, with the traceback).
+line and returns 2 (`--debug` re-raises instead, with the traceback). Running out of memory is
+reported the same way, and Ctrl-C is one line and status 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -25,6 +27,9 @@ from pathlib import Path
 PROG = "sysid-jax"
 COUNTS_QUBE = 2048
 VELOCITY_METHODS = ("savgol", "butter", "kalman", "diff")  # = sysid_jax._signals.METHODS
+#: For the help text only (= sysid_jax._effects.EFFECTS, which `fit --effects` checks against).
+EFFECT_NAMES = ("coulomb_arm", "coulomb_pendulum", "input_delay", "deadzone", "input_offset",
+                "arm_spring", "pendulum_inertia")
 DIVERGE_RAD = 0.1  # re-simulation "diverged" beyond this angle error (about 33 encoder counts)
 CONVENTION_NOTE = (
     "theta is in the seed convention: q1 arm angle, q2 pendulum angle with q2 = 0 upright, both "
@@ -36,6 +41,10 @@ CONVENTION_NOTE = (
 
 class CliError(ValueError):
     """A user-facing error: printed as `sysid-jax: error: <message>`, exit status 2."""
+
+
+#: The files this run of `main` has written so far (what an interrupt leaves behind).
+_WRITTEN: list[str] = []
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -53,6 +62,24 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+def _out_of_memory(exc: BaseException) -> bool:
+    """Python's `MemoryError`, or XLA's (a `JaxRuntimeError` saying RESOURCE_EXHAUSTED)."""
+    return isinstance(exc, MemoryError) or "RESOURCE_EXHAUSTED" in str(exc)
+
+
+@contextlib.contextmanager
+def _warnings_held(hold: bool = True):
+    """Hold the warnings raised in the block and show them when it ends well; drop them when
+    it raises, so that a failure stays one line on stderr (`hold=False`: show them at once)."""
+    if not hold:
+        yield
+        return
+    with warnings.catch_warnings(record=True) as caught:
+        yield
+    for w in caught:
+        warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
 def _write_json_atomic(path: str | os.PathLike, obj) -> Path:
     """Write `obj` as JSON to `path` through a temporary file in the same folder + rename."""
     path = Path(path)
@@ -66,13 +93,35 @@ def _write_json_atomic(path: str | os.PathLike, obj) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _WRITTEN.append(str(path))
     return path
 
 
+def _wrote(path) -> None:
+    """Say that `path` was written (and remember it for the interrupt message)."""
+    if str(path) not in _WRITTEN:
+        _WRITTEN.append(str(path))
+    print(f"wrote {path}")
+
+
 def _table(headers: list[str], rows: list[list[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
     line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
     return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def _read_params_json(spec: str):
+    """The JSON document of `--params SPEC`: the file SPEC, or SPEC itself as JSON."""
+    if Path(spec).is_file():
+        text = Path(spec).read_text()
+    elif spec.lstrip()[:1] not in ("{", "[", ""):
+        raise CliError(f"--params: {spec}: no such file (nor is it inline JSON).")
+    else:
+        text = spec
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CliError(f"--params: {spec!r} is neither a JSON file nor valid JSON ({e}).") from e
 
 
 def _load_params(spec: str | None):
@@ -80,18 +129,41 @@ def _load_params(spec: str | None):
 
     A dict of names overrides those parameters of the QUBE-Servo 2 preset.
     """
+    from ._model import qube_servo2
+
+    if spec is None:
+        return qube_servo2()
+    obj = _read_params_json(spec)
+    if isinstance(obj, dict) and "theta" in obj:
+        obj = obj["theta"]
+    return _params_of_json(obj)
+
+
+def _load_model(spec: str):
+    """`--params` of `validate` and `diagnose`: the whole `Model`.
+
+    A fit's JSON ({"theta", "delay", "effects"}, what `fit --json` writes) goes through
+    `sysid_jax._validate.model_from_json`; the shorter forms of `_load_params` (six numbers,
+    {name: value}) give a model without delay or effects.
+    """
+    from ._model import Model
+
+    obj = _read_params_json(spec)
+    if isinstance(obj, dict) and "theta" in obj:
+        from ._validate import model_from_json
+
+        try:
+            return model_from_json(obj)
+        except (ValueError, TypeError, KeyError) as e:
+            raise CliError(f"--params {spec}: {_one_line(e)}") from e
+    return Model(_params_of_json(obj))
+
+
+def _params_of_json(obj):
+    """`FurutaParams` from six numbers or {name: value} (over the QUBE-Servo 2 preset)."""
     from ._model import PARAM_NAMES, FurutaParams, qube_servo2
 
     base = qube_servo2()
-    if spec is None:
-        return base
-    text = Path(spec).read_text() if Path(spec).is_file() else spec
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise CliError(f"--params: {spec!r} is neither a JSON file nor valid JSON ({e}).") from e
-    if isinstance(obj, dict) and "theta" in obj:
-        obj = obj["theta"]
     if isinstance(obj, dict):
         unknown = sorted(set(obj) - set(PARAM_NAMES))
         if unknown:
@@ -113,8 +185,11 @@ def _fit_record(fit, method: str, files: list[str], extra: dict | None = None) -
     from ._model import PARAM_NAMES, PARAM_UNITS
 
     theta = np.asarray(fit.params.to_vector())
+    delay, effects = _delay_and_effects(fit)
     return {
         "theta": theta.tolist(),
+        "delay": delay,
+        "effects": effects,
         "names": list(PARAM_NAMES),
         "units": list(PARAM_UNITS),
         "method": method,
@@ -124,11 +199,60 @@ def _fit_record(fit, method: str, files: list[str], extra: dict | None = None) -
     }
 
 
+def _delay_and_effects(fit) -> tuple[float, dict[str, dict[str, float]]]:
+    """The input delay [s] and `{effect: {parameter: value}}` of a fit (0 and {} for the
+    energy fit, which has neither)."""
+    model = getattr(fit, "model", None)
+    if model is None:
+        return float(getattr(fit, "delay", 0.0)), {}
+    return float(model.delay), model.effect_values()
+
+
+def _not_finite(fit) -> list[str]:
+    """Names of the fitted quantities that are NaN or infinite (any rig of a batch)."""
+    import numpy as np
+
+    from ._model import PARAM_NAMES
+
+    theta = np.asarray(fit.params.to_vector(), dtype=float).reshape(-1, len(PARAM_NAMES))
+    bad = [n for n, ok in zip(PARAM_NAMES, np.isfinite(theta).all(axis=0), strict=True)
+           if not ok]
+    delay, effects = _delay_and_effects(fit)
+    bad += [] if np.isfinite(delay) else ["input_delay"]
+    bad += [f"{e}.{k}" for e, values in effects.items() for k, x in values.items()
+            if not np.isfinite(x)]
+    return bad
+
+
+def _effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
+    """`--estimate-delay` and `--effects` checked: (estimate the delay?, the effect names
+    other than input_delay). Both need `--method shooting`."""
+    given = [flag for flag, on in (("--estimate-delay", args.estimate_delay),
+                                   ("--effects", args.effects is not None)) if on]
+    if given and args.method != "shooting":
+        raise CliError(f"{' and '.join(given)} need{'s' if len(given) == 1 else ''} "
+                       f"--method shooting (the {args.method} fit has no delay or effects).")
+    if args.effects is None:
+        return args.estimate_delay, ()
+    from ._effects import EFFECTS
+
+    names = list(dict.fromkeys(n.strip() for n in args.effects.split(",") if n.strip()))
+    unknown = [n for n in names if n not in EFFECTS]
+    if unknown or not names:
+        what = f"unknown effect(s) {', '.join(unknown)}" if unknown else "no effect named"
+        raise CliError(f"--effects: {what}; the effects are {', '.join(EFFECTS)} "
+                       "(comma separated).")
+    # input_delay is no effect of the model (its parameter is Model.delay): the flag says it.
+    return (args.estimate_delay or "input_delay" in names,
+            tuple(n for n in names if n != "input_delay"))
+
+
 def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
     """Dispatch a fit by method name: the one place a new estimator plugs in.
 
-    Returns an object with `.params` (`FurutaParams`, batched when `args.independent`) and
-    `.diagnostics() -> dict` (JSON-ready).
+    Returns an object with `.params` (`FurutaParams`, batched when `args.independent`),
+    `.diagnostics() -> dict` (JSON-ready) and, where there is more than the six parameters,
+    `.model` (a `Model`: delay and effects).
     """
     if method == "energy":
         from ._energy import fit_energy
@@ -151,10 +275,16 @@ def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
             # trust-region step size), for the warm-up and for the main solve.
             # (Its velocities only start the segment states: "auto" means the default.)
             velocity = "savgol" if args.velocity in (None, "auto") else args.velocity
-            return fit_shooting(trajectories, velocity=velocity,
-                                progress=not getattr(args, "quiet", False))
+            estimate_delay, effects = _effects_option(args)
+            return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
+                                effects=effects, progress=not getattr(args, "quiet", False))
         except ConvergenceError as e:
-            raise CliError(f"the shooting fit did not converge: {_one_line(e)}") from e
+            hints = [h for h, on in (("fewer --effects", args.effects),
+                                     ("no --estimate-delay", args.estimate_delay)) if on]
+            hints.append("check the files' convention and units (--pendulum-zero, --arm-sign, "
+                         "--pendulum-sign, --degrees, --counts-per-rev)")
+            raise CliError(f"the shooting fit did not converge: {_one_line(e)}; try "
+                           f"{'; '.join(hints)}.") from e
     raise CliError(f"unknown method {method!r}.")
 
 
@@ -261,7 +391,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         written.append(demo_figure(out / "demo.png", t, q_meas, q_resim, PARAM_NAMES, rel,
                                    fit_pct, horizon, DIVERGE_RAD))
     for path in written:
-        print(f"wrote {path}")
+        _wrote(path)
     return 0
 
 
@@ -325,6 +455,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     traj = Trajectory(traj.t, q, traj.v, qd, hold="zoh", convention=conv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_trajectory(args.out, traj)
+    _WRITTEN.append(str(args.out))
     what = "angles" + ("" if args.no_velocities else " and exact velocities")
     quant = ("" if args.counts_per_rev is None
              else f", quantised to {args.counts_per_rev} counts/rev")
@@ -386,6 +517,12 @@ def _add_fit(subparsers) -> None:
                    "prediction, see the printed choice; shooting: savgol)")
     p.add_argument("--independent", action="store_true",
                    help="fit each file on its own instead of one joint fit")
+    p.add_argument("--estimate-delay", action="store_true",
+                   help="shooting: estimate the input delay too")
+    p.add_argument("--effects", default=None, metavar="NAME[,NAME...]",
+                   help="shooting: extend the model with these effects and fit their "
+                   f"parameters too ({', '.join(EFFECT_NAMES)}; input_delay is "
+                   "--estimate-delay); `sysid-jax diagnose` tells which the data need")
     p.add_argument("--bootstrap", type=int, default=None, metavar="N",
                    help="energy fit of one file: an honest std (and the velocity filter's "
                    "bias) from N re-simulated, re-quantised replicates (sysid_jax."
@@ -411,10 +548,48 @@ def _read_all(args: argparse.Namespace) -> list:
     return out
 
 
+@contextlib.contextmanager
+def _fit_failures(args: argparse.Namespace, trajectories: list):
+    """Turn the ways a fit fails into one-line `CliError`s that say what to try. (The
+    shooting fit's `ConvergenceError` is turned in `_run_fit`, which imports it.)"""
+    from ._lstsq import IdentifiabilityError
+
+    try:
+        yield
+    except IdentifiabilityError as e:
+        names = ", ".join(str(p) for p in args.files)
+        raise CliError(f"fit of {names} failed: {_one_line(e)}") from e
+    except Exception as e:
+        if isinstance(e, CliError) or not _out_of_memory(e):
+            raise
+        samples = sum(int(tr.t.shape[-1]) for tr in trajectories)
+        cause = _one_line(e)
+        cause = cause if len(cause) <= 100 else cause[:97] + "..."
+        other = "; or the energy fit (--method energy)" if args.method == "shooting" else ""
+        raise CliError(
+            f"the {args.method} fit ran out of memory on {len(trajectories)} file(s), "
+            f"{samples} samples ({cause}): fit fewer files at once or shorter records "
+            f"(e.g. one file per fit){other}.") from e
+
+
+def _extra_rows(delay: float, effects: dict, diag: dict) -> list[list[str]]:
+    """Table rows for the input delay [ms] and the effect parameters of a shooting fit (their
+    units depend on the effect: see `sysid_jax._effects`)."""
+    std = diag.get("std") if isinstance(diag.get("std"), dict) else {}
+    fmt = lambda s, scale=1.0: "-" if s is None else f"{scale * s:.1e}"  # noqa: E731
+    held = "estimated" in diag and "input_delay" not in diag["estimated"]
+    rows = [["input_delay", f"{1e3 * delay:.6e}",
+             "fixed" if held else fmt(std.get("input_delay"), 1e3), "ms"]]
+    for name, values in effects.items():
+        for param, x in values.items():
+            rows.append([f"{name}.{param}", f"{x:.6e}",
+                         fmt(std.get(f"{name}.{param}", std.get(param))), ""])
+    return rows
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ._lstsq import IdentifiabilityError
     from ._model import PARAM_NAMES, PARAM_UNITS
 
     if args.bootstrap is not None:
@@ -423,12 +598,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                            "fit reports its own std); drop it or fit one file.")
         if args.bootstrap < 2:
             raise CliError(f"--bootstrap needs at least 2 replicates, got {args.bootstrap}.")
+    _effects_option(args)  # the flags are checked before any file is read
     trajectories = _read_all(args)
     names = [str(p) for p in args.files]
     start = time.perf_counter()
-    try:
+    with _warnings_held(not args.debug), _fit_failures(args, trajectories):
         fit = _run_fit(args.method, trajectories, args)
         theta = np.asarray(fit.params.to_vector())  # blocks until the fit is done
+        bad = _not_finite(fit)
+        if bad:
+            raise CliError(
+                f"the {args.method} fit gave NaN or infinite values for {', '.join(bad)}: "
+                "the files probably do not match the model's convention or units; check "
+                "--pendulum-zero, --arm-sign, --pendulum-sign, --degrees and --counts-per-rev "
+                "(and that the input column is the voltage).")
         diag = fit.diagnostics()
         if args.bootstrap is not None:
             from ._uncertainty import energy_bootstrap
@@ -444,9 +627,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             diag["bootstrap"] = {"replicates": args.bootstrap, "std": boot.std.tolist(),
                                  "bias": boot.bias.tolist(),
                                  "theta_bias_corrected": boot.theta.tolist()}
-    except IdentifiabilityError as e:
-        raise CliError(f"fit of {', '.join(names)} failed: {_one_line(e)}") from e
     wall = time.perf_counter() - start
+    delay, effects = _delay_and_effects(fit)
 
     if theta.ndim == 1:
         if "bootstrap" in diag:
@@ -462,6 +644,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         std = std or [None] * 6
         rows = [[n, f"{x:.6e}", "-" if s is None else f"{s:.1e}", u]
                 for n, x, s, u in zip(PARAM_NAMES, theta, std, PARAM_UNITS, strict=True)]
+        if args.method == "shooting":
+            rows += _extra_rows(delay, effects, diag)
         print(_table(["parameter", "value", label, "unit"], rows))
     else:
         heads = [Path(n).name for n in names]
@@ -477,6 +661,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                 format(x, fmt) for x in np.atleast_1d(np.asarray(diag[key], dtype=float))))
     if diag.get("velocity", "given") != "given":
         summary.append(f"velocities {diag['velocity']}")
+    if args.method == "shooting":
+        summary.append(f"input delay {1e3 * delay:.3g} ms")
+        summary.append("effects " + (", ".join(effects) or "none"))
     summary.append(f"wall time {wall:.2f} s")
     print("\n" + "; ".join(summary))
     if args.json is not None:
@@ -489,7 +676,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             extra["velocity"] = "from file" if args.velocity is None and all(
                 tr.qd is not None for tr in trajectories) else (args.velocity or "savgol")
         record = _fit_record(fit, args.method, names, extra)
-        print(f"wrote {_write_json_atomic(args.json, record)}")
+        _wrote(_write_json_atomic(args.json, record))
     return 0
 
 
@@ -619,7 +806,8 @@ def _add_validate(subparsers) -> None:
     )
     p.add_argument("data", type=Path, metavar="DATA", help="trajectory file (not fitted on)")
     p.add_argument("--params", required=True, metavar="FIT.json",
-                   help="the JSON that `fit --json` wrote (theta and, for shooting, the delay)")
+                   help="the JSON that `fit --json` wrote (theta, delay and effects: the whole "
+                   "model), or inline JSON as for `simulate --params`")
     p.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                    help="write the validation figure")
     p.add_argument("--json", type=Path, default=None, metavar="OUT",
@@ -632,20 +820,17 @@ def _add_validate(subparsers) -> None:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from ._validate import params_from_json, validate
+    from ._validate import validate
 
-    try:
-        obj = json.loads(Path(args.params).read_text())
-        params, delay = params_from_json(obj)
-    except (OSError, json.JSONDecodeError, ValueError, TypeError) as e:
-        raise CliError(f"--params {args.params}: {_one_line(e)}") from e
+    model = _load_model(args.params)
+    delay = float(model.delay)
     if not args.horizon > 0:
         raise CliError(f"--horizon must be positive, got {args.horizon}.")
     args.files = [args.data]
     (traj,) = _read_all(args)
     if args.velocity is not None:
         traj = traj.with_velocities(None)
-    val = validate(params, traj, delay=delay, horizon=args.horizon, residuals=args.residuals,
+    val = validate(model, traj, horizon=args.horizon, residuals=args.residuals,
                    velocity=args.velocity or "savgol")
     summary = val.summary()
     rows = [[joint, f"{summary['fit_simulation_percent'][joint]:.1f}",
@@ -658,15 +843,16 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     print(_table(["joint", "free-run fit %", f"{val.horizon:.3g} s-ahead fit %", "max |autocorr|",
                   "max |xcorr u|", "white", "independent"], rows))
     print(f"\n{summary['n_samples']} samples; residual tests on the {args.residuals} errors, "
-          f"lags +-25, {100 * val.confidence:g} % band +-{val.band:.3g}")
+          f"lags +-25, {100 * val.confidence:g} % band +-{val.band:.3g}; model: input delay "
+          f"{1e3 * delay:.3g} ms, effects {', '.join(model.effect_values()) or 'none'}")
     if args.plot is not None:
         from ._validate_plot import validation_figure
 
-        print(f"wrote {validation_figure(val, args.plot, title=str(args.data))}")
+        _wrote(validation_figure(val, args.plot, title=str(args.data)))
     if args.json is not None:
         record = {**summary, "data": str(args.data), "params_file": str(args.params),
-                  "delay_s": delay}
-        print(f"wrote {_write_json_atomic(args.json, record)}")
+                  "delay_s": delay, "effects": model.effect_values()}
+        _wrote(_write_json_atomic(args.json, record))
     return 0
 
 
@@ -688,6 +874,9 @@ def _add_diagnose(subparsers) -> None:
     p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
     p.add_argument("--holdout", type=float, default=1 / 3,
                    help="fraction held out in time for a single experiment")
+    p.add_argument("--params", default=None, metavar="FIT.json",
+                   help="start the fits from this model (the JSON of `fit --json`, or inline "
+                   "JSON as for `simulate --params`; default: the energy fit of the data)")
     _add_reading_options(p, velocity=False)
     p.set_defaults(func=_cmd_diagnose)
 
@@ -697,10 +886,11 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
 
     if not args.horizon > 0:
         raise CliError(f"--horizon must be positive, got {args.horizon}.")
+    start = {} if args.params is None else {"start": _load_model(args.params)}
     trajs = _read_all(args)
     cands = None if args.candidates is None else [c.strip() for c in args.candidates.split(",")]
     diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
-                    progress=lambda line: print(line, flush=True))
+                    progress=lambda line: print(line, flush=True), **start)
     rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
              f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
              f"{100 * e['reduction']:.0f} %", f"{e['evidence']['z']:.1f}",
@@ -718,8 +908,8 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from ._diagnose_plot import diagnosis_figure
 
-        print(f"wrote {diagnosis_figure(diag, args.plot, title=', '.join(map(str, args.files)))}")
-    print(f"wrote {_write_json_atomic(args.json, record)}")
+        _wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
+    _wrote(_write_json_atomic(args.json, record))
     return 0
 
 
@@ -760,6 +950,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 def main(argv: list[str] | None = None) -> int:
     """Run the command line with `argv` (default `sys.argv[1:]`); returns the exit status."""
     args = build_parser().parse_args(argv)
+    _WRITTEN.clear()
     try:
         with warnings.catch_warnings():
             if not args.debug:
@@ -771,6 +962,20 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except Exception as e:  # out of memory outside a fit (`fit` says more, see _fit_failures)
+        if args.debug or not _out_of_memory(e):
+            raise
+        print(f"{PROG}: error: out of memory ({type(e).__name__}): give fewer or shorter "
+              "files", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        # Outputs are written at the end (JSON and trajectories atomically), so an interrupt
+        # during the work leaves none.
+        left = f"wrote only {', '.join(_WRITTEN)}" if _WRITTEN else "nothing written"
+        print(f"{PROG}: interrupted; {left}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,321 @@
+"""How the shooting fit scales with the number of runs, beside a scipy prediction-error baseline.
+
+Data: `twin.qube_twin` runs (QUBE-Servo-2-like: 125 Hz, 4 s, bang-bang 7 V, 4 ms input delay,
+Coulomb arm friction 0.02 V, 2048 counts/rev, angles only), the first N of one seed for every
+size N, so that the sizes are nested.
+
+Per size, two child processes (`--case shooting`, `--case scipy`), so that each one's peak
+resident memory (`ru_maxrss`) is its own:
+
+- shooting: `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)`
+  from its default start (the energy fit), timed as the first call (compilation and run) and
+  again on the same data in the same process ("steady");
+- scipy: `scipy_pem.fit_pem` (0.2 s RK4 windows from Savitzky-Golay states; six parameters,
+  friction and delay) from the same start the shooting fit uses, `sj.fit_energy(runs,
+  velocity="savgol")`, with non-positive parameters clipped (dampings to 1e-3 x arm_inertia,
+  others to the datasheet value `sj.qube_servo2()`; the clipped names are reported). When the
+  previous sizes predict more than `--scipy-budget` seconds, it runs on the first
+  `--scipy-cap` runs only (reported as `scipy.runs`).
+
+Accuracy: worst relative error of the six parameters against `twin.TRUE_PARAMS`, delay error
+[ms] and the friction found. One JSON line per size to `benchmarks/results/bench_scale.jsonl`
+(`bench_scale_quick.jsonl` with `--quick`), a markdown table and a summary line on stdout.
+
+Run: `python benchmarks/bench_scale.py [--sizes 1,10,50,150] [--quick] [--no-scipy]
+[--dry-run]`. `--dry-run` replaces the shooting fit by the energy fit alone (to test the
+harness).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+SEED = 0
+DELAY = 0.004
+FRICTION = 0.02
+
+
+# --------------------------------------------------------------------------- child side
+
+
+def _peak_rss_kib() -> int:
+    # Linux reports ru_maxrss in KiB (macOS in bytes; converted so the field means one thing).
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(rss // 1024) if sys.platform == "darwin" else int(rss)
+
+
+def _load_runs(path: str, n: int):
+    import numpy as np
+
+    import sysid_jax as sj
+
+    data = np.load(path)
+    return [sj.Trajectory(data["t"][i], data["q"][i], data["v"][i]) for i in range(n)]
+
+
+def _errors(theta, delay, friction) -> dict:
+    import numpy as np
+
+    from twin import TRUE_PARAMS
+
+    true = np.asarray(TRUE_PARAMS.to_vector())
+    rel = np.abs(np.asarray(theta, dtype=float) / true - 1.0)
+    return {
+        "worst_rel_error": float(rel.max()),
+        "rel_errors": [float(x) for x in rel],
+        "delay_error_ms": None if delay is None else float((delay - DELAY) * 1e3),
+        "friction": None if friction is None else float(friction),
+    }
+
+
+def _energy_start(runs):
+    """The shooting fit's default start, clipped to positive values for the log-parameterised
+    baseline."""
+    import numpy as np
+
+    import sysid_jax as sj
+
+    theta = np.array(sj.fit_energy(runs, velocity="savgol").params.to_vector(), dtype=float)
+    datasheet = np.asarray(sj.qube_servo2().to_vector())
+    clipped = []
+    for i, name in enumerate(sj.PARAM_NAMES):
+        if not theta[i] > 0:
+            clipped.append(name)
+            theta[i] = 1e-3 * theta[0] if name.endswith("_damping") and theta[0] > 0 \
+                else datasheet[i]
+    return theta, clipped
+
+
+def child_shooting(path: str, n: int, dry_run: bool) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    runs = _load_runs(path, n)
+    out = {"rss_before_fit_kib": _peak_rss_kib(), "device": jax.devices()[0].device_kind}
+    if dry_run:
+        import sysid_jax as sj
+
+        def fit_once():
+            fit = sj.fit_energy(runs, velocity="savgol")
+            jax.block_until_ready(fit.params.to_vector())
+            return fit
+    else:
+        from sysid_jax._shooting import fit_shooting
+
+        def fit_once():
+            fit = fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
+            jax.block_until_ready(jax.tree_util.tree_leaves(fit.params))
+            return fit
+
+    start = time.perf_counter()
+    fit = fit_once()
+    out["first_s"] = time.perf_counter() - start
+    start = time.perf_counter()
+    fit = fit_once()
+    out["steady_s"] = time.perf_counter() - start
+    out["peak_rss_kib"] = _peak_rss_kib()
+    theta = np.asarray(fit.params.to_vector())
+    if dry_run:
+        out.update(method="energy (dry run)", converged=None, n_steps=None,
+                   **_errors(theta, None, None))
+    else:
+        friction = fit.model.effect_values()["coulomb_arm"]["friction_arm"]
+        out.update(method="fit_shooting", converged=bool(fit.converged),
+                   n_steps=int(fit.n_steps), **_errors(theta, float(fit.delay), friction))
+    return out
+
+
+def child_scipy(path: str, n: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from scipy_pem import fit_pem
+
+    runs = _load_runs(path, n)
+    start_theta, clipped = _energy_start(runs)
+    out = {"rss_before_fit_kib": _peak_rss_kib(), "start_clipped": clipped,
+           "start_worst_rel_error": _errors(start_theta, None, None)["worst_rel_error"]}
+    fit = fit_pem(runs, start_theta)
+    out.update(method="scipy_pem", seconds=fit["seconds"], nfev=fit["nfev"],
+               success=fit["success"], message=fit["message"], rms_rad=fit["rms"],
+               n_windows=fit["n_windows"], peak_rss_kib=_peak_rss_kib(),
+               **_errors(fit["theta"], fit["delay"], fit["friction"]))
+    return out
+
+
+# -------------------------------------------------------------------------- parent side
+
+
+def _spawn(case: str, path: str, n: int, timeout: float, dry_run: bool = False) -> dict:
+    cmd = [sys.executable, __file__, "--case", case, "--data", path, "--n", str(n)]
+    if dry_run:
+        cmd.append("--dry-run")
+    start = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout:.0f} s"}
+    wall = time.perf_counter() - start
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        return {"error": f"exit {proc.returncode}: {proc.stderr.strip()[-2000:]}"}
+    out = json.loads(lines[-1])
+    out["process_wall_s"] = wall
+    return out
+
+
+def _machine() -> dict:
+    import jax
+    import numpy as np
+    import scipy
+
+    return {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+    }
+
+
+def _fmt(x, spec):
+    return "-" if x is None else format(x, spec)
+
+
+def _table(rows: list[dict]) -> str:
+    head = ("| runs | shooting first [s] | steady [s] | peak RSS [MiB] | converged | steps "
+            "| worst rel err | delay err [ms] | friction [V] | scipy runs | scipy [s] "
+            "| scipy worst rel err | scipy delay err [ms] | scipy friction [V] |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        s, p = r.get("shooting", {}), r.get("scipy") or {}
+        rss = s.get("peak_rss_kib")
+        lines.append("| " + " | ".join([
+            str(r["runs"]),
+            _fmt(s.get("first_s"), ".1f"), _fmt(s.get("steady_s"), ".1f"),
+            _fmt(None if rss is None else rss / 1024, ".0f"),
+            str(s.get("converged", s.get("error", "-")))[:40],
+            _fmt(s.get("n_steps"), "d"),
+            _fmt(s.get("worst_rel_error"), ".2e"), _fmt(s.get("delay_error_ms"), "+.3f"),
+            _fmt(s.get("friction"), ".4f"),
+            _fmt(p.get("runs"), "d"), _fmt(p.get("seconds"), ".1f"),
+            _fmt(p.get("worst_rel_error"), ".2e"), _fmt(p.get("delay_error_ms"), "+.3f"),
+            _fmt(p.get("friction"), ".4f"),
+        ]) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", default="1,10,50,150")
+    parser.add_argument("--quick", action="store_true", help="sizes 1,10")
+    parser.add_argument("--no-scipy", action="store_true")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="energy fit in place of the shooting fit (tests the harness)")
+    parser.add_argument("--scipy-cap", type=int, default=40)
+    parser.add_argument("--scipy-budget", type=float, default=180.0,
+                        help="seconds the scipy baseline may take before it is capped")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="per child [s]")
+    parser.add_argument("--out", default=None)
+    # child side
+    parser.add_argument("--case", choices=("shooting", "scipy"), help=argparse.SUPPRESS)
+    parser.add_argument("--data", help=argparse.SUPPRESS)
+    parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.case:
+        out = (child_shooting(args.data, args.n, args.dry_run) if args.case == "shooting"
+               else child_scipy(args.data, args.n))
+        print(json.dumps(out))
+        return
+
+    sizes = [1, 10] if args.quick else [int(s) for s in args.sizes.split(",")]
+    out_path = Path(args.out) if args.out else (
+        HERE / "results" / ("bench_scale_quick.jsonl" if args.quick else "bench_scale.jsonl"))
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+
+    import numpy as np
+
+    from twin import qube_twin
+
+    start = time.perf_counter()
+    runs = qube_twin(max(sizes), seed=SEED, delay=DELAY, friction=FRICTION)
+    gen_s = time.perf_counter() - start
+    print(f"generated {len(runs)} twin runs in {gen_s:.1f} s", flush=True)
+    machine = _machine()
+    rows = []
+    scipy_rate = None  # seconds per run of the last scipy case
+    with tempfile.TemporaryDirectory() as tmp, open(out_path, "w") as fh:
+        path = os.path.join(tmp, "runs.npz")
+        np.savez(path, t=np.stack([np.asarray(r.t) for r in runs]),
+                 q=np.stack([np.asarray(r.q) for r in runs]),
+                 v=np.stack([np.asarray(r.v) for r in runs]))
+        for n in sizes:
+            row = {"runs": n, "samples": n * runs[0].n_samples, "rate_hz": 125.0,
+                   "seconds_per_run": 4.0, "seed": SEED, "true_delay_ms": DELAY * 1e3,
+                   "true_friction": FRICTION, **machine}
+            print(f"[{n} runs] shooting ...", flush=True)
+            row["shooting"] = _spawn("shooting", path, n, args.timeout, args.dry_run)
+            if not args.no_scipy:
+                n_scipy = n
+                note = None
+                predicted = None if scipy_rate is None else scipy_rate * n
+                if n > args.scipy_cap and (predicted is None or predicted > args.scipy_budget):
+                    n_scipy = args.scipy_cap
+                    note = (f"capped at {n_scipy} runs: predicted "
+                            + ("unknown" if predicted is None else f"{predicted:.0f} s")
+                            + f" > {args.scipy_budget:.0f} s")
+                print(f"[{n} runs] scipy on {n_scipy} runs ...", flush=True)
+                res = _spawn("scipy", path, n_scipy, args.timeout)
+                res["runs"] = n_scipy
+                if note:
+                    res["note"] = note
+                if "seconds" in res:
+                    scipy_rate = res["seconds"] / n_scipy
+                row["scipy"] = res
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+
+    print()
+    print(f"QUBE twin, seed {SEED}; {machine['machine']}, {machine['cpu_count']} CPUs, "
+          f"jax {machine['jax']}, {machine['date']}")
+    print(_table(rows))
+    for r in rows:
+        note = (r.get("scipy") or {}).get("note")
+        if note:
+            print(f"note ({r['runs']} runs): scipy {note}")
+        clipped = (r.get("scipy") or {}).get("start_clipped")
+        if clipped:
+            print(f"note ({r['runs']} runs): energy start clipped for scipy: {clipped}")
+    by_n = {r["runs"]: r.get("shooting", {}) for r in rows}
+    big = max(by_n)
+    parts = [f"{big} runs: steady {_fmt(by_n[big].get('steady_s'), '.1f')} s, "
+             f"peak RSS {_fmt((by_n[big].get('peak_rss_kib') or 0) / 1024, '.0f')} MiB"]
+    if 50 in by_n and 150 in by_n and by_n[50].get("peak_rss_kib") \
+            and by_n[150].get("peak_rss_kib"):
+        parts.append(f"peak RSS 150/50 = "
+                     f"{by_n[150]['peak_rss_kib'] / by_n[50]['peak_rss_kib']:.2f}")
+    print("summary: " + "; ".join(parts) + f" (results in {out_path})")
+
+
+if __name__ == "__main__":
+    main()

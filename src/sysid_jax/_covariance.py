@@ -1,0 +1,109 @@
+"""The shooting fit's parameter covariance, from the same block structure as its solve.
+
+The Gauss-Newton information of all unknowns (shared quantities z and segment states) is
+never formed: `sysid_jax._lm.marginal_information` gives the Schur complement
+F = Hzz - U Hxx^-1 U^T (the information of z once the nuisance states are profiled out) and
+Hxx^-1 U^T block by block, in time and memory linear in the number of segments. The
+covariance of z is s^2 F^-1; a Newey-West (Bartlett-kernel) sandwich over each segment's
+residual series corrects for serially correlated angle errors. Directions the data cannot
+determine are named and get infinite standard deviations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._lstsq import weak_directions
+
+
+def _pinv_scaled(F: np.ndarray, threshold: float):
+    """Pseudo-inverse of a symmetric PSD matrix after scaling to unit diagonal.
+
+    Returns (inverse, singular values of sqrt(F_scaled) descending, right vectors as rows,
+    mask of the determined directions).
+    """
+    d = np.sqrt(np.clip(np.diag(F), 1e-300, None))
+    Fs = F / np.outer(d, d)
+    lam, V = np.linalg.eigh(Fs)
+    lam, V = lam[::-1], V[:, ::-1]
+    sv = np.sqrt(np.clip(lam, 0.0, None))
+    ok = sv > sv[0] / threshold
+    inv = (V[:, ok] / lam[ok]) @ V[:, ok].T
+    return inv / np.outer(d, d), sv, V.T, ok
+
+
+def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names, n_ang,
+                        n_exp, threshold=1e6, hac_lags=20):
+    """Covariance (physical units, rows `all_names`) of the estimated quantities.
+
+    **Arguments:**
+
+    - `F`, `Yz`: (P, P) marginal information and (S, 4, P) Hxx^-1 U^T, in z units.
+    - `A`, `B`, `r`: (S, n, 2, P), (S, n, 2, 4) Jacobians of the weighted angle residuals `r`
+      (S, n, 2) in z and in the segment's own state.
+    - `active`: indices (into the P free unknowns) that were really estimated.
+    - `dtheta`: (P,) d value / d z; `free_names`: (P,) their names; `all_names`: every row.
+    - `n_ang`: number of angle residuals; `n_exp`: number of experiments (their initial states
+      are the independent nuisances).
+
+    **Returns:** (covariance, Newey-West covariance, list of undetermined combinations).
+    """
+    act = np.asarray(active, dtype=int)
+    nf = act.size
+    names = [free_names[i] for i in act]
+    size = len(all_names)
+    if nf == 0:
+        return np.zeros((size, size)), np.zeros((size, size)), []
+    F = F[np.ix_(act, act)]
+    if not (np.all(np.isfinite(F)) and np.all(np.isfinite(A)) and np.all(np.isfinite(r))):
+        cov = np.zeros((size, size))
+        rows = [list(all_names).index(nm) for nm in names]
+        cov[rows, rows] = np.inf
+        return cov, cov.copy(), ["all estimated quantities (the Jacobian is not finite at the "
+                                 "result)"]
+    K = np.transpose(Yz[:, :, act], (0, 2, 1))  # (S, nf, 4): H_zx H_xx^-1, per segment
+    At = A[..., act]
+    S, n = r.shape[:2]
+
+    Finv, sv, V, ok = _pinv_scaled(F, threshold)
+    weak = weak_directions(sv, V, names, threshold=threshold)
+    dof = max(n_ang - nf - 4 * n_exp, 1)
+    s2 = float(np.sum(r**2)) / dof
+    cov_z = s2 * Finv
+
+    # Per-residual influence on z: c = F^-1 (A^T r - K_s B^T r), then Bartlett-weighted lagged
+    # sums along each segment's residual series (one per angle channel).
+    g = At * r[..., None] - np.einsum("spx,snkx,snk->snkp", K, B, r)
+    c = g @ Finv.T  # (S, n, 2, nf)
+    omega = np.einsum("snkf,snkg->fg", c, c)
+    for lag in range(1, min(hac_lags, n - 1) + 1):
+        wl = 1.0 - lag / (hac_lags + 1)
+        m = np.einsum("snkf,snkg->fg", c[:, :-lag], c[:, lag:])
+        omega += wl * (m + m.T)
+    cov_hac_z = omega
+
+    # Second, absolute test: directions whose standard deviation exceeds one unit of z (a
+    # factor e in the parameters, or one sample of delay) are not determined either, however
+    # well conditioned the (column-scaled) information looks.
+    lam_c, Vc = np.linalg.eigh(cov_z)
+    loose = lam_c > 1.0
+    for lam, v in zip(lam_c[loose], Vc[:, loose].T, strict=True):
+        order = np.argsort(-np.abs(v))
+        terms = [f"{v[i]:+.2f} {names[i]}" for i in order if abs(v[i]) >= 0.1]
+        weak.append(f"[{' '.join(terms)}] (standard deviation {np.sqrt(lam):.1e} in log units)")
+    bad = np.zeros(nf, bool)
+    if not ok.all():
+        bad |= np.any(np.abs(V[~ok]) >= 0.1, axis=0)
+    if loose.any():
+        bad |= np.any(np.abs(Vc[:, loose].T) >= 0.1, axis=0)
+
+    rows = [list(all_names).index(nm) for nm in names]
+    step = np.asarray(dtheta)[act]
+    out = []
+    for cz in (cov_z, cov_hac_z):
+        cov = np.zeros((size, size))
+        cov[np.ix_(rows, rows)] = cz * np.outer(step, step)
+        for k in np.nonzero(bad)[0]:
+            cov[rows[k], rows[k]] = np.inf
+        out.append(cov)
+    return out[0], out[1], weak

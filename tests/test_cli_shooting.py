@@ -1,0 +1,375 @@
+"""The command line around the shooting fit: `--estimate-delay` and `--effects`, the delay and
+effects in the fit JSON, `validate`/`diagnose --params` reading the whole model, and every way
+a fit fails (one line on stderr, non-zero status, nothing written).
+
+The estimators are replaced by stand-ins (modules in `sys.modules`), so these tests take
+milliseconds and do not depend on the real fits; `test_cli.py` runs those end to end.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sysid_jax import cli
+from sysid_jax._effects import EFFECTS, with_values
+from sysid_jax._io import write_trajectory
+from sysid_jax._model import PARAM_NAMES, FurutaParams, Model, qube_servo2
+from sysid_jax._trajectory import Trajectory
+from sysid_jax.cli import main
+
+DELAY = 0.004  # [s] of the stand-in fit's model
+FRICTION = 0.02
+
+
+def _model(theta=None, delay=DELAY, friction=FRICTION) -> Model:
+    params = qube_servo2() if theta is None else FurutaParams.from_vector(theta)
+    effect = with_values(EFFECTS["coulomb_arm"], {"friction_arm": friction})
+    return Model(params, delay, (effect,))
+
+
+class _Fit:
+    """Stands in for `ShootingFit`: the attributes the command line reads."""
+
+    def __init__(self, model: Model):
+        self.model, self.params, self.delay = model, model.params, model.delay
+
+    def diagnostics(self) -> dict:
+        return {"converged": True, "residual_rms": 1e-3, "delay": float(self.delay),
+                "estimated": [*PARAM_NAMES, "input_delay", "friction_arm"],
+                "std": {"input_delay": 1e-4, "friction_arm": 1e-3}}
+
+
+class _Shooting:
+    """A stand-in `sysid_jax._shooting`: records each call, returns `result` or raises it."""
+
+    class ConvergenceError(RuntimeError):
+        pass
+
+    def __init__(self):
+        self.calls: list[dict] = []
+        self.result: object = _Fit(_model())
+        self.warn = False
+
+    def fit_shooting(self, trajectories, **kwargs):
+        self.calls.append(kwargs)
+        if self.warn:
+            warnings.warn("a warning raised before the failure", stacklevel=2)
+        if isinstance(self.result, BaseException):
+            raise self.result
+        return self.result
+
+
+@pytest.fixture
+def shooting(monkeypatch) -> _Shooting:
+    stub = _Shooting()
+    module = types.ModuleType("sysid_jax._shooting")
+    module.ConvergenceError = stub.ConvergenceError
+    module.fit_shooting = stub.fit_shooting
+    monkeypatch.setitem(sys.modules, "sysid_jax._shooting", module)
+    return stub
+
+
+@pytest.fixture
+def data(tmp_path) -> Path:
+    """0.3 s of a gently moving rig at 1 kHz (read through the real file reader)."""
+    t = np.arange(301) / 1000.0
+    q = np.stack([0.2 * np.sin(5 * t), np.pi + 0.1 * np.cos(7 * t)], axis=1)
+    return write_trajectory(tmp_path / "data.csv", Trajectory(t, q, np.sin(3 * t)))
+
+
+def _run(capsys, *argv: str) -> tuple[int, str, str]:
+    capsys.readouterr()
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _fails_cleanly(rc: int, err: str, tmp_path: Path, data: Path) -> str:
+    """The contract of every failure: non-zero, one stderr line, no traceback, no file."""
+    assert rc != 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    assert sorted(tmp_path.iterdir()) == [data]  # no JSON, no plot, no temporary file
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------------ fit flags
+
+
+def test_effect_names_match_the_effects():
+    assert cli.EFFECT_NAMES == tuple(EFFECTS)
+
+
+def test_flags_pass_through_and_json_has_delay_and_effects(shooting, data, tmp_path, capsys):
+    out = tmp_path / "fit.json"
+    rc, stdout, err = _run(capsys, "fit", str(data), "--method", "shooting", "--estimate-delay",
+                           "--effects", "coulomb_arm, deadzone", "--json", str(out))
+    assert rc == 0, err
+    (call,) = shooting.calls
+    assert call["estimate_delay"] is True and call["effects"] == ("coulomb_arm", "deadzone")
+    record = json.loads(out.read_text())
+    assert record["delay"] == pytest.approx(DELAY)
+    assert record["effects"] == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
+    assert record["theta"] == pytest.approx(np.asarray(qube_servo2().to_vector()).tolist())
+    # The table shows the delay in ms (and its std in ms) and the effect's parameter.
+    assert any(line.split()[:3] == ["input_delay", "4.000000e+00", "1.0e-01"]
+               for line in stdout.splitlines()), stdout
+    assert "coulomb_arm.friction_arm" in stdout and "2.000000e-02" in stdout
+    assert "input delay 4 ms" in stdout and "effects coulomb_arm" in stdout
+
+
+@pytest.mark.parametrize(
+    "flags, estimate_delay, effects",
+    [([], False, ()),
+     (["--estimate-delay"], True, ()),
+     (["--effects", "input_delay"], True, ()),  # input_delay is --estimate-delay
+     (["--effects", "input_delay,arm_spring,arm_spring"], True, ("arm_spring",))],
+)
+def test_effects_option(shooting, data, capsys, flags, estimate_delay, effects):
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", *flags)
+    assert rc == 0, err
+    (call,) = shooting.calls
+    assert call["estimate_delay"] is estimate_delay and call["effects"] == effects
+
+
+@pytest.mark.parametrize("spec", ["coulomb_arm,backlash", " , "])
+def test_unknown_effect_lists_the_valid_ones(shooting, data, tmp_path, capsys, spec):
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--effects", spec,
+                      "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert line.startswith("sysid-jax: error: --effects: ")
+    assert ("backlash" in line) == ("backlash" in spec)
+    assert all(name in line for name in EFFECTS)
+    assert not shooting.calls
+
+
+@pytest.mark.parametrize("flags", [["--estimate-delay"], ["--effects", "coulomb_arm"],
+                                   ["--estimate-delay", "--effects", "deadzone"]])
+def test_shooting_flags_are_refused_with_the_energy_fit(shooting, data, tmp_path, capsys,
+                                                         flags):
+    rc, _, err = _run(capsys, "fit", str(data), *flags, "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert "need --method shooting" in line or "needs --method shooting" in line
+    assert all(f in line for f in flags if f.startswith("--"))
+
+
+def test_energy_record_has_no_delay_and_no_effects():
+    class EnergyLike:  # an energy fit: no `.model`
+        params = qube_servo2()
+
+        def diagnostics(self):
+            return {"condition_number": 10.0}
+
+    record = cli._fit_record(EnergyLike(), "energy", [])
+    assert record["delay"] == 0.0 and record["effects"] == {}
+    json.dumps(record)  # JSON-ready
+
+
+# ------------------------------------------------------------------------------------ failures
+
+
+def _nan_theta():
+    theta = np.asarray(qube_servo2().to_vector()).copy()
+    theta[2] = np.nan
+    return _Fit(_model(theta))
+
+
+FAILURES = {
+    "convergence": (lambda s: s.ConvergenceError("segments 4-6 diverged; pendulum_damping "
+                                                 "undetermined"),
+                    ["did not converge", "segments 4-6", "pendulum_damping", "convention"]),
+    "xla_oom": (lambda s: jax.errors.JaxRuntimeError(
+        "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 68719476736 bytes.\n"
+        "BufferAssignment OOM Debugging.\n" + "buffer 123: 1 GiB\n" * 50),
+        ["out of memory", "RESOURCE_EXHAUSTED", "fewer files", "--method energy"]),
+    "memory_error": (lambda s: MemoryError(), ["out of memory", "fewer files"]),
+    "nan_theta": (lambda s: _nan_theta(), ["NaN or infinite", "coupling", "--pendulum-zero"]),
+    "inf_delay": (lambda s: _Fit(_model(delay=np.inf)), ["input_delay", "units"]),
+    "nan_effect": (lambda s: _Fit(_model(friction=np.nan)), ["coulomb_arm.friction_arm"]),
+}
+
+
+@pytest.mark.parametrize("kind", FAILURES)
+@pytest.mark.parametrize("warn", [False, True])
+def test_every_shooting_failure_is_one_line(shooting, data, tmp_path, capsys, kind, warn):
+    make, words = FAILURES[kind]
+    shooting.result, shooting.warn = make(shooting), warn
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--estimate-delay",
+                      "--effects", "coulomb_arm", "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert rc == 2 and line.startswith("sysid-jax: error: ")
+    for word in words:
+        assert word in line
+    assert len(line) < 400  # the XLA buffer dump is not repeated
+
+
+def test_warnings_of_a_successful_fit_are_shown(shooting, data, capsys):
+    shooting.warn = True
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting")
+    assert rc == 0 and "sysid-jax: warning: a warning raised before the failure" in err
+
+
+def test_other_errors_keep_their_traceback(shooting, data):
+    # A bug (not a failure of the fit) must stay visible.
+    shooting.result = RuntimeError("an internal error")
+    with pytest.raises(RuntimeError, match="an internal error"):
+        main(["fit", str(data), "--method", "shooting"])
+
+
+def test_debug_reraises_the_convergence_error(shooting, data):
+    shooting.result = shooting.ConvergenceError("no luck")
+    with pytest.raises(ValueError, match="no luck") as exc:
+        main(["--debug", "fit", str(data), "--method", "shooting"])
+    assert isinstance(exc.value.__cause__, shooting.ConvergenceError)
+
+
+def test_interrupted_fit(shooting, data, tmp_path, capsys):
+    shooting.result = KeyboardInterrupt()
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting",
+                      "--json", str(tmp_path / "fit.json"))
+    assert rc == 130
+    assert _fails_cleanly(rc, err, tmp_path, data) == "sysid-jax: interrupted; nothing written"
+
+
+# ---------------------------------------------------------------------- validate and diagnose
+
+
+class _Validate:
+    """A stand-in `sysid_jax._validate`: records the model `validate` gets."""
+
+    def __init__(self, model_from_json=None):
+        self.models: list = []
+        if model_from_json is not None:
+            self.model_from_json = model_from_json
+
+    def validate(self, model, data, **kwargs):
+        self.models.append((model, kwargs))
+        per_joint = {"arm": 90.0, "pendulum": 80.0}
+        summary = {"fit_simulation_percent": per_joint, "fit_prediction_percent": per_joint,
+                   "max_abs_autocorrelation": {"arm": 0.1, "pendulum": 0.2},
+                   "max_abs_crosscorrelation": {"arm": 0.1, "pendulum": 0.2},
+                   "white": {"arm": True, "pendulum": False},
+                   "independent_of_input": {"arm": True, "pendulum": True},
+                   "n_samples": 301}
+        return types.SimpleNamespace(summary=lambda: summary, horizon=0.2, confidence=0.99,
+                                     band=0.15)
+
+
+def _install(monkeypatch, name: str, stub) -> None:
+    module = types.ModuleType(f"sysid_jax.{name}")
+    for attr in dir(stub):
+        if not attr.startswith("_"):
+            setattr(module, attr, getattr(stub, attr))
+    monkeypatch.setitem(sys.modules, f"sysid_jax.{name}", module)
+
+
+def _fit_json(path: Path) -> Path:
+    path.write_text(json.dumps({
+        "theta": np.asarray(qube_servo2().to_vector()).tolist(), "delay": DELAY,
+        "effects": {"coulomb_arm": {"friction_arm": FRICTION}}, "method": "shooting"}))
+    return path
+
+
+def test_validate_reads_the_whole_model(monkeypatch, data, tmp_path, capsys):
+    seen = []
+    stub = _Validate(model_from_json=lambda obj: seen.append(obj) or _model())
+    _install(monkeypatch, "_validate", stub)
+    params = _fit_json(tmp_path / "fit.json")
+    out = tmp_path / "val.json"
+    rc, stdout, err = _run(capsys, "validate", str(data), "--params", str(params),
+                           "--json", str(out))
+    assert rc == 0, err
+    assert seen[0]["delay"] == DELAY and "effects" in seen[0]  # the document, as read
+    ((model, kwargs),) = stub.models
+    assert isinstance(model, Model) and float(model.delay) == pytest.approx(DELAY)
+    assert "delay" not in kwargs  # the model's own delay is used
+    assert model.effect_values() == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
+    record = json.loads(out.read_text())
+    assert record["delay_s"] == pytest.approx(DELAY) and "coulomb_arm" in record["effects"]
+    assert "input delay 4 ms, effects coulomb_arm" in stdout
+
+
+@pytest.mark.parametrize("spec", ["[1, 2, 3, 4, 5, 6]", '{"gravity_moment": 0.35}'])
+def test_validate_plain_params_give_a_nominal_model(monkeypatch, data, capsys, spec):
+    stub = _Validate()  # no model_from_json: it is not needed for these forms
+    _install(monkeypatch, "_validate", stub)
+    rc, _, err = _run(capsys, "validate", str(data), "--params", spec)
+    assert rc == 0, err
+    ((model, _),) = stub.models
+    assert float(model.delay) == 0.0 and model.effects == ()
+    assert float(model.params.to_vector()[3]) == (4.0 if spec.startswith("[") else 0.35)
+
+
+def test_validate_missing_params_file(monkeypatch, data, tmp_path, capsys):
+    _install(monkeypatch, "_validate", _Validate())
+    rc, _, err = _run(capsys, "validate", str(data), "--params", str(tmp_path / "nope.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert "nope.json" in line and "no such file" in line
+
+
+def test_validate_with_the_real_reader(monkeypatch, data, tmp_path, capsys):
+    real = pytest.importorskip("sysid_jax._validate")
+    if not hasattr(real, "model_from_json"):
+        pytest.skip("sysid_jax._validate.model_from_json is not written yet")
+    stub = _Validate(model_from_json=real.model_from_json)
+    _install(monkeypatch, "_validate", stub)
+    rc, _, err = _run(capsys, "validate", str(data), "--params",
+                      str(_fit_json(tmp_path / "fit.json")))
+    assert rc == 0, err
+    ((model, _),) = stub.models
+    assert float(model.delay) == pytest.approx(DELAY)
+    assert model.effect_values() == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
+
+
+class _Diagnose:
+    def __init__(self, result=None):
+        self.calls: list[dict] = []
+        self.result = result
+
+    def diagnose(self, trajs, **kwargs):
+        self.calls.append(kwargs)
+        if isinstance(self.result, BaseException):
+            raise self.result
+        return types.SimpleNamespace(effects=[], verdict=None, conclusion="nothing to add",
+                                     where={"strongest_regions": []}, seconds=1.0,
+                                     to_json=lambda: {"verdict": None})
+
+
+@pytest.mark.parametrize("with_params", [False, True])
+def test_diagnose_params_start_the_fits(monkeypatch, data, tmp_path, capsys, with_params):
+    stub = _Diagnose()
+    _install(monkeypatch, "_diagnose", stub)
+    _install(monkeypatch, "_validate", _Validate(model_from_json=lambda obj: _model()))
+    extra = ["--params", str(_fit_json(tmp_path / "fit.json"))] if with_params else []
+    out = tmp_path / "diag.json"
+    rc, _, err = _run(capsys, "diagnose", str(data), "--json", str(out), *extra)
+    assert rc == 0, err
+    (call,) = stub.calls
+    assert ("start" in call) == with_params
+    if with_params:
+        assert isinstance(call["start"], Model)
+        assert float(call["start"].delay) == pytest.approx(DELAY)
+    assert json.loads(out.read_text())["files"] == [str(data)]
+
+
+@pytest.mark.parametrize("failure, rc_want, words", [
+    (KeyboardInterrupt(), 130, ["interrupted; nothing written"]),
+    (MemoryError(), 2, ["out of memory"]),
+    (jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: out of memory"), 2, ["out of memory"]),
+])
+def test_diagnose_failures_are_one_line(monkeypatch, data, tmp_path, capsys, failure, rc_want,
+                                        words):
+    _install(monkeypatch, "_diagnose", _Diagnose(failure))
+    rc, _, err = _run(capsys, "diagnose", str(data), "--json", str(tmp_path / "diag.json"),
+                      "--plot", str(tmp_path / "diag.png"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert rc == rc_want and all(w in line for w in words)
