@@ -154,6 +154,8 @@ def levenberg_marquardt(
     - Stops when an accepted step lowers the cost by less than `ftol` relative and either
       moves no shared unknown by more than `xtol` (z units: relative for parameters, samples
       for the delay) or was taken with damping below 1e-3 (nearly a Gauss-Newton step).
+    - Also converged when a nearly Gauss-Newton step (damping <= 1e-6) promising under 1e-4
+      of the cost is rejected: the cost is at its rounding floor.
     - Every `window` steps the cost must have fallen by more than `crawl` (relative), else
       the loop ends: converged if it fell by at most `plateau`, else stagnated.
     - `progress(*progress_args, step, cost, lam, accepted)` is called from inside the
@@ -207,6 +209,11 @@ def levenberg_marquardt(
             (jnp.max(jnp.abs(dz), initial=0.0) <= xtol) | (s["lam"] <= 1e-3))
         step = s["step"] + 1
         status = jnp.where(ok & small, CONVERGED, -1)
+        # At the numerical floor (a near-zero residual, say exact data with only integrator
+        # error left) a nearly Gauss-Newton step (damping <= 1e-6) that promises under 1e-4 of
+        # the cost is rejected on rounding alone: converged too.
+        flat = (~ok) & (s["lam"] <= 1e-6) & (pred <= 1e-4 * s["cost"]) & jnp.isfinite(pred)
+        status = jnp.where((status < 0) & flat, CONVERGED, status)
         # Every `window` steps: a cost that fell by less than `plateau` over the window has
         # converged (a quantised-data optimum is approached that slowly); one that fell by less
         # than `crawl` is crawling along a valley it will not leave within the budget: stop,
