@@ -253,6 +253,7 @@ def _twin_ok(fit) -> tuple[bool, str]:
     return ok, f"{fit.message}; errors {np.round(err, 4)}, delay off {1e3 * delay_err:.3f} ms"
 
 
+@pytest.mark.slow
 def test_twin_recovered_from_default_start():
     # Acceptance 2 (issue 11), one seed: 10 runs of the QUBE-like twin (125 Hz, bang-bang
     # +-7 V, runs that start in motion, the pendulum over the top, 4 ms delay, Coulomb

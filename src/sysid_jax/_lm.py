@@ -57,7 +57,7 @@ def assemble(r, c, A, B, Cz, Cx, cn) -> Blocks:
     `Cz` (S-1, 4, P), `Cx` (S-1, 4, 4) in the earlier segment's state and the diagonal `cn`
     (S-1, 4) in the later one's.
     """
-    S, P = A.shape[0], A.shape[-1]
+    S = A.shape[0]
     Hzz = jnp.einsum("snkp,snkq->pq", A, A) + jnp.einsum("jkp,jkq->pq", Cz, Cz)
     gz = jnp.einsum("snkp,snk->p", A, r) + jnp.einsum("jkp,jk->p", Cz, c)
     U = jnp.einsum("snkp,snkx->spx", A, B)
@@ -70,7 +70,6 @@ def assemble(r, c, A, B, Cz, Cx, cn) -> Blocks:
     gx = jnp.einsum("snkx,snk->sx", B, r)
     gx = gx.at[:-1].add(jnp.einsum("jkx,jk->jx", Cx, c))
     gx = gx.at[1:].add(cn * c)
-    del P
     return Blocks(Hzz, gz, U, D, E, gx)
 
 
