@@ -125,9 +125,10 @@ def test_segment_delay_is_exact_and_fifth_order(delay):
     # 125 Hz, a bang-bang input, a delay of a fraction of a sample and of one and a half (a
     # whole-sample delay is covered by the shooting tests): the segment simulator splits each
     # interval at the delayed switch, so it matches `simulate` (adaptive Dopri8 with the
-    # switch times as jumps, tolerance 1e-12) as closely as Tsit5 integrates, and its error falls like h^5 with the substeps (a
-    # factor 32 from 2 to 4; measured 18-36 over these delays). (Smoothed Coulomb friction
-    # would spoil the order: tanh(w / 0.05) turns within a fraction of a millisecond.)
+    # switch times as jumps, tolerance 1e-12) as closely as Tsit5 integrates, and its error
+    # falls like h^5 with the substeps (a factor 32 from 2 to 4; measured 18-36 over these
+    # delays). (Smoothed Coulomb friction would spoil the order: tanh(w / 0.05) turns within
+    # a fraction of a millisecond.)
     dt = 1 / 125
     t = np.arange(126) * dt
     v = np.where(np.random.default_rng(0).random(t.size) < 0.3, 1, 0).cumsum() % 2 * 14 - 7.0
