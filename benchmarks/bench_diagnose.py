@@ -30,7 +30,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from sysid_jax._diagnose import diagnose  # noqa: E402
+from sysid_jax._judge.diagnose import diagnose  # noqa: E402
 from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
 
 

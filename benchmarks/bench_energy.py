@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax import _excitation as excitation  # noqa: E402
+from sysid_jax._data import excitation as excitation  # noqa: E402
 
 
 def make_batch(B: int, n: int = 10_000, distinct: int = 4, seed: int = 0):

@@ -37,9 +37,9 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax import _excitation as excitation  # noqa: E402
-from sysid_jax._shooting import fit_shooting  # noqa: E402
-from sysid_jax._validate import validate  # noqa: E402
+from sysid_jax._data import excitation as excitation  # noqa: E402
+from sysid_jax._estimate.shooting import fit_shooting  # noqa: E402
+from sysid_jax._judge.validate import validate  # noqa: E402
 
 COUNTS = 2048
 STEP = 2 * math.pi / COUNTS
@@ -104,7 +104,7 @@ def scipy_shooting(traj: sj.Trajectory, start: np.ndarray, segment: float = 0.25
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
 
-    from sysid_jax._signals import velocity
+    from sysid_jax._signals.velocity import velocity
 
     t, q, v = (np.asarray(a) for a in (traj.t, traj.q, traj.v))
     dt = float(np.mean(np.diff(t)))

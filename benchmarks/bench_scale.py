@@ -115,7 +115,7 @@ def child_shooting(path: str, n: int, dry_run: bool) -> dict:
             jax.block_until_ready(fit.params.to_vector())
             return fit
     else:
-        from sysid_jax._shooting import fit_shooting
+        from sysid_jax._estimate.shooting import fit_shooting
 
         def fit_once():
             fit = fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from scipy.signal import savgol_filter
 
 G = 9.81  # as sysid_jax.G
-COULOMB_EPS = 0.05  # rad/s, as sysid_jax._effects.COULOMB_EPS
+COULOMB_EPS = 0.05  # rad/s, as sysid_jax._model.effects.COULOMB_EPS
 
 
 def accelerations(theta, friction, q2, w1, w2, u):

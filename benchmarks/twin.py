@@ -48,8 +48,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax._effects import CoulombArm  # noqa: E402
-from sysid_jax._model import Model  # noqa: E402
+from sysid_jax._model.effects import CoulombArm  # noqa: E402
+from sysid_jax._model.model import Model  # noqa: E402
 
 #: The twin's true base parameters (QUBE-Servo 2 preset, seed convention).
 TRUE_PARAMS = sj.qube_servo2()

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 import sysid_jax as sj
-from sysid_jax import _excitation as excitation
-from sysid_jax._effects import EFFECTS
+from sysid_jax._data import excitation as excitation
+from sysid_jax._model.effects import EFFECTS
 
 COUNTS_PER_REV = 2048
 # Magnitudes at which each effect makes the nominal model's held-out 0.2 s prediction error

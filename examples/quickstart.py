@@ -17,7 +17,7 @@ jax.config.update("jax_enable_x64", True)  # the estimators' accuracy is quoted 
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax import _excitation as excitation  # noqa: E402
+from sysid_jax._data import excitation as excitation  # noqa: E402
 
 
 def main(out_dir: Path) -> dict:

@@ -1,7 +1,7 @@
 """Identify the home-built Furuta pendulum from two real logs and validate on a third.
 
 Data: the shared macstepien logs (../shared/data/furuta_macstepien, loaded with
-`sysid_jax._datasets.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
+`sysid_jax._data.datasets.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
 response held out. Both estimators are fitted (the energy regressor, then multiple shooting
 from it) and each is judged on the held-out log: fit % of the free run and of the 0.2 s-ahead
 prediction (MATLAB `compare`), and the residual tests of MATLAB `resid` (99 % band, lags +-25).
@@ -28,10 +28,10 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     import numpy as np
 
     from sysid_jax import fit_energy
-    from sysid_jax._datasets import load_macstepien
-    from sysid_jax._shooting import fit_shooting
-    from sysid_jax._validate import validate
-    from sysid_jax._validate_plot import validation_figure
+    from sysid_jax._data.datasets import load_macstepien
+    from sysid_jax._estimate.shooting import fit_shooting
+    from sysid_jax._judge.validate import validate
+    from sysid_jax._report.validation_figure import validation_figure
 
     out_dir = Path(out_dir)
     with warnings.catch_warnings():

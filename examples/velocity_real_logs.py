@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax import _signals  # noqa: E402
+from sysid_jax._signals import velocity as _signals  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "furuta_macstepien"
 FILE = DATA / "hardware_pure_joint1_oscillations.csv.gz"

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 
 import sysid_jax as sj
-from sysid_jax import _excitation as excitation
+from sysid_jax._data import excitation as excitation
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "furuta_macstepien"
 COUNTS_PER_REV = 2048

@@ -59,12 +59,10 @@ def test_subcommand_help(command, capsys):
 
 
 def test_cli_module_imports_only_the_standard_library():
-    # Load cli.py on its own (not through the package, whose __init__ imports JAX): building
-    # the parser and printing help must not import jax or numpy.
+    # Building the parser and printing help must not import jax or numpy.
     code = (
-        "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('cli_alone', {str(SRC / 'cli.py')!r})\n"
-        "cli = importlib.util.module_from_spec(spec); spec.loader.exec_module(cli)\n"
+        "import sys\n"
+        "from sysid_jax import cli\n"
         "cli.build_parser().format_help()\n"
         "heavy = sorted({'jax', 'numpy', 'matplotlib', 'scipy'} & set(sys.modules))\n"
         "print(heavy)\n"
@@ -76,7 +74,8 @@ def test_cli_module_imports_only_the_standard_library():
 
 
 def test_velocity_choices_match_the_estimators():
-    from sysid_jax import _signals, cli
+    from sysid_jax import cli
+    from sysid_jax._signals import velocity as _signals
 
     assert set(cli.VELOCITY_METHODS) == set(_signals.METHODS)
 
@@ -234,7 +233,7 @@ def test_bad_columns_is_a_usage_error(capsys):
 
 def test_shooting_unavailable_is_a_clear_error(tmp_path, capsys, monkeypatch):
     path = _simulate(tmp_path / "data.csv")  # the file is read first: it must be valid
-    monkeypatch.setitem(sys.modules, "sysid_jax._shooting", None)  # import now fails
+    monkeypatch.setitem(sys.modules, "sysid_jax._estimate.shooting", None)  # import now fails
     rc, _, err = _fit(capsys, str(path), "--method", "shooting", "--json",
                       str(tmp_path / "fit.json"))
     assert rc == 2 and "not available" in err and not (tmp_path / "fit.json").exists()
@@ -242,7 +241,7 @@ def test_shooting_unavailable_is_a_clear_error(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_shooting_through_the_cli(tmp_path, capsys):
-    pytest.importorskip("sysid_jax._shooting")
+    pytest.importorskip("sysid_jax._estimate.shooting")
     path = _simulate(tmp_path / "enc.csv", "--counts-per-rev", "2048", "--no-velocities")
     out = tmp_path / "fit.json"
     rc, stdout, err = _fit(capsys, str(path), "--method", "shooting", "--json", str(out))

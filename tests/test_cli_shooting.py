@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from sysid_jax import cli
-from sysid_jax._effects import EFFECTS, with_values
-from sysid_jax._io import write_trajectory
-from sysid_jax._model import PARAM_NAMES, FurutaParams, Model, qube_servo2
-from sysid_jax._trajectory import Trajectory
+from sysid_jax._data.files import write_trajectory
+from sysid_jax._model.effects import EFFECTS, with_values
+from sysid_jax._model.model import PARAM_NAMES, FurutaParams, Model, qube_servo2
+from sysid_jax._model.trajectory import Trajectory
 from sysid_jax.cli import main
 
 DELAY = 0.004  # [s] of the stand-in fit's model
@@ -48,7 +48,7 @@ class _Fit:
 
 
 class _Shooting:
-    """A stand-in `sysid_jax._shooting`: records each call, returns `result` or raises it."""
+    """A stand-in `sysid_jax._estimate.shooting`: records each call, returns `result` or raises it."""
 
     class ConvergenceError(RuntimeError):
         pass
@@ -70,10 +70,10 @@ class _Shooting:
 @pytest.fixture
 def shooting(monkeypatch) -> _Shooting:
     stub = _Shooting()
-    module = types.ModuleType("sysid_jax._shooting")
+    module = types.ModuleType("sysid_jax._estimate.shooting")
     module.ConvergenceError = stub.ConvergenceError
     module.fit_shooting = stub.fit_shooting
-    monkeypatch.setitem(sys.modules, "sysid_jax._shooting", module)
+    monkeypatch.setitem(sys.modules, "sysid_jax._estimate.shooting", module)
     return stub
 
 
@@ -244,7 +244,7 @@ def test_interrupted_fit(shooting, data, tmp_path, capsys):
 
 
 class _Validate:
-    """A stand-in `sysid_jax._validate`: records the model `validate` gets."""
+    """A stand-in `sysid_jax._judge.validate`: records the model `validate` gets."""
 
     def __init__(self, model_from_json=None):
         self.models: list = []
@@ -317,9 +317,9 @@ def test_validate_missing_params_file(monkeypatch, data, tmp_path, capsys):
 
 
 def test_validate_with_the_real_reader(monkeypatch, data, tmp_path, capsys):
-    real = pytest.importorskip("sysid_jax._validate")
+    real = pytest.importorskip("sysid_jax._judge.validate")
     if not hasattr(real, "model_from_json"):
-        pytest.skip("sysid_jax._validate.model_from_json is not written yet")
+        pytest.skip("sysid_jax._judge.validate.model_from_json is not written yet")
     stub = _Validate(model_from_json=real.model_from_json)
     _install(monkeypatch, "_validate", stub)
     rc, _, err = _run(capsys, "validate", str(data), "--params",

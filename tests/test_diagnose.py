@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from sysid_jax._diagnose import diagnose
-from sysid_jax._effects import EFFECTS, with_values
-from sysid_jax._model import Model
-from sysid_jax._predict import cut_windows, kstep_errors
+from sysid_jax._judge.diagnose import diagnose
+from sysid_jax._model.effects import EFFECTS, with_values
+from sysid_jax._model.model import Model
+from sysid_jax._simulate.predict import cut_windows, kstep_errors
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402

@@ -12,7 +12,7 @@ import pytest
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig, rel_err
-from sysid_jax import _excitation as excitation
+from sysid_jax._data import excitation as excitation
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +162,7 @@ def test_gram_solver_matches_qr(joint):
     # The fast path (Gram matrix, Cholesky, one refinement step) against the CholeskyQR2 path
     # on the same centred problems. At condition number 1e3 unrefined normal equations would
     # lose ~eps * cond^2 ~ 1e-10 relative; refined, both agree to ~1e-12.
-    from sysid_jax._lstsq import solve_lstsq, solve_normal
+    from sysid_jax._estimate.lstsq import solve_lstsq, solve_normal
 
     M, w = _random_problem(np.random.default_rng(0), cond=1e3)
     fast, ok = solve_normal(M, w, joint=joint, center=True)
@@ -185,7 +185,7 @@ def test_gram_solver_matches_qr(joint):
 def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
     # Above `fast_condition` the fast path says so; fit_energy then re-solves those experiments
     # with the QR, so the reported condition number is the QR's, not the Gram's.
-    from sysid_jax._lstsq import solve_lstsq, solve_normal
+    from sysid_jax._estimate.lstsq import solve_lstsq, solve_normal
 
     M, w = _random_problem(np.random.default_rng(1), cond=1e5)
     _, ok = solve_normal(M, w, center=True)
@@ -222,7 +222,7 @@ import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 assert len(jax.devices()) == 2, jax.devices()
 import sysid_jax as sj
-from sysid_jax import _excitation as ex
+from sysid_jax._data import excitation as ex
 p = sj.qube_servo2()
 exps = []
 for i, n in enumerate((2001, 1801, 2001)):

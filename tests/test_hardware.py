@@ -12,9 +12,9 @@ import pytest
 
 import sysid_jax as sj
 from helpers import QSTEP, rel_err
-from sysid_jax import _protocol as P
-from sysid_jax._hardware import RecordError, record
-from sysid_jax._simdevice import SimDevice, accelerations, rk4_step
+from sysid_jax._rig import protocol as P
+from sysid_jax._rig.record import RecordError, record
+from sysid_jax._rig.simdevice import SimDevice, accelerations, rk4_step
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="needs os.openpty")
 
@@ -30,7 +30,7 @@ def test_simdevice_physics_is_model_accelerations():
 
 
 def test_hardware_module_does_not_import_jax():
-    code = "import sys, sysid_jax._hardware, sysid_jax._protocol; print('jax' in sys.modules)"
+    code = "import sys, sysid_jax._rig.record, sysid_jax._rig.protocol; print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -86,10 +86,10 @@ def test_energy_fit_recovers_parameters(clean_recording):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("sysid_jax._shooting") is None,
+@pytest.mark.skipif(importlib.util.find_spec("sysid_jax._estimate.shooting") is None,
                     reason="no shooting fit")
 def test_shooting_fit_recovers_parameters(clean_recording):
-    from sysid_jax._shooting import fit_shooting
+    from sysid_jax._estimate.shooting import fit_shooting
 
     path, _, _ = clean_recording
     tr = sj.read_trajectory(path)

@@ -1,4 +1,4 @@
-"""Reading and writing trajectories (`sysid_jax._io`) and the shared real logs."""
+"""Reading and writing trajectories (`sysid_jax._data.files`) and the shared real logs."""
 
 from __future__ import annotations
 
@@ -15,15 +15,11 @@ import pytest
 import scipy.io as sio
 
 from helpers import DATA
-from sysid_jax import _formats, _io
-from sysid_jax._io import (
-    DataQualityWarning,
-    load_macstepien,
-    macstepien_logs,
-    read_trajectory,
-    write_trajectory,
-)
-from sysid_jax._trajectory import SEED, Convention, Trajectory, stack
+from sysid_jax._data import files as _io
+from sysid_jax._data import formats as _formats
+from sysid_jax._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
+from sysid_jax._data.files import read_trajectory, write_trajectory
+from sysid_jax._model.trajectory import SEED, Convention, Trajectory, stack
 
 SUFFIXES = (".csv", ".csv.gz", ".npz", ".mat")
 LOGS = sorted(p.name.removesuffix(".csv.gz") for p in DATA.glob("*.csv.gz"))
@@ -398,5 +394,5 @@ def test_unknown_log_lists_available():
 
 
 def test_importing_io_does_not_import_jax():
-    code = "import sys, sysid_jax._io; assert 'jax' not in sys.modules, 'jax imported'"
+    code = "import sys, sysid_jax._data.files; assert 'jax' not in sys.modules, 'jax imported'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

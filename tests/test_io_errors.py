@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import scipy.io as sio
 
-from sysid_jax._io import check_arrays, read_trajectory, write_trajectory
-from sysid_jax._trajectory import Trajectory, stack
+from sysid_jax._data.files import check_arrays, read_trajectory, write_trajectory
+from sysid_jax._model.trajectory import Trajectory, stack
 from test_io import make, swing, write_csv
 
 

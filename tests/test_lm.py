@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from sysid_jax import _lm as lm
-from sysid_jax._effects import ArmSpring, CoulombArm
-from sysid_jax._model import Model
-from sysid_jax._segments import simulate_segment, substeps_for
-from sysid_jax._unknowns import make_unknowns, mask_of
+from sysid_jax._estimate import lm as lm
+from sysid_jax._estimate.unknowns import make_unknowns, mask_of
+from sysid_jax._model.effects import ArmSpring, CoulombArm
+from sysid_jax._model.model import Model
+from sysid_jax._simulate.segments import simulate_segment, substeps_for
 
 
 def _random_problem(S=5, n=6, P=3, seed=0, links=(1, 1, 0, 1)):

@@ -80,14 +80,14 @@ def test_trajectory_shape_errors():
         sj.Trajectory(t, jnp.zeros((10, 3)), jnp.zeros(10))
 
 
-# --- the vectorisable float64 cosine (sysid_jax._fastmath) ----------------------------------
+# --- the vectorisable float64 cosine (sysid_jax._model.fastmath) ----------------------------------
 # Its range reduction is exact for |x| < 2^20 pi/2 (~1.6e6), so the only errors left are the
 # polynomials' roundings: within two ulps of 1 (4.4e-16) of the correctly rounded libm value.
 COS_ATOL = 4.5e-16
 
 
 def test_fast_cos_matches_numpy_over_many_revolutions():
-    from sysid_jax._fastmath import cos
+    from sysid_jax._model.fastmath import cos
 
     rng = np.random.default_rng(0)
     x = np.concatenate([
@@ -109,6 +109,6 @@ def test_fast_cos_matches_numpy_over_many_revolutions():
 @given(st.floats(-1.6e6, 1.6e6, allow_nan=False))
 @settings(max_examples=300, deadline=None)
 def test_fast_cos_property(x):
-    from sysid_jax._fastmath import cos
+    from sysid_jax._model.fastmath import cos
 
     assert abs(float(cos(np.float64(x))) - np.cos(x)) <= COS_ATOL

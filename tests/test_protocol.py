@@ -4,7 +4,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sysid_jax import _protocol as P
+from sysid_jax._rig import protocol as P
 
 telemetry = st.builds(
     P.Telemetry,

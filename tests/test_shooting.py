@@ -10,8 +10,8 @@ import pytest
 
 import sysid_jax as sj
 from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
-from sysid_jax import _excitation as excitation
-from sysid_jax._shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
+from sysid_jax._data import excitation as excitation
+from sysid_jax._estimate.shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +154,7 @@ def test_names():
 
 
 def test_energy_bootstrap_removes_the_velocity_filter_bias():
-    from sysid_jax._uncertainty import energy_bootstrap, quantisation_step
+    from sysid_jax._judge.bootstrap import energy_bootstrap, quantisation_step
 
     params, traj = reference_rig(3.0)
     data = quantised(traj)
@@ -194,7 +194,7 @@ def test_standard_deviations_are_honest():
     # count of misses alone swings between 1 and 3 per parameter with the bootstrap's random
     # draws (measured 85-100 % for coupling), so 20 seeds cannot show 90 % reliably. Measured
     # over 60 seeds with 60 replicates: 93-98 % per parameter, RMS of the z-scores 0.90-0.95.
-    from sysid_jax._uncertainty import energy_bootstrap
+    from sysid_jax._judge.bootstrap import energy_bootstrap
 
     params = sj.qube_servo2()
     true = np.asarray(params.to_vector())
@@ -215,12 +215,12 @@ def test_standard_deviations_are_honest():
 
 def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeypatch, capsys):
     # Acceptance 6 through the command line: the fit is forced to fail (2 LM steps).
-    import sysid_jax._shooting as shooting
+    import sysid_jax._estimate.shooting as shooting
     from sysid_jax import cli
 
     params, traj = reference_rig(3.0)
     path = tmp_path / "data.csv"
-    from sysid_jax._io import write_trajectory
+    from sysid_jax._data.files import write_trajectory
 
     write_trajectory(path, quantised(traj))
     original = shooting.fit_shooting
@@ -275,7 +275,7 @@ def test_twin_twenty_seeds():
 
 
 def test_unphysical_starts(short_rig):
-    from sysid_jax._shooting import _simulable
+    from sysid_jax._estimate.shooting import _simulable
 
     params, data = short_rig
     p = np.asarray(params.to_vector(), dtype=float)

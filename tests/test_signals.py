@@ -9,7 +9,7 @@ from scipy import signal
 
 import sysid_jax as sj
 from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
-from sysid_jax import _signals as S
+from sysid_jax._signals import velocity as S
 
 
 def _jittered(n=2000, dt=2e-3, jitter=0.4, seed=0):
@@ -49,7 +49,7 @@ def _rts_reference(t, y, cutoff, p0=(1e6, 1e10, 1e14)):
 def test_kalman_equals_textbook_rts_on_jittered_times():
     t = _jittered(300)
     y = quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t)
-    ours = S.kalman_smooth(t, y, cutoff_hz=25.0)
+    ours = S.kalman_smooth(t, y, cutoff=25.0)
     ref = _rts_reference(t, y, 25.0)
     # Same Gauss-Markov model; the reference's finite (nearly diffuse) prior is the only difference.
     np.testing.assert_allclose(ours[:, 0], ref[:, 0], atol=1e-6)
@@ -60,13 +60,13 @@ def test_kalman_cutoff_halves_amplitude_and_jerk_uses_quantisation_noise():
     t = np.arange(20000) * 1e-3
     fc = 20.0
     x = np.sin(2 * np.pi * fc * t)
-    sm = S.kalman_smooth(t, x, cutoff_hz=fc)[5000:15000, 0]
+    sm = S.kalman_smooth(t, x, cutoff=fc)[5000:15000, 0]
     gain = np.std(sm) / np.std(x[5000:15000])
     assert abs(gain - 0.5) < 1e-3  # Wiener smoother H = 1/(1 + (f/fc)^6): 1/2 at fc
     # jerk = R dt (2 pi fc)^6 with R = step^2/12 is the same smoother.
     step = 1e-3
     jerk = step**2 / 12 * 1e-3 * (2 * np.pi * fc) ** 6
-    a = S.kalman_smooth(t[:500], x[:500], cutoff_hz=fc)
+    a = S.kalman_smooth(t[:500], x[:500], cutoff=fc)
     b = S.kalman_smooth(t[:500], x[:500], jerk=jerk, step=step)
     # Rounding only (the banded solve at a smoothing ratio ~1e7 keeps ~9 digits).
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-8 * np.abs(a).max())
@@ -104,7 +104,7 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="Nyquist"):
         S.velocity(t, t, "butter", cutoff=600.0)
     with pytest.raises(ValueError, match="exactly one of `cutoff`"):
-        S.kalman_smooth(t, t, cutoff_hz=5.0, jerk=1.0)
+        S.kalman_smooth(t, t, cutoff=5.0, jerk=1.0)
     with pytest.raises(ValueError, match="strictly increasing"):
         S.velocity(t[::-1], t)
     with pytest.raises(ValueError, match="`holdout`"):

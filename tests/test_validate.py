@@ -7,14 +7,14 @@ import pytest
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig
-from sysid_jax._effects import CoulombArm
-from sysid_jax._model import Model
-from sysid_jax._validate import (
+from sysid_jax._judge.validate import (
     correlations,
     fit_percent,
     model_from_json,
     validate,
 )
+from sysid_jax._model.effects import CoulombArm
+from sysid_jax._model.model import Model
 
 
 def test_fit_percent_matches_the_definition():
@@ -87,7 +87,7 @@ def test_free_run_and_convention_invariance(rig):
 
 
 def test_figure_is_written(rig, tmp_path):
-    from sysid_jax._validate_plot import validation_figure
+    from sysid_jax._report.validation_figure import validation_figure
 
     params, data = rig
     path = validation_figure(validate(params, data), tmp_path / "val.png", title="reference")
@@ -147,8 +147,8 @@ def test_kstep_prediction_at_125_hz_and_with_a_delay():
     # On exact (unquantised) data the true model's k-step error is the integrator's alone.
     # At 125 Hz one Tsit5 step per 8 ms sample leaves up to 7.6e-6 rad; the two 4 ms steps of
     # `substeps_for` 7.9e-8 rad (measured, delayed or not), far below an encoder count (3e-3).
-    from sysid_jax import _excitation as excitation
-    from sysid_jax._predict import cut_windows, kstep_errors
+    from sysid_jax._data import excitation as excitation
+    from sysid_jax._simulate.predict import cut_windows, kstep_errors
 
     params = sj.qube_servo2()
     t = np.arange(3 * 125 + 1) / 125.0
@@ -201,7 +201,7 @@ def test_cli_validate(rig, tmp_path, capsys):
     import json
 
     from sysid_jax import cli
-    from sysid_jax._io import write_trajectory
+    from sysid_jax._data.files import write_trajectory
 
     params, data = rig
     path = tmp_path / "held_out.csv"

@@ -24,9 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._model import FurutaParams, Model
-from ._segments import simulate_segment, substeps_for
-from ._trajectory import Trajectory
+from .._model.model import FurutaParams, Model
+from .._model.trajectory import Trajectory
+from .._signals.velocity import velocity as estimate
+from .segments import simulate_segment, substeps_for
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,6 @@ def cut_windows(trajs: list[Trajectory], *, horizon: float = 0.2, observe: float
     Trajectories are converted to the seed convention. `margin` samples of input before each
     window are kept for a delayed input.
     """
-    from ._signals import velocity as estimate
 
     t_w, q_w, v_w, x_w, e_w = [], [], [], [], []
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))

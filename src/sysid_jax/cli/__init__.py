@@ -129,7 +129,7 @@ def _load_params(spec: str | None):
 
     A dict of names overrides those parameters of the QUBE-Servo 2 preset.
     """
-    from ._model import qube_servo2
+    from .._model.model import qube_servo2
 
     if spec is None:
         return qube_servo2()
@@ -146,11 +146,11 @@ def _load_model(spec: str):
     `sysid_jax._validate.model_from_json`; the shorter forms of `_load_params` (six numbers,
     {name: value}) give a model without delay or effects.
     """
-    from ._model import Model
+    from .._model.model import Model
 
     obj = _read_params_json(spec)
     if isinstance(obj, dict) and "theta" in obj:
-        from ._validate import model_from_json
+        from .._judge.validate import model_from_json
 
         try:
             return model_from_json(obj)
@@ -161,7 +161,7 @@ def _load_model(spec: str):
 
 def _params_of_json(obj):
     """`FurutaParams` from six numbers or {name: value} (over the QUBE-Servo 2 preset)."""
-    from ._model import PARAM_NAMES, FurutaParams, qube_servo2
+    from .._model.model import PARAM_NAMES, FurutaParams, qube_servo2
 
     base = qube_servo2()
     if isinstance(obj, dict):
@@ -182,7 +182,7 @@ def _fit_record(fit, method: str, files: list[str], extra: dict | None = None) -
     """The JSON document that `fit` and `demo` write."""
     import numpy as np
 
-    from ._model import PARAM_NAMES, PARAM_UNITS
+    from .._model.model import PARAM_NAMES, PARAM_UNITS
 
     theta = np.asarray(fit.params.to_vector())
     delay, effects = _delay_and_effects(fit)
@@ -212,7 +212,7 @@ def _not_finite(fit) -> list[str]:
     """Names of the fitted quantities that are NaN or infinite (any rig of a batch)."""
     import numpy as np
 
-    from ._model import PARAM_NAMES
+    from .._model.model import PARAM_NAMES
 
     theta = np.asarray(fit.params.to_vector(), dtype=float).reshape(-1, len(PARAM_NAMES))
     bad = [n for n, ok in zip(PARAM_NAMES, np.isfinite(theta).all(axis=0), strict=True)
@@ -234,7 +234,7 @@ def _effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
                        f"--method shooting (the {args.method} fit has no delay or effects).")
     if args.effects is None:
         return args.estimate_delay, ()
-    from ._effects import EFFECTS
+    from .._model.effects import EFFECTS
 
     names = list(dict.fromkeys(n.strip() for n in args.effects.split(",") if n.strip()))
     unknown = [n for n in names if n not in EFFECTS]
@@ -255,13 +255,13 @@ def _run_fit(method: str, trajectories: list, args: argparse.Namespace):
     `.model` (a `Model`: delay and effects).
     """
     if method == "energy":
-        from ._energy import fit_energy
+        from .._estimate.energy import fit_energy
 
         return fit_energy(trajectories, joint=not args.independent, rows=args.rows,
                           velocity=args.velocity or "auto")
     if method == "shooting":
         try:
-            from ._shooting import ConvergenceError, fit_shooting
+            from .._estimate.shooting import ConvergenceError, fit_shooting
         except ImportError as e:
             if getattr(e, "name", None) not in ("sysid_jax._shooting", None):
                 raise  # _shooting exists but one of its own imports failed: show that
@@ -327,11 +327,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
+    from .._estimate.energy import fit_energy
+    from .._model.model import PARAM_NAMES, qube_servo2
+    from .._model.trajectory import Trajectory
+    from .._simulate.simulate import simulate
     from . import _excitation
-    from ._energy import fit_energy
-    from ._model import PARAM_NAMES, qube_servo2
-    from ._simulate import simulate
-    from ._trajectory import Trajectory
 
     true = qube_servo2()
     t = np.arange(10_001) / 1000.0
@@ -386,7 +386,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     written = [_write_json_atomic(out / "demo_fit.json",
                                   _fit_record(fit, "energy", [], extra))]
     if not args.no_plot:
-        from ._plots import demo_figure
+        from .._report.demo_figure import demo_figure
 
         written.append(demo_figure(out / "demo.png", t, q_meas, q_resim, PARAM_NAMES, rel,
                                    fit_pct, horizon, DIVERGE_RAD))
@@ -428,10 +428,10 @@ def _add_simulate(subparsers) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from .._data.files import write_trajectory
+    from .._model.trajectory import Convention, Trajectory
+    from .._simulate.simulate import simulate
     from . import _excitation
-    from ._io import write_trajectory
-    from ._simulate import simulate
-    from ._trajectory import Convention, Trajectory
 
     if not (args.seconds > 0 and args.rate > 0):
         raise CliError(f"--seconds and --rate must be positive, got {args.seconds} and "
@@ -531,7 +531,7 @@ def _add_fit(subparsers) -> None:
 
 
 def _read_all(args: argparse.Namespace) -> list:
-    from ._io import read_trajectory
+    from .._data.files import read_trajectory
 
     out = []
     for path in args.files:
@@ -552,7 +552,7 @@ def _read_all(args: argparse.Namespace) -> list:
 def _fit_failures(args: argparse.Namespace, trajectories: list):
     """Turn the ways a fit fails into one-line `CliError`s that say what to try. (The
     shooting fit's `ConvergenceError` is turned in `_run_fit`, which imports it.)"""
-    from ._lstsq import IdentifiabilityError
+    from .._estimate.lstsq import IdentifiabilityError
 
     try:
         yield
@@ -590,7 +590,7 @@ def _extra_rows(delay: float, effects: dict, diag: dict) -> list[list[str]]:
 def _cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ._model import PARAM_NAMES, PARAM_UNITS
+    from .._model.model import PARAM_NAMES, PARAM_UNITS
 
     if args.bootstrap is not None:
         if args.method != "energy" or len(args.files) != 1 or args.independent:
@@ -614,7 +614,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                 "(and that the input column is the voltage).")
         diag = fit.diagnostics()
         if args.bootstrap is not None:
-            from ._uncertainty import energy_bootstrap
+            from .._judge.bootstrap import energy_bootstrap
 
             if not fit.velocity_kwargs:
                 raise CliError(f"--bootstrap models velocities estimated from the angles, but "
@@ -690,7 +690,7 @@ def _add_ports(subparsers) -> None:
 
 
 def _cmd_ports(args: argparse.Namespace) -> int:
-    from ._hardware import list_ports
+    from .._rig.record import list_ports
 
     ports = list_ports()
     for device, description in ports:
@@ -723,7 +723,7 @@ def _add_record(subparsers) -> None:
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
-    from ._hardware import RecordError, record
+    from .._rig.record import RecordError, record
 
     faults = {}
     for f in args.fault:
@@ -753,7 +753,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
     device = None
     if args.simulated:
-        from ._simdevice import SimDevice
+        from .._rig.simdevice import SimDevice
 
         device = SimDevice(speed=args.speed, **faults).start()
     port = device.port if device is not None else args.port
@@ -820,7 +820,7 @@ def _add_validate(subparsers) -> None:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from ._validate import validate
+    from .._judge.validate import validate
 
     model = _load_model(args.params)
     delay = float(model.delay)
@@ -846,7 +846,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
           f"lags +-25, {100 * val.confidence:g} % band +-{val.band:.3g}; model: input delay "
           f"{1e3 * delay:.3g} ms, effects {', '.join(model.effect_values()) or 'none'}")
     if args.plot is not None:
-        from ._validate_plot import validation_figure
+        from .._report.validation_figure import validation_figure
 
         _wrote(validation_figure(val, args.plot, title=str(args.data)))
     if args.json is not None:
@@ -882,7 +882,7 @@ def _add_diagnose(subparsers) -> None:
 
 
 def _cmd_diagnose(args: argparse.Namespace) -> int:
-    from ._diagnose import diagnose
+    from .._judge.diagnose import diagnose
 
     if not args.horizon > 0:
         raise CliError(f"--horizon must be positive, got {args.horizon}.")
@@ -906,7 +906,7 @@ def _cmd_diagnose(args: argparse.Namespace) -> int:
     print(f"({diag.seconds:.0f} s)")
     record = {**diag.to_json(), "files": [str(f) for f in args.files]}
     if args.plot is not None:
-        from ._diagnose_plot import diagnosis_figure
+        from .._report.diagnosis_figure import diagnosis_figure
 
         _wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
     _wrote(_write_json_atomic(args.json, record))

@@ -36,7 +36,7 @@ import numpy as np
 from jax.scipy.linalg import cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
-from ._model import PARAM_NAMES
+from .._model.model import PARAM_NAMES
 
 
 class LstsqSolution(eqx.Module):

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from . import _fastmath as fastmath
-from ._effects import Effect, get_effect, with_values
+from . import fastmath as fastmath
+from .effects import Effect, get_effect, with_values
 
 #: Gravitational acceleration [m/s^2] used everywhere in the package.
 G = 9.81

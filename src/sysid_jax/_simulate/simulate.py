@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._effects import Effect, get_effect
-from ._model import FurutaParams, Model, as_model
-from ._trajectory import SEED, Convention, Hold, Trajectory
+from .._model.effects import Effect, get_effect
+from .._model.model import FurutaParams, Model, as_model
+from .._model.trajectory import SEED, Convention, Hold, Trajectory
 
 
 def input_at(t: Float[Array, ""], ts: Float[Array, " time"], v: Float[Array, " time"],

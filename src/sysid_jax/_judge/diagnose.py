@@ -47,11 +47,16 @@ import equinox as eqx
 import numpy as np
 from scipy.stats import norm
 
-from ._effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
-from ._model import PARAM_NAMES, FurutaParams, Model
-from ._predict import Windows, cut_windows, kstep_errors, nrmse
-from ._shooting import fit_shooting
-from ._trajectory import Trajectory
+from .._estimate.shooting import fit_shooting
+from .._model.effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
+from .._model.model import PARAM_NAMES, FurutaParams, Model
+from .._model.trajectory import Trajectory
+from .._signals.velocity import velocity as estimate
+from .._simulate.predict import Windows, cut_windows, kstep_errors, nrmse, predict
+from .._simulate.segments import simulate_segment, substeps_for
+from .bootstrap import quantisation_step
+from .validate import fit_percent
+from .where import locate
 
 JOINTS = ("arm", "pendulum")
 
@@ -118,8 +123,6 @@ def _split(trajs: list[Trajectory], holdout: float) -> tuple[list, list, dict]:
 
 @eqx.filter_jit
 def _simulate(model, x0, data, kw):
-    from ._segments import simulate_segment
-
     return simulate_segment(model, x0, data, **kw)
 
 
@@ -129,9 +132,6 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
     data's encoder step and a random offset, and the same predictor is scored on them."""
     import jax.numpy as jnp
 
-    from ._segments import substeps_for
-    from ._signals import velocity as estimate
-    from ._uncertainty import quantisation_step
 
     rng = np.random.default_rng(0)
     delayed = float(model.delay) != 0.0
@@ -399,7 +399,6 @@ def diagnose(
         out.setdefault("group", next((g for g in groups if row["name"] in g), [row["name"]]))
         effects_out.append(out)
 
-    from ._where import locate
 
     # Localise on every experiment, fitting part included: "where" describes the nominal model's
     # failure, and three times the samples sharpen the state bins.
@@ -410,8 +409,6 @@ def diagnose(
     def free_run_fit(model: Model) -> dict:
         """MATLAB-compare fit % of a free run over each held-out experiment, from the state
         fitted to its first `observe` seconds (pooled over experiments, per joint)."""
-        from ._predict import predict
-        from ._validate import fit_percent
 
         ys, yh = [], []
         for tr in held:

@@ -30,7 +30,7 @@ import threading
 import time
 import tty
 
-from . import _protocol as P
+from . import protocol as P
 
 G = 9.81  # the same constant as sysid_jax._model.G (that module imports JAX)
 
@@ -79,7 +79,7 @@ class SimDevice:
                  drop: tuple[float, float] | None = None, disconnect: float | None = None,
                  seed: int = 0, watchdog: float = 0.25):
         if params is None:
-            from ._model import qube_servo2
+            from .._model.model import qube_servo2
 
             params = qube_servo2()
         vec = params.to_vector() if hasattr(params, "to_vector") else params

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._lstsq import weak_directions
+from .lstsq import weak_directions
 
 
 def _pinv_scaled(F: np.ndarray, threshold: float):

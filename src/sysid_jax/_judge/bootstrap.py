@@ -23,6 +23,13 @@ import functools
 import jax
 import numpy as np
 
+from .._estimate.energy import fit_energy
+from .._model.model import FurutaParams, Model
+from .._model.trajectory import Trajectory
+from .._signals.velocity import velocity as estimate
+from .._simulate.segments import simulate_segment, substeps_for
+from .velocity_choice import choose_velocity
+
 
 def quantisation_step(q: np.ndarray) -> float:
     """The encoder step of angles `q` (time, 2): the smallest clearly non-zero change (0 if the
@@ -59,8 +66,6 @@ class EnergyBootstrap:
 @functools.partial(jax.jit, static_argnums=(3, 4))
 def _simulate_many(theta, x0s, seg, zoh, substeps):
     """The nominal model at `theta` (six parameters, no delay) from each initial state."""
-    from ._model import FurutaParams, Model
-    from ._segments import simulate_segment
 
     model = Model(FurutaParams.from_vector(theta))
     return jax.vmap(lambda x0: simulate_segment(model, x0, seg, margin=1, zoh=zoh,
@@ -93,10 +98,6 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     """
     import jax.numpy as jnp
 
-    from ._energy import fit_energy
-    from ._segments import substeps_for
-    from ._signals import velocity as estimate
-    from ._trajectory import Trajectory
 
     if not isinstance(data, Trajectory) or data.batch_shape:
         raise ValueError("`data` must be one unbatched Trajectory.")
@@ -115,7 +116,6 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     if fit_options.get("velocity", "auto") == "auto":
         # Chosen once, on the data, scored with the same fit settings as the fits it serves
         # (as fit_energy does); the replicates are refitted with that choice.
-        from ._signals import choose_velocity
 
         settings = {k: o for k, o in fit_options.items() if k not in ("velocity",
                                                                         "velocity_options")}

@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ._formats import READERS, WRITERS, assemble, file_suffix
-from ._formats import SUFFIXES as SUFFIXES
+from .formats import READERS, WRITERS, assemble, file_suffix
+from .formats import SUFFIXES as SUFFIXES
 
 if TYPE_CHECKING:  # annotations only: importing jaxtyping's jax names would import jax
     from jaxtyping import Float
     from numpy.typing import ArrayLike
 
-    from ._trajectory import Trajectory
+    from .._model.trajectory import Trajectory
 
 NAMES = ("t", "q1", "q2", "v", "w1", "w2")
 MIN_SAMPLES = 7  # six parameters need at least seven samples (six energy differences)
@@ -277,7 +277,7 @@ def _convention(path, meta, pendulum_zero, arm_sign, pendulum_sign, hold):
 def _build(t, q, v, qd, pendulum_zero, arm_sign, pendulum_sign, hold):
     import jax.numpy as jnp
 
-    from ._trajectory import Convention, Trajectory
+    from .._model.trajectory import Convention, Trajectory
 
     return Trajectory(
         t=jnp.asarray(t), q=jnp.asarray(q), v=jnp.asarray(v),
@@ -342,9 +342,3 @@ def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:
         raise
     return path
 
-
-# The shared logs' loader lives in its own module; importable from here too.
-from ._datasets import DEFAULT_DATA_DIR as DEFAULT_DATA_DIR  # noqa: E402
-from ._datasets import DataQualityWarning as DataQualityWarning  # noqa: E402
-from ._datasets import load_macstepien as load_macstepien  # noqa: E402
-from ._datasets import macstepien_logs as macstepien_logs  # noqa: E402

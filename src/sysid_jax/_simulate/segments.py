@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import Model
+from .._model.model import Model
 
 
 def default_solver() -> diffrax.AbstractSolver:

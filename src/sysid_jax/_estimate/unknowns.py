@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import PARAM_NAMES, Model
+from .._model.model import PARAM_NAMES, Model
 
 DELAY = "input_delay"
 # A base parameter stays within exp(+-23) (1e10) of its start: a fit that drives one towards

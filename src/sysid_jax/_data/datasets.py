@@ -40,8 +40,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .files import check_arrays, read_trajectory
+
 if TYPE_CHECKING:
-    from ._trajectory import Trajectory
+    from .._model.trajectory import Trajectory
 
 ENV_VAR = "SYSID_JAX_DATA"
 DEFAULT_DATA_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "furuta_macstepien"
@@ -115,8 +117,7 @@ def load_macstepien(
     logged command (the command that moved it is missing from the log) and `start` does not
     drop those samples.
     """
-    from ._io import check_arrays, read_trajectory
-    from ._trajectory import Trajectory
+    from .._model.trajectory import Trajectory
 
     path = _resolve(name_or_path)
     opener = gzip.open if path.name.endswith(".gz") else open

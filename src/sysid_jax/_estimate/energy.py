@@ -23,10 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
-from ._model import PARAM_NAMES, FurutaParams, energy_basis
-from ._quadrature import Rule, block_integrals
-from ._trajectory import Trajectory, stack
+from .._model.model import PARAM_NAMES, FurutaParams, energy_basis
+from .._model.trajectory import Trajectory, stack
+from .._signals.velocity import VelocitySetting, as_setting, estimate_velocities
+from .lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
+from .quadrature import Rule, block_integrals
 
 Rows = Literal["cumulative", "windowed"]
 
@@ -326,7 +327,7 @@ def fit_energy(
     window: int = 200,
     quadrature: Rule | None = None,
     stride: int | Literal["auto"] = "auto",
-    velocity: str | None = "auto",
+    velocity: str | VelocitySetting | None = "savgol",
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
     max_condition: float = 1e12,
@@ -343,10 +344,10 @@ def fit_energy(
       default, `auto_stride`) puts a row every 10 ms when the data has velocities and a row
       at every sample when they are estimated.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
-      velocities (`sysid_jax.estimate_velocities`); "auto" (the default) chooses it by held-out
-      prediction (`sysid_jax.choose_velocity`: Savitzky-Golay 20 ms unless the held-out data
-      show another candidate to predict significantly better; about 1.5 s for 10 s at 1 kHz);
-      None to require velocities. What was used is in `EnergyFit.velocity`.
+      velocities (`sysid_jax.estimate_velocities`): a method name, default Savitzky-Golay over
+      20 ms, or a `VelocitySetting` such as what `sysid_jax.choose_velocity(data)` returns
+      (chosen by held-out prediction; about 1.5 s for 10 s at 1 kHz); None to require
+      velocities. What was used is in `EnergyFit.velocity`.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
       the parameter combinations the data cannot determine.
@@ -362,19 +363,10 @@ def fit_energy(
     if estimated:
         if velocity is None:
             raise ValueError("the data has no velocities and `velocity=None` was given.")
-        from ._signals import choose_velocity, estimate_velocities
-
-        if velocity == "auto":
-            # Chosen by held-out prediction (sysid_jax.choose_velocity), not by smoothness.
-            choice = choose_velocity(batch, fit_options=dict(rows=rows, window=window,
-                                                             quadrature=quadrature,
-                                                             stride=stride))
-            velocity, velocity_options = choice.method, choice.options
-            source = f"{velocity} {velocity_options} (auto: {choice.reason})"
-        else:
-            source = f"{velocity} {velocity_options}" if velocity_options else velocity
-        batch = estimate_velocities(batch, method=velocity, **(velocity_options or {}))
-        choice_key = (velocity, tuple(sorted((velocity_options or {}).items())))
+        setting = as_setting(velocity, velocity_options)
+        source = setting.describe()
+        batch = estimate_velocities(batch, setting)
+        choice_key = (setting.method, tuple(sorted(dict(setting.options).items())))
     else:
         source, choice_key = "given", ()
     if batch.n_samples < 7:

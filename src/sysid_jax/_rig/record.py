@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _protocol as P
+from .._data.excitation import make
+from . import protocol as P
 
 HEADER = "# sysid_jax: pendulum_zero=down hold=zoh arm_sign=1 pendulum_sign=1\nt,q1,q2,v\n"
 
@@ -134,7 +135,6 @@ def record(
     then holds every sample received before); `KeyboardInterrupt` passes through, after the
     motor was commanded to zero and the file closed.
     """
-    from ._excitation import make
 
     if not seconds > 0:
         raise ValueError(f"`seconds` must be positive, got {seconds}.")

@@ -47,13 +47,16 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
-from . import _lm as lm
-from ._covariance import marginal_covariance
-from ._effects import Effect, get_effect
-from ._model import PARAM_NAMES, FurutaParams, Model, as_model
-from ._segments import simulate_segment, substeps_for
-from ._trajectory import Trajectory
-from ._unknowns import DELAY, Unknowns, leaf_names, make_unknowns
+from .._model.effects import Effect, get_effect
+from .._model.model import PARAM_NAMES, FurutaParams, G, Model, as_model
+from .._model.trajectory import Trajectory
+from .._signals.velocity import estimate_velocities
+from .._signals.velocity import velocity as estimate
+from .._simulate.segments import simulate_segment, substeps_for
+from . import lm as lm
+from .covariance import marginal_covariance
+from .energy import energy_rows, fit_energy
+from .unknowns import DELAY, Unknowns, leaf_names, make_unknowns
 
 #: Names of the quantities the shooting fit can estimate besides effects (the six parameters
 #: and the delay).
@@ -302,7 +305,6 @@ def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
     only that many segments per experiment are taken, spread evenly and not linked (warm-up).
     Returns (arrays dict, experiment index and start time of each segment, angle count).
     """
-    from ._signals import velocity as estimate
 
     t_s, v_s, q_s, w_s, x0_s, link, where = [], [], [], [], [], [], []
     n_ang = 0
@@ -399,8 +401,6 @@ def _energy_start(trajs) -> FurutaParams:
     the damping by zero (`scipy.optimize.lsq_linear`)."""
     from scipy.optimize import lsq_linear
 
-    from ._energy import energy_rows, fit_energy
-    from ._signals import estimate_velocities
 
     fit = fit_energy(trajs, velocity="savgol")
     theta = np.asarray(fit.theta, dtype=float)
@@ -429,7 +429,6 @@ def _simulable(theta: np.ndarray, dt: float, samples: float = 10.0) -> np.ndarra
     (A bounded energy fit of a log in which the pendulum barely moves can put an inertia at
     its bound: time constants of a fraction of a sample, and the first simulation diverges.)
     A start that already satisfies this is returned unchanged."""
-    from ._model import G
 
     a = theta.copy()
     T = samples * dt

@@ -26,10 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._effects import get_effect, with_values
-from ._model import PARAM_NAMES, FurutaParams, Model
-from ._segments import simulate_segment, substeps_for
-from ._trajectory import Trajectory
+from .._model.effects import get_effect, with_values
+from .._model.model import PARAM_NAMES, FurutaParams, Model
+from .._model.trajectory import Trajectory
+from .._signals.velocity import velocity as estimate
+from .._simulate.segments import simulate_segment, substeps_for
 
 
 class Validation(eqx.Module):
@@ -195,7 +196,6 @@ def validate(
 
     **Returns:** a `Validation`.
     """
-    from ._signals import velocity as estimate
 
     if not isinstance(data, Trajectory) or data.batch_shape:
         raise ValueError(

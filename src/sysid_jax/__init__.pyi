@@ -1,0 +1,54 @@
+# The public names of sysid_jax: this list is the only one. `__init__.py` reads it
+# (`lazy_loader.attach_stub`) to import each name on first use, and static checkers read it
+# as the package's interface. tests/test_package.py checks it both ways.
+from ._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
+from ._data.files import check_arrays, read_trajectory, write_trajectory
+from ._estimate.energy import (
+    EnergyFit,
+    auto_stride,
+    energy_rows,
+    fit_energy,
+    fit_energy_seed,
+    seed_numpy,
+    shard_batch,
+)
+from ._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
+from ._estimate.shooting import SHOOTING_NAMES, ConvergenceError, ShootingFit, fit_shooting
+from ._judge.bootstrap import EnergyBootstrap, energy_bootstrap
+from ._judge.diagnose import Diagnosis, diagnose
+from ._judge.validate import Validation, fit_percent, validate
+from ._judge.velocity_choice import VelocityChoice, choose_velocity
+from ._model.effects import (
+    EFFECTS,
+    ArmSpring,
+    CoulombArm,
+    CoulombPendulum,
+    Deadzone,
+    Effect,
+    EffectTerms,
+    InputDelay,
+    InputOffset,
+    PendulumInertia,
+)
+from ._model.model import (
+    PARAM_NAMES,
+    FurutaParams,
+    G,
+    Model,
+    accelerations,
+    energy,
+    energy_basis,
+    from_physical,
+    qube_servo2,
+    to_physical,
+)
+from ._model.trajectory import SEED, Convention, Trajectory, stack
+from ._report.diagnosis_figure import diagnosis_figure
+from ._report.validation_figure import validation_figure
+from ._rig.protocol import ProtocolError
+from ._rig.record import RecordError, RecordReport, list_ports, record
+from ._rig.simdevice import SimDevice
+from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth
+from ._simulate.simulate import simulate
+
+__version__: str

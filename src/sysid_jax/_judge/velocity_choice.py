@@ -1,0 +1,224 @@
+"""The velocity estimator chosen by how well the identified model predicts held-out data.
+
+Model selection: it fits the energy method on folds, scores held-out k-step predictions and
+compares the candidates by paired tests, so it sits above the estimators it calls.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .._estimate.energy import auto_stride, default_quadrature, fit_energy
+from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
+from .._model.model import FurutaParams
+from .._model.trajectory import Trajectory
+from .._signals.velocity import DEFAULT_VELOCITY, VelocitySetting, estimate_velocities
+from .._simulate.predict import cut_windows, kstep_errors
+
+DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
+    *(("savgol", {"window": w}) for w in (0.01, 0.015, 0.02, 0.03, 0.04)),
+    *(("butter", {"cutoff": c}) for c in (20.0, 30.0, 50.0, 80.0)),
+    *(("kalman", {"cutoff": c}) for c in (15.0, 20.0, 30.0, 45.0)),
+)
+
+
+# The fits' default estimator, kept unless the held-out data show another one to be better.
+PREFERRED_VELOCITY: tuple[str, dict] = (DEFAULT_VELOCITY.method, dict(DEFAULT_VELOCITY.options))
+
+
+@dataclass(frozen=True, kw_only=True)
+class VelocityChoice(VelocitySetting):
+    """What `choose_velocity` chose, and why: a `VelocitySetting`, so pass it as `velocity=`.
+
+    **Fields:**
+
+    - `method`, `options`: the chosen estimator.
+    - `scores`: one dict per candidate: `method`, `options`, `score` (RMS k-step-ahead angle
+      prediction error on the held-out data [rad]; inf where the fit failed), `excess` (the
+      mean log ratio of its block errors to the best candidate's, in standard errors: 0 for
+      the best),
+      `admissible` (not significantly worse than the best) and `theta`.
+    - `reason`: why the chosen one was chosen, in words.
+    - `horizon`, `n_windows`: prediction horizon [s] and number of held-out windows scored.
+    """
+
+    scores: tuple[dict, ...] = field(default=(), repr=False)
+    horizon: float = float("nan")
+    n_windows: int = 0
+
+    def table(self) -> str:
+        """The scores as text, best first; `*` marks the choice, `~` the admissible others."""
+        rows = sorted(self.scores, key=lambda s: s["score"])
+        mark = lambda s: "*" if (s["method"], s["options"]) == (self.method, self.options) \
+            else ("~" if s["admissible"] else " ")  # noqa: E731
+        return "\n".join(f"{mark(s)} {s['method']:>7} {s['options']!s:<22} {s['score']:.6e} "
+                         f"({s['excess']:+.1f} SE)" for s in rows)
+
+
+def _as_list(data) -> list[Trajectory]:
+    if isinstance(data, Trajectory):
+        return data.unpad() if data.batch_shape else [data]
+    return list(data)
+
+
+def choose_velocity(
+    data: Trajectory | Sequence[Trajectory],
+    candidates: Sequence[tuple[str, dict]] | None = None,
+    *,
+    holdout: float = 0.3,
+    horizon: float = 0.5,
+    observe: float = 0.05,
+    spacing: float = 0.1,
+    prefer: tuple[str, dict] | None = PREFERRED_VELOCITY,
+    fit_options: dict | None = None,
+) -> VelocityChoice:
+    """Choose the velocity estimator by how well the identified model predicts held-out data.
+
+    Two-way hold-out in time: each experiment's last `holdout` fraction is predicted by the
+    model fitted (`fit_energy`) on the rest, and its first `holdout` fraction by the model fitted
+    on the rest; each fit is one contiguous piece, as the final fit on the whole record is.
+    Velocities are estimated once on the whole record per candidate. Windows start every
+    `spacing` seconds in the held-out parts; in each, the model's state is fitted to the
+    first `observe` seconds of angles and the model predicts the next `horizon` seconds
+    (`sysid_jax._predict`). The score is the RMS angle prediction error; smoothness plays no
+    part.
+
+    The rule: the candidates whose mean squared prediction error exceeds the best one's by
+    less than two standard errors (paired on the log of the errors of blocks of windows
+    `horizon` long) are
+    *admissible*: the held-out data cannot tell them apart. Among them `prefer` (the energy
+    fit's long-standing default) is kept if it is admissible, otherwise the best score wins.
+    Picking the minimum score outright does worse: on 2048 counts/rev at 1 kHz the good
+    settings' scores differ by a few percent, less than their noise, and the minimum lands on
+    a setting with about twice the parameter error of the best on average (tests/test_signals.py
+    measures both over encoder offsets).
+
+    **Arguments:**
+
+    - `data`: one experiment, a batch, or a list (angles only; velocities are ignored).
+    - `candidates`: (method, options) pairs; default `DEFAULT_CANDIDATES` (5 Savitzky-Golay
+      windows, 4 Butterworth and 4 Kalman cut-offs). Cut-offs above 0.45 times the sample rate
+      are skipped.
+    - `holdout`: fraction held out at each end (0 < holdout <= 0.5).
+    - `horizon`, `observe`, `spacing`: prediction windows [s] (see above).
+    - `prefer`: the candidate kept while admissible; None to always take the best score.
+    - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, stride, ...),
+      as for the fit the choice serves; by default those of a fit on estimated velocities.
+
+    **Returns:** a `VelocityChoice`.
+    """
+    if not 0 < holdout <= 0.5:
+        raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
+    trajs = [tr.to_seed() for tr in _as_list(data)]
+    hold = trajs[0].hold
+    test = [[], []]  # per fold: the held-out pieces
+    fit_slices = [[], []]  # per fold: each experiment's fitted piece
+    for i, tr in enumerate(trajs):
+        n = tr.n_samples
+        m = int(round(holdout * n))
+        dt = float(np.median(np.diff(np.asarray(tr.t))))
+        if m * dt < observe + horizon + dt:
+            raise ValueError(
+                f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} for windows "
+                f"of `observe` + `horizon` = {observe + horizon:.3g} s; use a shorter `horizon`."
+            )
+        # fold 0: fit on the start, score the end; fold 1: fit on the end, score the start.
+        for f, (fitted, held) in enumerate(((slice(0, n - m), slice(n - m, n)),
+                                            (slice(m, n), slice(0, m)))):
+            fit_slices[f].append(fitted)
+            test[f].append(Trajectory(tr.t[held], tr.q[held], tr.v[held], hold=hold))
+    windows = [cut_windows(test[f], horizon=horizon, observe=observe, step=spacing)
+               for f in range(2)]
+    fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
+    cands = [(mth, dict(o)) for mth, o in (DEFAULT_CANDIDATES if candidates is None
+                                           else candidates)
+             if not (mth in ("butter", "kalman") and o.get("cutoff", 0) >= 0.45 * fs)]
+    if not cands:
+        raise ValueError("no velocity candidate is usable at this sample rate; pass `candidates`.")
+    fit_options = dict(fit_options or {})
+    # The candidates' velocities are estimates: fit them as fit_energy fits its own (four-point
+    # quadrature, a row at every sample), not as given velocities, whose automatic row spacing
+    # is 10 ms. Scored with rows 10 ms apart the choice drifts to noisier settings (on 2048
+    # counts/rev, 1 kHz, one of 20 encoder offsets chose Savitzky-Golay 10 ms, and the final
+    # fit, with a row at every sample, ended at 0.5 % instead of 0.1 %).
+    if fit_options.get("quadrature") is None:
+        fit_options["quadrature"] = default_quadrature(estimated=True)
+    if fit_options.get("stride", "auto") == "auto":
+        fit_options["stride"] = auto_stride(trajs[0], estimated=True)
+    n_win = sum(w.t.shape[0] for w in windows)
+    thetas = np.full((len(cands), 2, 6), np.nan)
+    mse = np.full((len(cands), n_win), np.inf)
+    for c, (mth, o) in enumerate(cands):
+        with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
+        per = []
+        for f in range(2):
+            parts = [Trajectory(tr.t[s_], tr.q[s_], tr.v[s_], tr.qd[s_], hold=hold)
+                     for tr, s_ in zip(with_v, fit_slices[f], strict=True)]
+            try:
+                with warnings.catch_warnings():  # the final fit warns, not these
+                    warnings.simplefilter("ignore", IllConditionedWarning)
+                    fit = fit_energy(parts, velocity=None, **fit_options)
+                thetas[c, f] = np.asarray(fit.theta)
+            except IdentifiabilityError:
+                break
+            err = kstep_errors(FurutaParams.from_vector(thetas[c, f]), windows[f],
+                               zoh=hold == "zoh")
+            with np.errstate(over="ignore", invalid="ignore"):  # a diverged prediction: inf
+                per.append(np.nan_to_num(np.mean(err**2, axis=(1, 2)), nan=np.inf))
+        else:
+            mse[c] = np.concatenate(per)
+    ok = np.all(np.isfinite(mse), axis=1)
+    pref = next((c for c, cand in enumerate(cands) if prefer is not None
+                 and cand == (prefer[0], dict(prefer[1]))), None)
+    if not ok.any():
+        if pref is None:
+            raise IdentifiabilityError(
+                "no velocity candidate gave a usable energy fit on the held-out split (the "
+                "data may be too weak to identify the rig); pass `prefer` to fall back.")
+        return VelocityChoice(
+            method=cands[pref][0], options=cands[pref][1], scores=tuple({"method": mth, "options": o, "score": np.inf, "excess": np.inf,
+                   "admissible": False, "theta": th.mean(0)}
+                  for (mth, o), th in zip(cands, thetas, strict=True)),
+            reason="kept the preferred setting: no candidate's held-out prediction was usable "
+            "(the fits on part of the data failed or their predictions diverged)",
+            horizon=horizon, n_windows=n_win)
+    score = np.sqrt(np.mean(mse, axis=1))
+    best = int(np.argmin(score))
+    # Paired comparison with the best over blocks of consecutive windows about `horizon` long
+    # (windows `spacing` apart overlap, so single windows are not independent).
+    g = max(int(round(horizon / spacing)), 1)
+    blocks = []
+    for w, f0 in ((windows[0], 0), (windows[1], windows[0].t.shape[0])):
+        k = w.t.shape[0] // g * g
+        blocks.append(mse[:, f0:f0 + k].reshape(len(cands), -1, g).mean(-1) if k else
+                      mse[:, f0:f0 + w.t.shape[0]].mean(-1, keepdims=True))
+    blocks = np.concatenate(blocks, axis=1)
+    # On the log of the block errors: ratios are far more even across blocks than differences
+    # (one badly predicted swing would otherwise drown a consistent 8-fold excess in its noise).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        diff = np.log(blocks) - np.log(blocks[best])[None]
+        se = diff.std(axis=1, ddof=1) / np.sqrt(diff.shape[1]) if diff.shape[1] > 1 else \
+            np.full(len(cands), np.inf)
+        excess = np.where(diff.mean(1) == 0, 0.0, diff.mean(1) / se)
+    excess = np.where(ok, excess, np.inf)
+    admissible = excess < 2.0
+    if pref is not None and admissible[pref]:
+        chosen = pref
+        reason = (f"kept the preferred {cands[pref][0]} {cands[pref][1]}: its held-out error is "
+                  f"within two standard errors of the best ({excess[pref]:.1f} SE)")
+    else:
+        chosen = best
+        reason = "the best held-out prediction"
+        if pref is not None:
+            reason += (f"; the preferred {cands[pref][0]} {cands[pref][1]} is "
+                       f"{excess[pref]:.1f} standard errors worse")
+    scores = tuple({"method": mth, "options": o, "score": float(sc), "excess": float(ex),
+                    "admissible": bool(ad), "theta": th.mean(0)}
+                   for (mth, o), sc, ex, ad, th in zip(cands, score, excess, admissible, thetas,
+                                                       strict=True))
+    return VelocityChoice(method=cands[chosen][0], options=cands[chosen][1], scores=scores,
+                          reason=reason, horizon=horizon, n_windows=n_win)

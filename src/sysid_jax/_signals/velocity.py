@@ -1,0 +1,259 @@
+"""Velocity estimation from measured angles.
+
+Estimators (NumPy/SciPy; they run before the jitted fits). All take the true sample times:
+
+- `"savgol"`: Savitzky-Golay differentiation (local polynomial least squares, zero phase).
+  On a uniform grid this is `scipy.signal.savgol_filter(deriv=1)`; on jittered time stamps the
+  same local fit is done on the actual times (no resampling). The window is a number of samples
+  (`window` seconds at the mean rate).
+- `"butter"`: central differences, then a Butterworth low-pass applied forwards and backwards
+  (`scipy.signal.sosfiltfilt`, zero phase). A recursive filter assumes equal spacing, so on
+  jittered stamps the angles are first *resampled*: linearly interpolated onto a uniform grid at
+  the median sample interval, filtered there, and the velocity is interpolated back (linearly) to
+  the original times. Nothing else changes the time base.
+- `"kalman"`: the Rauch-Tung-Striebel smoother of a constant-acceleration model (state angle,
+  velocity, acceleration; white jerk of spectral density `S`), with measurement noise
+  R = step^2 / 12 (uniform quantisation of an encoder with angle step `step`). Each interval is
+  discretised with its own length, so jitter and gaps are exact. The smoother's mean is computed
+  as the equivalent banded least-squares problem (the MAP estimate of the same Gauss-Markov
+  model, identical to a forward Kalman filter plus RTS pass with a diffuse prior), which SciPy
+  solves in O(n). Its steady-state (Wiener) response is H(f) = 1 / (1 + (f / f_c)^6), zero
+  phase, half amplitude at f_c, with (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly,
+  or `jerk` sets S and the quantisation step then decides the smoothing.
+- `"diff"`: central differences (`numpy.gradient` on the true times), unsmoothed.
+
+`sysid_jax.choose_velocity` (in `_judge`, above the estimators it calls) picks an estimator and
+its setting by how well the identified model predicts held-out data, never by smoothness.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import linalg, signal
+
+from .._model.trajectory import Trajectory
+
+METHODS = ("savgol", "butter", "kalman", "diff")
+
+
+@dataclass(frozen=True)
+class VelocitySetting:
+    """A velocity estimator and its options, as both fits take it (`velocity=`).
+
+    `sysid_jax.choose_velocity` returns one (a `VelocityChoice`, which also says why).
+    """
+
+    method: str = "savgol"
+    options: Mapping = field(default_factory=lambda: {"window": 0.02})
+    reason: str = ""  # why it was chosen, where it was
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"velocity `method` must be one of {METHODS}, got {self.method!r}.")
+
+    def describe(self) -> str:
+        text = f"{self.method} {dict(self.options)}" if self.options else self.method
+        return f"{text} (auto: {self.reason})" if self.reason else text
+
+
+# Both fits' estimator when none is named: Savitzky-Golay over 20 ms. (`choose_velocity` keeps
+# it unless the held-out data show another to predict significantly better.)
+DEFAULT_VELOCITY = VelocitySetting("savgol", {"window": 0.02})
+
+
+def as_setting(velocity: str | VelocitySetting, options: Mapping | None = None
+               ) -> VelocitySetting:
+    """`velocity=` as both fits take it: a method name (with `options`) or a setting."""
+    if isinstance(velocity, VelocitySetting):
+        if options:
+            raise ValueError("pass `velocity_options` only with a method name, not with a "
+                             "`VelocitySetting`, which carries its own options.")
+        return velocity
+    if velocity == "auto":
+        raise ValueError(
+            "`velocity='auto'` is a model selection: call `sysid_jax.choose_velocity(data)` and "
+            "pass its result as `velocity=`.")
+    if not isinstance(velocity, str):
+        raise TypeError(f"`velocity` must be a method name {METHODS} or a VelocitySetting, got "
+                        f"{type(velocity).__name__}.")
+    if velocity == DEFAULT_VELOCITY.method and options is None:
+        return DEFAULT_VELOCITY
+    return VelocitySetting(velocity, dict(options or {}))
+
+
+def _uniform(t: np.ndarray, rtol: float = 1e-6) -> bool:
+    dt = np.diff(t)
+    return bool(np.all(np.abs(dt - dt.mean()) <= rtol * dt.mean()))
+
+
+def savgol_derivative(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3,
+                      deriv: int = 1) -> np.ndarray:
+    """`deriv`-th derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
+    n = t.shape[0]
+    dt = float(np.mean(np.diff(t)))
+    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
+    win = 2 * half + 1
+    if win > n:
+        raise ValueError(
+            f"the Savitzky-Golay window ({win} samples) is longer than the data ({n} samples); "
+            "use a shorter `window`."
+        )
+    if _uniform(t):
+        return signal.savgol_filter(x, win, order, deriv=deriv, delta=dt, axis=0, mode="interp")
+    # Non-uniform: fit each centred window on the true time offsets.
+    centres = np.clip(np.arange(n), half, n - 1 - half)
+    idx = centres[:, None] + np.arange(-half, half + 1)[None, :]
+    tau = (t[idx] - t[np.arange(n)][:, None]) / dt  # scaled for conditioning
+    V = tau[..., None] ** np.arange(order + 1)  # (n, win, order+1)
+    pinv = np.linalg.pinv(V)  # (n, order+1, win)
+    xw = x[idx]  # (n, win, ...)
+    coef = np.einsum("nw,nw...->n...", pinv[:, deriv, :], xw)
+    return coef * math.factorial(deriv) / dt**deriv
+
+
+def savgol_velocity(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3) -> np.ndarray:
+    """First derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
+    return savgol_derivative(t, x, window_s, order, deriv=1)
+
+
+def butter_velocity(t: np.ndarray, x: np.ndarray, cutoff: float, order: int = 2) -> np.ndarray:
+    """Central differences and zero-phase Butterworth smoothing (resampled if `t` jitters)."""
+    uniform = _uniform(t)
+    dt = float(np.mean(np.diff(t))) if uniform else float(np.median(np.diff(t)))
+    fs = 1.0 / dt
+    if not 0 < cutoff < fs / 2:
+        raise ValueError(f"`cutoff` must be between 0 and the Nyquist rate {fs / 2:.4g} Hz, "
+                         f"got {cutoff}.")
+    sos = signal.butter(order, cutoff, fs=fs, output="sos")
+    if uniform:
+        return signal.sosfiltfilt(sos, np.gradient(x, t, axis=0), axis=0)
+    grid = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt)) + 1)
+    x2 = x.reshape(t.shape[0], -1)
+    xg = np.stack([np.interp(grid, t, c) for c in x2.T], axis=1)
+    vg = signal.sosfiltfilt(sos, np.gradient(xg, dt, axis=0), axis=0)
+    # Beyond the last grid point (less than one interval) hold the last value.
+    return np.stack([np.interp(t, grid, c) for c in vg.T], axis=1).reshape(x.shape)
+
+
+def quantisation_step(x: np.ndarray) -> float:
+    """The smallest non-zero change between consecutive samples: the encoder step of `x`."""
+    d = np.abs(np.diff(np.asarray(x, dtype=float), axis=0)).ravel()
+    tiny = 1e-12 * max(float(np.max(np.abs(x))), 1.0)
+    d = d[d > tiny]
+    return float(d.min()) if d.size else 0.0
+
+
+def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff: float | None = None,
+                  jerk: float | None = None, step: float | None = None) -> np.ndarray:
+    """Smoothed (angle, velocity, acceleration) of `x` by the constant-acceleration RTS smoother.
+
+    **Arguments:**
+
+    - `t`: sample times [s], strictly increasing (any spacing).
+    - `x`: samples, shape (time,) or (time, k); channels are smoothed independently.
+    - `cutoff`: where the smoother halves the amplitude (-6 dB) [Hz]; or give `jerk`.
+    - `jerk`: spectral density S of the white jerk [units^2 / s^5].
+    - `step`: quantisation step [units] for R = step^2 / 12; default `quantisation_step(x)`.
+
+    **Returns:** an array of shape (time, 3) or (time, k, 3): angle, velocity, acceleration.
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    n = t.shape[0]
+    if n < 3:
+        raise ValueError(f"the Kalman smoother needs at least 3 samples, got {n}.")
+    dt_m = float(np.median(np.diff(t)))
+    if (cutoff is None) == (jerk is None):
+        raise ValueError("give exactly one of `cutoff` [Hz] and `jerk` [units^2/s^5].")
+    if cutoff is None:
+        step = quantisation_step(x) if step is None else step
+        if not (jerk > 0 and step > 0):
+            raise ValueError(f"`jerk` and the quantisation `step` must be positive, got {jerk} "
+                             f"and {step}; pass `step=` for data that is not quantised.")
+        cutoff = (jerk / (step**2 / 12 * dt_m)) ** (1 / 6) / (2 * math.pi)
+    if not cutoff > 0:
+        raise ValueError(f"`cutoff` must be positive, got {cutoff}.")
+    # Work in time units of the median interval with R = 1: only S / (R dt) shapes the mean.
+    s_tau = (2 * math.pi * cutoff * dt_m) ** 6
+    d = np.diff(t) / dt_m  # (n-1,)
+    F = np.zeros((n - 1, 3, 3))
+    F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
+    F[:, 0, 1] = F[:, 1, 2] = d
+    F[:, 0, 2] = d**2 / 2
+    # Inverse of the white-jerk process covariance S [[d^5/20, d^4/8, d^3/6], ..., [.., d]].
+    Qi = np.stack([
+        np.stack([720 / d**5, -360 / d**4, 60 / d**3], -1),
+        np.stack([-360 / d**4, 192 / d**3, -36 / d**2], -1),
+        np.stack([60 / d**3, -36 / d**2, 9 / d], -1),
+    ], -2) / s_tau
+    QiF = Qi @ F
+    D = np.zeros((n, 3, 3))
+    D[:-1] += np.swapaxes(F, 1, 2) @ QiF
+    D[1:] += Qi
+    D[:, 0, 0] += 1.0  # measurement H = [1, 0, 0], R = 1
+    off = -np.swapaxes(QiF, 1, 2)  # block (k, k+1) of the normal matrix
+    u = 5
+    ab = np.zeros((u + 1, 3 * n))
+    for a in range(3):
+        for b in range(3):
+            if a <= b:
+                ab[u + a - b, 3 * np.arange(n) + b] = D[:, a, b]
+            ab[u + a - b - 3, 3 * np.arange(1, n) + b] = off[:, a, b]
+    x2 = x.reshape(n, -1)
+    rhs = np.zeros((3 * n, x2.shape[1]))
+    rhs[0::3] = x2
+    sol = linalg.solveh_banded(ab, rhs, lower=False, check_finite=False).reshape(n, 3, -1)
+    sol = np.moveaxis(sol, 1, -1) / np.array([1.0, dt_m, dt_m**2])
+    return sol.reshape(*x.shape, 3)
+
+
+def velocity(t, x, method: str = "savgol", **options) -> np.ndarray:
+    """Velocity of the sampled signal `x` at times `t` with the named estimator.
+
+    Options: savgol `window` [s] (0.02) and `order` (3); butter `cutoff` [Hz] (20) and `order`
+    (2); kalman `cutoff` [Hz] (30) or `jerk` [rad^2/s^5], and `step` [rad] (estimated).
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if t.ndim != 1 or t.shape[0] != x.shape[0] or not np.all(np.diff(t) > 0):
+        raise ValueError("velocity estimation needs strictly increasing 1-D times `t` with one "
+                         f"per sample of `x`; got t of shape {t.shape}, x of shape {x.shape}.")
+    if method == "savgol":
+        return savgol_velocity(t, x, options.get("window", 0.02), options.get("order", 3))
+    if method == "butter":
+        return butter_velocity(t, x, options.get("cutoff", 20.0), options.get("order", 2))
+    if method == "kalman":
+        cutoff = options.get("cutoff", None if "jerk" in options else 30.0)
+        return kalman_smooth(t, x, cutoff, options.get("jerk"), options.get("step"))[..., 1]
+    if method == "diff":
+        return np.gradient(x, t, axis=0)
+    raise ValueError(f"velocity `method` must be one of {METHODS}, got {method!r}.")
+
+
+def estimate_velocities(traj: Trajectory, method: str | VelocitySetting = "savgol", **options
+                        ) -> Trajectory:
+    """A copy of `traj` with `qd` estimated from `q` (batched and padded trajectories too).
+
+    `method`: a name (options: see `velocity`) or a `VelocitySetting`.
+    """
+    if isinstance(method, VelocitySetting):
+        method, options = method.method, {**method.options, **options}
+    t = np.asarray(traj.t)
+    q = np.asarray(traj.q)
+    mask = None if traj.mask is None else np.asarray(traj.mask)
+    if t.ndim == 1:
+        qd = velocity(t, q, method, **options)
+    else:
+        flat_t = t.reshape(-1, t.shape[-1])
+        flat_q = q.reshape(-1, *q.shape[-2:])
+        flat_m = None if mask is None else mask.reshape(-1, t.shape[-1])
+        out = np.zeros_like(flat_q)
+        for b in range(flat_t.shape[0]):
+            n = flat_t.shape[1] if flat_m is None else int(flat_m[b].sum())
+            out[b, :n] = velocity(flat_t[b, :n], flat_q[b, :n], method, **options)
+        qd = out.reshape(q.shape)
+    return traj.with_velocities(qd)
