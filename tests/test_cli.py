@@ -152,7 +152,7 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
                     "--json", str(out))
     assert rc == 0
     record = json.loads(out.read_text())
-    assert record["diagnostics"]["velocity"] == "savgol"
+    assert record["diagnostics"]["velocity"] == "savgol {'window': 0.02}"
     assert record["diagnostics"]["rows"] == "windowed"
     true = np.asarray(sj.qube_servo2().to_vector())
     # 3 s of 2048-count angles, windowed rows: quantisation noise limits this (measured 0.9 %).

@@ -331,7 +331,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .._model.model import PARAM_NAMES, qube_servo2
     from .._model.trajectory import Trajectory
     from .._simulate.simulate import simulate
-    from . import _excitation
+    from .._data import excitation as _excitation
 
     true = qube_servo2()
     t = np.arange(10_001) / 1000.0
@@ -431,7 +431,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .._data.files import write_trajectory
     from .._model.trajectory import Convention, Trajectory
     from .._simulate.simulate import simulate
-    from . import _excitation
+    from .._data import excitation as _excitation
 
     if not (args.seconds > 0 and args.rate > 0):
         raise CliError(f"--seconds and --rate must be positive, got {args.seconds} and "
