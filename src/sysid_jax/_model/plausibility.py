@@ -1,0 +1,142 @@
+"""Is an identified parameter set physically possible? The gate every fit passes.
+
+In the lab convention (q2 = 0 upright, positive v accelerates q1 positively) a real Furuta
+pendulum has positive inertias, a positive coupling m_p L_r l_c / k, a positive gravity moment
+m_p l_c / k, non-negative damping, and a mass matrix that is positive definite at every angle
+it visits. A fit that breaks one of these has not found the rig's physics: most often the data's
+convention is not what it was said to be, and each mistake leaves its own pattern of signs,
+because the energy regressor's columns only change sign under a flip:
+
+- arm sign flipped: every parameter but the coupling changes sign (negative inertias);
+- pendulum sign flipped: the coupling alone changes sign;
+- pendulum zero wrong (up for down): the coupling and the gravity moment change sign;
+- arm and pendulum columns swapped: negative arm damping and coupling, among others.
+
+Otherwise an unmodelled effect (Coulomb friction, an input delay) or too low a sample rate can
+push a small damping below zero. No JAX here: the check runs on NumPy values after a fit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from jaxtyping import Float
+
+PARAMS = ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
+          "pendulum_damping")
+
+
+@dataclass(frozen=True)
+class Violation:
+    """One broken physical law: which `quantity`, its `value` and what it means."""
+
+    quantity: str
+    value: float
+    meaning: str
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """The result of `check_physical`: `violations` (empty when the parameters are physical)
+    and `causes`, the likely reasons for what was seen, most likely first."""
+
+    violations: tuple[Violation, ...]
+    causes: tuple[str, ...]
+
+    @property
+    def physical(self) -> bool:
+        return not self.violations
+
+    def describe(self) -> str:
+        """One line per violation, then the likely causes."""
+        lines = [f"{v.quantity} = {v.value:.4g}: {v.meaning}" for v in self.violations]
+        return "; ".join(lines) + (". Likely: " + "; ".join(self.causes) + "." if self.causes
+                                   else "")
+
+
+def convention_flips(theta: Float[np.ndarray, "6"]) -> dict[str, bool]:
+    """Which convention flips explain the signs of an energy fit's `theta` (see the module).
+
+    Returns `{"arm_sign": ..., "pendulum_zero": ..., "pendulum_sign": ...}`, True where that
+    part of the data's convention is the opposite of what the fit assumed. Only meaningful
+    when the fit is otherwise good (the signs, not the sizes, are read).
+    """
+    theta = np.asarray(theta, dtype=float)
+    arm = theta[0] < 0 and theta[1] < 0
+    t = -theta if arm else theta.copy()
+    if arm:
+        t[2] = theta[2]  # the coupling keeps its sign under an arm flip
+    zero = t[3] < 0
+    pend = (t[2] < 0) != zero  # a wrong zero flips the coupling too
+    return {"arm_sign": bool(arm), "pendulum_zero": bool(zero), "pendulum_sign": bool(pend)}
+
+
+def check_physical(
+    theta: Float[np.ndarray, "6"],
+    std: Float[np.ndarray, "6"] | None = None,
+    q2: Float[np.ndarray, " time"] | None = None,
+    *,
+    tolerance: float = 2.0,
+) -> Plausibility:
+    """Check the six parameters (lab convention) against the laws a real rig obeys.
+
+    **Arguments:**
+
+    - `theta`: the six base parameters (`PARAM_NAMES` order).
+    - `std`: their standard errors, if known. A damping below zero by less than `tolerance`
+      standard errors is consistent with zero damping and passes; the other laws have no
+      tolerance (a negative inertia is never noise).
+    - `q2`: the pendulum angles the data visited (lab convention); the mass matrix must be
+      positive definite at each. Default: at every angle (the strictest case, cos^2 q2 = 1).
+
+    **Returns:** a `Plausibility`.
+    """
+    theta = np.asarray(theta, dtype=float).reshape(6)
+    sd = np.zeros(6) if std is None else np.nan_to_num(np.asarray(std, dtype=float).reshape(6))
+    v = []
+    for i, what in ((0, "an inertia must be positive"), (1, "an inertia must be positive"),
+                    (2, "the coupling m_p L_r l_c / k is positive in the lab convention"),
+                    (3, "the gravity moment m_p l_c / k is positive in the lab convention "
+                        "(q2 = 0 upright)")):
+        if not theta[i] > 0:
+            v.append(Violation(PARAMS[i], float(theta[i]), what))
+    for i in (4, 5):
+        if not theta[i] >= -tolerance * sd[i]:
+            v.append(Violation(PARAMS[i], float(theta[i]),
+                               "damping takes energy out; a negative one puts it in"
+                               + (f" ({-theta[i] / sd[i]:.1f} standard errors below zero)"
+                                  if sd[i] > 0 else "")))
+    if theta[0] > 0 and theta[1] > 0:
+        c2 = 1.0 if q2 is None else float(np.max(np.cos(np.asarray(q2, dtype=float)) ** 2))
+        s2 = 0.0 if q2 is None else float(np.min(np.sin(np.asarray(q2, dtype=float)) ** 2))
+        det = (theta[0] + theta[1] * s2) * theta[1] - theta[2] ** 2 * c2
+        if not det > 0:
+            v.append(Violation("mass matrix", float(det),
+                               "the kinetic energy must be positive for every motion "
+                               "(det M > 0 at the visited angles)"))
+    return Plausibility(tuple(v), _causes(theta, v) if v else ())
+
+
+def _causes(theta: np.ndarray, violations: Sequence[Violation]) -> tuple[str, ...]:
+    bad = {x.quantity for x in violations}
+    flips = convention_flips(theta)
+    causes = []
+    if flips["arm_sign"]:
+        causes.append("the arm's sign is flipped (positive v must turn q1 positively): "
+                      "`--arm-sign -1`, or the input's sign")
+    if flips["pendulum_zero"]:
+        causes.append("the pendulum's zero is the other one (hanging for upright): "
+                      "try the other `--pendulum-zero`")
+    if flips["pendulum_sign"]:
+        causes.append("the pendulum's sign is flipped: `--pendulum-sign -1`")
+    if {"arm_damping", "coupling"} <= bad:
+        causes.append("the arm and pendulum columns may be swapped: check `--columns`")
+    if bad & {"arm_damping", "pendulum_damping"}:
+        causes.append("an unmodelled effect (Coulomb friction, an input delay) the damping "
+                      "absorbs: `sysid-jax diagnose FILE`, or `fit --method shooting "
+                      "--estimate-delay --effects coulomb_arm`")
+        causes.append("too low a sample rate, or too much velocity smoothing, for the energy "
+                      "method: try `--method shooting`")
+    return tuple(causes)
