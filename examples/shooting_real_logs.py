@@ -70,7 +70,7 @@ def with_effect() -> dict:
         val = sj.validate(fit, held)
         out[label] = {"converged": fit.converged, "params": fit.params.as_dict(),
                       "effects": fit.model.effect_values(),
-                      "fit_prediction_percent": val.summary()["fit_prediction_percent"]}
+                      "fit_prediction_percent": val.to_json()["fit_prediction_percent"]}
         pct = out[label]["fit_prediction_percent"]
         print(f"{label:18s} held-out 0.2 s-ahead fit %: arm {pct['arm']:.2f}, "
               f"pendulum {pct['pendulum']:.2f}  {fit.model.effect_values() or ''}")

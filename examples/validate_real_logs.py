@@ -51,7 +51,7 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     for name, model in (("energy", energy), ("shooting", shooting)):
         val = validate(model, held_out)
         vals[name] = val
-        report[f"validation_{name}"] = val.summary()
+        report[f"validation_{name}"] = val.to_json()
         validation_figure(val, out_dir / f"validation_{name}.png",
                           title=f"{name} fit on {', '.join(FIT_LOGS)}; held out: {HELD_OUT}")
     (out_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")

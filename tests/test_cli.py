@@ -73,11 +73,18 @@ def test_cli_module_imports_only_the_standard_library():
     assert res.stdout.strip() == "[]"
 
 
-def test_velocity_choices_match_the_estimators():
-    from sysid_jax import cli
-    from sysid_jax._signals import velocity as _signals
+def test_every_cli_module_is_short():
+    # One module per command, each parsing, calling the library and printing: none grows
+    # past 250 lines (the domain work belongs in the library).
+    modules = sorted((SRC / "cli").glob("*.py"))
+    assert {"__init__.py", "common.py", "demo.py", "fit.py"} <= {p.name for p in modules}
+    long = {p.name: n for p in modules if (n := len(p.read_text().splitlines())) > 250}
+    assert not long, long
 
-    assert set(cli.VELOCITY_METHODS) == set(_signals.METHODS)
+
+def _theta(record: dict) -> np.ndarray:
+    """The six parameters of a fit's JSON (a row per file for independent fits)."""
+    return np.array([record["params"][n] for n in sj.PARAM_NAMES]).T
 
 
 # --------------------------------------------------------------------------------------- demo
@@ -95,8 +102,8 @@ def test_demo_end_to_end(tmp_path):
     out = tmp_path / "sysid_demo"
     assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     record = json.loads((out / "demo_fit.json").read_text())
-    assert record["method"] == "energy" and len(record["theta"]) == 6
-    assert np.max(np.abs(record["diagnostics"]["relative_error"])) < 2e-3
+    assert record["method"] == "energy" and record["names"] == list(sj.PARAM_NAMES)
+    assert np.max(np.abs(record["relative_error"])) < 2e-3
     assert f"wrote {Path('sysid_demo') / 'demo.png'}" in res.stdout
 
 
@@ -114,13 +121,16 @@ def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     assert "gravity_moment" in stdout and f"wrote {out}" in stdout
     record = json.loads(out.read_text())
     assert record["names"] == list(sj.PARAM_NAMES) and record["files"] == [str(path)]
-    assert record["diagnostics"]["velocity"] == "from file"
+    assert record["velocity"] == "from file" and record["converged"] is True
     assert record["delay"] == 0.0 and record["effects"] == {}  # the energy fit has neither
+    assert set(record["std"]) == set(sj.PARAM_NAMES) and record["details"]["std"] == "ols"
+    # The file reads back as the model it holds.
+    assert np.array_equal(np.asarray(sj.read_fit(out).params.to_vector()), _theta(record))
     true = np.array(sj.qube_servo2().to_vector())
     true[3] = 0.35
     # Exact velocities (solver rtol 1e-10, 17-digit CSV) and the exact interval rule: the fit
     # is limited by the solver, so 1e-5 is a loose bound (measured 5e-8).
-    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
+    assert np.max(np.abs(_theta(record) / true - 1)) < 1e-5
 
 
 def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
@@ -133,14 +143,14 @@ def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     record = json.loads(joint.read_text())
     assert record["files"] == [str(a), str(b)]
     # stride "auto": a row every 10 ms, i.e. every 10th sample at 1 kHz
-    assert record["diagnostics"]["stride"] == 10
-    assert record["diagnostics"]["n_rows"] == 2 * (int(SECONDS) * 1000 // 10 + 1)
+    assert record["details"]["stride"] == 10
+    assert record["details"]["n_rows"] == 2 * (int(SECONDS) * 1000 // 10 + 1)
     # Exact velocities as in the round trip above (measured 3e-8).
-    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
+    assert np.max(np.abs(_theta(record) / true - 1)) < 1e-5
     indep = tmp_path / "indep.json"
     rc, stdout, _ = _fit(capsys, str(a), str(b), "--independent", "--json", str(indep))
     assert rc == 0 and "swing.npz" in stdout and "multisine.npz" in stdout
-    theta = np.asarray(json.loads(indep.read_text())["theta"])
+    theta = _theta(json.loads(indep.read_text()))
     assert theta.shape == (2, 6)
     assert np.max(np.abs(theta / true - 1)) < 1e-5
 
@@ -152,11 +162,31 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
                     "--json", str(out))
     assert rc == 0
     record = json.loads(out.read_text())
-    assert record["diagnostics"]["velocity"] == "savgol"
-    assert record["diagnostics"]["rows"] == "windowed"
+    assert record["velocity"].startswith("savgol")
+    assert record["details"]["rows"] == "windowed"
     true = np.asarray(sj.qube_servo2().to_vector())
     # 3 s of 2048-count angles, windowed rows: quantisation noise limits this (measured 0.9 %).
-    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.05
+    assert np.max(np.abs(_theta(record) / true - 1)) < 0.05
+
+
+def test_fit_without_velocities_chooses_them(tmp_path, capsys, monkeypatch):
+    # No --velocity and a file of angles only: the command line asks choose_velocity (the
+    # fit itself takes no "auto"), passes its choice on and says what it chose and why.
+    path = _simulate(tmp_path / "enc.csv", "--counts-per-rev", "2048", "--no-velocities")
+    seen = []
+    real = sj.choose_velocity
+
+    def spy(trajectories, **kwargs):
+        seen.append(kwargs)
+        return real(trajectories, **kwargs)
+
+    monkeypatch.setattr("sysid_jax._judge.velocity_choice.choose_velocity", spy)
+    out = tmp_path / "fit.json"
+    rc, stdout, err = _fit(capsys, str(path), "--json", str(out))
+    assert rc == 0, err
+    assert seen == [{"fit_options": {"rows": "cumulative"}}]
+    assert "velocities " in stdout and "(auto: " in stdout
+    assert "(auto: " in json.loads(out.read_text())["velocity"]
 
 
 def test_fit_bootstrap_reports_an_honest_std(tmp_path, capsys):
@@ -167,8 +197,7 @@ def test_fit_bootstrap_reports_an_honest_std(tmp_path, capsys):
     rc, stdout, _ = _fit(capsys, str(path), "--velocity", "savgol", "--bootstrap", "4",
                          "--json", str(out))
     assert rc == 0 and "std (bootstrap)" in stdout
-    diag = json.loads(out.read_text())["diagnostics"]
-    boot = diag["bootstrap"]
+    boot = json.loads(out.read_text())["bootstrap"]
     assert boot["replicates"] == 4 and len(boot["std"]) == len(boot["bias"]) == 6
     assert np.all(np.array(boot["std"]) > 0) and np.all(np.isfinite(boot["bias"]))
     true = np.asarray(sj.qube_servo2().to_vector())
@@ -231,14 +260,6 @@ def test_bad_columns_is_a_usage_error(capsys):
     assert exc.value.code == 2 and "ROLE=COLUMN" in capsys.readouterr().err
 
 
-def test_shooting_unavailable_is_a_clear_error(tmp_path, capsys, monkeypatch):
-    path = _simulate(tmp_path / "data.csv")  # the file is read first: it must be valid
-    monkeypatch.setitem(sys.modules, "sysid_jax._estimate.shooting", None)  # import now fails
-    rc, _, err = _fit(capsys, str(path), "--method", "shooting", "--json",
-                      str(tmp_path / "fit.json"))
-    assert rc == 2 and "not available" in err and not (tmp_path / "fit.json").exists()
-
-
 @pytest.mark.slow
 def test_shooting_through_the_cli(tmp_path, capsys):
     pytest.importorskip("sysid_jax._estimate.shooting")
@@ -248,9 +269,9 @@ def test_shooting_through_the_cli(tmp_path, capsys):
     assert rc == 0, err
     assert "shooting fit of 1 file(s)" in stdout
     record = json.loads(out.read_text())
-    assert record["method"] == "shooting" and record["diagnostics"]["converged"]
+    assert record["method"] == "shooting" and record["converged"]
     assert record["delay"] == 0.0 and record["effects"] == {}  # neither estimated
     true = np.asarray(sj.qube_servo2().to_vector())
     # Shooting on 2048-count angles over 3 s: measured worst error about 4e-4 (pendulum
     # damping); 1 % only guards the dispatch, the estimator's own tests check its accuracy.
-    assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.01
+    assert np.max(np.abs(_theta(record) / true - 1)) < 0.01

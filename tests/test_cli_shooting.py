@@ -15,11 +15,12 @@ import warnings
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sysid_jax import cli
 from sysid_jax._data.files import write_trajectory
+from sysid_jax._estimate.shooting import ShootingFit
 from sysid_jax._model.effects import EFFECTS, with_values
 from sysid_jax._model.model import PARAM_NAMES, FurutaParams, Model, qube_servo2
 from sysid_jax._model.trajectory import Trajectory
@@ -35,20 +36,21 @@ def _model(theta=None, delay=DELAY, friction=FRICTION) -> Model:
     return Model(params, delay, (effect,))
 
 
-class _Fit:
-    """Stands in for `ShootingFit`: the attributes the command line reads."""
-
-    def __init__(self, model: Model):
-        self.model, self.params, self.delay = model, model.params, model.delay
-
-    def diagnostics(self) -> dict:
-        return {"converged": True, "residual_rms": 1e-3, "delay": float(self.delay),
-                "estimated": [*PARAM_NAMES, "input_delay", "friction_arm"],
-                "std": {"input_delay": 1e-4, "friction_arm": 1e-3}}
+def _Fit(model: Model) -> ShootingFit:
+    """A `ShootingFit` as the solver would return it for `model` (std 1e-4 s of the delay and
+    1e-3 of the friction, the six parameters' 1e-6)."""
+    names = (*PARAM_NAMES, "input_delay", "friction_arm")
+    return ShootingFit(
+        model=model, covariance=np.diag([1e-12] * 6 + [1e-8, 1e-6]),
+        covariance_hac=np.diag([1e-12] * 6 + [1e-8, 1e-6]), segment_states=jnp.zeros((1, 4)),
+        cost=jnp.asarray(1e-6), residual_rms=jnp.asarray(1e-3), continuity_rms=jnp.asarray(0.0),
+        n_steps=3, result=0, message="converged", estimated=names, weak=(),
+        segment_samples=32, names=names)
 
 
 class _Shooting:
-    """A stand-in `sysid_jax._estimate.shooting`: records each call, returns `result` or raises it."""
+    """A stand-in `sysid_jax._estimate.shooting`: records each call, returns `result` or
+    raises it."""
 
     class ConvergenceError(RuntimeError):
         pass
@@ -105,10 +107,6 @@ def _fails_cleanly(rc: int, err: str, tmp_path: Path, data: Path) -> str:
 # ------------------------------------------------------------------------------------ fit flags
 
 
-def test_effect_names_match_the_effects():
-    assert cli.EFFECT_NAMES == tuple(EFFECTS)
-
-
 def test_flags_pass_through_and_json_has_delay_and_effects(shooting, data, tmp_path, capsys):
     out = tmp_path / "fit.json"
     rc, stdout, err = _run(capsys, "fit", str(data), "--method", "shooting", "--estimate-delay",
@@ -119,7 +117,8 @@ def test_flags_pass_through_and_json_has_delay_and_effects(shooting, data, tmp_p
     record = json.loads(out.read_text())
     assert record["delay"] == pytest.approx(DELAY)
     assert record["effects"] == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
-    assert record["theta"] == pytest.approx(np.asarray(qube_servo2().to_vector()).tolist())
+    assert record["params"] == pytest.approx(qube_servo2().as_dict())
+    assert record["std"]["friction_arm"] == pytest.approx(1e-3) and record["converged"]
     # The table shows the delay in ms (and its std in ms) and the effect's parameter.
     assert any(line.split()[:3] == ["input_delay", "4.000000e+00", "1.0e-01"]
                for line in stdout.splitlines()), stdout
@@ -160,18 +159,6 @@ def test_shooting_flags_are_refused_with_the_energy_fit(shooting, data, tmp_path
     line = _fails_cleanly(rc, err, tmp_path, data)
     assert "need --method shooting" in line or "needs --method shooting" in line
     assert all(f in line for f in flags if f.startswith("--"))
-
-
-def test_energy_record_has_no_delay_and_no_effects():
-    class EnergyLike:  # an energy fit: no `.model`
-        params = qube_servo2()
-
-        def diagnostics(self):
-            return {"condition_number": 10.0}
-
-    record = cli._fit_record(EnergyLike(), "energy", [])
-    assert record["delay"] == 0.0 and record["effects"] == {}
-    json.dumps(record)  # JSON-ready
 
 
 # ------------------------------------------------------------------------------------ failures
@@ -246,10 +233,8 @@ def test_interrupted_fit(shooting, data, tmp_path, capsys):
 class _Validate:
     """A stand-in `sysid_jax._judge.validate`: records the model `validate` gets."""
 
-    def __init__(self, model_from_json=None):
+    def __init__(self):
         self.models: list = []
-        if model_from_json is not None:
-            self.model_from_json = model_from_json
 
     def validate(self, model, data, **kwargs):
         self.models.append((model, kwargs))
@@ -260,7 +245,7 @@ class _Validate:
                    "white": {"arm": True, "pendulum": False},
                    "independent_of_input": {"arm": True, "pendulum": True},
                    "n_samples": 301}
-        return types.SimpleNamespace(summary=lambda: summary, horizon=0.2, confidence=0.99,
+        return types.SimpleNamespace(to_json=lambda: summary, horizon=0.2, confidence=0.99,
                                      band=0.15)
 
 
@@ -272,27 +257,30 @@ def _install(monkeypatch, name: str, stub) -> None:
     monkeypatch.setitem(sys.modules, f"sysid_jax.{name}", module)
 
 
-def _fit_json(path: Path) -> Path:
+def _fit_json(path: Path, form: str = "params") -> Path:
+    theta = ({"params": qube_servo2().as_dict()} if form == "params"
+             else {"theta": np.asarray(qube_servo2().to_vector()).tolist()})
     path.write_text(json.dumps({
-        "theta": np.asarray(qube_servo2().to_vector()).tolist(), "delay": DELAY,
-        "effects": {"coulomb_arm": {"friction_arm": FRICTION}}, "method": "shooting"}))
+        **theta, "delay": DELAY, "effects": {"coulomb_arm": {"friction_arm": FRICTION}},
+        "method": "shooting"}))
     return path
 
 
-def test_validate_reads_the_whole_model(monkeypatch, data, tmp_path, capsys):
-    seen = []
-    stub = _Validate(model_from_json=lambda obj: seen.append(obj) or _model())
-    _install(monkeypatch, "_validate", stub)
-    params = _fit_json(tmp_path / "fit.json")
+@pytest.mark.parametrize("form", ["params", "theta"])
+def test_validate_reads_the_whole_model(monkeypatch, data, tmp_path, capsys, form):
+    # Both the fit JSON written now (`params` by name) and the older one (`theta` list).
+    stub = _Validate()
+    _install(monkeypatch, "_judge.validate", stub)
+    params = _fit_json(tmp_path / "fit.json", form)
     out = tmp_path / "val.json"
     rc, stdout, err = _run(capsys, "validate", str(data), "--params", str(params),
                            "--json", str(out))
     assert rc == 0, err
-    assert seen[0]["delay"] == DELAY and "effects" in seen[0]  # the document, as read
     ((model, kwargs),) = stub.models
     assert isinstance(model, Model) and float(model.delay) == pytest.approx(DELAY)
     assert "delay" not in kwargs  # the model's own delay is used
     assert model.effect_values() == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
+    assert np.allclose(model.params.to_vector(), qube_servo2().to_vector())
     record = json.loads(out.read_text())
     assert record["delay_s"] == pytest.approx(DELAY) and "coulomb_arm" in record["effects"]
     assert "input delay 4 ms, effects coulomb_arm" in stdout
@@ -300,8 +288,8 @@ def test_validate_reads_the_whole_model(monkeypatch, data, tmp_path, capsys):
 
 @pytest.mark.parametrize("spec", ["[1, 2, 3, 4, 5, 6]", '{"gravity_moment": 0.35}'])
 def test_validate_plain_params_give_a_nominal_model(monkeypatch, data, capsys, spec):
-    stub = _Validate()  # no model_from_json: it is not needed for these forms
-    _install(monkeypatch, "_validate", stub)
+    stub = _Validate()
+    _install(monkeypatch, "_judge.validate", stub)
     rc, _, err = _run(capsys, "validate", str(data), "--params", spec)
     assert rc == 0, err
     ((model, _),) = stub.models
@@ -310,24 +298,18 @@ def test_validate_plain_params_give_a_nominal_model(monkeypatch, data, capsys, s
 
 
 def test_validate_missing_params_file(monkeypatch, data, tmp_path, capsys):
-    _install(monkeypatch, "_validate", _Validate())
+    _install(monkeypatch, "_judge.validate", _Validate())
     rc, _, err = _run(capsys, "validate", str(data), "--params", str(tmp_path / "nope.json"))
     line = _fails_cleanly(rc, err, tmp_path, data)
     assert "nope.json" in line and "no such file" in line
 
 
-def test_validate_with_the_real_reader(monkeypatch, data, tmp_path, capsys):
-    real = pytest.importorskip("sysid_jax._judge.validate")
-    if not hasattr(real, "model_from_json"):
-        pytest.skip("sysid_jax._judge.validate.model_from_json is not written yet")
-    stub = _Validate(model_from_json=real.model_from_json)
-    _install(monkeypatch, "_validate", stub)
-    rc, _, err = _run(capsys, "validate", str(data), "--params",
-                      str(_fit_json(tmp_path / "fit.json")))
-    assert rc == 0, err
-    ((model, _),) = stub.models
-    assert float(model.delay) == pytest.approx(DELAY)
-    assert model.effect_values() == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
+def test_validate_params_file_without_parameters(monkeypatch, data, tmp_path, capsys):
+    _install(monkeypatch, "_judge.validate", _Validate())
+    bad = tmp_path / "fit.json"
+    bad.write_text(json.dumps({"params": {"arm_inertia": 1.0}, "method": "energy"}))
+    rc, _, err = _run(capsys, "validate", str(data), "--params", str(bad))
+    assert rc == 2 and "fit.json" in err and "missing key `params.pendulum_inertia`" in err
 
 
 class _Diagnose:
@@ -347,8 +329,7 @@ class _Diagnose:
 @pytest.mark.parametrize("with_params", [False, True])
 def test_diagnose_params_start_the_fits(monkeypatch, data, tmp_path, capsys, with_params):
     stub = _Diagnose()
-    _install(monkeypatch, "_diagnose", stub)
-    _install(monkeypatch, "_validate", _Validate(model_from_json=lambda obj: _model()))
+    _install(monkeypatch, "_judge.diagnose", stub)
     extra = ["--params", str(_fit_json(tmp_path / "fit.json"))] if with_params else []
     out = tmp_path / "diag.json"
     rc, _, err = _run(capsys, "diagnose", str(data), "--json", str(out), *extra)
@@ -368,7 +349,7 @@ def test_diagnose_params_start_the_fits(monkeypatch, data, tmp_path, capsys, wit
 ])
 def test_diagnose_failures_are_one_line(monkeypatch, data, tmp_path, capsys, failure, rc_want,
                                         words):
-    _install(monkeypatch, "_diagnose", _Diagnose(failure))
+    _install(monkeypatch, "_judge.diagnose", _Diagnose(failure))
     rc, _, err = _run(capsys, "diagnose", str(data), "--json", str(tmp_path / "diag.json"),
                       "--plot", str(tmp_path / "diag.png"))
     line = _fails_cleanly(rc, err, tmp_path, data)

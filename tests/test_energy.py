@@ -138,7 +138,7 @@ def test_auto_stride_spaces_rows_10_ms_apart():
     # fit_energy records what it used
     params, exact = reference_rig(seconds=2.0)
     fit = sj.fit_energy(exact)
-    assert fit.stride == 10 and fit.diagnostics()["stride"] == 10
+    assert fit.stride == 10 and fit.to_json()["details"]["stride"] == 10
     assert int(fit.solution.n_rows) == (exact.n_samples - 1) // 10 + 1
     assert sj.fit_energy(quantised(exact), velocity="savgol").stride == 1
 

@@ -108,7 +108,7 @@ def test_non_convergence_is_reported(short_rig):
     # It says why: where the fit is worst, and which quantity moved furthest.
     assert "Worst-fitting segments: experiment 0 at" in fit.message
     assert "furthest from its start is" in fit.message
-    assert fit.diagnostics()["converged"] is False
+    assert fit.to_json()["converged"] is False
     with pytest.raises(ConvergenceError, match="did not converge.*after 2 steps"):
         fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0)
 
@@ -124,7 +124,7 @@ def test_undetermined_direction_is_named():
         fit = fit_shooting(data, start=params, warmup=None, throw=False)
     assert len(fit.weak) >= 1
     assert np.all(np.isinf(np.asarray(fit.std)[:6]))
-    assert fit.diagnostics()["std"]["coupling"] is None  # JSON: null, not a number
+    assert fit.to_json()["std"]["coupling"] is None  # JSON: null, not a number
 
 
 @pytest.mark.parametrize(

@@ -7,14 +7,10 @@ import pytest
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig
-from sysid_jax._judge.validate import (
-    correlations,
-    fit_percent,
-    model_from_json,
-    validate,
-)
+from sysid_jax._judge.validate import correlations, fit_percent, validate
 from sysid_jax._model.effects import CoulombArm
 from sysid_jax._model.model import Model
+from sysid_jax._report.fit_json import model_from_json, read_fit, write_fit
 
 
 def test_fit_percent_matches_the_definition():
@@ -70,7 +66,7 @@ def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     bad = validate(sj.FurutaParams.from_vector(theta), data)
     assert np.all(bad.fit_prediction < good.fit_prediction - 1.0)
     assert not np.any(bad.independent)
-    s = bad.summary()
+    s = bad.to_json()
     assert set(s["fit_prediction_percent"]) == {"arm", "pendulum"}
     assert s["confidence"] == 0.99 and s["horizon_samples"] == 200
 
@@ -107,7 +103,7 @@ def test_model_from_json_forms():
     assert float(m.delay) == 0.0 and m.effects == ()
     m = model_from_json({"theta": theta, "diagnostics": {"delay": 0.002}})
     assert float(m.delay) == 0.002
-    with pytest.raises(ValueError, match="`theta` key"):
+    with pytest.raises(ValueError, match="missing key `params`"):
         model_from_json({"arm_inertia": 1.0})
     with pytest.raises(ValueError, match="`theta` must be six"):
         model_from_json({"theta": [1.0, 2.0]})
@@ -119,6 +115,28 @@ def test_model_from_json_forms():
         model_from_json({"theta": theta, "effects": {"coulomb_arm": {"fc": 0.1}}})
     with pytest.raises(ValueError, match="`effects` must map"):
         model_from_json({"theta": theta, "effects": [0.1]})
+
+
+def test_write_fit_and_read_fit_round_trip(rig, tmp_path):
+    # The file that write_fit writes (the fit's to_json() and more) gives back its model; a
+    # file without the parameters is refused with its name and the missing key.
+    import json
+
+    params, data = rig
+    fit = sj.fit_energy(data, velocity="savgol")
+    path = write_fit(tmp_path / "fit.json", fit, files=["a.csv"])
+    doc = json.loads(path.read_text())
+    assert {"method", "names", "params", "std", "converged", "details"} <= set(doc)
+    assert doc["files"] == ["a.csv"] and doc["std"].keys() == doc["params"].keys()
+    m = read_fit(path)
+    assert np.array_equal(np.asarray(m.params.to_vector()), np.asarray(fit.params.to_vector()))
+    assert float(m.delay) == 0.0 and m.effects == ()
+    del doc["params"]["coupling"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"fit\.json: missing key `params\.coupling`"):
+        read_fit(path)
+    with pytest.raises(ValueError, match="`extra` keys"):
+        write_fit(tmp_path / "other.json", fit, method="mine")
 
 
 def test_effects_and_fit_results_are_simulated(rig):

@@ -13,8 +13,10 @@ from ._estimate.energy import (
     shard_batch,
 )
 from ._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
+from ._estimate.result import Fit
 from ._estimate.shooting import SHOOTING_NAMES, ConvergenceError, ShootingFit, fit_shooting
 from ._judge.bootstrap import EnergyBootstrap, energy_bootstrap
+from ._judge.demo import DemoResult, run_demo
 from ._judge.diagnose import Diagnosis, diagnose
 from ._judge.validate import Validation, fit_percent, validate
 from ._judge.velocity_choice import VelocityChoice, choose_velocity
@@ -44,6 +46,7 @@ from ._model.model import (
 )
 from ._model.trajectory import SEED, Convention, Trajectory, stack
 from ._report.diagnosis_figure import diagnosis_figure
+from ._report.fit_json import read_fit, write_fit
 from ._report.validation_figure import validation_figure
 from ._rig.protocol import ProtocolError
 from ._rig.record import RecordError, RecordReport, list_ports, record

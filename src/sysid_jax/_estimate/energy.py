@@ -15,7 +15,7 @@ the public entry points. A batch can also be sharded across devices (`shard_batc
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax
@@ -28,6 +28,7 @@ from .._model.trajectory import Trajectory, stack
 from .._signals.velocity import VelocitySetting, as_setting, estimate_velocities
 from .lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
 from .quadrature import Rule, block_integrals
+from .result import Fit
 
 Rows = Literal["cumulative", "windowed"]
 
@@ -153,19 +154,24 @@ def energy_rows(
     return X.T, d, w
 
 
-class EnergyFit(eqx.Module):
-    """Result of the energy fit.
+class EnergyFit(Fit):
+    """Result of the energy fit (the `Fit` protocol). Final.
 
     **Fields:**
 
     - `params`: identified `FurutaParams` (seed convention); batched for independent fits.
     - `solution`: the least-squares solution: `theta`, `covariance` (plain OLS formula, which
-      ignores the correlation of cumulative rows, so it is optimistic), `residual_rms`,
-      `condition_number` (of the column-scaled regressor), singular values and directions.
+      ignores the correlation of cumulative rows, so it is optimistic: `energy_bootstrap`
+      measures it), `residual_rms`, `condition_number` (of the column-scaled regressor),
+      singular values and directions.
     - `rows`, `quadrature`: how the regressor was built. `joint`: one fit over all experiments.
     - `velocity`: where the velocities came from: "given", or the estimator and its options
       (with the automatic choice's reason when it chose).
     - `stride`: a row every `stride` samples (what `stride="auto"` resolved to).
+
+    **Properties** (the `Fit` protocol): `names` (`PARAM_NAMES`), `covariance`
+    (`Float[np.ndarray, "*batch 6 6"]`, the OLS one) and `std`, `converged` (always True),
+    `to_json()`.
     """
 
     params: FurutaParams
@@ -176,6 +182,19 @@ class EnergyFit(eqx.Module):
     velocity: str = eqx.field(static=True, default="given")
     velocity_choice: tuple = eqx.field(static=True, default=())
     stride: int = eqx.field(static=True, default=1)
+    method: ClassVar[str] = "energy"
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return PARAM_NAMES
+
+    @property
+    def covariance(self) -> Float[np.ndarray, "*batch 6 6"]:
+        return np.asarray(self.solution.covariance, dtype=float)
+
+    @property
+    def converged(self) -> bool:
+        return True  # closed form; `fit_energy` raises when the data cannot determine theta
 
     @property
     def velocity_kwargs(self) -> dict:
@@ -189,15 +208,18 @@ class EnergyFit(eqx.Module):
     def theta(self) -> Float[Array, "*batch 6"]:
         return self.solution.theta
 
-    def diagnostics(self) -> dict:
-        """JSON-ready summary (condition number, residual RMS, rows, standard deviations)."""
+    def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
+        return 0.0, {}  # the energy balance has neither
+
+    def details(self) -> dict:
+        """Condition number, residual RMS and rows (lists for independent fits), how the
+        regressor was built, where the velocities came from; `std` is the OLS formula's."""
         sol = self.solution
-        std = np.sqrt(np.clip(np.diagonal(np.asarray(sol.covariance), axis1=-2, axis2=-1), 0, None))
         return {
             "condition_number": np.asarray(sol.condition_number).tolist(),
             "residual_rms": np.asarray(sol.residual_rms).tolist(),
             "n_rows": np.asarray(sol.n_rows).astype(int).tolist(),
-            "std_ols": std.tolist(),
+            "std": "ols",
             "rows": self.rows,
             "quadrature": self.quadrature,
             "joint": self.joint,

@@ -39,6 +39,7 @@ from __future__ import annotations
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -56,6 +57,7 @@ from .._simulate.segments import simulate_segment, substeps_for
 from . import lm as lm
 from .covariance import marginal_covariance
 from .energy import energy_rows, fit_energy
+from .result import Fit
 from .unknowns import DELAY, Unknowns, leaf_names, make_unknowns
 
 #: Names of the quantities the shooting fit can estimate besides effects (the six parameters
@@ -74,15 +76,16 @@ class ConvergenceError(RuntimeError):
     """The shooting fit's solver did not converge."""
 
 
-class ShootingFit(eqx.Module):
-    """Result of `fit_shooting`.
+class ShootingFit(Fit):
+    """Result of `fit_shooting` (the `Fit` protocol). Final.
 
     **Fields:**
 
     - `model`: the identified `Model` (parameters, delay, effects with their parameters).
-    - `covariance`: covariance of the quantities in `names` (the six parameters, the delay,
-      the effects' parameters), marginalised over the segment initial states; zero rows for
-      held quantities, infinite diagonal for combinations the data cannot determine.
+    - `covariance`: `Float[np.ndarray, "names names"]`, covariance of the quantities in
+      `names` (the six parameters, the delay, the effects' parameters), marginalised over the
+      segment initial states; zero rows for held quantities, infinite diagonal for
+      combinations the data cannot determine.
     - `covariance_hac`: the same with a Newey-West (Bartlett) correction for serially
       correlated angle residuals (quantisation error is correlated when the rig moves slowly).
     - `segment_states`: (segments, 4) fitted initial states, all experiments concatenated.
@@ -91,11 +94,14 @@ class ShootingFit(eqx.Module):
     - `estimated`: names of the estimated quantities; `weak`: descriptions of the combinations
       that the data cannot determine (empty when all are determined).
     - `names`: names of every covariance row.
+
+    **Properties** (the `Fit` protocol): `params`, `std` (`Float[np.ndarray, "names"]`; and
+    `std_hac`), `converged`, `to_json()`.
     """
 
     model: Model
-    covariance: Float[Array, "names names"]
-    covariance_hac: Float[Array, "names names"]
+    covariance: Float[np.ndarray, "names names"] = eqx.field(converter=np.asarray)
+    covariance_hac: Float[np.ndarray, "names names"] = eqx.field(converter=np.asarray)
     segment_states: Float[Array, "segments 4"]
     cost: Float[Array, ""]
     residual_rms: Float[Array, ""]
@@ -107,6 +113,7 @@ class ShootingFit(eqx.Module):
     weak: tuple[str, ...] = eqx.field(static=True)
     segment_samples: int = eqx.field(static=True)
     names: tuple[str, ...] = eqx.field(static=True, default=SHOOTING_NAMES)
+    method: ClassVar[str] = "shooting"
 
     @property
     def params(self) -> FurutaParams:
@@ -135,28 +142,24 @@ class ShootingFit(eqx.Module):
         return self.params.to_vector()
 
     @property
-    def std(self) -> Float[Array, " names"]:
-        return jnp.sqrt(jnp.diagonal(self.covariance))
+    def std_hac(self) -> Float[np.ndarray, " names"]:
+        return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance_hac, dtype=float)), 0.0,
+                               None))
 
-    @property
-    def std_hac(self) -> Float[Array, " names"]:
-        return jnp.sqrt(jnp.diagonal(self.covariance_hac))
+    def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
+        return float(self.delay), self.model.effect_values()
 
-    def diagnostics(self) -> dict:
-        """JSON-ready summary (solver outcome, residuals, standard deviations)."""
+    def details(self) -> dict:
+        """The solver's outcome, residuals, the HAC std by name, what was estimated."""
         fin = lambda x: [float(v) if np.isfinite(v) else None for v in np.asarray(x)]  # noqa: E731
         return {
-            "converged": self.converged,
             "result": self.result,
             "message": self.message,
             "n_steps": self.n_steps,
             "cost": float(self.cost),
             "residual_rms": float(self.residual_rms),
             "continuity_rms": float(self.continuity_rms),
-            "delay": float(self.delay),
-            "effects": self.model.effect_values(),
             "estimated": list(self.estimated),
-            "std": dict(zip(self.names, fin(self.std), strict=True)),
             "std_hac": dict(zip(self.names, fin(self.std_hac), strict=True)),
             "undetermined": list(self.weak),
             "segment_samples": self.segment_samples,

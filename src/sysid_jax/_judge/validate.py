@@ -26,8 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._model.effects import get_effect, with_values
-from .._model.model import PARAM_NAMES, FurutaParams, Model
+from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
 from .._simulate.segments import simulate_segment, substeps_for
@@ -66,8 +65,9 @@ class Validation(eqx.Module):
     residual_kind: str = eqx.field(static=True)
     confidence: float = eqx.field(static=True)
 
-    def summary(self) -> dict:
-        """JSON-ready summary."""
+    def to_json(self) -> dict:
+        """The validation's numbers, JSON-ready (per joint: fit %, largest correlations,
+        whether the residual tests pass; the horizon, band and sample count)."""
         joints = ("arm", "pendulum")
         pos = self.lags >= 0
         return {
@@ -258,55 +258,3 @@ def validate(
         horizon=k * dt, horizon_samples=k, residual_kind=residuals, confidence=confidence,
     )
 
-
-def model_from_json(obj) -> Model:
-    """The `Model` in a fit's JSON document (what `sysid-jax fit --json` writes).
-
-    Reads the top-level `"theta"` (the six parameters in `PARAM_NAMES` order), the optional
-    `"delay"` [s] and the optional `"effects"` (`{effect name: {parameter: value}}`; an
-    `"input_delay"` entry is skipped, the delay being `"delay"`). Raises `ValueError` naming
-    the key that is wrong.
-    """
-    if not isinstance(obj, dict) or "theta" not in obj:
-        raise ValueError("expected a fit's JSON object with a `theta` key (six parameters "
-                         f"{', '.join(PARAM_NAMES)}), got {type(obj).__name__}"
-                         + (f" with keys {sorted(obj)}" if isinstance(obj, dict) else "") + ".")
-    try:
-        theta = np.asarray(obj["theta"], dtype=float)
-    except (TypeError, ValueError):
-        theta = None
-    if theta is None or theta.shape != (6,) or not np.all(np.isfinite(theta)):
-        raise ValueError(f"`theta` must be six finite numbers ({', '.join(PARAM_NAMES)}), got "
-                         f"{obj['theta']!r}.")
-    delay = obj.get("delay")
-    if delay is None:
-        # Files written before the delay moved to the top level kept it with the diagnostics.
-        diag = obj.get("diagnostics")
-        delay = diag.get("delay") if isinstance(diag, dict) else None
-    delay = 0.0 if delay is None else delay
-    if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not np.isfinite(delay):
-        raise ValueError(f"`delay` must be a finite number of seconds, got {delay!r}.")
-    raw = obj.get("effects") or {}
-    if not isinstance(raw, dict):
-        raise ValueError("`effects` must map effect names to {parameter: value}, got "
-                         f"{type(raw).__name__}.")
-    effects = []
-    for name, values in raw.items():
-        if not isinstance(values, dict):
-            raise ValueError(f"`effects.{name}` must map parameter names to numbers, got "
-                             f"{values!r}.")
-        try:
-            effect = get_effect(name)
-        except ValueError as e:
-            raise ValueError(f"`effects`: {e}") from None
-        if effect.shifts_input:
-            continue
-        bad = {k: x for k, x in values.items()
-               if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x)}
-        if bad:
-            raise ValueError(f"`effects.{name}` values must be finite numbers, got {bad}.")
-        try:
-            effects.append(with_values(effect, values))
-        except ValueError as e:
-            raise ValueError(f"`effects.{name}`: {e}") from None
-    return Model(FurutaParams.from_vector(theta), float(delay), tuple(effects))

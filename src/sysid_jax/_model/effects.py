@@ -35,6 +35,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .names import EFFECT_NAMES
+
 #: Smoothing velocity of the Coulomb friction sign [rad/s]: tanh(w / eps).
 COULOMB_EPS = 0.05
 
@@ -174,12 +176,16 @@ class PendulumInertia(Effect):
         return EffectTerms(u=u, pendulum_inertia=self.extra_pendulum_inertia)
 
 
-#: The built-in candidates, by name (each at its nominal, zero, parameters).
+#: The built-in candidates, by name (each at its nominal, zero, parameters), in the order of
+#: `EFFECT_NAMES` (`sysid_jax._model.names`, the list that `sysid-jax --help` shows).
 EFFECTS: dict[str, Effect] = {
     e.name: e
     for e in (CoulombArm(), CoulombPendulum(), InputDelay(), Deadzone(), InputOffset(),
               ArmSpring(), PendulumInertia())
 }
+if tuple(EFFECTS) != EFFECT_NAMES:  # a new effect must be named there too
+    raise ImportError(f"sysid_jax._model.names.EFFECT_NAMES {EFFECT_NAMES} must list the "
+                      f"built-in effects {tuple(EFFECTS)} in order.")
 
 
 def get_effect(effect: "str | Effect") -> Effect:

@@ -35,9 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import linalg, signal
 
+from .._model.names import VELOCITY_METHODS as METHODS
 from .._model.trajectory import Trajectory
-
-METHODS = ("savgol", "butter", "kalman", "diff")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,86 @@
+"""The result protocol of both fits: `Fit`, which `EnergyFit` and `ShootingFit` implement.
+
+Every fit offers the same things under the same names: `params`, `names`, `covariance` and
+`std` (NumPy, in the order of `names`), `converged`, and one serialiser, `to_json()`, whose
+top-level keys are the same for both fits; what only one fit has goes under its `"details"`.
+"""
+
+# No `from __future__ import annotations`: equinox must see AbstractClassVar unstringified.
+import abc
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import Float
+
+from .._model.model import PARAM_NAMES, FurutaParams
+
+
+def _finite_or_none(x) -> float | list | None:
+    """A float, or a list of them (batched), with NaN and infinities as None (JSON null)."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim:
+        return [_finite_or_none(v) for v in x]
+    return float(x) if np.isfinite(x) else None
+
+
+class Fit(eqx.Module):
+    """What a fit returns, whichever estimator made it. Abstract.
+
+    **Fields:**
+
+    - `method`: the estimator's name ("energy", "shooting").
+    - `params`: the identified `FurutaParams` (seed convention); batched for independent fits.
+    - `names`: the names of the quantities the covariance covers: the six parameters first
+      (`PARAM_NAMES`), then whatever else the fit estimates.
+    - `covariance`: `Float[np.ndarray, "*batch names names"]`, their covariance.
+    - `converged`: whether the solver reached its tolerance (the closed-form energy fit always
+      does; it raises when the data cannot determine the parameters).
+
+    **Properties:** `std` (`Float[np.ndarray, "*batch names"]`, the square roots of the
+    covariance's diagonal); `delay` [s] and `effects` (`{effect: {parameter: value}}`) of the
+    identified model (0 and {} for the energy fit).
+    """
+
+    method: eqx.AbstractClassVar[str]
+    params: eqx.AbstractVar[FurutaParams]
+    names: eqx.AbstractVar[tuple[str, ...]]
+    covariance: eqx.AbstractVar[Float[np.ndarray, "*batch names names"]]
+    converged: eqx.AbstractVar[bool]
+
+    @abc.abstractmethod
+    def details(self) -> dict:
+        """What only this fit has, JSON-ready (the `"details"` of `to_json`)."""
+
+    @abc.abstractmethod
+    def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
+        """The input delay [s] and `{effect: {parameter: value}}` of the identified model."""
+
+    @property
+    def std(self) -> Float[np.ndarray, "*batch names"]:
+        cov = np.asarray(self.covariance, dtype=float)
+        return np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
+
+    def to_json(self) -> dict:
+        """The fit as a JSON-ready dict; the only serialiser of either fit.
+
+        **Returns:** `{"method", "names", "params": {name: value} (the six parameters; a list
+        per name for independent fits), "delay" [s], "effects" {effect: {parameter: value}},
+        "std": {name: value} (over `names`; None where the data cannot determine it),
+        "converged", "details": {...}}`. `sysid_jax._report.fit_json.read_fit` reads the
+        model back from `params`, `delay` and `effects`.
+        """
+        theta = np.asarray(self.params.to_vector(), dtype=float)
+        delay, effects = self.delay_and_effects()
+        std = np.moveaxis(self.std, -1, 0)
+        return {
+            "method": self.method,
+            "names": list(self.names),
+            "params": {n: _finite_or_none(x) for n, x in
+                       zip(PARAM_NAMES, np.moveaxis(theta, -1, 0), strict=True)},
+            "delay": _finite_or_none(delay),
+            "effects": {e: {k: _finite_or_none(x) for k, x in values.items()}
+                        for e, values in effects.items()},
+            "std": {n: _finite_or_none(s) for n, s in zip(self.names, std, strict=True)},
+            "converged": bool(self.converged),
+            "details": self.details(),
+        }

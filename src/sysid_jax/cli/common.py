@@ -1,0 +1,192 @@
+"""What the commands share: the user-facing error, printing, the files-written record, the
+file-reading flags and the `--params` reader.
+
+Standard library only at module level (`sysid-jax --help` must not import JAX).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import warnings
+from pathlib import Path
+
+from .._model.names import VELOCITY_METHODS
+
+PROG = "sysid-jax"
+
+
+class CliError(ValueError):
+    """A user-facing error: printed as `sysid-jax: error: <message>`, exit status 2."""
+
+
+#: The files this run of `main` has written so far (what an interrupt leaves behind).
+WRITTEN: list[str] = []
+
+
+def one_line(exc: BaseException) -> str:
+    """`exc` as one line (an `OSError` as "file: reason")."""
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror.lower()}"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def out_of_memory(exc: BaseException) -> bool:
+    """Python's `MemoryError`, or XLA's (a `JaxRuntimeError` saying RESOURCE_EXHAUSTED)."""
+    return isinstance(exc, MemoryError) or "RESOURCE_EXHAUSTED" in str(exc)
+
+
+@contextlib.contextmanager
+def warnings_held(hold: bool = True):
+    """Hold the warnings raised in the block and show them when it ends well; drop them when
+    it raises, so that a failure stays one line on stderr (`hold=False`: show them at once)."""
+    if not hold:
+        yield
+        return
+    with warnings.catch_warnings(record=True) as caught:
+        yield
+    for w in caught:
+        warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
+def written(path) -> Path:
+    """Remember that `path` was written (for the interrupt message); returns it."""
+    if str(path) not in WRITTEN:
+        WRITTEN.append(str(path))
+    return Path(path)
+
+
+def wrote(path) -> None:
+    """Say that `path` was written (and remember it)."""
+    print(f"wrote {written(path)}")
+
+
+def table(headers: list[str], rows: list[list[str]]) -> str:
+    """A plain-text table, columns left-aligned."""
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
+    return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
+
+
+def positive(flag: str, value: float) -> None:
+    """Refuse a `flag` value that is not positive."""
+    if not value > 0:
+        raise CliError(f"{flag} must be positive, got {value}.")
+
+
+# -------------------------------------------------------------------------- reading files
+
+
+def columns(text: str) -> dict[str, str]:
+    """`--columns ROLE=COL,...` as a dict (an argparse type)."""
+    out = {}
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise argparse.ArgumentTypeError(
+                f"expected ROLE=COLUMN pairs separated by commas (e.g. "
+                f"q1=theta_arm,q2=theta_pend,v=u_effort), got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def add_reading_options(p, velocity: bool) -> None:
+    """The file-reading flags of `fit`, for the commands that read trajectories after it."""
+    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
+                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
+                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
+                     ("--hold", {"choices": ("zoh", "continuous")}),
+                     ("--columns", {"type": columns, "metavar": "ROLE=COL,..."}),
+                     ("--counts-per-rev", {"type": int, "metavar": "N"})):
+        p.add_argument(flag, default=None, help="as for `fit`", **kw)
+    p.add_argument("--degrees", action="store_true", help="as for `fit`")
+    if velocity:
+        p.add_argument("--velocity", default=None, choices=VELOCITY_METHODS,
+                       help="as for `fit`")
+    else:  # angles only: the file's velocities are never read
+        p.add_argument("--velocity", default=None, help=argparse.SUPPRESS)
+
+
+def read_all(args: argparse.Namespace) -> list:
+    """The trajectories of `args.files`, read with the reading flags; errors name the file."""
+    from .._data.files import read_trajectory
+
+    out = []
+    for path in args.files:
+        try:
+            out.append(read_trajectory(
+                path, columns=args.columns, degrees=args.degrees,
+                counts_per_rev=args.counts_per_rev, pendulum_zero=args.pendulum_zero,
+                arm_sign=args.arm_sign, pendulum_sign=args.pendulum_sign, hold=args.hold,
+                use_velocities=args.velocity is None,
+            ))
+        except (ValueError, OSError, KeyError) as e:
+            msg = one_line(e)
+            raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
+    return out
+
+
+# ------------------------------------------------------------------------------ --params
+
+
+def _read_params_json(spec: str):
+    """The JSON document of `--params SPEC`: the file SPEC, or SPEC itself as JSON."""
+    if Path(spec).is_file():
+        text = Path(spec).read_text()
+    elif spec.lstrip()[:1] not in ("{", "[", ""):
+        raise CliError(f"--params: {spec}: no such file (nor is it inline JSON).")
+    else:
+        text = spec
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CliError(f"--params: {spec!r} is neither a JSON file nor valid JSON ({e}).") from e
+
+
+def _is_fit(obj) -> bool:
+    """A fit's JSON document (`write_fit`'s `params`, or an older file's `theta`)."""
+    return isinstance(obj, dict) and ("theta" in obj or isinstance(obj.get("params"), dict))
+
+
+def load_model(spec: str):
+    """`--params`: the whole `Model` of a fit's JSON file (`sysid_jax._report.fit_json`), or
+    a model without delay or effects from six numbers or {name: value} (over the QUBE-Servo 2
+    preset); a file or inline JSON."""
+    from .._model.model import Model
+
+    obj = _read_params_json(spec)
+    if _is_fit(obj):
+        from .._report.fit_json import model_from_json
+
+        try:
+            return model_from_json(obj)
+        except (ValueError, TypeError, KeyError) as e:
+            raise CliError(f"--params {spec}: {one_line(e)}") from e
+    return Model(_params_of_json(obj))
+
+
+def load_params(spec: str | None):
+    """`--params` of `simulate`: the `FurutaParams` of `load_model` (QUBE-Servo 2 if None)."""
+    from .._model.model import qube_servo2
+
+    return qube_servo2() if spec is None else load_model(spec).params
+
+
+def _params_of_json(obj):
+    """`FurutaParams` from six numbers or {name: value} (over the QUBE-Servo 2 preset)."""
+    from .._model.model import PARAM_NAMES, FurutaParams, qube_servo2
+
+    base = qube_servo2()
+    if isinstance(obj, dict):
+        unknown = sorted(set(obj) - set(PARAM_NAMES))
+        if unknown:
+            raise CliError(f"--params: unknown parameter(s) {unknown}; known: {PARAM_NAMES}.")
+        return FurutaParams(**{**base.as_dict(), **{k: float(x) for k, x in obj.items()}})
+    if not (isinstance(obj, list) and len(obj) == 6 and all(isinstance(x, int | float)
+                                                            for x in obj)):
+        raise CliError(
+            "--params: expected six numbers (theta of one rig, in the order "
+            f"{', '.join(PARAM_NAMES)}), a fit's JSON (`fit --json`) or {{name: value}}."
+        )
+    return FurutaParams.from_vector(obj)

@@ -1,0 +1,65 @@
+"""`sysid-jax diagnose`: which unmodelled effect separates the model from the data."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import add_reading_options, load_model, positive, read_all, table, wrote
+
+
+def add(subparsers) -> None:
+    p = subparsers.add_parser(
+        "diagnose",
+        help="find which unmodelled effect separates the model from the data",
+        description="Fit the nominal model on part of the data, then try each candidate effect "
+        "(Coulomb friction, input delay, deadzone, input offset, arm spring, pendulum inertia) "
+        "and keep those that shrink the held-out k-step prediction error beyond chance. "
+        "Several files = several experiments of one rig (every third is held out); one file "
+        "is split in time.",
+    )
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
+    p.add_argument("--json", type=Path, required=True, metavar="OUT", help="the report")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png", help="the figure")
+    p.add_argument("--candidates", default=None, metavar="NAME,...",
+                   help="effects to try (default: all built-in ones)")
+    p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
+    p.add_argument("--holdout", type=float, default=1 / 3,
+                   help="fraction held out in time for a single experiment")
+    p.add_argument("--params", default=None, metavar="FIT.json",
+                   help="start the fits from this model (the JSON of `fit --json`, or inline "
+                   "JSON as for `simulate --params`; default: the energy fit of the data)")
+    add_reading_options(p, velocity=False)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .._judge.diagnose import diagnose
+    from .._report.fit_json import write_json
+
+    positive("--horizon", args.horizon)
+    start = {} if args.params is None else {"start": load_model(args.params)}
+    trajs = read_all(args)
+    cands = None if args.candidates is None else [c.strip() for c in args.candidates.split(",")]
+    diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
+                    progress=lambda line: print(line, flush=True), **start)
+    rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
+             f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
+             f"{100 * e['reduction']:.0f} %", f"{e['evidence']['z']:.1f}",
+             "selected" if e["selected"] else ("passes" if e["evidence"]["passes"] else "")]
+            for e in diag.effects]
+    print()
+    print(table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z", ""], rows))
+    print(f"\nverdict: {diag.verdict or 'none'}\n{diag.conclusion}")
+    if diag.where["strongest_regions"]:
+        print("where (nominal model):")
+        for line in diag.where["strongest_regions"][:4]:
+            print(f"  - {line}")
+    print(f"({diag.seconds:.0f} s)")
+    record = {**diag.to_json(), "files": [str(f) for f in args.files]}
+    if args.plot is not None:
+        from .._report.diagnosis_figure import diagnosis_figure
+
+        wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
+    wrote(write_json(args.json, record))
+    return 0

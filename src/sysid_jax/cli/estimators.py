@@ -1,0 +1,117 @@
+"""`sysid-jax fit`'s estimators: the flags they take, the dispatch by `--method` (the one
+place a new estimator plugs in) and the ways a fit fails, each turned into one line."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+
+from .common import CliError, one_line, out_of_memory
+
+
+def effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
+    """`--estimate-delay` and `--effects` checked: (estimate the delay?, the effect names
+    other than input_delay). Both need `--method shooting`."""
+    given = [flag for flag, on in (("--estimate-delay", args.estimate_delay),
+                                   ("--effects", args.effects is not None)) if on]
+    if given and args.method != "shooting":
+        raise CliError(f"{' and '.join(given)} need{'s' if len(given) == 1 else ''} "
+                       f"--method shooting (the {args.method} fit has no delay or effects).")
+    if args.effects is None:
+        return args.estimate_delay, ()
+    from .._model.names import EFFECT_NAMES
+
+    names = list(dict.fromkeys(n.strip() for n in args.effects.split(",") if n.strip()))
+    unknown = [n for n in names if n not in EFFECT_NAMES]
+    if unknown or not names:
+        what = f"unknown effect(s) {', '.join(unknown)}" if unknown else "no effect named"
+        raise CliError(f"--effects: {what}; the effects are {', '.join(EFFECT_NAMES)} "
+                       "(comma separated).")
+    # input_delay is no effect of the model (its parameter is Model.delay): the flag says it.
+    return (args.estimate_delay or "input_delay" in names,
+            tuple(n for n in names if n != "input_delay"))
+
+
+def _energy_velocity(trajectories: list, args: argparse.Namespace):
+    """`velocity=` of the energy fit: the named estimator, or, for `--velocity auto` and for
+    files without velocities when none is named, `choose_velocity`'s choice (seconds of work,
+    so only when some velocities are to be estimated)."""
+    if args.velocity not in (None, "auto"):
+        return args.velocity
+    if all(tr.qd is not None for tr in trajectories):
+        return "savgol"  # unused: the files' own velocities are fitted
+    from .._judge.velocity_choice import choose_velocity
+
+    # Scored with the fit's own settings, as the fit it serves.
+    return choose_velocity(trajectories, fit_options={"rows": args.rows})
+
+
+def run_fit(method: str, trajectories: list, args: argparse.Namespace):
+    """The fit `--method` names (a `sysid_jax` `Fit`: `EnergyFit` or `ShootingFit`)."""
+    if method == "energy":
+        from .._estimate.energy import fit_energy
+
+        return fit_energy(trajectories, joint=not args.independent, rows=args.rows,
+                          velocity=_energy_velocity(trajectories, args))
+    if method == "shooting":
+        from .._estimate.shooting import ConvergenceError, fit_shooting
+
+        if args.independent:
+            raise CliError("--independent is not supported with --method shooting; run one "
+                           "fit per file instead.")
+        try:
+            # Its velocities only start the segment states: "auto" means the default.
+            velocity = "savgol" if args.velocity in (None, "auto") else args.velocity
+            estimate_delay, effects = effects_option(args)
+            # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
+            # trust-region step size), for the warm-up and for the main solve.
+            return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
+                                effects=effects, progress=not getattr(args, "quiet", False))
+        except ConvergenceError as e:
+            hints = [h for h, on in (("fewer --effects", args.effects),
+                                     ("no --estimate-delay", args.estimate_delay)) if on]
+            hints.append("check the files' convention and units (--pendulum-zero, --arm-sign, "
+                         "--pendulum-sign, --degrees, --counts-per-rev)")
+            raise CliError(f"the shooting fit did not converge: {one_line(e)}; try "
+                           f"{'; '.join(hints)}.") from e
+    raise CliError(f"unknown method {method!r}.")
+
+
+def not_finite(fit) -> list[str]:
+    """Names of the fitted quantities that are NaN or infinite (any rig of a batch)."""
+    import numpy as np
+
+    from .._model.model import PARAM_NAMES
+
+    theta = np.asarray(fit.params.to_vector(), dtype=float).reshape(-1, len(PARAM_NAMES))
+    bad = [n for n, ok in zip(PARAM_NAMES, np.isfinite(theta).all(axis=0), strict=True)
+           if not ok]
+    delay, effects = fit.delay_and_effects()
+    bad += [] if np.isfinite(delay) else ["input_delay"]
+    bad += [f"{e}.{k}" for e, values in effects.items() for k, x in values.items()
+            if not np.isfinite(x)]
+    return bad
+
+
+@contextlib.contextmanager
+def fit_failures(args: argparse.Namespace, trajectories: list):
+    """Turn the ways a fit fails into one-line `CliError`s that say what to try. (The
+    shooting fit's `ConvergenceError` is turned in `run_fit`, which imports it.)"""
+    from .._estimate.lstsq import IdentifiabilityError
+
+    try:
+        yield
+    except IdentifiabilityError as e:
+        names = ", ".join(str(p) for p in args.files)
+        raise CliError(f"fit of {names} failed: {one_line(e)}") from e
+    except Exception as e:
+        if isinstance(e, CliError) or not out_of_memory(e):
+            raise
+        samples = sum(int(tr.t.shape[-1]) for tr in trajectories)
+        cause = one_line(e)
+        cause = cause if len(cause) <= 100 else cause[:97] + "..."
+        other = "; or the energy fit (--method energy)" if args.method == "shooting" else ""
+        raise CliError(
+            f"the {args.method} fit ran out of memory on {len(trajectories)} file(s), "
+            f"{samples} samples ({cause}): fit fewer files at once or shorter records "
+            f"(e.g. one file per fit){other}.") from e

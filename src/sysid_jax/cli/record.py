@@ -1,0 +1,83 @@
+"""`sysid-jax record`: drive a rig over a serial port and record what it sends."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .common import PROG, CliError, one_line
+
+
+def add(subparsers) -> None:
+    p = subparsers.add_parser(
+        "record", help="run an excitation on a rig over a serial port and record it",
+        description="Drive the motor with an excitation (host-side voltage limit) and write "
+        "every frame received to a CSV file as it arrives; the motor is commanded to 0 V on "
+        "every exit. Protocol: docs/protocol.md.")
+    p.add_argument("--port", help="serial port (see `sysid-jax ports`)")
+    p.add_argument("--seconds", type=float, required=True, help="duration [s, device clock]")
+    p.add_argument("--excitation", default="swing",
+                   choices=("swing", "multisine", "chirp", "step"), help="input signal")
+    p.add_argument("--out", required=True, help="CSV file to write")
+    p.add_argument("--limit", type=float, default=5.0, help="host-side voltage limit [V]")
+    p.add_argument("--simulated", action="store_true",
+                   help="record from the simulated rig on a pseudo-terminal (no hardware)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="with --simulated: simulated seconds per wall second")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND=VALUE",
+                   help="with --simulated: corrupt=FRACTION, drop=START:SECONDS, "
+                   "disconnect=TIME (repeatable)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .._rig.record import RecordError, record
+
+    faults = {}
+    for f in args.fault:
+        kind, _, value = f.partition("=")
+        try:
+            if kind == "corrupt":
+                faults["corrupt"] = float(value)
+            elif kind == "drop":
+                a, _, b = value.partition(":")
+                faults["drop"] = (float(a), float(b))
+            elif kind == "disconnect":
+                faults["disconnect"] = float(value)
+            else:
+                raise ValueError
+        except ValueError:
+            raise CliError(f"`--fault {f}` not understood: use corrupt=0.01, drop=3:0.1 or "
+                           "disconnect=7.") from None
+    if faults and not args.simulated:
+        raise CliError("`--fault` needs `--simulated`.")
+    if (args.port is None) == (not args.simulated):
+        raise CliError("give `--port PORT` or `--simulated` (exactly one).")
+
+    def progress(rep):
+        print(f"\r{rep.seconds:7.2f} / {args.seconds:g} s  {rep.frames} samples  "
+              f"{rep.dropped} dropped  {rep.corrupted} corrupted", end="", file=sys.stderr,
+              flush=True)
+
+    device = None
+    if args.simulated:
+        from .._rig.simdevice import SimDevice
+
+        device = SimDevice(speed=args.speed, **faults).start()
+    port = device.port if device is not None else args.port
+    try:
+        rep = record(port, args.seconds, args.out, excitation=args.excitation,
+                     limit=args.limit, progress=progress)
+        print(f"\n{rep.summary()}")
+        return 0
+    except RecordError as e:
+        print(f"\n{PROG}: error: {one_line(e)}; the samples received so far are in "
+              f"{args.out}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: motor commanded to 0 V; the samples received so far are in "
+              f"{args.out}", file=sys.stderr)
+        return 130
+    finally:
+        if device is not None:
+            device.close()
