@@ -126,6 +126,21 @@ def test_flags_pass_through_and_json_has_delay_and_effects(shooting, data, tmp_p
     assert "input delay 4 ms" in stdout and "effects coulomb_arm" in stdout
 
 
+def test_the_fit_protocol():
+    # Both fits offer the same names; to_json() is their one serialiser, same top-level keys.
+    import sysid_jax as sj
+
+    fit = _Fit(_model())
+    assert isinstance(fit, sj.Fit) and issubclass(sj.EnergyFit, sj.Fit)
+    assert isinstance(fit.std, np.ndarray) and fit.std.shape == (len(fit.names),)
+    assert isinstance(fit.covariance, np.ndarray) and fit.converged is True
+    doc = fit.to_json()
+    assert set(doc) == {"method", "names", "params", "delay", "effects", "std", "converged",
+                        "details"}
+    assert doc["method"] == "shooting" and doc["std"]["input_delay"] == pytest.approx(1e-4)
+    assert doc["delay"] == pytest.approx(DELAY) and json.loads(json.dumps(doc)) == doc
+
+
 @pytest.mark.parametrize(
     "flags, estimate_delay, effects",
     [([], False, ()),
