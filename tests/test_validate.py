@@ -152,10 +152,11 @@ def test_effects_and_fit_results_are_simulated(rig):
     assert np.all(good.fit_prediction > 99.999)
     assert np.all(bad.fit_prediction < 99.9)
 
-    class Result:
-        model = right
-
-    assert np.allclose(validate(Result(), plant).fit_prediction, good.fit_prediction)
+    fit = sj.fit_energy(plant)  # a fit (the Fit protocol) is judged by its model
+    assert np.array_equal(validate(fit, plant).fit_prediction,
+                          validate(fit.params, plant).fit_prediction)
+    with pytest.raises(TypeError, match="read_fit"):
+        validate({"params": params.as_dict()}, plant)  # a fit's JSON is read first
     # `delay=` replaces the model's delay and keeps its effects.
     delayed = validate(right, plant, delay=0.002)
     assert np.all(delayed.fit_prediction < 99.9)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .._model.model import PARAM_NAMES, FurutaParams, energy_basis
+from .._model.model import PARAM_NAMES, FurutaParams, Model, energy_basis
 from .._model.trajectory import Trajectory, stack
 from .._signals.velocity import VelocitySetting, as_setting, estimate_velocities
 from .lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
@@ -169,7 +169,8 @@ class EnergyFit(Fit):
       (with the automatic choice's reason when it chose).
     - `stride`: a row every `stride` samples (what `stride="auto"` resolved to).
 
-    **Properties** (the `Fit` protocol): `names` (`PARAM_NAMES`), `covariance`
+    **Properties** (the `Fit` protocol): `model` (the parameters alone), `names`
+    (`PARAM_NAMES`), `covariance`
     (`Float[np.ndarray, "*batch 6 6"]`, the OLS one) and `std`, `converged` (always True),
     `to_json()`.
     """
@@ -187,6 +188,10 @@ class EnergyFit(Fit):
     @property
     def names(self) -> tuple[str, ...]:
         return PARAM_NAMES
+
+    @property
+    def model(self) -> Model:
+        return Model(self.params)  # the energy balance has no delay and no effects
 
     @property
     def covariance(self) -> Float[np.ndarray, "*batch 6 6"]:
@@ -207,9 +212,6 @@ class EnergyFit(Fit):
     @property
     def theta(self) -> Float[Array, "*batch 6"]:
         return self.solution.theta
-
-    def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
-        return 0.0, {}  # the energy balance has neither
 
     def details(self) -> dict:
         """Condition number, residual RMS and rows (lists for independent fits), how the

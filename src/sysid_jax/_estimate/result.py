@@ -12,7 +12,7 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Float
 
-from .._model.model import PARAM_NAMES, FurutaParams
+from .._model.model import PARAM_NAMES, FurutaParams, Model
 
 
 def _finite_or_none(x) -> float | list | None:
@@ -30,6 +30,7 @@ class Fit(eqx.Module):
 
     - `method`: the estimator's name ("energy", "shooting").
     - `params`: the identified `FurutaParams` (seed convention); batched for independent fits.
+    - `model`: the identified `Model` (`params`, and the delay and effects the fit estimated).
     - `names`: the names of the quantities the covariance covers: the six parameters first
       (`PARAM_NAMES`), then whatever else the fit estimates.
     - `covariance`: `Float[np.ndarray, "*batch names names"]`, their covariance.
@@ -37,12 +38,12 @@ class Fit(eqx.Module):
       does; it raises when the data cannot determine the parameters).
 
     **Properties:** `std` (`Float[np.ndarray, "*batch names"]`, the square roots of the
-    covariance's diagonal); `delay` [s] and `effects` (`{effect: {parameter: value}}`) of the
-    identified model (0 and {} for the energy fit).
+    covariance's diagonal).
     """
 
     method: eqx.AbstractClassVar[str]
     params: eqx.AbstractVar[FurutaParams]
+    model: eqx.AbstractVar[Model]
     names: eqx.AbstractVar[tuple[str, ...]]
     covariance: eqx.AbstractVar[Float[np.ndarray, "*batch names names"]]
     converged: eqx.AbstractVar[bool]
@@ -51,9 +52,10 @@ class Fit(eqx.Module):
     def details(self) -> dict:
         """What only this fit has, JSON-ready (the `"details"` of `to_json`)."""
 
-    @abc.abstractmethod
     def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
-        """The input delay [s] and `{effect: {parameter: value}}` of the identified model."""
+        """The input delay [s] and `{effect: {parameter: value}}` of the identified model (0
+        and {} for the energy fit, which has neither)."""
+        return float(self.model.delay), self.model.effect_values()
 
     @property
     def std(self) -> Float[np.ndarray, "*batch names"]:

@@ -146,9 +146,6 @@ class ShootingFit(Fit):
         return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance_hac, dtype=float)), 0.0,
                                None))
 
-    def delay_and_effects(self) -> tuple[float, dict[str, dict[str, float]]]:
-        return float(self.delay), self.model.effect_values()
-
     def details(self) -> dict:
         """The solver's outcome, residuals, the HAC std by name, what was estimated."""
         fin = lambda x: [float(v) if np.isfinite(v) else None for v in np.asarray(x)]  # noqa: E731

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._estimate.result import Fit
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
@@ -149,21 +150,16 @@ def _k_step(model, X0, data, kw):
 
 
 def _model_of(model) -> Model:
-    """The `Model` of `FurutaParams`, a `Model`, or a fit result (`.model`, else `.params` and
-    `.delay`)."""
+    """The `Model` of `FurutaParams`, a `Model`, or a fit (`EnergyFit`, `ShootingFit`)."""
     if isinstance(model, Model):
         return model
     if isinstance(model, FurutaParams):
         return Model(model)
-    inner = getattr(model, "model", None)
-    if isinstance(inner, Model):
-        return inner
-    params = getattr(model, "params", None)
-    if isinstance(params, FurutaParams):
-        return Model(params, float(getattr(model, "delay", 0.0)))
+    if isinstance(model, Fit):
+        return model.model
     raise TypeError(
-        "`model` must be FurutaParams, a Model, or a fit result with `.model` or `.params`, "
-        f"got {type(model).__name__}."
+        "`model` must be FurutaParams, a Model, or a fit (EnergyFit, ShootingFit), got "
+        f"{type(model).__name__}; read a fit's JSON file with `sysid_jax.read_fit`."
     )
 
 
@@ -183,8 +179,8 @@ def validate(
 
     **Arguments:**
 
-    - `model`: `FurutaParams`, a `Model` (delay and effects included), or a fit result with
-      `.model` (`ShootingFit`) or `.params` (and `.delay`; `EnergyFit`).
+    - `model`: `FurutaParams`, a `Model` (delay and effects included), or a fit
+      (`ShootingFit`, `EnergyFit`: its `model`).
     - `data`: one unbatched `Trajectory`, any convention.
     - `delay`: input delay [s], replacing the model's; default the model's (0 for bare
       parameters).
