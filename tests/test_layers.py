@@ -165,7 +165,8 @@ def test_layering_check_catches_an_upward_import(copy, line):
 
 
 def test_layering_check_allows_downward_and_sideways_imports(copy):
-    _append(copy / "_judge" / "where.py", "from .._model.model import Model\nfrom . import validate")
+    _append(copy / "_judge" / "where.py",
+            "from .._model.model import Model\nfrom . import validate")
     assert layering_violations(copy) == []
 
 

@@ -85,7 +85,8 @@ def _drive_sign(t: np.ndarray, q1: np.ndarray, v: np.ndarray) -> tuple[int | Non
     cov = s2 * np.linalg.pinv(X.T @ X)
     tstat = float(coef[0] / np.sqrt(cov[0, 0])) if cov[0, 0] > 0 else 0.0
     if abs(tstat) < 5.0:
-        return None, f"drive: the arm's acceleration does not clearly follow the input (t {tstat:.1f})"
+        return None, ("drive: the arm's acceleration does not clearly follow the input "
+                      f"(t {tstat:.1f})")
     sign = 1 if tstat > 0 else -1
     way = "positively" if sign > 0 else "negatively"
     return sign, f"drive: a positive input turns the data's q1 {way} (t {tstat:+.0f})"
