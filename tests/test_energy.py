@@ -202,8 +202,8 @@ def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
     weak = sj.Trajectory(good.t, q, good.v, qd=np.column_stack([qd[:, 0], w2]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", sj.IllConditionedWarning)
-        both = sj.fit_energy([good, weak], joint=False)
-        alone = sj.fit_energy(weak)
+        both = sj.fit_energy([good, weak], joint=False, allow_unphysical=True)
+        alone = sj.fit_energy(weak, allow_unphysical=True)
     cond = np.asarray(both.solution.condition_number)
     assert 1e4 < cond[1] < 1e6 and cond[0] < 1e2
     assert both.stride == alone.stride == 10  # stride="auto" at 1 kHz

@@ -50,7 +50,12 @@ def test_the_signs_come_from_a_real_fit_on_misread_data():
     q, qd = np.asarray(traj.q), np.asarray(traj.qd)
     flip = np.array([[1.0, -1.0]])
     wrong = sj.Trajectory(traj.t, q * flip + np.array([[0.0, 2 * np.pi]]), traj.v, qd * flip)
-    theta = np.asarray(sj.fit_energy(wrong).theta)
+    with pytest.raises(sj.UnphysicalFitError, match=r"coupling = -.*--pendulum-sign -1"):
+        sj.fit_energy(wrong)
+    fit = sj.fit_energy(wrong, allow_unphysical=True)
+    assert not fit.physical and fit.to_json()["physical"] is False
+    assert fit.to_json()["violations"][0].startswith("coupling")
+    theta = np.asarray(fit.theta)
     assert convention_flips(theta) == {"arm_sign": False, "pendulum_zero": False,
                                        "pendulum_sign": True}
     # exact velocities: the magnitudes are the truth's to the fit's accuracy

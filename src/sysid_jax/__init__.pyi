@@ -13,9 +13,10 @@ from ._estimate.energy import (
     shard_batch,
 )
 from ._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
-from ._estimate.result import Fit
+from ._estimate.result import Fit, UnphysicalFitError
 from ._estimate.shooting import SHOOTING_NAMES, ConvergenceError, ShootingFit, fit_shooting
 from ._judge.bootstrap import EnergyBootstrap, energy_bootstrap
+from ._judge.conventions import ConventionError, ConventionReport, detect_convention
 from ._judge.demo import DemoResult, run_demo
 from ._judge.diagnose import Diagnosis, diagnose
 from ._judge.validate import Validation, fit_percent, validate
@@ -44,6 +45,7 @@ from ._model.model import (
     qube_servo2,
     to_physical,
 )
+from ._model.plausibility import Plausibility, check_physical
 from ._model.trajectory import SEED, Convention, Trajectory, stack
 from ._report.diagnosis_figure import diagnosis_figure
 from ._report.fit_json import read_fit, write_fit

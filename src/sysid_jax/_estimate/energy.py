@@ -26,9 +26,15 @@ from jaxtyping import Array, Bool, Float
 from .._model.model import PARAM_NAMES, FurutaParams, Model, energy_basis
 from .._model.trajectory import Trajectory, stack
 from .._signals.velocity import VelocitySetting, as_setting, estimate_velocities
-from .lstsq import LstsqSolution, check_identifiable, solve_lstsq, solve_normal
+from .lstsq import (
+    IdentifiabilityError,
+    LstsqSolution,
+    check_identifiable,
+    solve_lstsq,
+    solve_normal,
+)
 from .quadrature import Rule, block_integrals
-from .result import Fit
+from .result import Fit, refuse_unphysical
 
 Rows = Literal["cumulative", "windowed"]
 
@@ -355,6 +361,7 @@ def fit_energy(
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
     max_condition: float = 1e12,
+    allow_unphysical: bool = False,
 ) -> EnergyFit:
     """Identify the six parameters with the energy method.
 
@@ -375,14 +382,21 @@ def fit_energy(
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
       the parameter combinations the data cannot determine.
+    - `allow_unphysical`: keep a result that no real rig can have (negative inertia, damping,
+      coupling or gravity moment, see `sysid_jax.check_physical`) instead of raising
+      `UnphysicalFitError`; it is labelled (`fit.physical` is False).
 
     **Returns:** an `EnergyFit`, parameters in the seed convention whatever the data's.
+
+    **Raises:** `IdentifiabilityError` when the data cannot determine the parameters (a
+    constant input among others); `UnphysicalFitError` as above.
     """
     # Checked before the velocity estimate and its automatic choice (seconds of work).
     if not (isinstance(stride, str) and stride == "auto") and (
             isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1):
         raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
     batch = _as_batch(data)
+    check_input_varies(batch, joint)
     estimated = batch.qd is None
     if estimated:
         if velocity is None:
@@ -412,7 +426,25 @@ def fit_energy(
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
     params = _params(sol.theta) if params is None else params
-    return EnergyFit(params, sol, rows, quad, joint, source, choice_key, stride)
+    fit = EnergyFit(params, sol, rows, quad, joint, source, choice_key, stride)
+    return refuse_unphysical(fit, allow_unphysical)
+
+
+def check_input_varies(batch: Trajectory, joint: bool) -> None:
+    """Refuse data without input power: every parameter is divided by the motor gain, so with
+    a constant input only their ratios are identifiable (and the fit returns zeros)."""
+    v = np.asarray(batch.v, dtype=float).reshape(-1, batch.n_samples)
+    m = np.ones(v.shape, bool) if batch.mask is None else \
+        np.asarray(batch.mask).reshape(v.shape)
+    spans = [np.ptp(row[k]) if k.any() else np.inf for row, k in zip(v, m, strict=True)]
+    constant = [i for i, sp in enumerate(spans) if sp == 0]
+    if constant and (not joint or len(constant) == len(spans)):
+        which = "the input" if len(spans) == 1 else f"the input of experiment {constant[0]}"
+        level = v[constant[0]][m[constant[0]]][0]
+        raise IdentifiabilityError(
+            f"{which} is constant (v = {level:g} throughout): without input power the six "
+            "parameters, all divided by the motor gain, are not identifiable (free swinging "
+            "fixes only their ratios). Fit a recording with a varying input.")
 
 
 def seed_numpy(t, q, qd, v) -> np.ndarray:

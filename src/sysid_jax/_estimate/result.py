@@ -13,6 +13,7 @@ import numpy as np
 from jaxtyping import Float
 
 from .._model.model import PARAM_NAMES, FurutaParams, Model
+from .._model.plausibility import Plausibility, check_physical
 
 
 def _finite_or_none(x) -> float | list | None:
@@ -58,6 +59,18 @@ class Fit(eqx.Module):
         return float(self.model.delay), self.model.effect_values()
 
     @property
+    def plausibility(self) -> tuple[Plausibility, ...]:
+        """The physical-plausibility check of each parameter set (one unless batched)."""
+        theta = np.asarray(self.params.to_vector(), dtype=float).reshape(-1, 6)
+        std = np.asarray(self.std, dtype=float).reshape(theta.shape[0], -1)[:, :6]
+        return tuple(check_physical(th, sd) for th, sd in zip(theta, std, strict=True))
+
+    @property
+    def physical(self) -> bool:
+        """Whether every parameter set passes `sysid_jax.check_physical`."""
+        return all(p.physical for p in self.plausibility)
+
+    @property
     def std(self) -> Float[np.ndarray, "*batch names"]:
         cov = np.asarray(self.covariance, dtype=float)
         return np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
@@ -84,5 +97,31 @@ class Fit(eqx.Module):
                         for e, values in effects.items()},
             "std": {n: _finite_or_none(s) for n, s in zip(self.names, std, strict=True)},
             "converged": bool(self.converged),
+            "physical": self.physical,
+            "violations": [v.quantity + ": " + v.meaning for p in self.plausibility
+                           for v in p.violations],
             "details": self.details(),
         }
+
+
+class UnphysicalFitError(ValueError):
+    """A fit whose parameters no real rig can have (`sysid_jax.check_physical`).
+
+    `fit` is the refused result, `plausibility` what it broke and the likely causes. Pass
+    `allow_unphysical=True` to the fit to keep such a result (labelled: `fit.physical` False).
+    """
+
+    def __init__(self, fit: Fit):
+        reports = [p for p in fit.plausibility if not p.physical]
+        super().__init__(
+            f"the {fit.method} fit is not physical: {reports[0].describe()} (pass "
+            "`allow_unphysical=True` to keep it, labelled as such)")
+        self.fit = fit
+        self.plausibility = reports[0]
+
+
+def refuse_unphysical(fit: Fit, allow_unphysical: bool) -> Fit:
+    """`fit`, unless it is unphysical and not allowed to be: then `UnphysicalFitError`."""
+    if not allow_unphysical and not fit.physical:
+        raise UnphysicalFitError(fit)
+    return fit

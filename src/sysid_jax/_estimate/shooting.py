@@ -402,7 +402,7 @@ def _energy_start(trajs) -> FurutaParams:
     from scipy.optimize import lsq_linear
 
 
-    fit = fit_energy(trajs, velocity="savgol")
+    fit = fit_energy(trajs, velocity="savgol", allow_unphysical=True)  # a start, bounded below
     theta = np.asarray(fit.theta, dtype=float)
     if np.all(theta[:4] > 0):
         return fit.params
@@ -471,6 +471,7 @@ def fit_shooting(
     active: Sequence[str] | None = None,
     restarts: int = 2,
     substeps: int | None = None,
+    allow_unphysical: bool = False,
 ) -> ShootingFit:
     """Identify the parameters (and delay, and effects) by multiple shooting on the angles.
 
@@ -498,6 +499,9 @@ def fit_shooting(
     - `progress`: True prints one labelled line per step on stderr; or a callable taking the
       line.
     - `throw`: raise `ConvergenceError` when the solver fails (else return the result code).
+    - `allow_unphysical`: keep a result no real rig can have (`sysid_jax.check_physical`)
+      instead of raising `UnphysicalFitError`; labelled (`fit.physical` False). Implied by
+      `throw=False`.
     - `weak_threshold`: relative singular value (of the column-scaled marginal information)
       below which a direction counts as undetermined (infinite standard deviation, a warning).
     - `hac_lags`: bandwidth [samples] of the Newey-West correction in `covariance_hac`.
@@ -648,7 +652,7 @@ def fit_shooting(
     )
     if throw and not fit.converged:
         raise ConvergenceError(f"the shooting fit did not converge: {message}")
-    return fit
+    return refuse_unphysical(fit, allow_unphysical or not throw)
 
 
 def _why(reason, r_ang, w, where, unk, out, steps) -> str:

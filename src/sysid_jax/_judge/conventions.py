@@ -109,7 +109,7 @@ def _energy_theta(traj: Trajectory) -> np.ndarray | None:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", IllConditionedWarning)
-            return np.asarray(fit_energy(traj).theta, dtype=float)
+            return np.asarray(fit_energy(traj, allow_unphysical=True).theta, dtype=float)
     except IdentifiabilityError:
         return None
 
