@@ -34,6 +34,10 @@ NAMES = ("t", "q1", "q2", "v", "w1", "w2")
 MIN_SAMPLES = 7  # six parameters need at least seven samples (six energy differences)
 # Speeds no rig reaches [rad/s]: the QUBE motor's no-load speed at its 15 V maximum is
 # 15 / 0.042 = 357 rad/s; a pendulum falling from upright reaches about 20-40 rad/s.
+# Sample rates a rig's log can have [Hz]; outside them the time column is in another unit.
+MIN_RATE, MAX_RATE = 10.0, 1e5
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+
 # Radian data in degrees moves 57x faster, so these flag all but very slow motions.
 MAX_SPEED = {"q1": 400.0, "q2": 150.0}
 
@@ -103,7 +107,8 @@ def check_arrays(
     - `qd`: velocities [rad/s], shape `(time, 2)`, or None.
     - `source`: what the arrays came from (a file name), quoted in every message.
     - `names`: the source's names for `t, q1, q2, v, w1, w2`, quoted next to ours.
-    - `check_units`: False skips the test for angles that look like degrees.
+    - `check_units`: False skips the checks for angles that look like degrees and for times
+      that cannot be seconds.
 
     **Returns:** `(t, q, v, qd)` as float64 NumPy arrays.
 
@@ -154,6 +159,15 @@ def check_arrays(
             f"counted from 0) has t = {float(t[row])!r} after t = {float(t[row - 1])!r}."
         )
     if check_units:
+        step = float(np.median(dt))
+        if not (MIN_RATE <= 1.0 / step <= MAX_RATE):
+            guess = "ms" if 1e-3 * step < 0.1 and step >= 0.1 else "us" if step >= 1e2 else None
+            raise ValueError(
+                f"{source}: times {label('t')} do not look like seconds: the median sample "
+                f"interval is {step:g} ({1.0 / step:.3g} samples per unit), outside "
+                f"{MIN_RATE:g} Hz - {MAX_RATE:g} Hz"
+                + (f"; if they are {guess}, pass `time_unit='{guess}'`" if guess else "")
+                + " (or `check_units=False` to keep them).")
         for name in ("q1", "q2"):
             reason = _degrees_reason(name, t, cols[name])
             if reason is not None:
@@ -180,6 +194,8 @@ def read_trajectory(
     hold: str | None = None,
     use_velocities: bool = True,
     check_units: bool = True,
+    time_unit: str = "s",
+    _with_metadata: bool = False,
 ) -> Trajectory:
     """Read one experiment from a `.csv`, `.csv.gz`, `.npz` or `.mat` file.
 
@@ -218,7 +234,9 @@ def read_trajectory(
       hold (see `Convention`, `Trajectory`). None takes the file's metadata, else "up", +1,
       +1, "zoh". Arguments given override the metadata.
     - `use_velocities`: False ignores velocity columns even when present.
-    - `check_units`: False skips the check for angles that look like degrees.
+    - `check_units`: False skips the checks for angles that look like degrees and for times
+      that cannot be seconds (a sample rate outside 10 Hz - 100 kHz).
+    - `time_unit`: the unit of the time column, "s" (default), "ms" or "us".
 
     **Returns:** a `Trajectory` in the file's own convention (call `to_seed()` to convert),
     with the recorded time stamps unchanged. Arrays are built with `jnp.asarray`: enable x64
@@ -239,8 +257,11 @@ def read_trajectory(
         raise ValueError("give either `degrees=True` or `counts_per_rev`, not both.")
     if counts_per_rev is not None and not counts_per_rev > 0:
         raise ValueError(f"`counts_per_rev` must be a positive count, got {counts_per_rev!r}.")
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"`time_unit` must be one of {tuple(TIME_UNITS)}, got {time_unit!r}.")
     entries, meta = READERS[suffix](path)
     t, q, v, qd = assemble(entries, path, columns, use_velocities)
+    t = np.asarray(t, dtype=float) * TIME_UNITS[time_unit]
     scale = math.pi / 180 if degrees else 1.0
     if counts_per_rev is not None:
         scale = 2 * math.pi / counts_per_rev
@@ -249,7 +270,14 @@ def read_trajectory(
     names = {k: columns.get(k, k) for k in NAMES}
     t, q, v, qd = check_arrays(t, q, v, qd, str(path), names=names, check_units=check_units)
     convention = _convention(path, meta, pendulum_zero, arm_sign, pendulum_sign, hold)
-    return _build(t, q, v, qd, *convention)
+    traj = _build(t, q, v, qd, *convention)
+    return (traj, meta) if _with_metadata else traj
+
+
+def read_with_metadata(path: str | os.PathLike, **options) -> tuple[Trajectory, dict[str, str]]:
+    """`read_trajectory(path, **options)` and the file's metadata (`key=value` strings), from
+    which a caller can tell what the file states (its convention, its hold)."""
+    return read_trajectory(path, **options, _with_metadata=True)
 
 
 def _convention(path, meta, pendulum_zero, arm_sign, pendulum_sign, hold):

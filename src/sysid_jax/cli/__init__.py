@@ -21,6 +21,7 @@ import warnings
 
 from . import demo, diagnose, fit, ports, record, simulate, validate
 from .common import PROG, WRITTEN, CliError, one_line, out_of_memory
+from .reading import in_flags
 
 #: One module per subcommand, in the order `--help` lists them.
 COMMANDS = (demo, simulate, fit, ports, record, validate, diagnose)
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         if args.debug:
             raise
-        print(f"{PROG}: error: {one_line(e)}", file=sys.stderr)
+        print(f"{PROG}: error: {in_flags(one_line(e))}", file=sys.stderr)
         return 2
     except Exception as e:  # out of memory outside a fit (`fit` says more: fit_failures)
         if args.debug or not out_of_memory(e):

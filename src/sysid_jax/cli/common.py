@@ -6,13 +6,10 @@ Standard library only at module level (`sysid-jax --help` must not import JAX).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import warnings
 from pathlib import Path
-
-from .._model.names import VELOCITY_METHODS
 
 PROG = "sysid-jax"
 
@@ -73,58 +70,6 @@ def positive(flag: str, value: float) -> None:
     """Refuse a `flag` value that is not positive."""
     if not value > 0:
         raise CliError(f"{flag} must be positive, got {value}.")
-
-
-# -------------------------------------------------------------------------- reading files
-
-
-def columns(text: str) -> dict[str, str]:
-    """`--columns ROLE=COL,...` as a dict (an argparse type)."""
-    out = {}
-    for item in filter(None, text.split(",")):
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip() or not value.strip():
-            raise argparse.ArgumentTypeError(
-                f"expected ROLE=COLUMN pairs separated by commas (e.g. "
-                f"q1=theta_arm,q2=theta_pend,v=u_effort), got {item!r}")
-        out[key.strip()] = value.strip()
-    return out
-
-
-def add_reading_options(p, velocity: bool) -> None:
-    """The file-reading flags of `fit`, for the commands that read trajectories after it."""
-    for flag, kw in (("--pendulum-zero", {"choices": ("up", "down")}),
-                     ("--arm-sign", {"type": int, "choices": (1, -1)}),
-                     ("--pendulum-sign", {"type": int, "choices": (1, -1)}),
-                     ("--hold", {"choices": ("zoh", "continuous")}),
-                     ("--columns", {"type": columns, "metavar": "ROLE=COL,..."}),
-                     ("--counts-per-rev", {"type": int, "metavar": "N"})):
-        p.add_argument(flag, default=None, help="as for `fit`", **kw)
-    p.add_argument("--degrees", action="store_true", help="as for `fit`")
-    if velocity:
-        p.add_argument("--velocity", default=None, choices=VELOCITY_METHODS,
-                       help="as for `fit`")
-    else:  # angles only: the file's velocities are never read
-        p.add_argument("--velocity", default=None, help=argparse.SUPPRESS)
-
-
-def read_all(args: argparse.Namespace) -> list:
-    """The trajectories of `args.files`, read with the reading flags; errors name the file."""
-    from .._data.files import read_trajectory
-
-    out = []
-    for path in args.files:
-        try:
-            out.append(read_trajectory(
-                path, columns=args.columns, degrees=args.degrees,
-                counts_per_rev=args.counts_per_rev, pendulum_zero=args.pendulum_zero,
-                arm_sign=args.arm_sign, pendulum_sign=args.pendulum_sign, hold=args.hold,
-                use_velocities=args.velocity is None,
-            ))
-        except (ValueError, OSError, KeyError) as e:
-            msg = one_line(e)
-            raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
-    return out
 
 
 # ------------------------------------------------------------------------------ --params

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_reading_options, load_model, positive, read_all, table, wrote
+from .common import load_model, positive, table, wrote
+from .reading import add_reading_options, read_all
 
 
 def add(subparsers) -> None:

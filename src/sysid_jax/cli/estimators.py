@@ -7,6 +7,7 @@ import argparse
 import contextlib
 
 from .common import CliError, one_line, out_of_memory
+from .reading import in_flags
 
 
 def effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
@@ -52,7 +53,8 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
         from .._estimate.energy import fit_energy
 
         return fit_energy(trajectories, joint=not args.independent, rows=args.rows,
-                          velocity=_energy_velocity(trajectories, args))
+                          velocity=_energy_velocity(trajectories, args),
+                          allow_unphysical=getattr(args, "allow_unphysical", False))
     if method == "shooting":
         from .._estimate.shooting import ConvergenceError, fit_shooting
 
@@ -66,7 +68,8 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
             # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
             # trust-region step size), for the warm-up and for the main solve.
             return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
-                                effects=effects, progress=not getattr(args, "quiet", False))
+                                effects=effects, progress=not getattr(args, "quiet", False),
+                                allow_unphysical=getattr(args, "allow_unphysical", False))
         except ConvergenceError as e:
             hints = [h for h, on in (("fewer --effects", args.effects),
                                      ("no --estimate-delay", args.estimate_delay)) if on]
@@ -98,12 +101,19 @@ def fit_failures(args: argparse.Namespace, trajectories: list):
     """Turn the ways a fit fails into one-line `CliError`s that say what to try. (The
     shooting fit's `ConvergenceError` is turned in `run_fit`, which imports it.)"""
     from .._estimate.lstsq import IdentifiabilityError
+    from .._estimate.result import UnphysicalFitError
 
+    names = ", ".join(str(p) for p in args.files)
     try:
         yield
     except IdentifiabilityError as e:
-        names = ", ".join(str(p) for p in args.files)
-        raise CliError(f"fit of {names} failed: {one_line(e)}") from e
+        raise CliError(f"fit of {names} failed: {in_flags(one_line(e))}") from e
+    except UnphysicalFitError as e:
+        report = e.plausibility
+        raise CliError(
+            f"refused: the {args.method} fit of {names} is not physical: "
+            + in_flags(report.describe()) + " Nothing was written; --allow-unphysical keeps "
+            "such a result, labelled.") from e
     except Exception as e:
         if isinstance(e, CliError) or not out_of_memory(e):
             raise

@@ -8,8 +8,9 @@ import time
 from pathlib import Path
 
 from .._model.names import EFFECT_NAMES, VELOCITY_METHODS
-from .common import CliError, columns, read_all, table, warnings_held, wrote
+from .common import CliError, table, warnings_held, wrote
 from .estimators import effects_option, fit_failures, not_finite, run_fit
+from .reading import add_convention_options, columns, read_all
 
 
 def add(subparsers) -> None:
@@ -25,15 +26,7 @@ def add(subparsers) -> None:
                    help="estimator (default energy)")
     p.add_argument("--json", type=Path, default=None, metavar="OUT",
                    help="write the result as JSON (only if the fit succeeds)")
-    p.add_argument("--pendulum-zero", choices=("up", "down"), default=None,
-                   help="pendulum angle 0 upright or hanging in the files (default: the "
-                   "reader's)")
-    p.add_argument("--arm-sign", type=int, choices=(1, -1), default=None,
-                   help="+1 or -1: sign of the arm angle relative to positive voltage "
-                   "(default: the file's, else +1)")
-    p.add_argument("--pendulum-sign", type=int, choices=(1, -1), default=None,
-                   help="+1 or -1: direction of the pendulum angle (default: the file's, else "
-                   "+1)")
+    add_convention_options(p)
     p.add_argument("--hold", choices=("zoh", "continuous"), default=None,
                    help="how the input was held between samples (default: the file's, else zoh)")
     p.add_argument("--columns", type=columns, default=None, metavar="ROLE=COL,...",
@@ -49,6 +42,9 @@ def add(subparsers) -> None:
                    "files without velocities get 'auto' (energy: chosen by held-out "
                    "prediction, sysid_jax.choose_velocity, see the printed choice; shooting: "
                    "savgol)")
+    p.add_argument("--allow-unphysical", action="store_true",
+                   help="keep a result no real rig can have (negative inertia, damping, "
+                   "coupling or gravity moment), labelled as such, instead of refusing it")
     p.add_argument("--independent", action="store_true",
                    help="fit each file on its own instead of one joint fit")
     p.add_argument("--estimate-delay", action="store_true",
@@ -168,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
         summary.append("effects " + (", ".join(effects) or "none"))
     summary.append(f"wall time {wall:.2f} s")
     print("\n" + "; ".join(summary))
+    if not fit.physical:
+        print("UNPHYSICAL (kept by --allow-unphysical): " + "; ".join(
+            p.describe() for p in fit.plausibility if not p.physical))
     if args.json is not None:
         if "velocity" in details:  # the energy fit says where its velocities came from
             velocity = "from file" if details["velocity"] == "given" else details["velocity"]
@@ -175,7 +174,8 @@ def run(args: argparse.Namespace) -> int:
             velocity = "from file" if args.velocity is None and all(
                 tr.qd is not None for tr in trajectories) else (
                 "savgol" if args.velocity in (None, "auto") else args.velocity)
-        extra = {"files": names, "wall_time_s": wall, "velocity": velocity}
+        extra = {"files": names, "wall_time_s": wall, "velocity": velocity,
+                 "conventions": args.conventions}
         if boot is not None:
             extra["bootstrap"] = boot
         wrote(write_fit(args.json, fit, **extra))
