@@ -236,7 +236,8 @@ def read_trajectory(
     - `use_velocities`: False ignores velocity columns even when present.
     - `check_units`: False skips the checks for angles that look like degrees and for times
       that cannot be seconds (a sample rate outside 10 Hz - 100 kHz).
-    - `time_unit`: the unit of the time column, "s" (default), "ms" or "us".
+    - `time_unit`: the unit of the time column, "s" (default), "ms" or "us" (velocity
+      columns are then per that unit too).
 
     **Returns:** a `Trajectory` in the file's own convention (call `to_seed()` to convert),
     with the recorded time stamps unchanged. Arrays are built with `jnp.asarray`: enable x64
@@ -266,7 +267,8 @@ def read_trajectory(
     if counts_per_rev is not None:
         scale = 2 * math.pi / counts_per_rev
     q = np.asarray(q, dtype=float) * scale
-    qd = None if qd is None else np.asarray(qd, dtype=float) * scale
+    # velocities per unit of the time column: per second after the time's conversion
+    qd = None if qd is None else np.asarray(qd, dtype=float) * scale / TIME_UNITS[time_unit]
     names = {k: columns.get(k, k) for k in NAMES}
     t, q, v, qd = check_arrays(t, q, v, qd, str(path), names=names, check_units=check_units)
     convention = _convention(path, meta, pendulum_zero, arm_sign, pendulum_sign, hold)

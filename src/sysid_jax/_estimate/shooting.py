@@ -57,7 +57,7 @@ from .._simulate.segments import simulate_segment, substeps_for
 from . import lm as lm
 from .covariance import marginal_covariance
 from .energy import energy_rows, fit_energy
-from .result import Fit
+from .result import Fit, refuse_unphysical
 from .unknowns import DELAY, Unknowns, leaf_names, make_unknowns
 
 #: Names of the quantities the shooting fit can estimate besides effects (the six parameters

@@ -164,7 +164,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     reps = []
     for xs in trajectories:
         rep = Trajectory(t, measure(xs[:, :2]), v, hold=tr.hold)
-        reps.append(np.asarray(fit_energy(rep, **fit_options).theta))
+        reps.append(np.asarray(fit_energy(rep, allow_unphysical=True, **fit_options).theta))
     reps = np.array(reps)
     bias = reps.mean(axis=0) - theta_hat
     cov = np.cov(reps.T) * (1.0 + 1.0 / n)

@@ -133,14 +133,15 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
     if bad:
         raise ValueError(f"`given` takes {PARTS}; got {sorted(bad)}.")
     report, conflict = _read(traj, given)
-    for part in PARTS:
-        if part in given and report.flips[part]:
+    for part in PARTS:  # only a physical reading can contradict what the user said
+        if part in given and report.flips[part] and report.physical:
             now = getattr(report.convention, part)
             raise ConventionError(
                 f"the data contradict {_FLAG[part]} {given[part]}: {report.evidence[-1]}, "
                 f"which means {_FLAG[part]} {now}. Pass {_FLAG[part]} {now} (or leave it out "
                 f"to detect it).", report)
-    if conflict:
+    if conflict or (not report.physical and report.drive_sign is not None):
+        # Is the other column order a Furuta pendulum?
         swapped = Trajectory(traj.t, traj.q[:, ::-1], traj.v,
                              None if traj.qd is None else traj.qd[:, ::-1], hold=traj.hold)
         other, other_conflict = _read(swapped, {})
@@ -150,6 +151,8 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
                 "input drives (" + "; ".join(other.evidence) + "). Map q1 to the arm and q2 to "
                 "the pendulum with --columns (e.g. --columns q1=theta_pend,q2=theta_arm if they "
                 "are named so).", other)
+        if not conflict:
+            return report  # unphysical in every reading: the fit's gate says why
         raise ConventionError(
             "the data show no consistent sign convention (" + "; ".join(report.evidence)
             + "): the input may be too weak to identify the rig. Give the convention with "

@@ -161,7 +161,8 @@ def choose_velocity(
             try:
                 with warnings.catch_warnings():  # the final fit warns, not these
                     warnings.simplefilter("ignore", IllConditionedWarning)
-                    fit = fit_energy(parts, velocity=None, **fit_options)
+                    fit = fit_energy(parts, velocity=None, allow_unphysical=True,
+                                     **fit_options)
                 thetas[c, f] = np.asarray(fit.theta)
             except IdentifiabilityError:
                 break
