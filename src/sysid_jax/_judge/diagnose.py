@@ -42,12 +42,13 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import equinox as eqx
 import numpy as np
 from scipy.stats import norm
 
-from .._estimate.shooting import fit_shooting
+from .._estimate.shooting import ShootingFit, fit_shooting
 from .._model.effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
 from .._model.model import PARAM_NAMES, FurutaParams, Model
 from .._model.trajectory import Trajectory
@@ -104,21 +105,253 @@ class Diagnosis(eqx.Module):
         }
 
 
-def _split(trajs: list[Trajectory], holdout: float) -> tuple[list, list, dict]:
+# ------------------------------------------------------------------ the steps' records
+
+# Largest input delay the fits support [s]; sets the windows' input margin.
+_MAX_DELAY = 0.05
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """The checked arguments of `diagnose`.
+
+    **Fields:**
+
+    - `trajs`: the experiments.
+    - `candidates`: the candidate effects at zero parameters; together the union model.
+    """
+
+    trajs: list[Trajectory]
+    candidates: tuple[Effect, ...]
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.candidates]
+
+
+@dataclass(frozen=True)
+class _Split:
+    """The fitting part, the held-out part, and how they were split (`info`, for the JSON)."""
+
+    fit: list[Trajectory]
+    held: list[Trajectory]
+    info: dict
+
+
+@dataclass(frozen=True)
+class _Bench:
+    """The held-out prediction windows and how a model is scored on them.
+
+    **Fields:**
+
+    - `windows`: k-step prediction windows on the held-out part.
+    - `zoh`: whether the input is held between samples.
+    - `dt`: sample interval [s]; `margin`: input samples kept before each window.
+    - `horizon`, `observe`: prediction horizon and state-estimation window [s].
+    """
+
+    windows: Windows
+    zoh: bool
+    dt: float
+    margin: int
+    horizon: float
+    observe: float
+
+    def errors(self, model: Model) -> np.ndarray:
+        """k-step errors [rad] of `model` on the windows, (windows, horizon, 2)."""
+        return kstep_errors(model, self.windows, zoh=self.zoh)
+
+    def nrmse(self, err: np.ndarray) -> dict[str, float]:
+        """Per-joint NRMSE of the errors `err`."""
+        return dict(zip(JOINTS, map(float, nrmse(err, self.windows))))
+
+
+@dataclass(frozen=True)
+class _Criteria:
+    """The evidence thresholds (module doc, step 5) and the noise floor they judge against.
+
+    `z_critical` is the one-sided normal quantile of `alpha` over the number of candidates;
+    `floor` the k-step MSE [rad^2] a perfect model would leave (`_noise_floor`).
+    """
+
+    alpha: float
+    z_critical: float
+    min_reduction: float
+    min_param_z: float
+    group_z: float
+    floor: float
+
+    def reduction(self, before: float, after: float) -> float:
+        """Fraction of the gap (the k-step MSE above the noise floor) that is removed."""
+        excess = before - self.floor
+        if excess <= 0.05 * self.floor:  # nothing above noise to explain
+            return 0.0
+        return float(1.0 - max(after - self.floor, 0.0) / excess)
+
+
+@dataclass(frozen=True)
+class _Refit:
+    """Shooting fits of the union model on the fitting part (one compiled solver for all)."""
+
+    data: list[Trajectory]
+    effects: tuple[Effect, ...]
+    segment: float
+
+    def __call__(self, active: list[str], start: Model | None, **options) -> ShootingFit:
+        return fit_shooting(self.data, active=active, start=start, effects=self.effects,
+                            segment=self.segment, max_delay=_MAX_DELAY, throw=False, **options)
+
+
+@dataclass(frozen=True)
+class _Base:
+    """A model the candidates are tried on top of: its fit, its held-out k-step errors [rad]
+    and the names it estimates besides the six parameters."""
+
+    fit: ShootingFit
+    err: np.ndarray
+    active: list[str]
+
+
+@dataclass(frozen=True)
+class _CandidateTest:
+    """One candidate effect refitted on top of a base model, scored on the held-out windows.
+
+    **Fields:**
+
+    - `effect`: the candidate; `fit`: the refit (the base's quantities and the candidate's).
+    - `err`: the refit's k-step errors [rad], (windows, horizon, 2); `mse`: their mean square
+      per window [rad^2].
+    - `gap_before`, `gap_after`: held-out NRMSE per joint of the base and of the refit.
+    - `reduction`: fraction of the gap above the noise floor removed; `mse_reduction`:
+      fraction of the held-out MSE removed.
+    - `z`: HAC z score of the mean per-window log ratio of the MSEs (base / refit).
+    - `param_z`: the largest |value| / std of the candidate's parameters; `params`:
+      `{parameter: {"value", "std"}}`.
+    - `parameter_shift`: relative change of the six parameters from the base fit.
+    - `passes`: whether all evidence conditions hold.
+    """
+
+    effect: Effect
+    fit: ShootingFit
+    err: np.ndarray
+    mse: np.ndarray
+    gap_before: dict
+    gap_after: dict
+    reduction: float
+    mse_reduction: float
+    z: float
+    param_z: float
+    params: dict
+    parameter_shift: dict
+    passes: bool
+
+    @property
+    def name(self) -> str:
+        return self.effect.name
+
+
+@dataclass(frozen=True)
+class _Round:
+    """One forward-selection round.
+
+    **Fields:**
+
+    - `tests`: the candidates tried, best first (by gap reduction, then MSE reduction).
+    - `selected`: the one added to the model; None when no candidate passes.
+    - `group`: names the data cannot tell apart, the selected one first (empty when none
+      passes; just the selected one when it stands alone).
+    - `versus_best`: `{name: (z, relative MSE excess)}` of the passing candidates after the
+      top one, against it.
+    """
+
+    tests: list[_CandidateTest]
+    selected: _CandidateTest | None
+    group: list[str]
+    versus_best: dict[str, tuple[float, float]]
+
+
+@dataclass(frozen=True)
+class _Selection:
+    """The forward selection: its rounds and the final model (the nominal one if none)."""
+
+    rounds: list[_Round]
+    final: _Base
+
+    @property
+    def verdict(self) -> list[str]:
+        return [r.selected.name for r in self.rounds if r.selected is not None]
+
+    @property
+    def groups(self) -> list[list[str]]:
+        return [r.group for r in self.rounds if len(r.group) > 1]
+
+
+@dataclass(frozen=True)
+class _Where:
+    """The nominal model's k-step errors on all the data, and where they are large."""
+
+    windows: Windows
+    errors: np.ndarray
+    report: dict
+
+
+# ------------------------------------------------------------------------- the steps
+
+
+def _check_inputs(data, candidates, holdout: float, start) -> _Inputs:
+    trajs = [data] if isinstance(data, Trajectory) and not data.batch_shape else (
+        data.unpad() if isinstance(data, Trajectory) else list(data))
+    if not trajs:
+        raise ValueError("`data` holds no experiments.")
+    if not 0 < holdout < 1:
+        raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
+    # At zero whatever an instance carries: the nominal model is the union at zero, and each
+    # candidate's fit starts from there.
+    cands = [with_values(e, [0.0] * len(e.param_names)) for e in
+             map(get_effect, candidates if candidates is not None else EFFECTS)]
+    if not cands:
+        raise ValueError("`candidates` is empty: give at least one effect to test.")
+    names = [c.name for c in cands]
+    if len(set(names)) != len(names):
+        raise ValueError(f"`candidates` names repeat: {names}.")
+    if start is not None and not isinstance(start, (Model, FurutaParams)):
+        raise TypeError(f"`start` must be a Model, FurutaParams or None, got "
+                        f"{type(start).__name__}.")
+    return _Inputs(trajs, tuple(cands))
+
+
+def _split(trajs: list[Trajectory], holdout: float) -> _Split:
     if len(trajs) >= 2:
         held_idx = list(range(2, len(trajs), 3)) or [len(trajs) - 1]
         fit = [tr for i, tr in enumerate(trajs) if i not in held_idx]
         held = [trajs[i] for i in held_idx]
-        return fit, held, {"by": "experiment", "held_out": held_idx}
+        return _Split(fit, held, {"by": "experiment", "held_out": held_idx})
     tr = trajs[0]
     n = tr.n_samples
     cut = int(round((1 - holdout) * n))
     take = lambda a, b: Trajectory(tr.t[a:b], tr.q[a:b], tr.v[a:b],  # noqa: E731
                                    None if tr.qd is None else tr.qd[a:b], None, tr.hold,
                                    tr.convention)
-    return [take(0, cut)], [take(cut, n)], {
+    return _Split([take(0, cut)], [take(cut, n)], {
         "by": "time", "held_out_from_s": float(np.asarray(tr.t[cut])),
-        "fraction": holdout}
+        "fraction": holdout})
+
+
+def _bench(trajs: list[Trajectory], held: list[Trajectory], horizon: float,
+           observe: float) -> _Bench:
+    """The held-out prediction windows; at least 8 of them, for the evidence test."""
+    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
+    margin = int(np.ceil(_MAX_DELAY / dt)) + 2
+    # Predictions every quarter horizon: more windows, more power; the overlap is accounted for
+    # by the Newey-West standard error.
+    windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin,
+                          step=horizon / 4)
+    if windows.t.shape[0] < 8:
+        raise ValueError(
+            f"the held-out data gives only {windows.t.shape[0]} prediction windows; the evidence "
+            "test needs at least 8: give a longer record or several experiments."
+        )
+    return _Bench(windows, trajs[0].hold == "zoh", dt, margin, horizon, observe)
 
 
 @eqx.filter_jit
@@ -249,209 +482,226 @@ def diagnose(
     """
     t_start = time.perf_counter()
     say = progress or (lambda s: None)
-    trajs = [data] if isinstance(data, Trajectory) and not data.batch_shape else (
-        data.unpad() if isinstance(data, Trajectory) else list(data))
-    if not trajs:
-        raise ValueError("`data` holds no experiments.")
-    if not 0 < holdout < 1:
-        raise ValueError(f"`holdout` must be between 0 and 1, got {holdout}.")
-    # At zero whatever an instance carries: the nominal model is the union at zero, and each
-    # candidate's fit starts from there.
-    cands = [with_values(e, [0.0] * len(e.param_names)) for e in
-             map(get_effect, candidates if candidates is not None else EFFECTS)]
-    if not cands:
-        raise ValueError("`candidates` is empty: give at least one effect to test.")
-    names = [c.name for c in cands]
-    if len(set(names)) != len(names):
-        raise ValueError(f"`candidates` names repeat: {names}.")
-    if start is not None and not isinstance(start, (Model, FurutaParams)):
-        raise TypeError(f"`start` must be a Model, FurutaParams or None, got "
-                        f"{type(start).__name__}.")
-    effects = tuple(cands)  # the union model: one compiled solver serves every candidate
-    fit_data, held, split = _split(trajs, holdout)
-    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
-    max_delay = 0.05
-    margin = int(np.ceil(max_delay / dt)) + 2
-    # Predictions every quarter horizon: more windows, more power; the overlap is accounted for
-    # by the Newey-West standard error.
-    windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin,
-                          step=horizon / 4)
-    zoh = trajs[0].hold == "zoh"
-    if windows.t.shape[0] < 8:
-        raise ValueError(
-            f"the held-out data gives only {windows.t.shape[0]} prediction windows; the evidence "
-            "test needs at least 8: give a longer record or several experiments."
-        )
-    fit_kw = dict(effects=effects, segment=segment, max_delay=max_delay, throw=False)
-
+    inputs = _check_inputs(data, candidates, holdout, start)
+    split = _split(inputs.trajs, holdout)
+    bench = _bench(inputs.trajs, split.held, horizon, observe)
+    refit = _Refit(split.fit, inputs.candidates, segment)
     say("fitting the nominal model (multiple shooting) ...")
+    nominal = _fit_nominal(refit, bench, inputs.candidates, start)
+    criteria = _Criteria(
+        alpha=alpha, z_critical=float(norm.ppf(1 - alpha / len(inputs.candidates))),
+        min_reduction=min_reduction, min_param_z=min_param_z, group_z=group_z,
+        floor=_noise_floor(nominal.fit.model, split.held, bench.windows, bench.zoh, horizon,
+                           observe, bench.margin))
+    selection = _forward_select(nominal, inputs.candidates, refit, bench, criteria,
+                                max_effects, retry, say)
+    where = _localise(inputs.trajs, bench, nominal.fit.model)
+    return _diagnosis(inputs, split, bench, criteria, nominal, selection, where,
+                      segment=segment, start_given=start is not None, t_start=t_start)
+
+
+def _fit_nominal(refit: _Refit, bench: _Bench, cands: Sequence[Effect],
+                 start: Model | FurutaParams | None) -> _Base:
+    """The nominal model, fitted as the union model with every candidate held at zero."""
     nominal_start = None if start is None else _union(
         start.params if isinstance(start, Model) else start, cands)
-    nominal = fit_shooting(fit_data, active=[], start=nominal_start, **fit_kw)
-    if not nominal.converged:
-        warnings.warn(f"the nominal fit did not converge: {nominal.message}", stacklevel=2)
+    fit = refit([], nominal_start)
+    if not fit.converged:
+        # stacklevel 3: the caller of `diagnose`.
+        warnings.warn(f"the nominal fit did not converge: {fit.message}", stacklevel=3)
+    return _Base(fit, bench.errors(fit.model), [])
 
-    def evaluate(fit) -> np.ndarray:
-        return kstep_errors(fit.model, windows, zoh=zoh)
 
-    e_nom = evaluate(nominal)
-    z_crit = float(norm.ppf(1 - alpha / len(cands)))
-    floor = _noise_floor(nominal.model, held, windows, zoh, horizon, observe, margin)
-    m_nom = float(np.mean(e_nom**2))
+def _test_candidate(effect: Effect, base: _Base, m_base: np.ndarray, refit: _Refit,
+                    bench: _Bench, criteria: _Criteria) -> _CandidateTest:
+    """`effect` added to `base`, refitted and judged on the held-out windows."""
+    # From the model so far: its delay and effect values (the candidate's at zero).
+    fit = refit(base.active + _active_names(effect), base.fit.model, warmup=None)
+    err = bench.errors(fit.model)
+    m = np.mean(err**2, axis=(1, 2))
+    mse_reduction = 1.0 - m.sum() / m_base.sum()
+    reduction = criteria.reduction(float(m_base.mean()), float(m.mean()))
+    # Per-window log ratio: the windows' errors differ by orders of magnitude (a swing
+    # through upright against a slow stretch), the ratio much less, so the test is
+    # not carried by a few windows.
+    z = _hac_z(np.log(m_base / m))
+    params = _effect_params(fit, effect)
+    # At least one of the effect's parameters clearly non-zero (a spring's rest angle,
+    # say, may well be zero while its stiffness is not).
+    pz = max((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
+    passes = bool(fit.converged and z > criteria.z_critical
+                  and mse_reduction >= criteria.min_reduction and pz >= criteria.min_param_z)
+    return _CandidateTest(
+        effect=effect, fit=fit, err=err, mse=m, gap_before=bench.nrmse(base.err),
+        gap_after=bench.nrmse(err), reduction=float(reduction),
+        mse_reduction=float(mse_reduction), z=z, param_z=float(pz), params=params,
+        parameter_shift=_shift(fit, base.fit), passes=passes)
 
-    def gap_reduction(before: float, after: float) -> float:
-        """Fraction of the gap (the k-step MSE above the noise floor) that is removed."""
-        excess = before - floor
-        if excess <= 0.05 * floor:  # nothing above noise to explain
-            return 0.0
-        return float(1.0 - max(after - floor, 0.0) / excess)
 
-    def try_round(base_fit, base_err, base_active: list[str], pool: list[Effect]) -> list[dict]:
-        rows = []
-        m_base = np.mean(base_err**2, axis=(1, 2))
-        for eff in pool:
-            say(f"  trying {eff.name} ...")
-            active = base_active + _active_names(eff)
-            # From the model so far: its delay and effect values (the candidate's at zero).
-            fit = fit_shooting(fit_data, active=active, start=base_fit.model, warmup=None,
-                               **fit_kw)
-            err = evaluate(fit)
-            m = np.mean(err**2, axis=(1, 2))
-            mse_reduction = 1.0 - m.sum() / m_base.sum()
-            reduction = gap_reduction(float(m_base.mean()), float(m.mean()))
-            # Per-window log ratio: the windows' errors differ by orders of magnitude (a swing
-            # through upright against a slow stretch), the ratio much less, so the test is
-            # not carried by a few windows.
-            z = _hac_z(np.log(m_base / m))
-            params = _effect_params(fit, eff)
-            # At least one of the effect's parameters clearly non-zero (a spring's rest angle,
-            # say, may well be zero while its stiffness is not).
-            pz = max((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
-            passes = bool(fit.converged and z > z_crit and mse_reduction >= min_reduction
-                          and pz >= min_param_z)
-            rows.append({
-                "name": eff.name,
-                "description": eff.description,
-                "gap_before": dict(zip(JOINTS, map(float, nrmse(base_err, windows)))),
-                "gap_after": dict(zip(JOINTS, map(float, nrmse(err, windows)))),
-                "reduction": float(reduction),
-                "params": params,
-                "evidence": {"z": z, "z_critical": z_crit, "p_value": float(norm.sf(z)),
-                             "mse_reduction": float(mse_reduction), "param_z": float(pz),
-                             "converged": bool(fit.converged), "passes": passes},
-                "parameter_shift": _shift(fit, base_fit),
-                "_fit": fit, "_err": err, "_m": m,
-            })
-        return sorted(rows, key=lambda r: (-r["reduction"], -r["evidence"]["mse_reduction"]))
+def _test_candidates(base: _Base, pool: Sequence[Effect], refit: _Refit, bench: _Bench,
+                     criteria: _Criteria, say: Callable[[str], None]) -> list[_CandidateTest]:
+    """Every effect of `pool` tried on top of `base`, best first."""
+    m_base = np.mean(base.err**2, axis=(1, 2))
+    tests = []
+    for effect in pool:
+        say(f"  trying {effect.name} ...")
+        tests.append(_test_candidate(effect, base, m_base, refit, bench, criteria))
+    return sorted(tests, key=lambda c: (-c.reduction, -c.mse_reduction))
 
-    base_fit, base_err, active, selected = nominal, e_nom, [], []
-    rounds, groups, first_round = [], [], None
-    pool = list(cands)
+
+def _select(tests: list[_CandidateTest], group_z: float) -> _Round:
+    """The round's answer: the passing candidates the data cannot tell apart from the best
+    one form a group, and the simplest of the group is selected."""
+    passing = [c for c in tests if c.passes]
+    if not passing:
+        return _Round(tests, None, [], {})
+    group, versus = _group(passing[0], passing[1:], group_z)
+    # Within a group the data cannot tell apart, the simplest effect (fewest
+    # parameters) is the answer: an arm spring's constant term is an input offset, so
+    # the spring always fits an offset at least as well, with one parameter more.
+    best = min(group, key=lambda c: (max(len(_active_names(c.effect)), 1), -c.reduction))
+    names = [best.name] + [c.name for c in group if c is not best]
+    return _Round(tests, best, names, versus)
+
+
+def _group(top: _CandidateTest, others: list[_CandidateTest], group_z: float
+           ) -> tuple[list[_CandidateTest], dict[str, tuple[float, float]]]:
+    """`top` with those of `others` not clearly worse on the held-out windows (paired
+    test), and each other's (z, relative MSE excess) against `top`."""
+    group, versus = [top], {}
+    for other in others:
+        z_bo = _hac_z(np.log(other.mse / top.mse))
+        worse = float(other.mse.sum() / top.mse.sum() - 1.0)
+        versus[other.name] = (z_bo, worse)
+        # Not significantly worse, or worse by a practically nil margin (a consistent
+        # but microscopic difference is "significant" over many windows).
+        if z_bo < group_z or worse < 0.05:
+            group.append(other)
+    return group, versus
+
+
+def _forward_select(nominal: _Base, cands: Sequence[Effect], refit: _Refit, bench: _Bench,
+                    criteria: _Criteria, max_effects: int, retry: int | None,
+                    say: Callable[[str], None]) -> _Selection:
+    """Rounds of candidate tests, each adding its selected effect to the model, until none
+    passes (at most `max_effects` rounds)."""
+    base, pool, rounds = nominal, list(cands), []
     for r in range(max_effects):
+        selected = [x.selected.name for x in rounds]
         say(f"round {r + 1}: {len(pool)} candidate(s) on top of "
             f"{'the nominal model' if not selected else ' + '.join(selected)}")
-        rows = try_round(base_fit, base_err, active, pool)
-        if first_round is None:
-            first_round = rows
-        passing = [row for row in rows if row["evidence"]["passes"]]
-        best = passing[0] if passing else None
-        if best is not None:
-            top = best
-            group = [top]
-            for other in passing[1:]:
-                z_bo = _hac_z(np.log(other["_m"] / top["_m"]))
-                worse = float(other["_m"].sum() / top["_m"].sum() - 1.0)
-                other["evidence"]["z_vs_best"] = z_bo
-                other["evidence"]["mse_vs_best"] = worse
-                # Not significantly worse, or worse by a practically nil margin (a consistent
-                # but microscopic difference is "significant" over many windows).
-                if z_bo < group_z or worse < 0.05:
-                    group.append(other)
-            # Within a group the data cannot tell apart, the simplest effect (fewest
-            # parameters) is the answer: an arm spring's constant term is an input offset, so
-            # the spring always fits an offset at least as well, with one parameter more.
-            n_par = {c.name: max(len(_active_names(c)), 1) for c in cands}
-            best = min(group, key=lambda r: (n_par[r["name"]], -r["reduction"]))
-            names_in = [best["name"]] + [r["name"] for r in group if r is not best]
-            for r in group:
-                r["group"] = names_in
-            if len(names_in) > 1:
-                groups.append(names_in)
-        rounds.append([{k: v for k, v in row.items() if not k.startswith("_")} for row in rows])
+        tests = _test_candidates(base, pool, refit, bench, criteria, say)
+        rounds.append(_select(tests, criteria.group_z))
+        best = rounds[-1].selected
         if best is None:
             break
-        selected.append(best["name"])
-        active = active + _active_names(next(c for c in cands if c.name == best["name"]))
-        base_fit, base_err = best["_fit"], best["_err"]
+        base = _Base(best.fit, best.err, base.active + _active_names(best.effect))
         # Effects that did nothing on their own rarely start mattering on top of another; the
         # best few are tried again (`retry`), which halves the cost of a round.
-        ranked = [row["name"] for row in rows if row["name"] != best["name"]]
+        ranked = [c.name for c in tests if c.name != best.name]
         keep = set(ranked if retry is None else ranked[:retry])
         pool = [c for c in pool if c.name in keep]
         if not pool:
             break
+    return _Selection(rounds, base)
 
-    sel = set(selected)
-    effects_out = []
-    for row in first_round:
-        out = {k: v for k, v in row.items() if not k.startswith("_")}
-        out["selected"] = row["name"] in sel
+
+def _localise(trajs: list[Trajectory], bench: _Bench, model: Model) -> _Where:
+    """Localise on every experiment, fitting part included: "where" describes the nominal
+    model's failure, and three times the samples sharpen the state bins."""
+    windows = cut_windows(trajs, horizon=bench.horizon, observe=bench.observe,
+                          margin=bench.margin)
+    errors = kstep_errors(model, windows, zoh=bench.zoh)
+    return _Where(windows, errors, locate(errors, windows))
+
+
+# ---------------------------------------------------------------------- the JSON
+
+
+def _diagnosis(inputs: _Inputs, split: _Split, bench: _Bench, criteria: _Criteria,
+               nominal: _Base, selection: _Selection, where: _Where, *, segment: float,
+               start_given: bool, t_start: float) -> Diagnosis:
+    """The `Diagnosis`: every record of the steps shaped into its JSON-ready fields
+    (`t_start`: `time.perf_counter()` when `diagnose` began)."""
+    rounds = [[_test_json(c, r, criteria) for c in r.tests] for r in selection.rounds]
+    verdict, groups = selection.verdict, selection.groups
+    effects = []
+    for row in rounds[0]:
+        out = dict(row)
+        out["selected"] = row["name"] in verdict
         out.setdefault("group", next((g for g in groups if row["name"] in g), [row["name"]]))
-        effects_out.append(out)
-
-
-    # Localise on every experiment, fitting part included: "where" describes the nominal model's
-    # failure, and three times the samples sharpen the state bins.
-    all_windows = cut_windows(trajs, horizon=horizon, observe=observe, margin=margin)
-    e_all = kstep_errors(nominal.model, all_windows, zoh=zoh)
-    where = locate(e_all, all_windows)
-
-    def free_run_fit(model: Model) -> dict:
-        """MATLAB-compare fit % of a free run over each held-out experiment, from the state
-        fitted to its first `observe` seconds (pooled over experiments, per joint)."""
-
-        ys, yh = [], []
-        for tr in held:
-            n_obs = windows.observe
-            length = tr.n_samples
-            whole = cut_windows([tr], horizon=(length - n_obs - 2) * dt, observe=observe,
-                                step=length * dt, margin=margin)
-            pred = predict(model, whole, zoh=zoh)[0]
-            ys.append(whole.q[0, n_obs + 1:])
-            yh.append(pred[n_obs + 1:])
-        return dict(zip(JOINTS, map(float, fit_percent(np.concatenate(ys), np.concatenate(yh)))))
-
-    def model_summary(model: Model, err, converged: bool) -> dict:
-        return {
-            "free_run_fit_percent": free_run_fit(model),
-            "theta": list(map(float, np.asarray(model.params.to_vector()))),
-            "delay": float(model.delay),
-            "effects": {name: values for name, values in model.effect_values().items()
-                        if any(v != 0.0 for v in values.values())},
-            "gap": dict(zip(JOINTS, map(float, nrmse(err, windows)))),
-            "kstep_rms_rad": dict(zip(JOINTS, map(float, np.sqrt(np.mean(err**2, (0, 1)))))),
-            "converged": bool(converged),
-        }
-
-    nominal_out = model_summary(nominal.model, e_nom, nominal.converged)
-    final_out = model_summary(base_fit.model, base_err, base_fit.converged)
-    final_out["parameter_shift_from_nominal"] = _shift(base_fit, nominal)
-    final_out["reduction"] = gap_reduction(m_nom, float(np.mean(base_err**2)))
-    final_out["mse_reduction"] = float(1 - np.mean(base_err**2) / m_nom)
-    nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(floor))
-    conclusion = _conclude(selected, groups, first_round, final_out)
+        effects.append(out)
+    final = selection.final
+    nominal_out = _model_summary(nominal.fit.model, nominal.err, nominal.fit.converged,
+                                 split.held, bench)
+    final_out = _model_summary(final.fit.model, final.err, final.fit.converged, split.held,
+                               bench)
+    m_nom = float(np.mean(nominal.err**2))
+    final_out["parameter_shift_from_nominal"] = _shift(final.fit, nominal.fit)
+    final_out["reduction"] = criteria.reduction(m_nom, float(np.mean(final.err**2)))
+    final_out["mse_reduction"] = float(1 - np.mean(final.err**2) / m_nom)
+    nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(criteria.floor))
     return Diagnosis(
-        verdict=selected, effects=effects_out, rounds=rounds, groups=groups, where=where,
-        nominal=nominal_out, final=final_out, conclusion=conclusion, split=split,
-        settings={"horizon_s": horizon, "observe_s": observe, "alpha": alpha,
-                  "min_reduction": min_reduction, "min_param_z": min_param_z,
-                  "group_z": group_z, "candidates": names, "segment_s": segment,
-                  "start": "energy fit" if start is None else "given",
+        verdict=verdict, effects=effects, rounds=rounds, groups=groups, where=where.report,
+        nominal=nominal_out, final=final_out,
+        conclusion=_conclude(verdict, groups, rounds[0], final_out), split=split.info,
+        settings={"horizon_s": bench.horizon, "observe_s": bench.observe,
+                  "alpha": criteria.alpha, "min_reduction": criteria.min_reduction,
+                  "min_param_z": criteria.min_param_z, "group_z": criteria.group_z,
+                  "candidates": inputs.names, "segment_s": segment,
+                  "start": "given" if start_given else "energy fit",
                   "coulomb_eps_rad_s": COULOMB_EPS},
         seconds=time.perf_counter() - t_start,
-        _series={"windows": windows, "e_nominal": e_nom, "e_final": base_err,
-                 "all_windows": all_windows, "e_all": e_all},
+        _series={"windows": bench.windows, "e_nominal": nominal.err, "e_final": final.err,
+                 "all_windows": where.windows, "e_all": where.errors},
     )
+
+
+def _test_json(test: _CandidateTest, rnd: _Round, criteria: _Criteria) -> dict:
+    """A candidate's row of `Diagnosis.effects` / `rounds`."""
+    evidence = {"z": test.z, "z_critical": criteria.z_critical,
+                "p_value": float(norm.sf(test.z)), "mse_reduction": test.mse_reduction,
+                "param_z": test.param_z, "converged": bool(test.fit.converged),
+                "passes": test.passes}
+    if test.name in rnd.versus_best:
+        evidence["z_vs_best"], evidence["mse_vs_best"] = rnd.versus_best[test.name]
+    row = {"name": test.name, "description": test.effect.description,
+           "gap_before": test.gap_before, "gap_after": test.gap_after,
+           "reduction": test.reduction, "params": test.params, "evidence": evidence,
+           "parameter_shift": test.parameter_shift}
+    if test.name in rnd.group:
+        row["group"] = rnd.group
+    return row
+
+
+def _free_run_fit(model: Model, held: list[Trajectory], bench: _Bench) -> dict:
+    """MATLAB-compare fit % of a free run over each held-out experiment, from the state
+    fitted to its first `observe` seconds (pooled over experiments, per joint)."""
+    ys, yh = [], []
+    n_obs, dt = bench.windows.observe, bench.dt
+    for tr in held:
+        length = tr.n_samples
+        whole = cut_windows([tr], horizon=(length - n_obs - 2) * dt, observe=bench.observe,
+                            step=length * dt, margin=bench.margin)
+        pred = predict(model, whole, zoh=bench.zoh)[0]
+        ys.append(whole.q[0, n_obs + 1:])
+        yh.append(pred[n_obs + 1:])
+    return dict(zip(JOINTS, map(float, fit_percent(np.concatenate(ys), np.concatenate(yh)))))
+
+
+def _model_summary(model: Model, err: np.ndarray, converged: bool, held: list[Trajectory],
+                   bench: _Bench) -> dict:
+    """`Diagnosis.nominal` / `final`, before the entries that compare the two."""
+    return {
+        "free_run_fit_percent": _free_run_fit(model, held, bench),
+        "theta": list(map(float, np.asarray(model.params.to_vector()))),
+        "delay": float(model.delay),
+        "effects": {name: values for name, values in model.effect_values().items()
+                    if any(v != 0.0 for v in values.values())},
+        "gap": bench.nrmse(err),
+        "kstep_rms_rad": dict(zip(JOINTS, map(float, np.sqrt(np.mean(err**2, (0, 1)))))),
+        "converged": bool(converged),
+    }
 
 
 def _conclude(selected, groups, first_round, final) -> str:
