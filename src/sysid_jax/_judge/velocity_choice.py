@@ -17,7 +17,7 @@ from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
 from .._model.model import FurutaParams
 from .._model.trajectory import Trajectory
 from .._signals.velocity import DEFAULT_VELOCITY, VelocitySetting, estimate_velocities
-from .._simulate.predict import cut_windows, kstep_errors
+from .._simulate.predict import Windows, cut_windows, kstep_errors
 
 DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
     *(("savgol", {"window": w}) for w in (0.01, 0.015, 0.02, 0.03, 0.04)),
@@ -114,9 +114,85 @@ def choose_velocity(
     if not 0 < holdout <= 0.5:
         raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
     trajs = [tr.to_seed() for tr in _as_list(data)]
+    folds = _folds(trajs, holdout, horizon, observe, spacing)
+    fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
+    cands = _candidates(DEFAULT_CANDIDATES if candidates is None else candidates, fs)
+    scores = _score(cands, trajs, folds, _fit_options(fit_options, trajs[0]))
+    pref = next((c for c, cand in enumerate(cands) if prefer is not None
+                 and cand == (prefer[0], dict(prefer[1]))), None)
+    if not scores.ok.any():
+        return _fallback(cands, scores, pref, horizon, folds.n_windows)
+    best = int(np.argmin(scores.score))
+    excess = _excess(scores, folds, best, horizon, spacing)
+    decision = _decide(cands, excess, best, pref)
+    table = tuple({"method": mth, "options": o, "score": float(sc), "excess": float(ex),
+                   "admissible": bool(ad), "theta": th.mean(0)}
+                  for (mth, o), sc, ex, ad, th in zip(cands, scores.score, excess,
+                                                      decision.admissible, scores.thetas,
+                                                      strict=True))
+    return VelocityChoice(method=cands[decision.chosen][0], options=cands[decision.chosen][1],
+                          scores=table, reason=decision.reason, horizon=horizon,
+                          n_windows=folds.n_windows)
+
+
+@dataclass(frozen=True)
+class _Folds:
+    """The two-way hold-out in time (fold 0: fit on the start, score the end; fold 1: fit on
+    the end, score the start).
+
+    **Fields:**
+
+    - `fitted`: per fold, each experiment's fitted piece.
+    - `windows`: per fold, the prediction windows in the held-out pieces.
+    """
+
+    fitted: tuple[list[slice], list[slice]]
+    windows: tuple[Windows, Windows]
+
+    @property
+    def n_windows(self) -> int:
+        return sum(w.t.shape[0] for w in self.windows)
+
+
+@dataclass(frozen=True)
+class _Scores:
+    """The candidates' held-out scores.
+
+    **Fields:**
+
+    - `thetas`: (candidates, 2, 6) parameters fitted on each fold; NaN where a fit failed.
+    - `mse`: (candidates, windows) mean squared k-step error [rad^2] of each window, the
+      folds' windows concatenated; inf for a candidate whose fits or predictions failed.
+    """
+
+    thetas: np.ndarray
+    mse: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(candidates,) whether every window was predicted."""
+        return np.all(np.isfinite(self.mse), axis=1)
+
+    @property
+    def score(self) -> np.ndarray:
+        """(candidates,) RMS held-out k-step error [rad]."""
+        return np.sqrt(np.mean(self.mse, axis=1))
+
+
+@dataclass(frozen=True)
+class _Decision:
+    """The chosen candidate's index, why, and which candidates were admissible."""
+
+    chosen: int
+    reason: str
+    admissible: np.ndarray
+
+
+def _folds(trajs: list[Trajectory], holdout: float, horizon: float, observe: float,
+           spacing: float) -> _Folds:
     hold = trajs[0].hold
-    test = [[], []]  # per fold: the held-out pieces
-    fit_slices = [[], []]  # per fold: each experiment's fitted piece
+    test = ([], [])  # per fold: the held-out pieces
+    fitted = ([], [])  # per fold: each experiment's fitted piece
     for i, tr in enumerate(trajs):
         n = tr.n_samples
         m = int(round(holdout * n))
@@ -126,19 +202,27 @@ def choose_velocity(
                 f"experiment {i} has {n} samples: too few to hold out {holdout:.0%} for windows "
                 f"of `observe` + `horizon` = {observe + horizon:.3g} s; use a shorter `horizon`."
             )
-        # fold 0: fit on the start, score the end; fold 1: fit on the end, score the start.
-        for f, (fitted, held) in enumerate(((slice(0, n - m), slice(n - m, n)),
-                                            (slice(m, n), slice(0, m)))):
-            fit_slices[f].append(fitted)
+        for f, (fit, held) in enumerate(((slice(0, n - m), slice(n - m, n)),
+                                         (slice(m, n), slice(0, m)))):
+            fitted[f].append(fit)
             test[f].append(Trajectory(tr.t[held], tr.q[held], tr.v[held], hold=hold))
-    windows = [cut_windows(test[f], horizon=horizon, observe=observe, step=spacing)
-               for f in range(2)]
-    fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
-    cands = [(mth, dict(o)) for mth, o in (DEFAULT_CANDIDATES if candidates is None
-                                           else candidates)
+    windows = tuple(cut_windows(test[f], horizon=horizon, observe=observe, step=spacing)
+                    for f in range(2))
+    return _Folds(fitted, windows)
+
+
+def _candidates(candidates: Sequence[tuple[str, dict]], fs: float) -> list[tuple[str, dict]]:
+    """The candidates usable at the sample rate `fs` [Hz]."""
+    cands = [(mth, dict(o)) for mth, o in candidates
              if not (mth in ("butter", "kalman") and o.get("cutoff", 0) >= 0.45 * fs)]
     if not cands:
         raise ValueError("no velocity candidate is usable at this sample rate; pass `candidates`.")
+    return cands
+
+
+def _fit_options(fit_options: dict | None, first: Trajectory) -> dict:
+    """`fit_energy` options of a fit on estimated velocities, where `fit_options` leaves them
+    to the defaults."""
     fit_options = dict(fit_options or {})
     # The candidates' velocities are estimates: fit them as fit_energy fits its own (four-point
     # quadrature, a row at every sample), not as given velocities, whose automatic row spacing
@@ -148,16 +232,22 @@ def choose_velocity(
     if fit_options.get("quadrature") is None:
         fit_options["quadrature"] = default_quadrature(estimated=True)
     if fit_options.get("stride", "auto") == "auto":
-        fit_options["stride"] = auto_stride(trajs[0], estimated=True)
-    n_win = sum(w.t.shape[0] for w in windows)
+        fit_options["stride"] = auto_stride(first, estimated=True)
+    return fit_options
+
+
+def _score(cands: list[tuple[str, dict]], trajs: list[Trajectory], folds: _Folds,
+           fit_options: dict) -> _Scores:
+    """Each candidate's velocities, its fit on each fold and that fit's held-out errors."""
+    hold = trajs[0].hold
     thetas = np.full((len(cands), 2, 6), np.nan)
-    mse = np.full((len(cands), n_win), np.inf)
+    mse = np.full((len(cands), folds.n_windows), np.inf)
     for c, (mth, o) in enumerate(cands):
         with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
         per = []
         for f in range(2):
             parts = [Trajectory(tr.t[s_], tr.q[s_], tr.v[s_], tr.qd[s_], hold=hold)
-                     for tr, s_ in zip(with_v, fit_slices[f], strict=True)]
+                     for tr, s_ in zip(with_v, folds.fitted[f], strict=True)]
             try:
                 with warnings.catch_warnings():  # the final fit warns, not these
                     warnings.simplefilter("ignore", IllConditionedWarning)
@@ -165,36 +255,44 @@ def choose_velocity(
                 thetas[c, f] = np.asarray(fit.theta)
             except IdentifiabilityError:
                 break
-            err = kstep_errors(FurutaParams.from_vector(thetas[c, f]), windows[f],
+            err = kstep_errors(FurutaParams.from_vector(thetas[c, f]), folds.windows[f],
                                zoh=hold == "zoh")
             with np.errstate(over="ignore", invalid="ignore"):  # a diverged prediction: inf
                 per.append(np.nan_to_num(np.mean(err**2, axis=(1, 2)), nan=np.inf))
         else:
             mse[c] = np.concatenate(per)
-    ok = np.all(np.isfinite(mse), axis=1)
-    pref = next((c for c, cand in enumerate(cands) if prefer is not None
-                 and cand == (prefer[0], dict(prefer[1]))), None)
-    if not ok.any():
-        if pref is None:
-            raise IdentifiabilityError(
-                "no velocity candidate gave a usable energy fit on the held-out split (the "
-                "data may be too weak to identify the rig); pass `prefer` to fall back.")
-        return VelocityChoice(
-            method=cands[pref][0], options=cands[pref][1], scores=tuple({"method": mth, "options": o, "score": np.inf, "excess": np.inf,
-                   "admissible": False, "theta": th.mean(0)}
-                  for (mth, o), th in zip(cands, thetas, strict=True)),
-            reason="kept the preferred setting: no candidate's held-out prediction was usable "
-            "(the fits on part of the data failed or their predictions diverged)",
-            horizon=horizon, n_windows=n_win)
-    score = np.sqrt(np.mean(mse, axis=1))
-    best = int(np.argmin(score))
+    return _Scores(thetas, mse)
+
+
+def _fallback(cands: list[tuple[str, dict]], scores: _Scores, pref: int | None,
+              horizon: float, n_windows: int) -> VelocityChoice:
+    """The preferred candidate, when no candidate's held-out prediction was usable."""
+    if pref is None:
+        raise IdentifiabilityError(
+            "no velocity candidate gave a usable energy fit on the held-out split (the "
+            "data may be too weak to identify the rig); pass `prefer` to fall back.")
+    return VelocityChoice(
+        method=cands[pref][0], options=cands[pref][1],
+        scores=tuple({"method": mth, "options": o, "score": np.inf, "excess": np.inf,
+                      "admissible": False, "theta": th.mean(0)}
+                     for (mth, o), th in zip(cands, scores.thetas, strict=True)),
+        reason="kept the preferred setting: no candidate's held-out prediction was usable "
+        "(the fits on part of the data failed or their predictions diverged)",
+        horizon=horizon, n_windows=n_windows)
+
+
+def _excess(scores: _Scores, folds: _Folds, best: int, horizon: float,
+            spacing: float) -> np.ndarray:
+    """(candidates,) mean log ratio of each candidate's block errors to the best one's, in
+    standard errors (inf for the unusable ones)."""
+    mse, n_cands = scores.mse, scores.mse.shape[0]
     # Paired comparison with the best over blocks of consecutive windows about `horizon` long
     # (windows `spacing` apart overlap, so single windows are not independent).
     g = max(int(round(horizon / spacing)), 1)
     blocks = []
-    for w, f0 in ((windows[0], 0), (windows[1], windows[0].t.shape[0])):
+    for w, f0 in ((folds.windows[0], 0), (folds.windows[1], folds.windows[0].t.shape[0])):
         k = w.t.shape[0] // g * g
-        blocks.append(mse[:, f0:f0 + k].reshape(len(cands), -1, g).mean(-1) if k else
+        blocks.append(mse[:, f0:f0 + k].reshape(n_cands, -1, g).mean(-1) if k else
                       mse[:, f0:f0 + w.t.shape[0]].mean(-1, keepdims=True))
     blocks = np.concatenate(blocks, axis=1)
     # On the log of the block errors: ratios are far more even across blocks than differences
@@ -202,23 +300,22 @@ def choose_velocity(
     with np.errstate(invalid="ignore", divide="ignore"):
         diff = np.log(blocks) - np.log(blocks[best])[None]
         se = diff.std(axis=1, ddof=1) / np.sqrt(diff.shape[1]) if diff.shape[1] > 1 else \
-            np.full(len(cands), np.inf)
+            np.full(n_cands, np.inf)
         excess = np.where(diff.mean(1) == 0, 0.0, diff.mean(1) / se)
-    excess = np.where(ok, excess, np.inf)
+    return np.where(scores.ok, excess, np.inf)
+
+
+def _decide(cands: list[tuple[str, dict]], excess: np.ndarray, best: int,
+            pref: int | None) -> _Decision:
+    """The preferred candidate while admissible (within two standard errors of the best),
+    else the best."""
     admissible = excess < 2.0
     if pref is not None and admissible[pref]:
-        chosen = pref
-        reason = (f"kept the preferred {cands[pref][0]} {cands[pref][1]}: its held-out error is "
-                  f"within two standard errors of the best ({excess[pref]:.1f} SE)")
-    else:
-        chosen = best
-        reason = "the best held-out prediction"
-        if pref is not None:
-            reason += (f"; the preferred {cands[pref][0]} {cands[pref][1]} is "
-                       f"{excess[pref]:.1f} standard errors worse")
-    scores = tuple({"method": mth, "options": o, "score": float(sc), "excess": float(ex),
-                    "admissible": bool(ad), "theta": th.mean(0)}
-                   for (mth, o), sc, ex, ad, th in zip(cands, score, excess, admissible, thetas,
-                                                       strict=True))
-    return VelocityChoice(method=cands[chosen][0], options=cands[chosen][1], scores=scores,
-                          reason=reason, horizon=horizon, n_windows=n_win)
+        return _Decision(pref, (
+            f"kept the preferred {cands[pref][0]} {cands[pref][1]}: its held-out error is "
+            f"within two standard errors of the best ({excess[pref]:.1f} SE)"), admissible)
+    reason = "the best held-out prediction"
+    if pref is not None:
+        reason += (f"; the preferred {cands[pref][0]} {cands[pref][1]} is "
+                   f"{excess[pref]:.1f} standard errors worse")
+    return _Decision(best, reason, admissible)
