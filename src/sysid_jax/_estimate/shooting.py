@@ -39,6 +39,7 @@ from __future__ import annotations
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import equinox as eqx
 import jax
@@ -227,7 +228,7 @@ class _Segments(eqx.Module):
         return cost, blocks, r, c, A, B
 
 
-_SINK: list = [None]  # where the compiled loop's progress goes (set by fit_shooting)
+_SINK: list = [None]  # where the compiled loop's progress goes (set by `_stage`)
 
 
 def _report(stage, step, cost, lam, ok):
@@ -298,12 +299,37 @@ def _refine_states(seg: _Segments, unk: Unknowns, z, observe: int, max_steps: in
 # ----------------------------------------------------------------------- data preparation
 
 
-def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
+@dataclass(frozen=True)
+class _Cut:
+    """The experiments cut into equal segments (NumPy), one row per segment.
+
+    **Fields:**
+
+    - `t`: (S, n1) sample times; `vext`: (S, m) input, `margin` samples before the segment
+      included; `dt`: (S,) sample interval; `q`: (S, n1, 2) measured angles; `w`: (S, n1)
+      angle weights (0 for padding and for a boundary sample the next segment owns);
+      `X0`: (S, 4) initial states from the data; `link`: (S - 1,) 1 where a segment continues
+      into the next one.
+    - `where`: (experiment index, start time [s]) of each segment.
+    - `n_ang`: number of weighted angle samples.
+    """
+
+    t: np.ndarray
+    vext: np.ndarray
+    dt: np.ndarray
+    q: np.ndarray
+    w: np.ndarray
+    X0: np.ndarray
+    link: np.ndarray
+    where: list[tuple[int, float]]
+    n_ang: int
+
+
+def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None) -> _Cut:
     """Cut the experiments into equal segments (numpy), with per-segment arrays.
 
     Consecutive segments share their boundary sample (continuity links them). With `n_sparse`,
     only that many segments per experiment are taken, spread evenly and not linked (warm-up).
-    Returns (arrays dict, experiment index and start time of each segment, angle count).
     """
 
     t_s, v_s, q_s, w_s, x0_s, link, where = [], [], [], [], [], [], []
@@ -336,17 +362,16 @@ def _prepare(trajs, seg_len, margin, velocity, velocity_options, n_sparse=None):
             link.append(linked)
             where.append((e, float(t[s0])))
     dt = np.array([np.mean(np.diff(np.asarray(tr.t))) for tr in trajs]).mean()
-    arrays = {"t": np.stack(t_s), "vext": np.stack(v_s), "dt": np.full(len(t_s), dt),
-              "q": np.stack(q_s), "w": np.stack(w_s), "X0": np.stack(x0_s),
-              "link": np.array(link[:-1], dtype=float)}
-    return arrays, where, n_ang, float(dt)
+    return _Cut(t=np.stack(t_s), vext=np.stack(v_s), dt=np.full(len(t_s), dt),
+                q=np.stack(q_s), w=np.stack(w_s), X0=np.stack(x0_s),
+                link=np.array(link[:-1], dtype=float), where=where, n_ang=n_ang)
 
 
-def _segments(arrays, *, margin, zoh, delayed, substeps, continuity_weight) -> _Segments:
-    L = arrays["t"].shape[1] - 1
-    T = L * float(arrays["dt"][0])
+def _segments(cut: _Cut, *, margin, zoh, delayed, substeps, continuity_weight) -> _Segments:
+    L = cut.t.shape[1] - 1
+    T = L * float(cut.dt[0])
     cscale = continuity_weight * np.sqrt(L) * np.array([1.0, 1.0, T, T])
-    j = {k: jnp.asarray(v) for k, v in arrays.items()}
+    j = {k: jnp.asarray(getattr(cut, k)) for k in ("t", "vext", "dt", "q", "w", "X0", "link")}
     return _Segments(j["t"], j["vext"], j["dt"], j["q"], j["w"], j["X0"], j["link"],
                      jnp.asarray(cscale), margin, zoh, delayed, substeps)
 
@@ -524,7 +549,88 @@ def fit_shooting(
             f"`segment` must be a positive length in seconds, 'auto' or None, got {segment!r}.")
     if not max_steps >= 1:
         raise ValueError(f"`max_steps` must be at least 1, got {max_steps}.")
-    model = _start_model(start, trajs, effects, delay)
+    first = _start_model(start, trajs, effects, delay)
+    plan = _plan(
+        trajs, first, fixed=fixed, estimate_delay=estimate_delay, active=active,
+        segment=segment, max_delay=max_delay, substeps=substeps,
+        continuity_weight=continuity_weight, velocity=velocity,
+        velocity_options=velocity_options, rtol=rtol, atol=atol, max_steps=max_steps,
+        progress=progress)
+    model = _warm_up(plan, first, warmup)
+    cut, stage = _linked(plan, model, first)
+    stage, steps = _restart(plan, cut, stage, first, restarts)
+    fit = _result(plan, cut, stage, steps, weak_threshold=weak_threshold, hac_lags=hac_lags)
+    if throw and not fit.converged:
+        raise ConvergenceError(f"the shooting fit did not converge: {fit.message}")
+    return fit
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What every stage of one shooting fit shares: the data, the unknowns, the simulation
+    and the solver settings.
+
+    **Fields:**
+
+    - `trajs`: the experiments (seed convention).
+    - `names`: every quantity of the model (`leaf_names`); `free`: those not held;
+      `on`: (len(free),) 1 for the estimated ones among `free`, 0 for inactive effects.
+    - `dt`: sample interval [s]; `seg_s`: segment length [s] (None: single shooting);
+      `seg_len`: the same in samples.
+    - `margin`, `zoh`, `delayed`, `substeps`: how the segments are simulated.
+    - `continuity_weight`, `velocity`, `velocity_options`: as for `fit_shooting`.
+    - `rtol`, `atol`, `max_steps`: the linked solves' convergence tests and step budget.
+    - `sink`: where a progress line goes (None: nowhere).
+    """
+
+    trajs: list[Trajectory]
+    names: tuple[str, ...]
+    free: list[str]
+    on: np.ndarray
+    dt: float
+    seg_s: float | None
+    seg_len: int
+    margin: int
+    zoh: bool
+    delayed: bool
+    substeps: int
+    continuity_weight: float
+    velocity: str
+    velocity_options: dict | None
+    rtol: float
+    atol: float
+    max_steps: int
+    sink: Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class _Stage:
+    """One Levenberg-Marquardt solve: the segments and unknowns it ran on, and its outcome."""
+
+    seg: _Segments
+    unk: Unknowns
+    out: lm.LMResult
+
+    @property
+    def status(self) -> int:
+        return int(self.out.status)
+
+    @property
+    def steps(self) -> int:
+        return int(self.out.steps)
+
+    @property
+    def model(self) -> Model:
+        return self.unk.to_model(self.out.z)
+
+
+_STAGE_NAMES = {0: "warm-up", 1: "linked", 2: "restart"}
+
+
+def _plan(trajs, model: Model, *, fixed, estimate_delay, active, segment, max_delay,
+          substeps, continuity_weight, velocity, velocity_options, rtol, atol, max_steps,
+          progress) -> _Plan:
+    """The names checked against the start `model`, and the settings every stage shares."""
     names = leaf_names(model)
     unknown = [f for f in fixed if f not in names]
     if unknown:
@@ -545,59 +651,82 @@ def fit_shooting(
     margin = int(np.ceil(max_delay / dt)) + 2 if delayed else 0
     sink = (lambda line: print(line, file=sys.stderr, flush=True)) if progress is True else (
         progress or None)
-    common = dict(margin=margin, zoh=trajs[0].hold == "zoh", delayed=delayed,
-                  substeps=substeps or substeps_for(dt, delayed),
-                  continuity_weight=continuity_weight)
-    stage_names = {0: "warm-up", 1: "linked", 2: "restart"}
+    return _Plan(
+        trajs=trajs, names=names, free=free, on=on, dt=dt, seg_s=seg_s, seg_len=seg_len,
+        margin=margin, zoh=trajs[0].hold == "zoh", delayed=delayed,
+        substeps=substeps or substeps_for(dt, delayed), continuity_weight=continuity_weight,
+        velocity=velocity, velocity_options=velocity_options, rtol=rtol, atol=atol,
+        max_steps=max_steps, sink=sink)
 
-    def run(model, arrays, stage, ftol, xtol, crawl=3e-3, prior=0.0):
-        seg = _segments(arrays, **common)
-        unk = make_unknowns(model, free, dt)
-        observe = min(int(arrays["t"].shape[1]) - 1, max(8, int(round(0.05 / dt))))
-        x0 = _refine_states(seg, unk, jnp.zeros(unk.size), observe)
-        if sink is not None:
-            def emit(st, step, cost, lam, ok):
-                sink(f"shooting [{stage_names[st]}] step {step:3d}  cost {cost:.6e}  "
-                     f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
-            _SINK[0] = emit
-        try:
-            out = _solve(seg, unk, x0, jnp.asarray(on), jnp.asarray(stage), jnp.asarray(crawl),
-                         jnp.asarray(prior), max_steps, ftol, xtol, sink is not None)
-            out = jax.block_until_ready(out)
-        finally:
-            _SINK[0] = None
-        return seg, unk, out
 
-    first = model
-    if warmup is not None and seg_s is not None and warmup[0] * 1.5 < seg_len * dt:
-        # Warm-up: short, unlinked segments spread over the data. Over a short horizon the
-        # predicted angles are nearly linear in the parameters, so LM reaches the basin of the
-        # long-segment problem from a poor start, at a fraction of the cost (few unknowns).
-        w_len = max(int(round(warmup[0] / dt)), 5)
-        # At most ~500 warm-up segments in all: enough to place the parameters, whatever the
-        # number of experiments.
-        per = max(2, min(int(warmup[1]), -(-500 // len(trajs))))
-        arrays, _, _, _ = _prepare(trajs, w_len, margin, velocity, velocity_options,
-                                   n_sparse=per)
-        seg, unk, out = run(model, arrays, 0, 1e-4, 1e-3)
-        if int(out.status) in (lm.CONVERGED, lm.MAX_STEPS):
-            model = unk.to_model(out.z)
-    arrays, where, n_ang, _ = _prepare(trajs, seg_len, margin, velocity, velocity_options)
-    seg, unk, out = run(model, arrays, 1, rtol, atol)
-    if int(out.status) == lm.NONFINITE and model is not first:
+def _stage(plan: _Plan, model: Model, cut: _Cut, stage: int, ftol: float, xtol: float,
+           crawl: float = 3e-3, prior: float = 0.0) -> _Stage:
+    """One solve of the segments `cut` from `model`, states first fitted to the data."""
+    seg = _segments(cut, margin=plan.margin, zoh=plan.zoh, delayed=plan.delayed,
+                    substeps=plan.substeps, continuity_weight=plan.continuity_weight)
+    unk = make_unknowns(model, plan.free, plan.dt)
+    observe = min(int(cut.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
+    x0 = _refine_states(seg, unk, jnp.zeros(unk.size), observe)
+    sink = plan.sink
+    if sink is not None:
+        def emit(st, step, cost, lam, ok):
+            sink(f"shooting [{_STAGE_NAMES[st]}] step {step:3d}  cost {cost:.6e}  "
+                 f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
+        _SINK[0] = emit
+    try:
+        out = _solve(seg, unk, x0, jnp.asarray(plan.on), jnp.asarray(stage), jnp.asarray(crawl),
+                     jnp.asarray(prior), plan.max_steps, ftol, xtol, sink is not None)
+        out = jax.block_until_ready(out)
+    finally:
+        _SINK[0] = None
+    return _Stage(seg, unk, out)
+
+
+def _warm_up(plan: _Plan, model: Model, warmup: tuple[float, int] | None) -> Model:
+    """The parameters after a fit on short, unlinked segments spread over the data; `model`
+    itself when there is none or it fails."""
+    if warmup is None or plan.seg_s is None or not warmup[0] * 1.5 < plan.seg_len * plan.dt:
+        return model
+    # Over a short horizon the predicted angles are nearly linear in the parameters, so LM
+    # reaches the basin of the long-segment problem from a poor start, at a fraction of the
+    # cost (few unknowns).
+    w_len = max(int(round(warmup[0] / plan.dt)), 5)
+    # At most ~500 warm-up segments in all: enough to place the parameters, whatever the
+    # number of experiments.
+    per = max(2, min(int(warmup[1]), -(-500 // len(plan.trajs))))
+    cut = _prepare(plan.trajs, w_len, plan.margin, plan.velocity, plan.velocity_options,
+                   n_sparse=per)
+    stage = _stage(plan, model, cut, 0, 1e-4, 1e-3)
+    if stage.status in (lm.CONVERGED, lm.MAX_STEPS):
+        return stage.model
+    return model
+
+
+def _linked(plan: _Plan, model: Model, first: Model) -> tuple[_Cut, _Stage]:
+    """The linked segments and their solve from `model` (from `first`, the start, where the
+    warm-up's `model` cannot simulate them)."""
+    cut = _prepare(plan.trajs, plan.seg_len, plan.margin, plan.velocity, plan.velocity_options)
+    stage = _stage(plan, model, cut, 1, plan.rtol, plan.atol)
+    if stage.status == lm.NONFINITE and model is not first:
         # The warm-up's parameters cannot simulate the long segments: start from the start.
-        model = first
-        seg, unk, out = run(model, arrays, 1, rtol, atol)
-    steps = int(out.steps)
+        stage = _stage(plan, first, cut, 1, plan.rtol, plan.atol)
+    return cut, stage
+
+
+def _restart(plan: _Plan, cut: _Cut, stage: _Stage, first: Model,
+             restarts: int) -> tuple[_Stage, int]:
+    """Up to `restarts` new solves while the linked one has not converged; the last solve
+    and the steps taken by all from the linked one on."""
+    steps = stage.steps
     for k in range(restarts):
-        if int(out.status) == lm.CONVERGED:
+        if stage.status == lm.CONVERGED:
             break
-        if int(out.status) != lm.NONFINITE:
+        if stage.status != lm.NONFINITE:
             # From where the solve stopped, inertias raised where its time constants fell
             # below what the fixed-step simulator resolves (10 samples; a real log whose
             # model lacks an effect can drive the arm inertia towards zero).
-            m = unk.to_model(out.z)
-            theta = _simulable(np.asarray(m.params.to_vector(), dtype=float), dt)
+            m = stage.model
+            theta = _simulable(np.asarray(m.params.to_vector(), dtype=float), plan.dt)
             model = Model(FurutaParams.from_vector(theta), m.delay, m.effects)
         else:
             model = first
@@ -605,50 +734,52 @@ def fit_shooting(
         # prior, 1000 times stronger each time: such a crawl is an ill-posed valley, as in a
         # log where the pendulum barely moves). The last try may crawl to the end of its budget;
         # earlier ones stop crawling early to restart sooner.
-        seg, unk, out = run(model, arrays, 2, rtol, atol,
-                            crawl=0.0 if k == restarts - 1 else 3e-3,
-                            prior=PRIOR * PRIOR_GROWTH**k)
-        steps += int(out.steps)
-    status = int(out.status)
+        stage = _stage(plan, model, cut, 2, plan.rtol, plan.atol,
+                       crawl=0.0 if k == restarts - 1 else 3e-3,
+                       prior=PRIOR * PRIOR_GROWTH**k)
+        steps += stage.steps
+    return stage, steps
+
+
+def _result(plan: _Plan, cut: _Cut, stage: _Stage, steps: int, *, weak_threshold: float,
+            hac_lags: int) -> ShootingFit:
+    """The `ShootingFit` of the last solve: covariances, residual statistics, message."""
+    seg, unk, out = stage.seg, stage.unk, stage.out
+    status = stage.status
     cost, r, c, A, B, F, Yz = _final(seg, unk, out.z, out.x)
-    fitted = unk.to_model(out.z)
     r_ang = np.asarray(r)
     defect = np.asarray(c)
-    on_free = [k for k, o in enumerate(on) if o]
-    est_names = tuple(unk.names[k] for k in on_free)
+    on_free = [k for k, o in enumerate(plan.on) if o]
     cov, cov_hac, weak = marginal_covariance(
         np.asarray(F), np.asarray(Yz), np.asarray(A), np.asarray(B), r_ang,
         active=on_free, dtheta=np.asarray(unk.physical_step(out.z)), free_names=unk.names,
-        all_names=names, n_ang=2 * n_ang, n_exp=len(trajs), threshold=weak_threshold,
-        hac_lags=hac_lags,
+        all_names=plan.names, n_ang=2 * cut.n_ang, n_exp=len(plan.trajs),
+        threshold=weak_threshold, hac_lags=hac_lags,
     )
     if weak:
         warnings.warn(
             "the data cannot determine these parameter combinations (their standard deviations "
-            f"are reported as infinite): {'; '.join(weak)}.", stacklevel=2,
+            f"are reported as infinite): {'; '.join(weak)}.", stacklevel=3,  # fit_shooting's caller
         )
     message = lm.MESSAGES[status]
     if status != lm.CONVERGED:
-        message = _why(message, r_ang, np.asarray(arrays["w"]), where, unk, out, steps)
-    fit = ShootingFit(
-        model=fitted,
+        message = _why(message, r_ang, cut.w, cut.where, unk, out, steps)
+    return ShootingFit(
+        model=stage.model,
         covariance=jnp.asarray(cov),
         covariance_hac=jnp.asarray(cov_hac),
         segment_states=jnp.asarray(np.asarray(seg.X0) + np.asarray(out.x) * _XSCALE[None, :]),
         cost=jnp.asarray(cost),
-        residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * n_ang, 1))),
+        residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * cut.n_ang, 1))),
         continuity_rms=jnp.asarray(np.sqrt(np.mean(defect**2)) if defect.size else 0.0),
         n_steps=steps,
         result=status,
         message=message,
-        estimated=est_names,
+        estimated=tuple(unk.names[k] for k in on_free),
         weak=tuple(weak),
-        segment_samples=int(arrays["t"].shape[1] - 1),
-        names=names,
+        segment_samples=int(cut.t.shape[1] - 1),
+        names=plan.names,
     )
-    if throw and not fit.converged:
-        raise ConvergenceError(f"the shooting fit did not converge: {message}")
-    return fit
 
 
 def _why(reason, r_ang, w, where, unk, out, steps) -> str:
