@@ -19,8 +19,9 @@ import os
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -135,111 +136,224 @@ def record(
     then holds every sample received before); `KeyboardInterrupt` passes through, after the
     motor was commanded to zero and the file closed.
     """
+    drive = _drive(seconds, limit, lead, excitation, excitation_options)
+    path = Path(out)
+    report = RecordReport(path)
+    ser = _open(port, baud)
+    parser = P.FrameParser(accept=frozenset({P.TELEMETRY, P.INFO}))
+    unwrap = P.Unwrapper()
+    writer = None
+    try:
+        link = _handshake(ser, port, parser, info_timeout, limit)
+        writer = _Writer.create(path, flush_every, fsync_every)
+        ser.write(P.set_voltage(0.0) + P.encode(P.START))
+        _stream(link, drive, parser, unwrap, writer, report, seconds, stall_timeout, progress)
+        report.completed = True
+        return report
+    finally:
+        # Motor to zero first, on every exit path; never let a failure here hide the cause.
+        _zero_motor(ser)
+        if writer is not None:
+            writer.close()
+        if isinstance(port, str | os.PathLike):
+            try:
+                ser.close()
+            except Exception:  # noqa: BLE001
+                pass
+        _count(report, unwrap, parser)
 
+
+@dataclass(frozen=True)
+class _Drive:
+    """The input side: the excitation [V] as a function of time [s], the host-side limit
+    [V] and how many ticks ahead commands are scheduled."""
+
+    excitation: Callable[[np.ndarray], np.ndarray]
+    limit: float
+    lead: int
+
+
+@dataclass(frozen=True)
+class _Link:
+    """The device as the handshake found it.
+
+    **Fields:**
+
+    - `ser`: the open serial-like port; `name`: its name, for messages.
+    - `info`: the device's INFO reply.
+    - `s1`, `s2`: angle per encoder count of the arm and the pendulum [rad].
+    - `dt`: the device's tick [s].
+    """
+
+    ser: object
+    name: object
+    info: P.Info
+    s1: float
+    s2: float
+    dt: float
+
+
+@dataclass
+class _Stream:
+    """The stream loop's state (mutable: the loop advances it).
+
+    **Fields:**
+
+    - `first_seq`: sequence number of the first sample (None before it).
+    - `planned`: ticks 0 .. planned - 1 have been scheduled.
+    - `scheduled`: tick -> commanded mV, until its frame arrives.
+    - `t_dev`: device time of the latest sample [s].
+    - `last_frame`, `last_progress`: wall-clock times of the last valid frame and progress call.
+    """
+
+    first_seq: int | None = None
+    planned: int = 0
+    scheduled: dict[int, int] = field(default_factory=dict)
+    t_dev: float = 0.0
+    last_frame: float = 0.0
+    last_progress: float = 0.0
+
+
+@dataclass
+class _Writer:
+    """The CSV file, written incrementally: rows reach the OS every `flush_every` and the disk
+    every `fsync_every` seconds (wall clock)."""
+
+    fh: TextIO
+    flush_every: float
+    fsync_every: float
+    rows: list[str] = field(default_factory=list)
+    last_flush: float = 0.0
+    last_sync: float = 0.0
+
+    @classmethod
+    def create(cls, path: Path, flush_every: float, fsync_every: float) -> _Writer:
+        fh = open(path, "w", encoding="ascii", newline="\n")
+        fh.write(HEADER)
+        fh.flush()
+        return cls(fh, flush_every, fsync_every)
+
+    def tick(self, now: float) -> None:
+        """Write the pending rows if it is time to."""
+        if now - self.last_flush >= self.flush_every and self.rows:
+            self.fh.write("".join(self.rows))
+            self.rows.clear()
+            self.fh.flush()
+            self.last_flush = now
+            if now - self.last_sync >= self.fsync_every:
+                os.fsync(self.fh.fileno())
+                self.last_sync = now
+
+    def close(self) -> None:
+        """Write the pending rows, sync to disk and close."""
+        if self.rows:
+            self.fh.write("".join(self.rows))
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+        self.fh.close()
+
+
+def _drive(seconds, limit, lead, excitation, excitation_options) -> _Drive:
+    """The checked arguments; a bad excitation name fails here, before anything moves."""
     if not seconds > 0:
         raise ValueError(f"`seconds` must be positive, got {seconds}.")
     if not limit > 0:
         raise ValueError(f"`limit` must be a positive voltage, got {limit}.")
     opts = dict(excitation_options or {})
     drive = (lambda t: make(excitation, t, **opts)) if isinstance(excitation, str) else excitation
-    drive(np.zeros(1))  # fail on a bad excitation name before anything moves
-    path = Path(out)
-    report = RecordReport(path)
-    ser = _open(port, baud)
-    parser = P.FrameParser(accept=frozenset({P.TELEMETRY, P.INFO}))
-    unwrap = P.Unwrapper()
-    fh, rows = None, []
-    try:
-        info = _info(ser, parser, info_timeout)
-        if limit * 1000 > info.limit_mv:
-            warnings.warn(f"`limit`={limit} V is above the device's own limit "
-                          f"{info.limit_mv / 1000} V, which applies as well.", stacklevel=2)
-        s1, s2 = 2 * math.pi / info.counts1, 2 * math.pi / info.counts2
-        fh = open(path, "w", encoding="ascii", newline="\n")
-        fh.write(HEADER)
-        fh.flush()
-        ser.write(P.set_voltage(0.0) + P.encode(P.START))
-        dt = 1.0 / info.rate_hz
-        first_seq, planned = None, 0  # ticks 0 .. planned-1 have been scheduled
-        scheduled: dict[int, int] = {}  # tick -> mV, until its frame arrives
-        now = time.monotonic()
-        last_flush = last_sync = last_frame = last_progress = now
-        t_dev = 0.0
-        while t_dev < seconds:
-            try:
-                data = ser.read(max(1, ser.in_waiting))
-            except OSError as e:  # pyserial's SerialException is an OSError
-                raise RecordError(f"lost the serial link to {getattr(ser, 'port', port)} at "
-                                  f"t = {t_dev:.3f} s ({e})") from e
-            got = False
-            for f in parser.feed(data):
-                if not isinstance(f, P.Telemetry):
-                    continue
-                s = unwrap.push(f)
-                if s is None:
-                    continue
-                t, c1, c2, v = s
-                if first_seq is None:
-                    first_seq = f.seq
-                if t > seconds:
-                    t_dev = t
-                    break
-                rows.append(f"{t:.6f},{c1 * s1!r},{c2 * s2!r},{v:.3f}\n")
-                report.frames += 1
-                report.seconds = t
-                report.device_limited += bool(f.flags & P.FLAG_LIMITED)
-                report.watchdog += bool(f.flags & P.FLAG_WATCHDOG)
-                want = scheduled.pop(int(round(t / dt)), None) if first_seq is not None else None
-                report.late += want is not None and not f.flags and want != f.mv
-                t_dev, got = t, True
-            now = time.monotonic()
-            if got:
-                last_frame = now
-                tick = int(round(t_dev / dt))
-                ticks = np.arange(max(planned, tick + 1), tick + 1 + lead)
-                if ticks.size:
-                    u = np.asarray(drive(ticks * dt), dtype=float).reshape(-1)
-                    report.clipped += int(np.sum(np.abs(u) > limit))
-                    u = np.clip(u, -limit, limit)
-                    ser.write(b"".join(P.schedule(x, first_seq + int(k))
-                                       for x, k in zip(u, ticks, strict=True)))
-                    planned = int(ticks[-1]) + 1
-                    scheduled.update(zip(ticks.tolist(), (P._mv(x) for x in u), strict=False))
-            elif now - last_frame > stall_timeout:
-                raise RecordError(f"no valid frame from {getattr(ser, 'port', port)} for "
-                                  f"{stall_timeout} s at t = {t_dev:.3f} s: link lost?")
-            report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order
-            report.corrupted, report.skipped_bytes = parser.corrupted, parser.skipped
-            if now - last_flush >= flush_every and rows:
-                fh.write("".join(rows))
-                rows.clear()
-                fh.flush()
-                last_flush = now
-                if now - last_sync >= fsync_every:
-                    os.fsync(fh.fileno())
-                    last_sync = now
-            if progress is not None and now - last_progress >= 0.1:
-                progress(report)
-                last_progress = now
-        report.completed = True
-        return report
-    finally:
-        # Motor to zero first, on every exit path; never let a failure here hide the cause.
+    drive(np.zeros(1))
+    return _Drive(drive, limit, lead)
+
+
+def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -> _Link:
+    info = _info(ser, parser, timeout)
+    if limit * 1000 > info.limit_mv:
+        warnings.warn(f"`limit`={limit} V is above the device's own limit "
+                      f"{info.limit_mv / 1000} V, which applies as well.",
+                      stacklevel=3)  # record's caller
+    return _Link(ser, getattr(ser, "port", port), info, 2 * math.pi / info.counts1,
+                 2 * math.pi / info.counts2, 1.0 / info.rate_hz)
+
+
+def _stream(link: _Link, drive: _Drive, parser: P.FrameParser, unwrap: P.Unwrapper,
+            writer: _Writer, report: RecordReport, seconds: float, stall_timeout: float,
+            progress: Callable[[RecordReport], None] | None) -> None:
+    """Read samples and schedule commands until device time `seconds`."""
+    now = time.monotonic()
+    st = _Stream(last_frame=now, last_progress=now)
+    writer.last_flush = writer.last_sync = now
+    while st.t_dev < seconds:
         try:
-            ser.write(P.set_voltage(0.0) + P.encode(P.STOP))
-            ser.flush()
-        except Exception:  # noqa: BLE001 -- the link may be gone; the watchdog then zeroes
-            pass
-        if fh is not None:
-            if rows:
-                fh.write("".join(rows))
-            fh.flush()
-            os.fsync(fh.fileno())
-            fh.close()
-        if isinstance(port, str | os.PathLike):
-            try:
-                ser.close()
-            except Exception:  # noqa: BLE001
-                pass
-        report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order
-        report.corrupted, report.skipped_bytes = parser.corrupted, parser.skipped
+            data = link.ser.read(max(1, link.ser.in_waiting))
+        except OSError as e:  # pyserial's SerialException is an OSError
+            raise RecordError(f"lost the serial link to {link.name} at "
+                              f"t = {st.t_dev:.3f} s ({e})") from e
+        got = _take(parser.feed(data), link, unwrap, writer, report, st, seconds)
+        now = time.monotonic()
+        if got:
+            st.last_frame = now
+            _schedule(link, drive, st, report)
+        elif now - st.last_frame > stall_timeout:
+            raise RecordError(f"no valid frame from {link.name} for "
+                              f"{stall_timeout} s at t = {st.t_dev:.3f} s: link lost?")
+        _count(report, unwrap, parser)
+        writer.tick(now)
+        if progress is not None and now - st.last_progress >= 0.1:
+            progress(report)
+            st.last_progress = now
+
+
+def _take(frames: list, link: _Link, unwrap: P.Unwrapper, writer: _Writer,
+          report: RecordReport, st: _Stream, seconds: float) -> bool:
+    """Queue the rows of the valid telemetry in `frames`; whether any was taken."""
+    got = False
+    for f in frames:
+        if not isinstance(f, P.Telemetry):
+            continue
+        s = unwrap.push(f)
+        if s is None:
+            continue
+        t, c1, c2, v = s
+        if st.first_seq is None:
+            st.first_seq = f.seq
+        if t > seconds:
+            st.t_dev = t
+            break
+        writer.rows.append(f"{t:.6f},{c1 * link.s1!r},{c2 * link.s2!r},{v:.3f}\n")
+        report.frames += 1
+        report.seconds = t
+        report.device_limited += bool(f.flags & P.FLAG_LIMITED)
+        report.watchdog += bool(f.flags & P.FLAG_WATCHDOG)
+        want = (st.scheduled.pop(int(round(t / link.dt)), None) if st.first_seq is not None
+                else None)
+        report.late += want is not None and not f.flags and want != f.mv
+        st.t_dev, got = t, True
+    return got
+
+
+def _schedule(link: _Link, drive: _Drive, st: _Stream, report: RecordReport) -> None:
+    """Send the commands for the ticks up to `lead` ahead of the latest sample."""
+    tick = int(round(st.t_dev / link.dt))
+    ticks = np.arange(max(st.planned, tick + 1), tick + 1 + drive.lead)
+    if ticks.size:
+        u = np.asarray(drive.excitation(ticks * link.dt), dtype=float).reshape(-1)
+        report.clipped += int(np.sum(np.abs(u) > drive.limit))
+        u = np.clip(u, -drive.limit, drive.limit)
+        link.ser.write(b"".join(P.schedule(x, st.first_seq + int(k))
+                                for x, k in zip(u, ticks, strict=True)))
+        st.planned = int(ticks[-1]) + 1
+        st.scheduled.update(zip(ticks.tolist(), (P._mv(x) for x in u), strict=False))
+
+
+def _count(report: RecordReport, unwrap: P.Unwrapper, parser: P.FrameParser) -> None:
+    """The report's link counters, from the unwrapper and the parser."""
+    report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order
+    report.corrupted, report.skipped_bytes = parser.corrupted, parser.skipped
+
+
+def _zero_motor(ser) -> None:
+    try:
+        ser.write(P.set_voltage(0.0) + P.encode(P.STOP))
+        ser.flush()
+    except Exception:  # noqa: BLE001 -- the link may be gone; the watchdog then zeroes
+        pass
