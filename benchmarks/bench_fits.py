@@ -55,7 +55,7 @@ def make_data(seconds: float, rate: float, quantised: bool, kind: str = "swing",
     q = np.asarray(traj.q)
     if quantised:
         off = np.random.default_rng(seed).uniform(-0.5, 0.5, 2) * STEP
-        q = np.round((q + off) / STEP) * STEP - off
+        q = sj.quantise(q, STEP, offset=-off)
         return params, sj.Trajectory(t, q, v), None
     return params, sj.Trajectory(t, q, v), np.asarray(traj.qd)
 

@@ -246,7 +246,7 @@ def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float =
             if len(runs) == n_runs:
                 break
             q = xs[r, s:s + length, :2]
-            q = np.round((q - offset) / step) * step + offset
+            q = sj.quantise(q, step, offset=offset)
             t = np.arange(length) / rate
             runs.append(sj.Trajectory(jnp.asarray(t), jnp.asarray(q),
                                       jnp.asarray(vs[r, s:s + length])))

@@ -53,5 +53,5 @@ def withheld(effects: dict[str, tuple] | None = None, *, seed: int = 0, kind: st
     traj = sj.simulate(sj.qube_servo2(), t, v, delay=delay, effects=plant)
     step = 2 * np.pi / COUNTS_PER_REV
     offset = rng.uniform(0, step, size=2)
-    q = np.round((np.asarray(traj.q) - offset) / step) * step + offset
+    q = sj.quantise(traj.q, step, offset=offset)
     return sj.Trajectory(traj.t, q, traj.v)

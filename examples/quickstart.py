@@ -30,7 +30,7 @@ def main(out_dir: Path) -> dict:
     #    angle zero hanging down (as on the QUBE), written to a CSV file.
     step = 2 * np.pi / 2048
     down = traj.in_convention(sj.Convention("down"))
-    recorded = sj.Trajectory(down.t, np.round(np.asarray(down.q) / step) * step, down.v,
+    recorded = sj.Trajectory(down.t, sj.quantise(down.q, step), down.v,
                              convention=down.convention)
     path = sj.write_trajectory(out_dir / "run.csv", recorded)
 

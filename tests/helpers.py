@@ -23,10 +23,6 @@ def tree_allclose(a, b, rtol=0.0, atol=0.0) -> bool:
     )
 
 
-def quantise(q, step=QSTEP):
-    return np.round(np.asarray(q) / step) * step
-
-
 @cache
 def reference_rig(seconds: float = 10.0, rate: float = 1000.0, kind: str = "swing"):
     """(true params, exact-velocity Trajectory) for the QUBE-like rig under a ZOH input."""
@@ -38,7 +34,7 @@ def reference_rig(seconds: float = 10.0, rate: float = 1000.0, kind: str = "swin
 
 def quantised(traj: sj.Trajectory, step=QSTEP) -> sj.Trajectory:
     """Angles only, quantised like an encoder."""
-    return sj.Trajectory(traj.t, quantise(traj.q, step), traj.v, hold=traj.hold,
+    return sj.Trajectory(traj.t, sj.quantise(traj.q, step), traj.v, hold=traj.hold,
                          convention=traj.convention)
 
 

@@ -54,7 +54,7 @@ def test_quantised_accuracy(seed):
     params, traj = reference_rig()
     step = 2 * np.pi / 2048
     offset = np.random.default_rng(seed).uniform(0, step, 2) if seed else np.zeros(2)
-    q = np.round((np.asarray(traj.q) - offset) / step) * step + offset
+    q = sj.quantise(traj.q, step, offset=offset)
     fit = sj.fit_energy(sj.Trajectory(traj.t, q, traj.v))
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) <= 2e-3
 

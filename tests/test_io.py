@@ -15,7 +15,6 @@ import pytest
 import scipy.io as sio
 
 from helpers import DATA
-from sysid_jax._data import files as _io
 from sysid_jax._data import formats as _formats
 from sysid_jax._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
 from sysid_jax._data.files import read_trajectory, write_trajectory
@@ -80,8 +79,9 @@ def test_csv_layout(tmp_path):
     assert lines[0] == "# sysid_jax: pendulum_zero=down hold=zoh arm_sign=1 pendulum_sign=1"
     assert lines[1] == "t,q1,q2,v,w1,w2"
     assert len(lines) == 2 + 600
-    # usual permissions, not mkstemp's 0600
-    assert path.stat().st_mode & 0o777 == 0o666 & ~_io._umask()
+    # the usual permissions of a new file (0666 less the umask), not a private 0600
+    (probe := tmp_path / "probe").touch(mode=0o666)
+    assert path.stat().st_mode & 0o777 == probe.stat().st_mode & 0o777
 
 
 def test_gzip_is_gzip_and_deterministic(tmp_path):

@@ -12,7 +12,7 @@ from sysid_jax._estimate import lm as lm
 from sysid_jax._estimate.unknowns import make_unknowns, mask_of
 from sysid_jax._model.effects import ArmSpring, CoulombArm
 from sysid_jax._model.model import Model
-from sysid_jax._simulate.segments import simulate_segment, substeps_for
+from sysid_jax._simulate.segments import Segment, simulate_segment, substeps_for
 
 
 def _random_problem(S=5, n=6, P=3, seed=0, links=(1, 1, 0, 1)):
@@ -136,8 +136,8 @@ def test_segment_delay_is_exact_and_fifth_order(delay):
     x0 = np.array([0.3, 2.0, 3.0, 10.0])
     ref = np.asarray(sj.simulate(model, t, v, q0=x0[:2], qd0=x0[2:], rtol=1e-12, atol=1e-12).q)
     margin = 8
-    data = {"t": jnp.asarray(t), "vext": jnp.asarray(np.concatenate([np.full(margin, v[0]), v])),
-            "dt": jnp.asarray(dt)}
+    data = Segment(jnp.asarray(t), jnp.asarray(np.concatenate([np.full(margin, v[0]), v])),
+                   jnp.asarray(dt))
     errs = [np.max(np.abs(np.asarray(simulate_segment(model, jnp.asarray(x0), data,
                                                       margin=margin, substeps=k)[:, :2]) - ref))
             for k in (2, 4)]

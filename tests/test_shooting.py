@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
+from helpers import QSTEP, quantised, reference_rig, rel_err
 from sysid_jax._data import excitation as excitation
 from sysid_jax._estimate.shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
 
@@ -68,7 +68,7 @@ def test_input_delay_estimated(short_rig):
     lag = 4  # samples: the motor sees v(t - 4 ms); exact for a zero-order hold
     applied = np.concatenate([np.zeros(lag), v[:-lag]])
     traj = sj.simulate(params, t, applied)
-    data = sj.Trajectory(t, quantise(traj.q), v)
+    data = sj.Trajectory(t, sj.quantise(traj.q, QSTEP), v)
     fit = fit_shooting(data, start=params, estimate_delay=True, warmup=None)
     assert "input_delay" in fit.estimated
     # Quantisation limits the delay to ~1e-5 s (fit.std); 1e-4 s is a tenth of a sample.
@@ -154,13 +154,14 @@ def test_names():
 
 
 def test_energy_bootstrap_removes_the_velocity_filter_bias():
-    from sysid_jax._judge.bootstrap import energy_bootstrap, quantisation_step
+    from sysid_jax._judge.bootstrap import energy_bootstrap
+    from sysid_jax._signals.quantise import encoder_step
 
     params, traj = reference_rig(3.0)
     data = quantised(traj)
     true = np.asarray(params.to_vector())
-    assert quantisation_step(np.asarray(data.q)) == pytest.approx(QSTEP, rel=1e-9)
-    assert quantisation_step(np.asarray(traj.q)) == 0.0  # exact angles: no grid
+    assert encoder_step(np.asarray(data.q)) == pytest.approx(QSTEP, rel=1e-9)
+    assert encoder_step(np.asarray(traj.q)) == 0.0  # exact angles: no grid
     boot = energy_bootstrap(data, n=20, seed=0)
     assert boot.replicates.shape == (20, 6) and boot.step == pytest.approx(QSTEP, rel=1e-9)
     # Savitzky-Golay on quantised angles biases arm inertia and coupling low; the bootstrap
@@ -183,7 +184,7 @@ def _noise_seed_data(seed, params, t):
     v = excitation.swing(t + rng.uniform(0.0, 1.0))
     traj = sj.simulate(params, t, v)
     off = rng.uniform(-0.5, 0.5, 2) * QSTEP
-    return sj.Trajectory(t, quantise(np.asarray(traj.q) + off) - off, v)
+    return sj.Trajectory(t, sj.quantise(traj.q, QSTEP, offset=-off), v)
 
 
 @pytest.mark.slow

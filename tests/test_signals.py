@@ -8,7 +8,7 @@ import pytest
 from scipy import signal
 
 import sysid_jax as sj
-from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
+from helpers import DATA, QSTEP, quantised, reference_rig, rel_err
 from sysid_jax._signals import velocity as S
 
 
@@ -48,7 +48,7 @@ def _rts_reference(t, y, cutoff, p0=(1e6, 1e10, 1e14)):
 
 def test_kalman_equals_textbook_rts_on_jittered_times():
     t = _jittered(300)
-    y = quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t)
+    y = sj.quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t, QSTEP)
     ours = S.kalman_smooth(t, y, cutoff=25.0)
     ref = _rts_reference(t, y, 25.0)
     # Same Gauss-Markov model; the reference's finite (nearly diffuse) prior is the only difference.
@@ -92,7 +92,7 @@ def test_estimators_on_jittered_times(method, opts, tol):
 
 def test_savgol_default_is_scipy_on_uniform_grid():
     t = np.arange(1000) * 1e-3
-    x = quantise(np.sin(5 * t))
+    x = sj.quantise(np.sin(5 * t), QSTEP)
     ref = signal.savgol_filter(x, 21, 3, deriv=1, delta=1e-3, mode="interp")
     np.testing.assert_array_equal(S.velocity(t, x), ref)
 
@@ -189,7 +189,7 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     errs, auto, minimum = [], [], []
     for seed in range(10):
         off = np.random.default_rng(seed).uniform(-0.5, 0.5, 2) * QSTEP
-        data = sj.Trajectory(exact.t, quantise(np.asarray(exact.q) + off) - off, exact.v)
+        data = sj.Trajectory(exact.t, sj.quantise(exact.q, QSTEP, offset=-off), exact.v)
         choice = S.choose_velocity(data)
         e = [np.abs(rel_err(sj.fit_energy(data, velocity=m, velocity_options=o).theta,
                             true)).max() for m, o in cands]

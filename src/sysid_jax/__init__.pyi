@@ -48,6 +48,7 @@ from ._report.validation_figure import validation_figure
 from ._rig.protocol import ProtocolError
 from ._rig.record import RecordError, RecordReport, list_ports, record
 from ._rig.simdevice import SimDevice
+from ._signals.quantise import quantise
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth
 from ._simulate.simulate import simulate
 

@@ -12,10 +12,11 @@ real logs in `_datasets.py` (re-exported here).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-import tempfile
-from collections.abc import Mapping
+import secrets
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -289,10 +290,41 @@ def _build(t, q, v, qd, pendulum_zero, arm_sign, pendulum_sign, hold):
 # ---------------------------------------------------------------------------------- writing
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_options) -> Iterator:
+    """Write `path` all at once: the block writes a temporary file in the same folder, which is
+    renamed over `path` only when the block ends well (flushed and `os.fsync`ed first).
+
+    A failure, Ctrl-C included, removes the temporary file and leaves `path` as it was (absent
+    or the old file): no reader ever sees a partial file. The file gets the permissions of any
+    new file (0666 less the umask; the OS applies the umask as it creates it).
+
+    **Arguments:**
+
+    - `path`: the file to write (its folder must exist).
+    - `mode`: "wb" or "w"; `open_options`: passed to `os.fdopen` (`encoding`, `newline`).
+
+    **Yields:** the open file object.
+    """
+    path = Path(path)
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise FileExistsError(f"{path}: no free temporary name next to it.")
+    try:
+        with os.fdopen(fd, mode, **open_options) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:
@@ -328,17 +360,7 @@ def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:
             "arm_sign": str(c.arm_sign), "pendulum_sign": str(c.pendulum_sign)}
     t, q, v = (np.asarray(a, dtype=float) for a in (traj.t, traj.q, traj.v))
     qd = None if traj.qd is None else np.asarray(traj.qd, dtype=float)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            WRITERS[suffix](f, t, q, v, qd, meta)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:
+        WRITERS[suffix](f, t, q, v, qd, meta)
     return path
 

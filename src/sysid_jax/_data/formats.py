@@ -294,12 +294,16 @@ def assemble(entries, path: Path, columns: Mapping[str, str], use_velocities: bo
 # ---------------------------------------------------------------------------------- writing
 
 
+def csv_header(meta: Mapping[str, str], velocities: bool) -> str:
+    """The first two lines of a CSV file: the metadata comment and the column names."""
+    names = "t,q1,q2,v" + (",w1,w2" if velocities else "")
+    return METADATA_PREFIX + "".join(f" {k}={x}" for k, x in meta.items()) + "\n" + names + "\n"
+
+
 def _write_csv(f, t, q, v, qd, meta, compress=False):
     cols = [t, q[:, 0], q[:, 1], v] + ([] if qd is None else [qd[:, 0], qd[:, 1]])
-    header = "t,q1,q2,v" + ("" if qd is None else ",w1,w2")
     text = io.StringIO()
-    text.write(METADATA_PREFIX + "".join(f" {k}={x}" for k, x in meta.items()) + "\n")
-    text.write(header + "\n")
+    text.write(csv_header(meta, velocities=qd is not None))
     np.savetxt(text, np.stack(cols, -1), fmt="%.17g", delimiter=",")
     data = text.getvalue().encode()
     if compress:

@@ -16,6 +16,33 @@ import numpy as np
 from .lstsq import weak_directions
 
 
+def newey_west(c: np.ndarray, lags: int) -> np.ndarray:
+    """Newey-West (Bartlett-kernel) sum of outer products of serially correlated series.
+
+    Omega = sum_t c_t c_t^T + sum_{l=1}^{L} (1 - l / (L + 1)) (G_l + G_l^T), where
+    G_l = sum_t c_t c_{t+l}^T sums the lag-l products within each series (never across two).
+    The triangular weights keep Omega positive semi-definite. Divide by the number of samples
+    for the long-run covariance of one sample.
+
+    **Arguments:**
+
+    - `c`: (series, time, ..., f): independent series of `time` samples, each sample a vector
+      of `f` values (any axes between `time` and `f` are more channels of the same series).
+    - `lags`: the bandwidth L [samples].
+
+    **Returns:** (f, f) Omega.
+    """
+    c = np.asarray(c, dtype=float)
+    c = c.reshape(c.shape[0], c.shape[1], -1, c.shape[-1])
+    n = c.shape[1]
+    omega = np.einsum("snkf,snkg->fg", c, c)
+    for lag in range(1, min(lags, n - 1) + 1):
+        wl = 1.0 - lag / (lags + 1)
+        m = np.einsum("snkf,snkg->fg", c[:, :-lag], c[:, lag:])
+        omega += wl * (m + m.T)
+    return omega
+
+
 def _pinv_scaled(F: np.ndarray, threshold: float):
     """Pseudo-inverse of a symmetric PSD matrix after scaling to unit diagonal.
 
@@ -63,7 +90,6 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
                                  "result)"]
     K = np.transpose(Yz[:, :, act], (0, 2, 1))  # (S, nf, 4): H_zx H_xx^-1, per segment
     At = A[..., act]
-    S, n = r.shape[:2]
 
     Finv, sv, V, ok = _pinv_scaled(F, threshold)
     weak = weak_directions(sv, V, names, threshold=threshold)
@@ -75,12 +101,7 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     # sums along each segment's residual series (one per angle channel).
     g = At * r[..., None] - np.einsum("spx,snkx,snk->snkp", K, B, r)
     c = g @ Finv.T  # (S, n, 2, nf)
-    omega = np.einsum("snkf,snkg->fg", c, c)
-    for lag in range(1, min(hac_lags, n - 1) + 1):
-        wl = 1.0 - lag / (hac_lags + 1)
-        m = np.einsum("snkf,snkg->fg", c[:, :-lag], c[:, lag:])
-        omega += wl * (m + m.T)
-    cov_hac_z = omega
+    cov_hac_z = newey_west(c, hac_lags)
 
     # Second, absolute test: directions whose standard deviation exceeds one unit of z (a
     # factor e in the parameters, or one sample of delay) are not determined either, however

@@ -52,7 +52,7 @@ from .._model.model import PARAM_NAMES, FurutaParams, G, Model, as_model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import estimate_velocities
 from .._signals.velocity import velocity as estimate
-from .._simulate.segments import simulate_segment, substeps_for
+from .._simulate.segments import Segment, simulate_segment, substeps_for
 from . import lm as lm
 from .covariance import marginal_covariance
 from .energy import energy_rows, fit_energy
@@ -169,9 +169,7 @@ class ShootingFit(eqx.Module):
 class _Segments(eqx.Module):
     """The segmented data (arrays) and how to simulate it (static)."""
 
-    t: Float[Array, "S n1"]
-    vext: Float[Array, "S m"]
-    dt: Float[Array, " S"]
+    data: Segment  # batched: t (S, n1), vext (S, m), dt (S,)
     q: Float[Array, "S n1 2"]
     w: Float[Array, "S n1"]
     X0: Float[Array, "S 4"]
@@ -182,15 +180,14 @@ class _Segments(eqx.Module):
     delayed: bool = eqx.field(static=True)
     substeps: int = eqx.field(static=True)
 
-    def simulate(self, model: Model, x0, t, vext, dt):
-        return simulate_segment(model, x0, {"t": t, "vext": vext, "dt": dt}, margin=self.margin,
+    def simulate(self, model: Model, x0, data: Segment):
+        return simulate_segment(model, x0, data, margin=self.margin,
                                 zoh=self.zoh, delayed=self.delayed, substeps=self.substeps)
 
     def states(self, unk: Unknowns, z, x):
         model = unk.to_model(z)
         X0 = self.X0 + x * _XSCALE[None, :]
-        return jax.vmap(self.simulate, in_axes=(None, 0, 0, 0, 0))(model, X0, self.t, self.vext,
-                                                                   self.dt)
+        return jax.vmap(self.simulate, in_axes=(None, 0, 0))(model, X0, self.data)
 
     def residuals(self, states, x):
         r = (states[..., :2] - self.q) * self.w[..., None]
@@ -206,14 +203,13 @@ class _Segments(eqx.Module):
         """(cost, blocks, r, c, A, B): the residuals with their per-segment Jacobians."""
         model_of = unk.to_model
 
-        def one(z, x0, t, vext, dt):
-            out = self.simulate(model_of(z), x0, t, vext, dt)
+        def one(z, x0, data):
+            out = self.simulate(model_of(z), x0, data)
             return out, out
 
         X0 = self.X0 + x * _XSCALE[None, :]
         (Jz, Jx), states = jax.vmap(jax.jacfwd(one, argnums=(0, 1), has_aux=True),
-                                    in_axes=(None, 0, 0, 0, 0))(z, X0, self.t, self.vext,
-                                                                self.dt)
+                                    in_axes=(None, 0, 0))(z, X0, self.data)
         r, c = self.residuals(states, x)
         xs = jnp.asarray(_XSCALE)
         A = Jz[..., :2, :] * self.w[..., None, None]
@@ -279,11 +275,12 @@ def _refine_states(seg: _Segments, unk: Unknowns, z, observe: int, max_steps: in
     model = unk.to_model(z)
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
 
-    def one(x0, t, vext, dt, q, w):
-        t, q, w = t[: observe + 1], q[: observe + 1], w[: observe + 1]
+    def one(x0, data, q, w):
+        data = Segment(data.t[: observe + 1], data.vext, data.dt)
+        q, w = q[: observe + 1], w[: observe + 1]
 
         def residuals(x, _):
-            return (seg.simulate(model, x, t, vext, dt)[:, :2] - q) * w[:, None]
+            return (seg.simulate(model, x, data)[:, :2] - q) * w[:, None]
 
         sol = optx.least_squares(residuals, solver, x0, options={"jac": "fwd"},
                                  max_steps=max_steps, throw=False)
@@ -291,7 +288,7 @@ def _refine_states(seg: _Segments, unk: Unknowns, z, observe: int, max_steps: in
                                                                                    None)))
         return jnp.where(good, sol.value, x0)
 
-    X = jax.vmap(one)(seg.X0, seg.t, seg.vext, seg.dt, seg.q, seg.w)
+    X = jax.vmap(one)(seg.X0, seg.data, seg.q, seg.w)
     return (X - seg.X0) / _XSCALE[None, :]
 
 
@@ -347,7 +344,7 @@ def _segments(arrays, *, margin, zoh, delayed, substeps, continuity_weight) -> _
     T = L * float(arrays["dt"][0])
     cscale = continuity_weight * np.sqrt(L) * np.array([1.0, 1.0, T, T])
     j = {k: jnp.asarray(v) for k, v in arrays.items()}
-    return _Segments(j["t"], j["vext"], j["dt"], j["q"], j["w"], j["X0"], j["link"],
+    return _Segments(Segment(j["t"], j["vext"], j["dt"]), j["q"], j["w"], j["X0"], j["link"],
                      jnp.asarray(cscale), margin, zoh, delayed, substeps)
 
 

@@ -26,22 +26,10 @@ import numpy as np
 from .._estimate.energy import fit_energy
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
+from .._signals.quantise import encoder_step, quantise
 from .._signals.velocity import velocity as estimate
-from .._simulate.segments import simulate_segment, substeps_for
+from .._simulate.segments import Segment, simulate_segment, substeps_for
 from .velocity_choice import choose_velocity
-
-
-def quantisation_step(q: np.ndarray) -> float:
-    """The encoder step of angles `q` (time, 2): the smallest clearly non-zero change (0 if the
-    angles look continuous, i.e. no step occurs at least a tenth of the time)."""
-    dq = np.abs(np.diff(np.asarray(q, dtype=float), axis=0)).ravel()
-    dq = dq[dq > 1e-12]
-    if dq.size == 0:
-        return 0.0
-    step = float(np.min(dq))
-    multiples = dq / step
-    on_grid = np.abs(multiples - np.round(multiples)) < 1e-3
-    return step if on_grid.mean() > 0.9 else 0.0
 
 
 class EnergyBootstrap:
@@ -90,7 +78,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     - `data`: one unbatched `Trajectory` of angles without velocities (they are estimated as in
       `fit_energy`).
     - `n`: number of replicates; `seed`: of the offsets and noise.
-    - `step`: quantisation step [rad]; default detected from the angles (`quantisation_step`).
+    - `step`: quantisation step [rad]; default detected from the angles (`encoder_step`).
     - `noise_std`: additional white angle noise [rad] per replicate.
     - `fit_options`: passed to `fit_energy` (`rows`, `velocity`, ...).
 
@@ -112,7 +100,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
         )
     tr = data.to_seed()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
-    step = quantisation_step(q) if step is None else float(step)
+    step = encoder_step(q) if step is None else float(step)
     if fit_options.get("velocity", "auto") == "auto":
         # Chosen once, on the data, scored with the same fit settings as the fits it serves
         # (as fit_energy does); the replicates are refitted with that choice.
@@ -128,7 +116,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     vopts = fit_options.get("velocity_options") or {}
     qd0 = estimate(t, q, method, **vopts)[0]
     dt = float(np.mean(np.diff(t)))
-    seg = {"t": jnp.asarray(t), "vext": jnp.asarray(np.append(v[:1], v)), "dt": jnp.asarray(dt)}
+    seg = Segment(jnp.asarray(t), jnp.asarray(np.append(v[:1], v)), jnp.asarray(dt))
     zoh = tr.hold == "zoh"
     theta_sim = jnp.asarray(theta_hat)
 
@@ -143,7 +131,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
         qb = qm + noise_std * rng.standard_normal(qm.shape)
         if step > 0:
             off = rng.uniform(-0.5, 0.5, 2) * step
-            qb = np.round((qb + off) / step) * step - off
+            qb = quantise(qb, step, offset=-off)
         return qb
 
     # Each replicate starts from its own initial state: ours plus a fresh draw of the initial

@@ -47,14 +47,15 @@ import equinox as eqx
 import numpy as np
 from scipy.stats import norm
 
+from .._estimate.covariance import newey_west
 from .._estimate.shooting import fit_shooting
 from .._model.effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
 from .._model.model import PARAM_NAMES, FurutaParams, Model
 from .._model.trajectory import Trajectory
+from .._signals.quantise import encoder_step, quantise
 from .._signals.velocity import velocity as estimate
 from .._simulate.predict import Windows, cut_windows, kstep_errors, nrmse, predict
-from .._simulate.segments import simulate_segment, substeps_for
-from .bootstrap import quantisation_step
+from .._simulate.segments import Segment, simulate_segment, substeps_for
 from .validate import fit_percent
 from .where import locate
 
@@ -141,15 +142,14 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
     for tr in held:
         tr = tr.to_seed()
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
-        step = quantisation_step(q)
+        step = encoder_step(q)
         x0 = np.concatenate([q[0], estimate(t[:200], q[:200], "savgol")[0]])
-        data = {"t": jnp.asarray(t), "vext": jnp.asarray(np.concatenate([np.full(margin, v[0]),
-                                                                          v])),
-                "dt": jnp.asarray(windows.dt)}
+        data = Segment(jnp.asarray(t), jnp.asarray(np.concatenate([np.full(margin, v[0]), v])),
+                       jnp.asarray(windows.dt))
         qs = np.asarray(_simulate(model, jnp.asarray(x0), data, kw))[:, :2]
         if step > 0:
             off = rng.uniform(0, step, 2)
-            qs = np.round((qs - off) / step) * step + off
+            qs = quantise(qs, step, offset=off)
         synthetic.append(Trajectory(t, qs, v, hold=tr.hold))
     w = cut_windows(synthetic, horizon=horizon, observe=observe, margin=margin)
     return float(np.mean(kstep_errors(model, w, zoh=zoh) ** 2))
@@ -166,10 +166,7 @@ def _hac_z(d: np.ndarray, lags: int = 4) -> float:
     """Mean of `d` over its Newey-West standard error (Bartlett weights)."""
     d = np.asarray(d, dtype=float)
     n = d.size
-    c = d - d.mean()
-    var = np.sum(c * c) / n
-    for lag in range(1, min(lags, n - 1) + 1):
-        var += 2 * (1 - lag / (lags + 1)) * np.sum(c[lag:] * c[:-lag]) / n
+    var = float(newey_west((d - d.mean())[None, :, None], lags)[0, 0]) / n
     se = np.sqrt(max(var, 1e-300) / n)
     return float(d.mean() / se)
 

@@ -30,7 +30,7 @@ from .._model.effects import get_effect, with_values
 from .._model.model import PARAM_NAMES, FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
-from .._simulate.segments import simulate_segment, substeps_for
+from .._simulate.segments import Segment, simulate_segment, substeps_for
 
 
 class Validation(eqx.Module):
@@ -227,7 +227,7 @@ def validate(
     vpad = np.concatenate([np.full(margin, v[0]), v])
 
     # Free run over the whole record from the first measured state.
-    full = {"t": jnp.asarray(t), "vext": jnp.asarray(vpad), "dt": jnp.asarray(dt)}
+    full = Segment(jnp.asarray(t), jnp.asarray(vpad), jnp.asarray(dt))
     x0 = jnp.asarray(np.concatenate([q[0], qd[0]]))
     q_sim = np.asarray(_free_run(model, x0, full, kw))[:, :2]
 
@@ -235,8 +235,7 @@ def validate(
     starts = np.arange(n - k)
     idx = starts[:, None] + np.arange(k + 1)[None, :]
     vidx = starts[:, None] + np.arange(margin + k + 1)[None, :]
-    windows = {"t": jnp.asarray(t[idx]), "vext": jnp.asarray(vpad[vidx]),
-               "dt": jnp.full(starts.size, dt)}
+    windows = Segment(jnp.asarray(t[idx]), jnp.asarray(vpad[vidx]), jnp.full(starts.size, dt))
     X0 = jnp.asarray(np.concatenate([q[starts], qd[starts]], axis=1))
     q_pred = np.full((n, 2), np.nan)
     q_pred[k:] = np.asarray(_k_step(model, X0, windows, kw))[:, :2]

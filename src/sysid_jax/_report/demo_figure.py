@@ -13,8 +13,20 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from .._data.files import atomic_write
+
 MEASURED = "#1f77b4"
 RESIMULATED = "#d62728"
+
+
+def write_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Save `fig` (drawn on an Agg canvas) to `path`, format by suffix (PNG without one), all at
+    once: a failed save leaves no partial file (`atomic_write`). The folder is created."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as f:
+        fig.savefig(f, format=path.suffix[1:] or None, dpi=dpi)
+    return path
 
 
 def demo_figure(
@@ -42,8 +54,6 @@ def demo_figure(
 
     **Returns:** the path written.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(10, 9), layout="constrained")
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(3, 1, height_ratios=[1, 1, 1.15])
@@ -98,5 +108,4 @@ def demo_figure(
 
     fig.suptitle("sysid-jax demo: simulated QUBE-Servo 2, 10 s at 1 kHz, saturated swing input",
                  fontsize=12, fontweight="bold")
-    fig.savefig(path, dpi=110)
-    return path
+    return write_figure(fig, path)

@@ -10,15 +10,17 @@ import numpy as np
 def diagnosis_figure(diag, path, title: str = "") -> Path:
     """Four panels: held-out k-step error over time (nominal and final model); the gap by state
     region; its spectrum; the candidates' held-out gap reductions. Writes `path` (PNG)."""
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .demo_figure import write_figure
 
     s = diag._series
     W = s["windows"]
     t = W.t[:, W.observe + 1:]
-    fig, ax = plt.subplots(2, 2, figsize=(12, 8.5), constrained_layout=True)
+    fig = Figure(figsize=(12, 8.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots(2, 2)
     fig.suptitle(f"sysid-jax diagnose{': ' + title if title else ''}\n{diag.conclusion}",
                  fontsize=10)
 
@@ -75,8 +77,4 @@ def diagnosis_figure(diag, path, title: str = "") -> Path:
     a.set_xlabel("held-out gap reduction once added [%] (green: selected)")
     a.set_title("which: candidate effects, first round")
     a.grid(alpha=0.3, axis="x")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return write_figure(fig, path)

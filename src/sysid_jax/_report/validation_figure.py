@@ -1,5 +1,6 @@
 """The validation figure: measured, simulated and k-step-predicted angles, residuals beneath,
-and the residual tests (matplotlib, imported only when a figure is drawn; Agg backend)."""
+and the residual tests (matplotlib, imported only when a figure is drawn; drawn on an Agg canvas,
+without `pyplot`)."""
 
 from __future__ import annotations
 
@@ -18,15 +19,17 @@ def validation_figure(validation, path: str | os.PathLike, title: str | None = N
 
     **Returns:** the path written.
     """
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from .demo_figure import write_figure
 
     val = validation
     t = val.t - val.t[0]
     k = val.horizon_samples
-    fig, axes = plt.subplots(4, 2, figsize=(12, 11), constrained_layout=True)
+    fig = Figure(figsize=(12, 11), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(4, 2)
     joints = ("arm q1", "pendulum q2")
     for j, name in enumerate(joints):
         ax = axes[0, j]
@@ -66,8 +69,4 @@ def validation_figure(validation, path: str | os.PathLike, title: str | None = N
         ax.set_xlabel("lag [samples] (input leads residual for positive lags)")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return write_figure(fig, path)

@@ -25,9 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from .._data.excitation import make
+from .._data.formats import csv_header
 from . import protocol as P
 
-HEADER = "# sysid_jax: pendulum_zero=down hold=zoh arm_sign=1 pendulum_sign=1\nt,q1,q2,v\n"
+HEADER = csv_header({"pendulum_zero": "down", "hold": "zoh", "arm_sign": "1",
+                     "pendulum_sign": "1"}, velocities=False)
 
 
 class RecordError(OSError):

@@ -36,6 +36,7 @@ import numpy as np
 from scipy import linalg, signal
 
 from .._model.trajectory import Trajectory
+from .quantise import smallest_change
 
 METHODS = ("savgol", "butter", "kalman", "diff")
 
@@ -139,14 +140,6 @@ def butter_velocity(t: np.ndarray, x: np.ndarray, cutoff: float, order: int = 2)
     return np.stack([np.interp(t, grid, c) for c in vg.T], axis=1).reshape(x.shape)
 
 
-def quantisation_step(x: np.ndarray) -> float:
-    """The smallest non-zero change between consecutive samples: the encoder step of `x`."""
-    d = np.abs(np.diff(np.asarray(x, dtype=float), axis=0)).ravel()
-    tiny = 1e-12 * max(float(np.max(np.abs(x))), 1.0)
-    d = d[d > tiny]
-    return float(d.min()) if d.size else 0.0
-
-
 def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff: float | None = None,
                   jerk: float | None = None, step: float | None = None) -> np.ndarray:
     """Smoothed (angle, velocity, acceleration) of `x` by the constant-acceleration RTS smoother.
@@ -157,7 +150,7 @@ def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff: float | None = None,
     - `x`: samples, shape (time,) or (time, k); channels are smoothed independently.
     - `cutoff`: where the smoother halves the amplitude (-6 dB) [Hz]; or give `jerk`.
     - `jerk`: spectral density S of the white jerk [units^2 / s^5].
-    - `step`: quantisation step [units] for R = step^2 / 12; default `quantisation_step(x)`.
+    - `step`: quantisation step [units] for R = step^2 / 12; default `smallest_change(x)`.
 
     **Returns:** an array of shape (time, 3) or (time, k, 3): angle, velocity, acceleration.
     """
@@ -170,7 +163,7 @@ def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff: float | None = None,
     if (cutoff is None) == (jerk is None):
         raise ValueError("give exactly one of `cutoff` [Hz] and `jerk` [units^2/s^5].")
     if cutoff is None:
-        step = quantisation_step(x) if step is None else step
+        step = smallest_change(x) if step is None else step
         if not (jerk > 0 and step > 0):
             raise ValueError(f"`jerk` and the quantisation `step` must be positive, got {jerk} "
                              f"and {step}; pass `step=` for data that is not quantised.")

@@ -27,7 +27,7 @@ import numpy as np
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
-from .segments import simulate_segment, substeps_for
+from .segments import Segment, simulate_segment, substeps_for
 
 
 @dataclass(frozen=True)
@@ -95,8 +95,8 @@ def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps
     kw = dict(margin=margin, zoh=zoh, substeps=substeps, delayed=delayed)
 
     def one(t, q, vext, x0):
-        obs = {"t": t[: n_obs + 1], "vext": vext[: margin + n_obs + 1], "dt": dt}
-        full = {"t": t, "vext": vext, "dt": dt}
+        obs = Segment(t[: n_obs + 1], vext[: margin + n_obs + 1], dt)
+        full = Segment(t, vext, dt)
 
         def angles(x):
             return simulate_segment(model, x, obs, **kw)[:, :2]

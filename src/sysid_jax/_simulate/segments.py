@@ -20,12 +20,32 @@ time). A continuous input is linear on each part.
 from __future__ import annotations
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from .._model.model import Model
+
+
+class Segment(eqx.Module):
+    """A segment's time grid and input, as `simulate_segment` takes it.
+
+    The input starts `margin` samples before the segment (the margin `simulate_segment` is
+    given), so that a delayed input can reach back that far. Leading batch dimensions are
+    allowed (`jax.vmap` over a batch of segments).
+
+    **Fields:**
+
+    - `t`: (n+1,) sample times [s].
+    - `vext`: (margin+n+1,) input [V], from `margin` samples before the segment's start.
+    - `dt`: the mean sample interval [s] (the delay's unit).
+    """
+
+    t: Float[Array, "*batch steps1"]
+    vext: Float[Array, "*batch margin_steps1"]
+    dt: Float[Array, "*batch"]
 
 
 def default_solver() -> diffrax.AbstractSolver:
@@ -43,9 +63,9 @@ def _field(t, x, args):
 _TERM = diffrax.ODETerm(_field)
 
 
-def _parts(model: Model, data: dict, margin: int, zoh: bool, delayed: bool):
+def _parts(model: Model, data: Segment, margin: int, zoh: bool, delayed: bool):
     """Per interval: the lengths and input end values of its parts, (n, parts) each."""
-    t, vext = data["t"], data["vext"]
+    t, vext = data.t, data.vext
     n = t.shape[0] - 1
     h = t[1:] - t[:-1]
     k = jnp.arange(n)
@@ -55,7 +75,7 @@ def _parts(model: Model, data: dict, margin: int, zoh: bool, delayed: bool):
         a = take(margin + k)
         b = a if zoh else take(margin + k + 1)
         return h[:, None], a[:, None], b[:, None]
-    s = model.delay / data["dt"]
+    s = model.delay / data.dt
     m = jnp.floor(s)
     f = s - m
     i = margin + k - m.astype(int)
@@ -70,7 +90,7 @@ def _parts(model: Model, data: dict, margin: int, zoh: bool, delayed: bool):
     return lengths, a, b
 
 
-def simulate_segment(model: Model, x0: Float[Array, 4], data: dict, *, margin: int = 0,
+def simulate_segment(model: Model, x0: Float[Array, 4], data: Segment, *, margin: int = 0,
                      zoh: bool = True, delayed: bool | None = None, substeps: int = 1,
                      solver=None) -> Float[Array, "steps1 4"]:
     """States at the segment's sample times, from `x0` at its first sample.
@@ -78,9 +98,8 @@ def simulate_segment(model: Model, x0: Float[Array, 4], data: dict, *, margin: i
     **Arguments:**
 
     - `model`: the `Model` (seed convention).
-    - `x0`: (q1, q2, q1d, q2d) at `data["t"][0]`.
-    - `data`: `{"t": (n+1,) times, "vext": (margin+n+1,) input from `margin` samples before
-      the segment's start, "dt": mean sample interval [s]}`.
+    - `x0`: (q1, q2, q1d, q2d) at `data.t[0]`.
+    - `data`: the `Segment` (times, input from `margin` samples before its start, and `dt`).
     - `margin`: input samples kept before the start (at least the delay in samples plus 1).
     - `zoh`: zero-order-hold input (else linear between samples).
     - `delayed`: split each interval at the delay's switch (default: when `margin` > 0).
@@ -91,7 +110,7 @@ def simulate_segment(model: Model, x0: Float[Array, 4], data: dict, *, margin: i
     solver = default_solver() if solver is None else solver
     delayed = margin > 0 if delayed is None else delayed
     lengths, a, b = _parts(model, data, margin, zoh, delayed)
-    t = data["t"]
+    t = data.t
     state = solver.init(_TERM, t[0], t[0] + lengths[0, 0], x0, (model, t[0], lengths[0, 0],
                                                                  a[0, 0], b[0, 0]))
 

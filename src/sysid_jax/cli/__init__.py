@@ -19,7 +19,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -82,17 +81,13 @@ def _warnings_held(hold: bool = True):
 
 def _write_json_atomic(path: str | os.PathLike, obj) -> Path:
     """Write `obj` as JSON to `path` through a temporary file in the same folder + rename."""
+    from .._data.files import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "w") as f:
+        json.dump(obj, f, indent=2)
+        f.write("\n")
     _WRITTEN.append(str(path))
     return path
 
@@ -330,6 +325,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .._estimate.energy import fit_energy
     from .._model.model import PARAM_NAMES, qube_servo2
     from .._model.trajectory import Trajectory
+    from .._signals.quantise import quantise
     from .._simulate.simulate import simulate
     from . import _excitation
 
@@ -343,7 +339,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     step = 2 * math.pi / COUNTS_QUBE
     zero = (np.zeros(2) if args.seed is None
             else np.random.default_rng(args.seed).uniform(-0.5, 0.5, 2) * step)
-    q_meas = zero + np.round((q_true - zero) / step) * step
+    q_meas = quantise(q_true, step, offset=zero)
     measured = Trajectory(t, q_meas, v, hold="zoh")
 
     start = time.perf_counter()
@@ -430,6 +426,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     from .._data.files import write_trajectory
     from .._model.trajectory import Convention, Trajectory
+    from .._signals.quantise import quantise
     from .._simulate.simulate import simulate
     from . import _excitation
 
@@ -450,8 +447,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv)
     q, qd = np.asarray(traj.q), None if args.no_velocities else np.asarray(traj.qd)
     if args.counts_per_rev is not None:
-        step = 2 * math.pi / args.counts_per_rev
-        q = np.round(q / step) * step  # the encoder counts in the file's own convention
+        # the encoder counts in the file's own convention
+        q = quantise(q, counts_per_rev=args.counts_per_rev)
     traj = Trajectory(traj.t, q, traj.v, qd, hold="zoh", convention=conv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     write_trajectory(args.out, traj)
