@@ -36,8 +36,8 @@ def _prefix_sum(x: Float[Array, "... n"]) -> Float[Array, "... n"]:
     """Inclusive cumulative sum along the last axis, as two small matrix products.
 
     The length is split into ~sqrt(n) blocks: a product with a triangular matrix of ones sums
-    within each block, a second one adds the block totals before it. On a CPU this is 1.5-2.5x
-    faster than XLA's `cumsum` (a log-depth scan) for the lengths here, and as accurate
+    within each block, a second one adds the block totals before it. On a CPU this is faster
+    than XLA's `cumsum` (a log-depth scan) for the lengths here, and as accurate
     (float64 sums of at most ~2 sqrt(n) terms each).
     """
     n = x.shape[-1]
@@ -104,8 +104,8 @@ def _balance(traj, rows, window, quadrature, stride) -> tuple[Array, Array]:
         # Balances from one common reference time to every sample. The seed takes the energy
         # at t0 from the data, so the error of the first sample's velocity estimate (the
         # filter's least reliable, at the edge) enters every row; here the reference energy is
-        # fitted instead (rows centred on their mean, the least-squares intercept), which takes
-        # the worst error at 2048 counts/rev from 0.33 % to 0.15 % over random encoder offsets.
+        # fitted instead (rows centred on their mean, the least-squares intercept), so no single
+        # velocity estimate weighs on every row.
         w = vg.astype(C.dtype)
         total = jnp.maximum(jnp.sum(w), 1.0)  # an all-padding experiment has no rows
         C = C - jnp.sum(C * w[None, :], axis=1, keepdims=True) / total
@@ -268,16 +268,13 @@ def auto_stride(batch: Trajectory, rows: Rows = "cumulative", window: int = 200,
     Given velocities (exact, as from a simulation, or smooth): rows 10 ms apart carry what
     the data hold, since consecutive rows differ only by the integrals over the samples
     between them (which every row still includes) and by a smoothly varying energy basis. At
-    1 kHz that is stride 10, a tenth of the solve's work (`benchmarks/bench_energy.py`), and
-    the noiseless error stays at the quadrature's (~1e-7). At 100 Hz or slower it is 1.
+    1 kHz that is stride 10, a tenth of the solve's work, and the noiseless error stays at the
+    quadrature's. At 100 Hz or slower it is 1.
 
     Estimated velocities: stride 1. Their error decorrelates within a few samples, so every
-    row averages more of it away, and the estimator choice interacts with the row spacing: on
-    the reference rig (10 s at 1 kHz, 2048 counts/rev) over 20 encoder offsets, Savitzky-Golay
-    20 ms gave a worst error of 0.22 % at stride 1 and 0.14 % at stride 10, but with the
-    automatic choice at stride 10 one offset chose Savitzky-Golay 10 ms, whose noisier
-    velocities with sparser rows gave 1.7 %. The estimate and its choice dominate that fit's
-    time anyway. (Sparser rows lose accuracy either way: 0.3-1 % at strides 15-50.)
+    row averages more of it away, and the estimator choice interacts with the row spacing
+    (with sparser rows the automatic choice can settle on a noisier estimator). The estimate
+    and its choice dominate that fit's time anyway.
 
     Never fewer than `MIN_AUTO_ROWS` rows in the shortest experiment, and for windowed rows a
     divisor of `window`.
@@ -346,7 +343,7 @@ def fit_energy(
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
       velocities (`sysid_jax.estimate_velocities`): a method name, default Savitzky-Golay over
       20 ms, or a `VelocitySetting` such as what `sysid_jax.choose_velocity(data)` returns
-      (chosen by held-out prediction; about 1.5 s for 10 s at 1 kHz); None to require
+      (chosen by held-out prediction, which costs several fits); None to require
       velocities. What was used is in `EnergyFit.velocity`.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming

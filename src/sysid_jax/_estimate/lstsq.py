@@ -177,8 +177,8 @@ def solve_normal(
         M = M - M[..., :, :1]
     Mw = M * w[..., None, :]
     # The products as one multiply-and-reduce, not a batched matrix product: XLA's CPU backend
-    # runs batched 7 x 7 products of long rows as tiny matrix multiplications at a few GFLOP/s
-    # (the sums below are 15-20 % faster overall on the benchmark, and as accurate).
+    # runs batched 7 x 7 products of long rows as tiny matrix multiplications, slowly (the sums
+    # below are faster, and as accurate).
     G = jnp.sum(Mw[..., :, None, :] * M[..., None, :, :], -1)
     n_rows = jnp.sum(w, axis=-1)
     if center:

@@ -438,8 +438,9 @@ def _simulable(theta: np.ndarray, dt: float, samples: float = 10.0) -> np.ndarra
 
 def _auto_segment(trajs, dt: float) -> float:
     """Segment length [s]: 0.25 s, but no fewer than 16 samples (2 s at 8 Hz, 0.25 s from
-    64 Hz up). At 125 Hz with the pendulum at 25 rad/s (the twin) 0.25 s converged on all 20
-    seeds of the acceptance test; the data need not be scanned for it."""
+    64 Hz up). 0.25 s is short enough for the linked solve to converge on a fast-swinging
+    pendulum at 125 Hz; it depends on the sample rate alone, so the data need not be scanned
+    for it."""
     del trajs  # the length depends on the sample rate alone (see above)
     return max(0.25, 16 * dt)
 

@@ -5,15 +5,10 @@
 
 Energy fit (`energy_bootstrap`): the cumulative rows share every error made before them, so the
 OLS formula s^2 (A^T A)^-1 is far too optimistic; and with quantised angles the velocity
-filter biases the estimate by more than its scatter (savgol, 2048 counts/rev, 10 s at 1 kHz:
--3e-4 arm inertia, -5e-4 coupling, +4e-4 gravity moment against a seed-to-seed scatter of
-1-3e-4), so no variance formula alone can cover the truth. A parametric bootstrap measures
-both: the fitted model is re-measured through the quantiser with random sub-count offsets and
-refitted; the replicates' mean offset is the bias (removed), their spread the uncertainty.
-(Tried and rejected: a Newey-West sandwich over the per-interval increments of the cumulative
-rows, which is valid in theory but its finite bandwidth leaves the local velocity errors'
-cancellation incomplete and overstates the std some 50-fold; and windowed rows with a HAC
-sandwich, which are honest about the scatter but not about the bias.)
+filter biases the estimate by more than its scatter, so no variance formula alone can cover
+the truth. A parametric bootstrap measures both: the fitted model is re-measured through the
+quantiser with random sub-count offsets and refitted; the replicates' mean offset is the bias
+(removed), their spread the uncertainty.
 """
 
 from __future__ import annotations
@@ -139,8 +134,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     # base trajectory, whose true velocity is known). Over 10 s the swinging pendulum forgets
     # its start, so one simulated trajectory is a single draw from the trajectories the data
     # could have come from, and its quantisation bias is not the data's; replicates that share
-    # one trajectory under-spread (coverage 80 % for pendulum_inertia and coupling in the
-    # 20-seed test), replicates on their own trajectories spread like the data.
+    # one trajectory under-spread, replicates on their own trajectories spread like the data.
     # (The angle starts likewise, from its own quantisation error.)
     head = min(len(t), 500)
     starts = []

@@ -1,10 +1,10 @@
 """A float64 cosine that XLA can vectorise on a CPU.
 
 XLA's CPU backend evaluates a float64 `cos` one element at a time (a call into the C math
-library), about 5-10 ns each on the 2-core machine the benchmarks run on; it was the largest
-cost of the energy regressor's trigonometric basis. Written as plain arithmetic (range
-reduction, two polynomials, a select) the same function fuses with its neighbours into one
-vectorised loop, about ten times faster, and stays within an ulp or two of `numpy.cos`.
+library), which does not vectorise; the energy regressor's trigonometric basis is full of
+them. Written as plain arithmetic (range reduction, two polynomials, a select) the same
+function fuses with its neighbours into one vectorised loop, and stays within an ulp or two
+of `numpy.cos`.
 
 - Range reduction: x = k pi/2 + r with |r| <= pi/4, k = rint(2x / pi), pi/2 split into three
   33-bit pieces (Cody and Waite, "Software Manual for the Elementary Functions", 1980), so

@@ -9,8 +9,8 @@ opens `device.port` (the slave side) with pyserial, exactly as it would open `/d
 Physics: the equations of `sysid_jax._model.accelerations` (the same Lagrangian, written out
 here in plain Python floats because a per-sample JAX call would be far too slow for a real-time
 loop; a test checks both agree to rounding), integrated with fixed-step RK4, two steps per loop
-tick, the voltage held over each tick (zero-order hold, as the firmware's PWM does). At 1 kHz the
-integration differs from diffrax by ~2e-8 rad after 2 s (1e-5 counts). The encoders report
+tick, the voltage held over each tick (zero-order hold, as the firmware's PWM does), accurate
+far below one encoder count (a test compares it with diffrax). The encoders report
 round(angle / step) relative to the start (pendulum hanging = 0), as 16-bit wrapping counters;
 the clock and sequence counters start close to their wrap so that every recording crosses it.
 

@@ -5,9 +5,8 @@ its first `observe` samples (Gauss-Newton on the four initial states, angles onl
 model then predicts the next `horizon` samples from there. The prediction errors over those
 samples are the *k-step errors*. Estimating the state by fitting the angles, rather than taking
 filtered velocities, keeps the error floor of a right model near the encoder's quantisation
-noise: with Savitzky-Golay velocities on 2048 counts/rev data a 0.2 s prediction of a swinging
-pendulum is off by ~15 mrad from the velocity noise alone, which hides the effects a diagnosis
-looks for; fitted states bring that floor to ~1-2 mrad.
+noise: the noise of filtered velocities alone would throw a prediction of a swinging pendulum
+off by more than the effects a diagnosis looks for.
 
 The model is a `sysid_jax._model.Model` (parameters, input delay and effects), simulated by
 `sysid_jax._segments.simulate_segment` with as many solver steps per sample as

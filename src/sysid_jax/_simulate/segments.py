@@ -131,12 +131,9 @@ def simulate_segment(model: Model, x0: Float[Array, 4], data: Segment, *, margin
 
 def substeps_for(dt: float, delayed: bool = False, max_step: float = 0.004) -> int:
     """Solver steps per part of a sample interval, so that a step spans at most about
-    `max_step` seconds (an interval split at a delay's switch has two parts).
-
-    Measured on the 125 Hz twin (`benchmarks/twin.py`, 10 runs, pendulum at ~25 rad/s): with
-    the delay split, one Tsit5 step per part and four give the same parameters within 1e-4
-    relative, far below the encoder's effect; without the split a single 8 ms step leaves
-    3 mrad after a 2 s free run, two steps 1 mrad.
+    `max_step` seconds (an interval split at a delay's switch has two parts). Tsit5 steps of
+    up to about 4 ms keep the integration error far below the encoder's effect on the fitted
+    parameters, even for a fast-swinging pendulum at 125 Hz.
     """
     parts = 2 if delayed else 1
     return max(1, int(np.ceil(dt / (parts * max_step) - 1e-9)))
