@@ -47,6 +47,27 @@ def _rts_reference(t, y, cutoff, p0=(1e6, 1e10, 1e14)):
     return np.array(out[::-1])
 
 
+def test_quantise_offset_is_a_grid_point():
+    from sysid_jax._signals.quantise import encoder_step, smallest_change
+
+    q = np.linspace(-7.0, 7.0, 5001)[:, None] * np.array([1.0, -0.3])
+    off = np.array([0.3, -0.1]) * QSTEP
+    out = sj.quantise(q, QSTEP, offset=off)
+    np.testing.assert_array_equal(sj.quantise(off, QSTEP, offset=off), off)  # on the grid
+    assert np.abs((out - off) / QSTEP - np.round((out - off) / QSTEP)).max() < 1e-9
+    assert np.abs(out - q).max() <= QSTEP / 2 * (1 + 1e-12)
+    np.testing.assert_array_equal(sj.quantise(q, counts_per_rev=2048), sj.quantise(q, QSTEP))
+    assert encoder_step(out) == pytest.approx(QSTEP, rel=1e-9)
+    assert encoder_step(q) == 0.0 and smallest_change(q) > 0.0  # continuous: no encoder grid
+    assert smallest_change(np.zeros(5)) == 0.0
+    with pytest.raises(ValueError, match="exactly one of `step`"):
+        sj.quantise(q)
+    with pytest.raises(ValueError, match="`counts_per_rev` must be positive"):
+        sj.quantise(q, counts_per_rev=0)
+    with pytest.raises(ValueError, match="`step` must be a positive"):
+        sj.quantise(q, -QSTEP)
+
+
 def test_kalman_equals_textbook_rts_on_jittered_times():
     t = _jittered(300)
     y = sj.quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t, QSTEP)
