@@ -8,8 +8,8 @@ import pytest
 from scipy import signal
 
 import sysid_jax as sj
-from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
-from sysid_jax._judge import velocity_choice as C
+from helpers import DATA, QSTEP, quantised, reference_rig, rel_err
+from sysid_jax._judge import velocity_choice as VC
 from sysid_jax._signals import velocity as S
 
 
@@ -47,9 +47,30 @@ def _rts_reference(t, y, cutoff, p0=(1e6, 1e10, 1e14)):
     return np.array(out[::-1])
 
 
+def test_quantise_offset_is_a_grid_point():
+    from sysid_jax._signals.quantise import encoder_step, smallest_change
+
+    q = np.linspace(-7.0, 7.0, 5001)[:, None] * np.array([1.0, -0.3])
+    off = np.array([0.3, -0.1]) * QSTEP
+    out = sj.quantise(q, QSTEP, offset=off)
+    np.testing.assert_array_equal(sj.quantise(off, QSTEP, offset=off), off)  # on the grid
+    assert np.abs((out - off) / QSTEP - np.round((out - off) / QSTEP)).max() < 1e-9
+    assert np.abs(out - q).max() <= QSTEP / 2 * (1 + 1e-12)
+    np.testing.assert_array_equal(sj.quantise(q, counts_per_rev=2048), sj.quantise(q, QSTEP))
+    assert encoder_step(out) == pytest.approx(QSTEP, rel=1e-9)
+    assert encoder_step(q) == 0.0 and smallest_change(q) > 0.0  # continuous: no encoder grid
+    assert smallest_change(np.zeros(5)) == 0.0
+    with pytest.raises(ValueError, match="exactly one of `step`"):
+        sj.quantise(q)
+    with pytest.raises(ValueError, match="`counts_per_rev` must be positive"):
+        sj.quantise(q, counts_per_rev=0)
+    with pytest.raises(ValueError, match="`step` must be a positive"):
+        sj.quantise(q, -QSTEP)
+
+
 def test_kalman_equals_textbook_rts_on_jittered_times():
     t = _jittered(300)
-    y = quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t)
+    y = sj.quantise(np.sin(2 * np.pi * 1.3 * t) + 0.3 * t, QSTEP)
     ours = S.kalman_smooth(t, y, cutoff=25.0)
     ref = _rts_reference(t, y, 25.0)
     # Same Gauss-Markov model; the reference's finite (nearly diffuse) prior is the only difference.
@@ -93,7 +114,7 @@ def test_estimators_on_jittered_times(method, opts, tol):
 
 def test_savgol_default_is_scipy_on_uniform_grid():
     t = np.arange(1000) * 1e-3
-    x = quantise(np.sin(5 * t))
+    x = sj.quantise(np.sin(5 * t), QSTEP)
     ref = signal.savgol_filter(x, 21, 3, deriv=1, delta=1e-3, mode="interp")
     np.testing.assert_array_equal(S.velocity(t, x), ref)
 
@@ -109,9 +130,9 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="strictly increasing"):
         S.velocity(t[::-1], t)
     with pytest.raises(ValueError, match="`holdout`"):
-        C.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), holdout=0.9)
+        VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), holdout=0.9)
     with pytest.raises(ValueError, match="too few"):
-        C.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
+        VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
 
 
 def test_estimators_on_shared_real_log_keep_time_base():
@@ -137,13 +158,13 @@ def test_estimators_on_shared_real_log_keep_time_base():
 def test_choose_velocity_scores_and_speed():
     params, exact = reference_rig()
     data = quantised(exact)
-    C.choose_velocity(data)  # compile
+    VC.choose_velocity(data)  # compile
     t0 = time.perf_counter()
-    choice = C.choose_velocity(data)
+    choice = VC.choose_velocity(data)
     wall = time.perf_counter() - t0
     assert wall < 10.0, wall  # steady state (~1.6 s here): cheap enough to be fit_energy's default
     scores = {(s["method"], str(s["options"])): s for s in choice.scores}
-    assert len(scores) == len(C.DEFAULT_CANDIDATES)
+    assert len(scores) == len(VC.DEFAULT_CANDIDATES)
     # The score cannot beat the quantisation floor step/sqrt(12) (both joints quantised).
     assert min(s["score"] for s in choice.scores) > 0.99 * QSTEP / np.sqrt(12)
     chosen = scores[(choice.method, str(choice.options))]
@@ -154,7 +175,7 @@ def test_choose_velocity_scores_and_speed():
                          ("kalman", {"cutoff": 15.0})]:
         assert not scores[(method, str(opts))]["admissible"]
     # A preferred setting that predicts significantly worse is overruled by the best score.
-    overruled = C.choose_velocity(data, prefer=("savgol", {"window": 0.01}))
+    overruled = VC.choose_velocity(data, prefer=("savgol", {"window": 0.01}))
     best = min(choice.scores, key=lambda s: s["score"])
     assert (overruled.method, overruled.options) == (best["method"], best["options"])
     assert "standard errors worse" in overruled.reason
@@ -167,10 +188,10 @@ def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     # explicitly, as fit_energy does.
     _, exact = reference_rig(3.0)
     data = quantised(exact)
-    cands = C.DEFAULT_CANDIDATES[:3]
+    cands = VC.DEFAULT_CANDIDATES[:3]
     options = (None, {"stride": 1, "quadrature": "cubic"}, {"stride": "auto", "quadrature": None},
                {"stride": 10}, {"quadrature": "interval"})
-    scores = [[s["score"] for s in C.choose_velocity(data, cands, fit_options=o).scores]
+    scores = [[s["score"] for s in VC.choose_velocity(data, cands, fit_options=o).scores]
               for o in options]
     assert scores[0] == scores[1] == scores[2]
     assert scores[3] != scores[0] and scores[4] != scores[0]
@@ -186,12 +207,12 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # minimum score outright gives 0.16 %.
     params, exact = reference_rig()
     true = params.to_vector()
-    cands = list(C.DEFAULT_CANDIDATES)
+    cands = list(VC.DEFAULT_CANDIDATES)
     errs, auto, minimum = [], [], []
     for seed in range(10):
         off = np.random.default_rng(seed).uniform(-0.5, 0.5, 2) * QSTEP
-        data = sj.Trajectory(exact.t, quantise(np.asarray(exact.q) + off) - off, exact.v)
-        choice = C.choose_velocity(data)
+        data = sj.Trajectory(exact.t, sj.quantise(exact.q, QSTEP, offset=-off), exact.v)
+        choice = VC.choose_velocity(data)
         e = [np.abs(rel_err(sj.fit_energy(data, velocity=m, velocity_options=o).theta,
                             true)).max() for m, o in cands]
         errs.append(e)

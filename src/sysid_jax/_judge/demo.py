@@ -19,6 +19,7 @@ from .._data import excitation
 from .._estimate.energy import EnergyFit, fit_energy
 from .._model.model import FurutaParams, qube_servo2
 from .._model.trajectory import Trajectory
+from .._signals.quantise import quantise
 from .._simulate.simulate import simulate
 from .validate import fit_percent
 
@@ -115,7 +116,7 @@ def run_demo(seed: int | None = None, *, seconds: float = 10.0, rate: float = 10
     step = 2 * math.pi / counts_per_rev
     zero = (np.zeros(2) if seed is None
             else np.random.default_rng(seed).uniform(-0.5, 0.5, 2) * step)
-    q_meas = zero + np.round((q_true - zero) / step) * step
+    q_meas = quantise(q_true, step, offset=zero)
     measured = Trajectory(t, q_meas, v, hold="zoh")
 
     start = time.perf_counter()

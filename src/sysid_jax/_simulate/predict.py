@@ -5,9 +5,8 @@ its first `observe` samples (Gauss-Newton on the four initial states, angles onl
 model then predicts the next `horizon` samples from there. The prediction errors over those
 samples are the *k-step errors*. Estimating the state by fitting the angles, rather than taking
 filtered velocities, keeps the error floor of a right model near the encoder's quantisation
-noise: with Savitzky-Golay velocities on 2048 counts/rev data a 0.2 s prediction of a swinging
-pendulum is off by ~15 mrad from the velocity noise alone, which hides the effects a diagnosis
-looks for; fitted states bring that floor to ~1-2 mrad.
+noise: the noise of filtered velocities alone would throw a prediction of a swinging pendulum
+off by more than the effects a diagnosis looks for.
 
 The model is a `sysid_jax._model.Model` (parameters, input delay and effects), simulated by
 `sysid_jax._segments.simulate_segment` with as many solver steps per sample as
@@ -27,7 +26,7 @@ import numpy as np
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
-from .segments import simulate_segment, substeps_for
+from .segments import Segment, simulate_segment, substeps_for
 
 
 @dataclass(frozen=True)
@@ -95,8 +94,8 @@ def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps
     kw = dict(margin=margin, zoh=zoh, substeps=substeps, delayed=delayed)
 
     def one(t, q, vext, x0):
-        obs = {"t": t[: n_obs + 1], "vext": vext[: margin + n_obs + 1], "dt": dt}
-        full = {"t": t, "vext": vext, "dt": dt}
+        obs = Segment(t[: n_obs + 1], vext[: margin + n_obs + 1], dt)
+        full = Segment(t, vext, dt)
 
         def angles(x):
             return simulate_segment(model, x, obs, **kw)[:, :2]

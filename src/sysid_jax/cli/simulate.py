@@ -61,8 +61,9 @@ def run(args: argparse.Namespace) -> int:
     traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv)
     q, qd = np.asarray(traj.q), None if args.no_velocities else np.asarray(traj.qd)
     if args.counts_per_rev is not None:
-        step = 2 * math.pi / args.counts_per_rev
-        q = np.round(q / step) * step  # the encoder counts in the file's own convention
+        from .._signals.quantise import quantise
+
+        q = quantise(q, counts_per_rev=args.counts_per_rev)  # in the file's own convention
     traj = Trajectory(traj.t, q, traj.v, qd, hold="zoh", convention=conv)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     written(write_trajectory(args.out, traj))
