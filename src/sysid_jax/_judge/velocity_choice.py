@@ -91,11 +91,9 @@ def choose_velocity(
     less than two standard errors (paired on the log of the errors of blocks of windows
     `horizon` long) are
     *admissible*: the held-out data cannot tell them apart. Among them `prefer` (the energy
-    fit's long-standing default) is kept if it is admissible, otherwise the best score wins.
-    Picking the minimum score outright does worse: on 2048 counts/rev at 1 kHz the good
-    settings' scores differ by a few percent, less than their noise, and the minimum lands on
-    a setting with about twice the parameter error of the best on average (tests/test_signals.py
-    measures both over encoder offsets).
+    fit's default) is kept if it is admissible, otherwise the best score wins: the good
+    settings' scores differ by less than their noise, so the minimum alone would pick among
+    them by chance (docs/notes.md has the measurement).
 
     **Arguments:**
 
@@ -226,9 +224,8 @@ def _fit_options(fit_options: dict | None, first: Trajectory) -> dict:
     fit_options = dict(fit_options or {})
     # The candidates' velocities are estimates: fit them as fit_energy fits its own (four-point
     # quadrature, a row at every sample), not as given velocities, whose automatic row spacing
-    # is 10 ms. Scored with rows 10 ms apart the choice drifts to noisier settings (on 2048
-    # counts/rev, 1 kHz, one of 20 encoder offsets chose Savitzky-Golay 10 ms, and the final
-    # fit, with a row at every sample, ended at 0.5 % instead of 0.1 %).
+    # is 10 ms: scored with sparser rows than the final fit uses, the choice drifts to noisier
+    # settings (docs/notes.md).
     if fit_options.get("quadrature") is None:
         fit_options["quadrature"] = default_quadrature(estimated=True)
     if fit_options.get("stride", "auto") == "auto":
@@ -243,7 +240,10 @@ def _score(cands: list[tuple[str, dict]], trajs: list[Trajectory], folds: _Folds
     thetas = np.full((len(cands), 2, 6), np.nan)
     mse = np.full((len(cands), folds.n_windows), np.inf)
     for c, (mth, o) in enumerate(cands):
-        with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
+        try:
+            with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
+        except np.linalg.LinAlgError:  # e.g. a Kalman smoother's banded solve on long gaps
+            continue  # this candidate cannot be scored: its errors stay infinite
         per = []
         for f in range(2):
             parts = [Trajectory(tr.t[s_], tr.q[s_], tr.v[s_], tr.qd[s_], hold=hold)
@@ -297,7 +297,7 @@ def _excess(scores: _Scores, folds: _Folds, best: int, horizon: float,
                       mse[:, f0:f0 + w.t.shape[0]].mean(-1, keepdims=True))
     blocks = np.concatenate(blocks, axis=1)
     # On the log of the block errors: ratios are far more even across blocks than differences
-    # (one badly predicted swing would otherwise drown a consistent 8-fold excess in its noise).
+    # (one badly predicted swing would otherwise drown a consistent excess in its noise).
     with np.errstate(invalid="ignore", divide="ignore"):
         diff = np.log(blocks) - np.log(blocks[best])[None]
         se = diff.std(axis=1, ddof=1) / np.sqrt(diff.shape[1]) if diff.shape[1] > 1 else \
