@@ -638,10 +638,10 @@ def _diagnosis(inputs: _Inputs, split: _Split, bench: _Bench, criteria: _Criteri
     final_out["reduction"] = criteria.reduction(m_nom, float(np.mean(final.err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(final.err**2) / m_nom)
     nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(criteria.floor))
+    conclusion = _conclude(verdict, groups, rounds[0], final_out) + _hold_note(effects, bench)
     return Diagnosis(
         verdict=verdict, effects=effects, rounds=rounds, groups=groups, where=where.report,
-        nominal=nominal_out, final=final_out,
-        conclusion=_conclude(verdict, groups, rounds[0], final_out), split=split.info,
+        nominal=nominal_out, final=final_out, conclusion=conclusion, split=split.info,
         settings={"horizon_s": bench.horizon, "observe_s": bench.observe,
                   "alpha": criteria.alpha, "min_reduction": criteria.min_reduction,
                   "min_param_z": criteria.min_param_z, "group_z": criteria.group_z,
@@ -701,12 +701,28 @@ def _model_summary(model: Model, err: np.ndarray, converged: bool, held: list[Tr
     }
 
 
+def _hold_note(effects: list[dict], bench: _Bench) -> str:
+    """A sentence when the input delay's estimate sits near minus half a sample: the mark of an
+    input that was continuous (linear between samples) but is read as held."""
+    row = next((e for e in effects if e["name"] == "input_delay"), None)
+    if row is None or not bench.zoh:
+        return ""
+    first = next(iter(row["params"].values()), None)  # {"value": ..., "std": ...}
+    delay = None if first is None else first["value"]
+    if delay is None or not -0.75 * bench.dt <= delay <= -0.25 * bench.dt:
+        return ""
+    return (f" The input delay estimate, {1e3 * delay:.3g} ms, is about minus half a sample "
+            f"({-0.5e3 * bench.dt:.3g} ms): no rig has a negative delay, but an input that is "
+            "continuous between samples, read as held, looks like one. If the input was not "
+            "held (a simulation, an analogue drive), read the files with --hold continuous.")
+
+
 def _conclude(selected, groups, first_round, final) -> str:
     if not selected:
         best = first_round[0]
         return (f"No candidate effect explains the held-out data better than chance: the best, "
                 f"{best['name']}, reduces the gap by {100 * best['reduction']:.0f} % "
-                f"(z = {best['evidence']['z']:.1f}, needs {best['evidence']['z_critical']:.1f}). "
+                f"(z = {best['evidence']['z']:.3f}, needs {best['evidence']['z_critical']:.3f}). "
                 "The nominal model explains the data within noise, as far as these candidates go.")
     parts = []
     for name in selected:

@@ -46,11 +46,13 @@ def run(args: argparse.Namespace) -> int:
                     progress=lambda line: print(line, flush=True), **start)
     rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
              f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
-             f"{100 * e['reduction']:.0f} %", f"{e['evidence']['z']:.1f}",
+             f"{100 * e['reduction']:.0f} %",
+             f"{e['evidence']['z']:.3f} / {e['evidence']['z_critical']:.3f}",
              "selected" if e["selected"] else ("passes" if e["evidence"]["passes"] else "")]
             for e in diag.effects]
     print()
-    print(table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z", ""], rows))
+    print(table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z / needed",
+                 ""], rows))
     print(f"\nverdict: {diag.verdict or 'none'}\n{diag.conclusion}")
     if diag.where["strongest_regions"]:
         print("where (nominal model):")

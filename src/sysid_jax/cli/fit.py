@@ -143,8 +143,11 @@ def run(args: argparse.Namespace) -> int:
     details = fit.details()
 
     if theta.ndim == 1:
-        rows, label = _rows(fit, theta, boot)
-        print(table(["parameter", "value", label, "unit"], rows))
+        # With --bootstrap the values printed are the bias-corrected ones (the JSON has both).
+        shown = theta if boot is None else np.asarray(boot["theta_bias_corrected"])
+        rows, label = _rows(fit, shown, boot)
+        value = "value" if boot is None else "value (bias-corrected)"
+        print(table(["parameter", value, label, "unit"], rows))
     else:
         heads = [Path(n).name for n in names]
         rows = [[n, *(f"{x:.6e}" for x in theta[:, i]), PARAM_UNITS[i]]

@@ -59,6 +59,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"\n{summary['n_samples']} samples; residual tests on the {args.residuals} errors, "
           f"lags +-25, {100 * val.confidence:g} % band +-{val.band:.3g}; model: input delay "
           f"{1e3 * delay:.3g} ms, effects {', '.join(model.effect_values()) or 'none'}")
+    if not all(summary["white"].values()):
+        print("white: whether the residual's autocorrelation stays inside the band at every lag "
+              "but 0, as the errors of a model that explains everything predictable would. "
+              "Quantised angles fail it even for the true model: the encoder's rounding error "
+              "is correlated from sample to sample while the angle moves less than a count per "
+              "sample, so \"no\" alone does not mean the model is wrong; compare the fit % and "
+              "`sysid-jax diagnose`.")
     if args.plot is not None:
         from .._report.validation_figure import validation_figure
 
