@@ -25,7 +25,8 @@ def write_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
-        fig.savefig(f, format=path.suffix[1:] or None, dpi=dpi)
+        # "tight": the saved area grows to every text drawn, so nothing is clipped
+        fig.savefig(f, format=path.suffix[1:] or None, dpi=dpi, bbox_inches="tight")
     return path
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +22,9 @@ def diagnosis_figure(diag, path, title: str = "") -> Path:
     fig = Figure(figsize=(12, 8.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots(2, 2)
-    fig.suptitle(f"sysid-jax diagnose{': ' + title if title else ''}\n{diag.conclusion}",
-                 fontsize=10)
+    # Wrapped to the figure's width: a title line longer than it would be cut at the edges.
+    head = textwrap.fill(f"sysid-jax diagnose{': ' + title if title else ''}", 150)
+    fig.suptitle(head + "\n" + textwrap.fill(diag.conclusion, 150), fontsize=10)
 
     a = ax[0, 0]
     for err, label, style in ((s["e_nominal"], "nominal model", "-"),
