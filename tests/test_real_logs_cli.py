@@ -51,3 +51,29 @@ def test_the_readme_example(capsys, tmp_path):
 @pytest.mark.parametrize("name", LOGS)
 def test_every_log_is_physical_or_refused(capsys, tmp_path, name):
     _check(*_fit(capsys, tmp_path, name))
+
+
+@pytest.mark.parametrize("after", [3.0, 8.0])
+def test_ctrl_c_during_a_fit_is_one_line_and_130(tmp_path, after):
+    # A real SIGINT to a real process, at two moments (importing/compiling, then fitting):
+    # JAX swallows a KeyboardInterrupt raised inside its callbacks, so only a handler that
+    # exits at once makes Ctrl-C dependable.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    exe = [sys.executable, "-m", "sysid_jax.cli"]
+    data = tmp_path / "run.csv"
+    subprocess.run([*exe, "simulate", "--out", str(data), "--seconds", "20",
+                    "--counts-per-rev", "2048", "--no-velocities"], check=True,
+                   capture_output=True, timeout=300)
+    out = tmp_path / "fit.json"
+    proc = subprocess.Popen([*exe, "fit", str(data), "--json", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(after)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["sysid-jax: interrupted; nothing written"]
+    assert not out.exists() and not list(tmp_path.glob(".*.tmp"))

@@ -346,6 +346,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_options) -> I
             continue
     else:
         raise FileExistsError(f"{path}: no free temporary name next to it.")
+    _PENDING.add(tmp)
     try:
         with os.fdopen(fd, mode, **open_options) as f:
             yield f
@@ -355,6 +356,18 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_options) -> I
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        _PENDING.discard(tmp)
+
+
+#: Temporary files of `atomic_write`s in progress (what a hard exit must remove).
+_PENDING: set[Path] = set()
+
+
+def discard_pending() -> None:
+    """Remove the temporary files of the atomic writes in progress (before a hard exit)."""
+    for tmp in list(_PENDING):
+        tmp.unlink(missing_ok=True)
 
 
 def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:

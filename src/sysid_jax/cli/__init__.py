@@ -16,6 +16,9 @@ memory is reported the same way, and Ctrl-C is one line and status 130.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import signal
 import sys
 import warnings
 
@@ -63,6 +66,44 @@ def _enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+def _interrupted_message() -> str:
+    left = f"wrote only {', '.join(WRITTEN)}" if WRITTEN else "nothing written"
+    return f"{PROG}: interrupted; {left}"
+
+
+def _exit_now(signum, frame) -> None:
+    """Ctrl-C during computation: one line, status 130, at once. A KeyboardInterrupt would
+    be raised wherever Python happens to be, and JAX runs Python callbacks (its garbage
+    collection hook) that swallow it, so the work would go on; tearing the interpreter down
+    under XLA's threads can also crash. Outputs are written atomically, so none is half
+    written: only the temporary files of writes in progress are removed."""
+    files = sys.modules.get("sysid_jax._data.files")
+    if files is not None:
+        files.discard_pending()
+    print(_interrupted_message(), file=sys.stderr, flush=True)
+    with contextlib.suppress(Exception):
+        sys.stdout.flush()
+    os._exit(130)
+
+
+@contextlib.contextmanager
+def _ctrl_c_exits(command: str, debug: bool):
+    """`_exit_now` on SIGINT while a computing command runs (not `record`, which zeroes the
+    motor on KeyboardInterrupt, nor with `--debug`); the previous handler afterwards."""
+    if command in ("record", "ports") or debug:
+        yield
+        return
+    try:
+        previous = signal.signal(signal.SIGINT, _exit_now)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line with `argv` (default `sys.argv[1:]`).
 
@@ -75,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     WRITTEN.clear()
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _ctrl_c_exits(args.command, args.debug):
             if not args.debug:
                 warnings.showwarning = _show_warning
             _enable_x64()
@@ -96,6 +137,5 @@ def main(argv: list[str] | None = None) -> int:
             raise
         # Outputs are written at the end (JSON and trajectories atomically), so an interrupt
         # during the work leaves none.
-        left = f"wrote only {', '.join(WRITTEN)}" if WRITTEN else "nothing written"
-        print(f"{PROG}: interrupted; {left}", file=sys.stderr)
+        print(_interrupted_message(), file=sys.stderr)
         return 130
