@@ -77,3 +77,45 @@ def test_ctrl_c_during_a_fit_is_one_line_and_130(tmp_path, after):
     assert proc.returncode == 130, err
     assert err.strip().splitlines() == ["sysid-jax: interrupted; nothing written"]
     assert not out.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+def _first_stderr_line(cmd: list[str]) -> tuple[float, str]:
+    import subprocess
+    import time
+
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        return time.perf_counter() - start, line
+    finally:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.mark.parametrize("command", [
+    ["fit", "FILE"], ["fit", "FILE", "--bootstrap", "3"],
+    ["validate", "FILE", "--params", "[0.046, 0.027, 0.026, 0.31, 0.14, 0.006]"], ["diagnose", "FILE", "--json", "OUT"],
+    ["simulate", "--out", "OUT", "--seconds", "2000"], ["demo"]])
+def test_long_commands_show_progress_at_once(tmp_path, command):
+    # The first line comes before JAX is imported. (A wall-clock bound on a shared machine is
+    # fragile; 2 s is what the issue asks, and the line is printed within milliseconds.)
+    import sys
+
+    log = str(DATA / "hardware_sin_response_2V_1s.csv.gz")
+    cmd = [sys.executable, "-m", "sysid_jax.cli", "--progress",
+           *[log if c == "FILE" else str(tmp_path / "x.csv") if c == "OUT" else c
+             for c in command]]
+    if command[0] in ("fit", "validate", "diagnose"):
+        cmd += ["--columns", COLUMNS]
+    took, line = _first_stderr_line(cmd)
+    assert line.startswith(f"sysid-jax {command[0]}: starting"), line
+    assert took < 2.0, took
+
+
+def test_quiet_prints_no_progress(tmp_path, capsys):
+    out = tmp_path / "run.csv"
+    assert main(["--quiet", "--progress", "simulate", "--out", str(out), "--seconds", "1"]) == 0
+    assert capsys.readouterr().err == ""
+    assert main(["--progress", "simulate", "--out", str(out), "--seconds", "1"]) == 0
+    assert capsys.readouterr().err.startswith("sysid-jax simulate: starting")

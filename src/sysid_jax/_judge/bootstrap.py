@@ -14,9 +14,11 @@ quantiser with random sub-count offsets and refitted; the replicates' mean offse
 from __future__ import annotations
 
 import functools
+import sys
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._estimate.energy import fit_energy
 from .._model.model import FurutaParams, Model
@@ -56,7 +58,7 @@ def _simulate_many(theta, x0s, seg, zoh, substeps):
 
 
 def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std: float = 0.0,
-                     seed: int = 0, **fit_options) -> EnergyBootstrap:
+                     seed: int = 0, progress: bool = False, **fit_options) -> EnergyBootstrap:
     """Parametric bootstrap of the energy fit: bias-corrected estimate and honest spread.
 
     Cumulative rows share every error before them, so the OLS covariance is optimistic; worse,
@@ -72,7 +74,8 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
 
     - `data`: one unbatched `Trajectory` of angles without velocities (they are estimated as in
       `fit_energy`).
-    - `n`: number of replicates; `seed`: of the offsets and noise.
+    - `n`: number of replicates; `seed`: of the offsets and noise; `progress`: a progress bar
+      over the replicates on stderr.
     - `step`: quantisation step [rad]; default detected from the angles (`encoder_step`).
     - `noise_std`: additional white angle noise [rad] per replicate.
     - `fit_options`: passed to `fit_energy` (`rows`, `velocity`, ...).
@@ -144,7 +147,8 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
         starts.append(np.concatenate([q[0] + qb[0] - base[0, :2], qd0 + err]))
     trajectories = simulate(starts)
     reps = []
-    for xs in trajectories:
+    for xs in tqdm(trajectories, desc="bootstrap", unit="replicate", file=sys.stderr,
+                   disable=not progress, leave=False):
         rep = Trajectory(t, measure(xs[:, :2]), v, hold=tr.hold)
         reps.append(np.asarray(fit_energy(rep, allow_unphysical=True, **fit_options).theta))
     reps = np.array(reps)

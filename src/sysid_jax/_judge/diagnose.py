@@ -540,8 +540,11 @@ def _test_candidates(base: _Base, pool: Sequence[Effect], refit: _Refit, bench: 
     """Every effect of `pool` tried on top of `base`, best first."""
     m_base = np.mean(base.err**2, axis=(1, 2))
     tests = []
-    for effect in pool:
-        say(f"  trying {effect.name} ...")
+    start = time.perf_counter()
+    for i, effect in enumerate(pool):
+        took = time.perf_counter() - start
+        left = f", about {took / i * (len(pool) - i):.0f} s left in this round" if i else ""
+        say(f"  candidate {i + 1} of {len(pool)}: {effect.name} ({took:.0f} s so far{left})")
         tests.append(_test_candidate(effect, base, m_base, refit, bench, criteria))
     return sorted(tests, key=lambda c: (-c.reduction, -c.mse_reduction))
 

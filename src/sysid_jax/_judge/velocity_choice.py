@@ -6,11 +6,13 @@ compares the candidates by paired tests, so it sits above the estimators it call
 
 from __future__ import annotations
 
+import sys
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from .._estimate.energy import auto_stride, default_quadrature, fit_energy
 from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
@@ -75,6 +77,7 @@ def choose_velocity(
     spacing: float = 0.1,
     prefer: tuple[str, dict] | None = PREFERRED_VELOCITY,
     fit_options: dict | None = None,
+    progress: bool = False,
 ) -> VelocityChoice:
     """Choose the velocity estimator by how well the identified model predicts held-out data.
 
@@ -106,6 +109,7 @@ def choose_velocity(
     - `prefer`: the candidate kept while admissible; None to always take the best score.
     - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, stride, ...),
       as for the fit the choice serves; by default those of a fit on estimated velocities.
+    - `progress`: a progress bar over the candidates on stderr.
 
     **Returns:** a `VelocityChoice`.
     """
@@ -115,7 +119,7 @@ def choose_velocity(
     folds = _folds(trajs, holdout, horizon, observe, spacing)
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
     cands = _candidates(DEFAULT_CANDIDATES if candidates is None else candidates, fs)
-    scores = _score(cands, trajs, folds, _fit_options(fit_options, trajs[0]))
+    scores = _score(cands, trajs, folds, _fit_options(fit_options, trajs[0]), progress)
     pref = next((c for c, cand in enumerate(cands) if prefer is not None
                  and cand == (prefer[0], dict(prefer[1]))), None)
     if not scores.ok.any():
@@ -234,12 +238,14 @@ def _fit_options(fit_options: dict | None, first: Trajectory) -> dict:
 
 
 def _score(cands: list[tuple[str, dict]], trajs: list[Trajectory], folds: _Folds,
-           fit_options: dict) -> _Scores:
+           fit_options: dict, progress: bool = False) -> _Scores:
     """Each candidate's velocities, its fit on each fold and that fit's held-out errors."""
     hold = trajs[0].hold
     thetas = np.full((len(cands), 2, 6), np.nan)
     mse = np.full((len(cands), folds.n_windows), np.inf)
-    for c, (mth, o) in enumerate(cands):
+    bar = tqdm(cands, desc="velocity choice", unit="candidate", file=sys.stderr,
+               disable=not progress, leave=False)
+    for c, (mth, o) in enumerate(bar):
         try:
             with_v = [estimate_velocities(tr, mth, **o) for tr in trajs]
         except np.linalg.LinAlgError:  # e.g. a Kalman smoother's banded solve on long gaps

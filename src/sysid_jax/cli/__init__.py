@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show the full traceback on errors")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (errors and warnings still show)")
+    parser.add_argument("--progress", action="store_true",
+                        help="progress on stderr even when it is not a terminal (a log, a pipe)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for command in COMMANDS:
         command.add(subparsers)
@@ -115,6 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     WRITTEN.clear()
+    # Progress goes to a terminal by default; --progress sends it to a log too.
+    args.show_progress = not args.quiet and (args.progress or sys.stderr.isatty())
+    if args.show_progress and args.command not in ("ports", "record"):
+        print(f"{PROG} {args.command}: starting (loading JAX; the first run also compiles)",
+              file=sys.stderr, flush=True)
     try:
         with warnings.catch_warnings(), _ctrl_c_exits(args.command, args.debug):
             if not args.debug:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from .common import load_model, positive, table, wrote
@@ -43,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     trajs = read_all(args)
     cands = None if args.candidates is None else [c.strip() for c in args.candidates.split(",")]
     diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
-                    progress=lambda line: print(line, flush=True), **start)
+                    progress=(lambda line: print(line, file=sys.stderr, flush=True))
+                    if getattr(args, "show_progress", False) else None, **start)
     rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
              f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
              f"{100 * e['reduction']:.0f} %",

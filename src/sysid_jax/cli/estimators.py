@@ -44,7 +44,8 @@ def _energy_velocity(trajectories: list, args: argparse.Namespace):
     from .._judge.velocity_choice import choose_velocity
 
     # Scored with the fit's own settings, as the fit it serves.
-    return choose_velocity(trajectories, fit_options={"rows": args.rows})
+    return choose_velocity(trajectories, fit_options={"rows": args.rows},
+                           progress=getattr(args, "show_progress", False))
 
 
 def run_fit(method: str, trajectories: list, args: argparse.Namespace):
@@ -68,7 +69,7 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
             # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
             # trust-region step size), for the warm-up and for the main solve.
             return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
-                                effects=effects, progress=not getattr(args, "quiet", False),
+                                effects=effects, progress=getattr(args, "show_progress", False),
                                 allow_unphysical=getattr(args, "allow_unphysical", False))
         except ConvergenceError as e:
             hints = [h for h, on in (("fewer --effects", args.effects),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -77,10 +76,9 @@ def _bootstrap(fit, trajectories: list, args: argparse.Namespace, name: str) -> 
     if not fit.velocity_kwargs:
         raise CliError(f"--bootstrap models velocities estimated from the angles, but {name} "
                        "has velocities; add --velocity auto to estimate them instead.")
-    print(f"bootstrap: {args.bootstrap} replicates ...", file=sys.stderr, flush=True)
     # The fit's own velocity choice, so that the replicates repeat this analysis.
     boot = energy_bootstrap(trajectories[0], n=args.bootstrap, rows=args.rows,
-                            **fit.velocity_kwargs)
+                            progress=getattr(args, "show_progress", False), **fit.velocity_kwargs)
     return {"replicates": args.bootstrap, "std": boot.std.tolist(), "bias": boot.bias.tolist(),
             "theta_bias_corrected": boot.theta.tolist()}
 
