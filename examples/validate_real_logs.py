@@ -1,7 +1,7 @@
 """Identify the home-built Furuta pendulum from two real logs and validate on a third.
 
 Data: the shared macstepien logs (../shared/data/furuta_macstepien, loaded with
-`sysid_jax._data.datasets.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
+`sysid_jax.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
 response held out. Both estimators are fitted (the energy regressor, then multiple shooting
 from it) and each is judged on the held-out log: fit % of the free run and of the 0.2 s-ahead
 prediction (MATLAB `compare`), and the residual tests of MATLAB `resid` (99 % band, lags +-25).
@@ -27,11 +27,13 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from sysid_jax import fit_energy
-    from sysid_jax._data.datasets import load_macstepien
-    from sysid_jax._estimate.shooting import fit_shooting
-    from sysid_jax._judge.validate import validate
-    from sysid_jax._report.validation_figure import validation_figure
+    from sysid_jax import (
+        fit_energy,
+        fit_shooting,
+        load_macstepien,
+        validate,
+        validation_figure,
+    )
 
     out_dir = Path(out_dir)
     with warnings.catch_warnings():
@@ -40,11 +42,15 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
         fitting = [load_macstepien(name) for name in FIT_LOGS]
         held_out = load_macstepien(HELD_OUT)
 
-    energy = fit_energy(fitting)
+    # The energy fit of these logs is not physical (a negative pendulum damping: the arm's
+    # friction, unmodelled, is absorbed there). Kept, labelled, as the shooting fit's start and
+    # as the comparison it is.
+    energy = fit_energy(fitting, allow_unphysical=True)
     shooting = fit_shooting(fitting, start=energy, throw=False)
     report = {"fitted_on": list(FIT_LOGS), "validated_on": HELD_OUT,
               "shooting_converged": shooting.converged, "shooting_message": shooting.message,
-              "energy": energy.params.as_dict(), "shooting": shooting.params.as_dict(),
+              "energy": energy.params.as_dict(), "energy_physical": energy.physical,
+              "shooting": shooting.params.as_dict(), "shooting_physical": shooting.physical,
               "shooting_delay_s": float(shooting.model.delay),
               "shooting_effects": shooting.model.effect_values()}
     vals = {}

@@ -17,7 +17,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
-from sysid_jax._signals import velocity as _signals  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "furuta_macstepien"
 FILE = DATA / "hardware_pure_joint1_oscillations.csv.gz"
@@ -31,7 +30,7 @@ def main(out: str = "velocity_real_logs.png") -> dict:
     tr = sj.read_trajectory(FILE, columns=COLUMNS, pendulum_zero="down")
     t, q, logged = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.qd)
     dt = np.diff(t)
-    est = {m: _signals.velocity(t, q, m, **o) for m, o in ESTIMATORS}
+    est = {m: sj.velocity(t, q, m, **o) for m, o in ESTIMATORS}
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), constrained_layout=True)
     window = (t > 2.0) & (t < 3.0)
     axes[0].plot(t[window], logged[window, 1], "k.", ms=2, label="drive's estimate")

@@ -136,7 +136,7 @@ def test_the_fit_protocol():
     assert isinstance(fit.covariance, np.ndarray) and fit.converged is True
     doc = fit.to_json()
     assert set(doc) == {"method", "names", "params", "delay", "effects", "std", "converged",
-                        "details"}
+                        "physical", "violations", "details"}
     assert doc["method"] == "shooting" and doc["std"]["input_delay"] == pytest.approx(1e-4)
     assert doc["delay"] == pytest.approx(DELAY) and json.loads(json.dumps(doc)) == doc
 

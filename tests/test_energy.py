@@ -271,8 +271,9 @@ def test_weak_input_warns():
     params = sj.qube_servo2()
     t = np.arange(2001) * 1e-3
     traj = quantised(sj.simulate(params, t, 0.02 * excitation.step(t, t_on=0.1)))
+    # (Drowned in noise, the estimate is not physical either: kept here to see the warning.)
     with pytest.warns(sj.IllConditionedWarning, match="poorly.*arm_inertia"):
-        sj.fit_energy(traj)
+        sj.fit_energy(traj, allow_unphysical=True)
     # ...while the reference experiment fits silently.
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -2,6 +2,7 @@
 # (`lazy_loader.attach_stub`) to import each name on first use, and static checkers read it
 # as the package's interface. tests/test_package.py checks it both ways.
 from ._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
+from ._data.excitation import chirp, multisine, swing
 from ._data.files import check_arrays, read_trajectory, write_trajectory
 from ._estimate.energy import (
     EnergyFit,
@@ -54,7 +55,7 @@ from ._rig.protocol import ProtocolError
 from ._rig.record import RecordError, RecordReport, list_ports, record
 from ._rig.simdevice import SimDevice
 from ._signals.quantise import quantise
-from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth
+from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth, velocity
 from ._simulate.simulate import simulate
 
 __version__: str

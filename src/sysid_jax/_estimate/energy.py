@@ -393,6 +393,10 @@ def fit_energy(
             isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1):
         raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
     batch = _as_batch(data)
+    if batch.n_samples < 7:
+        raise ValueError(
+            f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
+        )
     check_input_varies(batch, joint)
     estimated = batch.qd is None
     if estimated:
@@ -404,10 +408,6 @@ def fit_energy(
         choice_key = (setting.method, tuple(sorted(dict(setting.options).items())))
     else:
         source, choice_key = "given", ()
-    if batch.n_samples < 7:
-        raise ValueError(
-            f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
-        )
     quad = quadrature or default_quadrature(estimated)
     if stride == "auto":
         stride = auto_stride(batch, rows, window, estimated)
