@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     from .._model.trajectory import Trajectory
 
 ENV_VAR = "SYSID_JAX_DATA"
-DEFAULT_DATA_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "furuta_macstepien"
+DEFAULT_DATA_DIR = Path(__file__).resolve().parents[4] / "shared" / "data" / "furuta_macstepien"
 CONVENTION = {"pendulum_zero": "down", "arm_sign": 1, "pendulum_sign": -1, "hold": "zoh"}
 UNLOGGED_TRAVEL = 0.5  # rad the arm may turn before the first logged command (held arm: 0.01)
 
