@@ -1,8 +1,8 @@
 """How the shooting fit scales with the number of runs, beside a scipy prediction-error baseline.
 
-Data: `twin.qube_twin` runs (QUBE-Servo-2-like: 125 Hz, 4 s, bang-bang 7 V, 4 ms input delay,
-Coulomb arm friction 0.02 V, 2048 counts/rev, angles only), the first N of one seed for every
-size N, so that the sizes are nested.
+Data: `sysid_jax.qube_twin` runs (QUBE-Servo-2-like: 125 Hz, 4 s, bang-bang 7 V, 4 ms input
+delay, Coulomb arm friction 0.02 V, 2048 counts/rev, angles only), the first N of one seed for
+every size N, so that the sizes are nested.
 
 Per size, two child processes (`--case shooting`, `--case scipy`), so that each one's peak
 resident memory (`ru_maxrss`) is its own:
@@ -17,9 +17,10 @@ resident memory (`ru_maxrss`) is its own:
   previous sizes predict more than `--scipy-budget` seconds, it runs on the first
   `--scipy-cap` runs only (reported as `scipy.runs`).
 
-Accuracy: worst relative error of the six parameters against `twin.TRUE_PARAMS`, delay error
-[ms] and the friction found. One JSON line per size to `benchmarks/results/bench_scale.jsonl`
-(`bench_scale_quick.jsonl` with `--quick`), a markdown table and a summary line on stdout.
+Accuracy: worst relative error of the six parameters against the twin's true ones
+(`sysid_jax.qube_servo2()`), delay error [ms] and the friction found. One JSON line per size
+to `benchmarks/results/bench_scale.jsonl` (`bench_scale_quick.jsonl` with `--quick`), a
+markdown table and a summary line on stdout.
 
 Run: `python benchmarks/bench_scale.py [--sizes 1,10,50,150] [--quick] [--no-scipy]
 [--dry-run]`. `--dry-run` replaces the shooting fit by the energy fit alone (to test the
@@ -69,9 +70,9 @@ def _load_runs(path: str, n: int):
 def _errors(theta, delay, friction) -> dict:
     import numpy as np
 
-    from twin import TRUE_PARAMS
+    import sysid_jax as sj
 
-    true = np.asarray(TRUE_PARAMS.to_vector())
+    true = np.asarray(sj.qube_servo2().to_vector())  # the twin's true parameters
     rel = np.abs(np.asarray(theta, dtype=float) / true - 1.0)
     return {
         "worst_rel_error": float(rel.max()),
@@ -251,9 +252,11 @@ def main(argv=None) -> None:
         HERE / "results" / ("bench_scale_quick.jsonl" if args.quick else "bench_scale.jsonl"))
     out_path.parent.mkdir(parents=True, exist_ok=True)
 
+    import jax
     import numpy as np
 
-    from twin import qube_twin
+    jax.config.update("jax_enable_x64", True)  # the twin needs float64 (see its docstring)
+    from sysid_jax import qube_twin
 
     start = time.perf_counter()
     runs = qube_twin(max(sizes), seed=SEED, delay=DELAY, friction=FRICTION)

@@ -55,6 +55,7 @@ def main(out: str = "velocity_real_logs.png") -> dict:
         assert c > 0.97, (m, c)
         assert rms[m] < 0.25 * scale, (m, rms[m], scale)
     assert dt.max() > 10 * np.median(dt)  # the log really has gaps the estimators cross
+    assert Path(out).stat().st_size > 10_000 and set(rms) == {"savgol", "butter", "kalman"}
     return rms
 
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 from functools import cache
 from pathlib import Path
 
 import jax
+import jaxtyping
 import numpy as np
 
 import sysid_jax as sj
@@ -21,6 +23,20 @@ def tree_allclose(a, b, rtol=0.0, atol=0.0) -> bool:
     return len(la) == len(lb) and all(
         np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb)
     )
+
+
+@contextlib.contextmanager
+def unchecked():
+    """Run without the test run's jaxtyping/beartype checks (`--jaxtyping-packages` in
+    pyproject.toml), as a user runs the library: for the tests of the library's own argument
+    validation, whose messages a wrongly shaped or valued argument must reach. Anywhere else
+    the annotations are checked."""
+    before = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", before)
 
 
 def quantise(q, step=QSTEP):

@@ -1,14 +1,19 @@
 """The benchmark scripts run and report what the README quotes (their speed is measured by
-running them, never asserted here)."""
+running them, never asserted here), and the scipy prediction-error baseline
+(benchmarks/scipy_pem.py) stays near the truth from the truth."""
 
 import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+import sysid_jax as sj
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_energy  # noqa: E402
+from scipy_pem import fit_pem  # noqa: E402
 
 
 def test_bench_energy_compares_both_sides_and_summarises(capsys):
@@ -31,3 +36,34 @@ def test_bench_energy_rejects_bad_sizes(bad, capsys):
     with pytest.raises(SystemExit):
         bench_energy.main(["--sizes", bad])
     assert "expected positive batch sizes" in capsys.readouterr().err
+
+
+def test_fit_pem_stays_near_the_truth():
+    # From the true parameters, friction and delay, the prediction-error fit moves only by its
+    # bias: the window start states come from a Savitzky-Golay filter of quantised angles at
+    # 125 Hz (velocity errors ~0.1 rad/s), which the fit absorbs partly into the parameters.
+    # The inertias, gravity moment and arm damping are well determined by 0.2 s predictions
+    # (measured < 1 % on these 2 runs); the pendulum damping (b2/k ~ 0.006, a torque ~100x
+    # smaller than gravity's at these speeds) is not (measured 13 %), hence its looser bound.
+    data = sj.qube_twin(2, seed=0)
+    true = np.asarray(sj.qube_servo2().to_vector())
+    fit = fit_pem(data, true, start_friction=0.02, start_delay=0.004)
+    rel = np.abs(fit["theta"] / true - 1)
+    assert fit["success"]
+    assert rel[:5].max() < 0.10, rel
+    assert rel[5] < 0.5, rel
+    assert abs(fit["delay"] - 0.004) < 5e-4
+    assert 0.0 <= fit["friction"] < 0.1
+    # ... and the fit is worth running: the residual is near the filter's start-state error
+    # floor, not a diverged prediction (0.2 s predictions of a 20 rad/s swing).
+    assert fit["rms"] < 0.03
+
+
+def test_fit_pem_arguments():
+    data = sj.qube_twin(1, seed=0)
+    with pytest.raises(ValueError, match="positive"):
+        fit_pem(data, np.r_[np.asarray(sj.qube_servo2().to_vector())[:5], -1.0])
+    with pytest.raises(ValueError, match="six parameters"):
+        fit_pem(data, np.ones(5))
+    with pytest.raises(ValueError, match="`savgol_window`"):
+        fit_pem(data, sj.qube_servo2(), savgol_window=4)

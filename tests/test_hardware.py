@@ -70,7 +70,7 @@ def test_recording_is_exact(clean_recording):
     # swings over the top amplify the difference of the two integrators exponentially).
     exact = np.asarray(sj.simulate(sj.qube_servo2(), tr.t[:2001], tr.v[:2001]).q)
     assert np.abs(ys[:2001, :2] - exact).max() < 1e-2 * QSTEP  # seen: 1e-5..1e-4 counts
-    assert len(sent) == 10001 + (len(sent) - 10001)  # the device may run on past 10 s
+    assert len(sent) >= 10001  # every recorded frame was sent; the device may run on past 10 s
     assert np.allclose(np.diff(np.asarray(tr.t)), 1e-3, atol=1e-9)
 
 

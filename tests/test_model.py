@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import sysid_jax as sj
-from helpers import quantised, reference_rig, rel_err
+from helpers import quantised, reference_rig, rel_err, unchecked
 
 
 def test_vector_round_trip():
@@ -18,7 +18,7 @@ def test_vector_round_trip():
 
 
 def test_from_vector_rejects_wrong_length():
-    with pytest.raises(ValueError, match="`theta` must have a last axis of length 6"):
+    with unchecked(), pytest.raises(ValueError, match="`theta` must have a last axis of length 6"):
         sj.FurutaParams.from_vector(jnp.ones(5))
 
 
@@ -50,7 +50,7 @@ def test_convention_round_trip():
 
 
 def test_convention_bad_values():
-    with pytest.raises(ValueError, match="`pendulum_zero` must be 'up' or 'down'"):
+    with unchecked(), pytest.raises(ValueError, match="`pendulum_zero` must be 'up' or 'down'"):
         sj.Convention("sideways")
     with pytest.raises(ValueError, match="`arm_sign` must be"):
         sj.Convention("up", 2)
@@ -74,10 +74,11 @@ def test_fit_reports_seed_convention(conv):
 
 def test_trajectory_shape_errors():
     t = jnp.linspace(0, 1, 10)
-    with pytest.raises(ValueError, match="input `v` and times `t` must have the same length"):
-        sj.Trajectory(t, jnp.zeros((10, 2)), jnp.zeros(9))
-    with pytest.raises(ValueError, match="`q` must have shape"):
-        sj.Trajectory(t, jnp.zeros((10, 3)), jnp.zeros(10))
+    with unchecked():
+        with pytest.raises(ValueError, match="input `v` and times `t` must have the same length"):
+            sj.Trajectory(t, jnp.zeros((10, 2)), jnp.zeros(9))
+        with pytest.raises(ValueError, match="`q` must have shape"):
+            sj.Trajectory(t, jnp.zeros((10, 3)), jnp.zeros(10))
 
 
 # --- the vectorisable float64 cosine (sysid_jax._model.fastmath) ----------------------------------

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -71,6 +68,9 @@ def test_input_delay_estimated(short_rig):
     data = sj.Trajectory(t, quantise(traj.q), v)
     fit = fit_shooting(data, start=params, estimate_delay=True, warmup=None)
     assert "input_delay" in fit.estimated
+    # The covariance rows are named: the six parameters, then the delay.
+    assert fit.names == SHOOTING_NAMES == (*sj.PARAM_NAMES, "input_delay")
+    assert fit.covariance.shape == (7, 7) and float(fit.std[6]) > 0.0
     # Quantisation limits the delay to ~1e-5 s (fit.std); 1e-4 s is a tenth of a sample.
     assert float(fit.delay) == pytest.approx(lag * 1e-3, abs=1e-4)
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
@@ -147,10 +147,6 @@ def test_argument_errors_data():
         fit_shooting([])
     with pytest.raises(TypeError, match="not a Trajectory"):
         fit_shooting([np.zeros(3)])
-
-
-def test_names():
-    assert SHOOTING_NAMES[:6] == sj.PARAM_NAMES and SHOOTING_NAMES[6] == "input_delay"
 
 
 def test_energy_bootstrap_removes_the_velocity_filter_bias():
@@ -237,17 +233,13 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
 
 # ---------------------------------------------------------------- real-rig-like data (twin)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from twin import TRUE_PARAMS, qube_twin  # noqa: E402
-
-
 def _twin_fit(seed: int):
-    runs = qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
+    runs = sj.qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
     return fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
 
 
 def _twin_ok(fit) -> tuple[bool, str]:
-    err = rel_err(fit.theta, TRUE_PARAMS.to_vector())
+    err = rel_err(fit.theta, sj.qube_servo2().to_vector())  # the twin's true parameters
     delay_err = abs(float(fit.delay) - 0.004)
     ok = fit.converged and np.max(np.abs(err)) <= 0.02 and delay_err <= 1e-3
     return ok, f"{fit.message}; errors {np.round(err, 4)}, delay off {1e3 * delay_err:.3f} ms"

@@ -1,7 +1,5 @@
 """Velocity estimators and their automatic choice."""
 
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,6 +7,7 @@ from scipy import signal
 
 import sysid_jax as sj
 from helpers import DATA, QSTEP, quantise, quantised, reference_rig, rel_err
+from sysid_jax._judge import velocity_choice as VC
 from sysid_jax._signals import velocity as S
 
 
@@ -108,9 +107,9 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="strictly increasing"):
         S.velocity(t[::-1], t)
     with pytest.raises(ValueError, match="`holdout`"):
-        S.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), holdout=0.9)
+        VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), holdout=0.9)
     with pytest.raises(ValueError, match="too few"):
-        S.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
+        VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
 
 
 def test_estimators_on_shared_real_log_keep_time_base():
@@ -133,16 +132,13 @@ def test_estimators_on_shared_real_log_keep_time_base():
         assert c > 0.97, (method, c)
 
 
-def test_choose_velocity_scores_and_speed():
+def test_choose_velocity_scores():
+    # (Its speed, which makes it fit_energy's default, is the benchmarks' to measure.)
     params, exact = reference_rig()
     data = quantised(exact)
-    S.choose_velocity(data)  # compile
-    t0 = time.perf_counter()
-    choice = S.choose_velocity(data)
-    wall = time.perf_counter() - t0
-    assert wall < 10.0, wall  # steady state (~1.6 s here): cheap enough to be fit_energy's default
+    choice = VC.choose_velocity(data)
     scores = {(s["method"], str(s["options"])): s for s in choice.scores}
-    assert len(scores) == len(S.DEFAULT_CANDIDATES)
+    assert len(scores) == len(VC.DEFAULT_CANDIDATES)
     # The score cannot beat the quantisation floor step/sqrt(12) (both joints quantised).
     assert min(s["score"] for s in choice.scores) > 0.99 * QSTEP / np.sqrt(12)
     chosen = scores[(choice.method, str(choice.options))]
@@ -153,7 +149,7 @@ def test_choose_velocity_scores_and_speed():
                          ("kalman", {"cutoff": 15.0})]:
         assert not scores[(method, str(opts))]["admissible"]
     # A preferred setting that predicts significantly worse is overruled by the best score.
-    overruled = S.choose_velocity(data, prefer=("savgol", {"window": 0.01}))
+    overruled = VC.choose_velocity(data, prefer=("savgol", {"window": 0.01}))
     best = min(choice.scores, key=lambda s: s["score"])
     assert (overruled.method, overruled.options) == (best["method"], best["options"])
     assert "standard errors worse" in overruled.reason
@@ -166,10 +162,10 @@ def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     # explicitly, as fit_energy does.
     _, exact = reference_rig(3.0)
     data = quantised(exact)
-    cands = S.DEFAULT_CANDIDATES[:3]
+    cands = VC.DEFAULT_CANDIDATES[:3]
     options = (None, {"stride": 1, "quadrature": "cubic"}, {"stride": "auto", "quadrature": None},
                {"stride": 10}, {"quadrature": "interval"})
-    scores = [[s["score"] for s in S.choose_velocity(data, cands, fit_options=o).scores]
+    scores = [[s["score"] for s in VC.choose_velocity(data, cands, fit_options=o).scores]
               for o in options]
     assert scores[0] == scores[1] == scores[2]
     assert scores[3] != scores[0] and scores[4] != scores[0]
@@ -185,12 +181,12 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # minimum score outright gives 0.16 %.
     params, exact = reference_rig()
     true = params.to_vector()
-    cands = list(S.DEFAULT_CANDIDATES)
+    cands = list(VC.DEFAULT_CANDIDATES)
     errs, auto, minimum = [], [], []
     for seed in range(10):
         off = np.random.default_rng(seed).uniform(-0.5, 0.5, 2) * QSTEP
         data = sj.Trajectory(exact.t, quantise(np.asarray(exact.q) + off) - off, exact.v)
-        choice = S.choose_velocity(data)
+        choice = VC.choose_velocity(data)
         e = [np.abs(rel_err(sj.fit_energy(data, velocity=m, velocity_options=o).theta,
                             true)).max() for m, o in cands]
         errs.append(e)
@@ -200,13 +196,3 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     best_fixed = np.min(np.mean(errs, axis=0))
     assert np.mean(auto) <= 1.1 * best_fixed, (np.mean(auto), best_fixed)
     assert np.mean(minimum) > np.mean(auto)  # why the rule keeps the preferred setting
-
-
-def test_example_velocity_real_logs(tmp_path):
-    import runpy
-
-    ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples"
-                            / "velocity_real_logs.py"))
-    rms = ns["main"](str(tmp_path / "fig.png"))  # the example ends in its own assertions
-    assert (tmp_path / "fig.png").stat().st_size > 10_000 and set(rms) == {"savgol", "butter",
-                                                                             "kalman"}

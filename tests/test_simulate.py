@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import reference_rig
+from helpers import reference_rig, unchecked
 
 
 def test_energy_conserved_without_input_and_damping():
@@ -46,5 +46,5 @@ def test_zoh_jumps_are_respected():
 
 def test_simulate_argument_errors():
     p = sj.qube_servo2()
-    with pytest.raises(ValueError, match="`t` and `v` must be 1-D of equal length"):
+    with unchecked(), pytest.raises(ValueError, match="`t` and `v` must be 1-D of equal length"):
         sj.simulate(p, np.arange(10.0), np.zeros(9))

@@ -1,26 +1,20 @@
-"""The QUBE twin (benchmarks/twin.py) has the traits of the user's real recordings, and the
-scipy prediction-error baseline (benchmarks/scipy_pem.py) stays near the truth from the truth."""
+"""The QUBE twin (`sysid_jax.qube_twin`) has the traits of the user's real recordings."""
 
 import math
-import sys
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import sysid_jax as sj
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import twin  # noqa: E402
-from scipy_pem import fit_pem  # noqa: E402
+from sysid_jax._simulate import twin
 
 STEP = 2 * math.pi / 2048  # one encoder count [rad]
 
 
 @cache
 def runs(n: int = 8, seed: int = 0) -> tuple:
-    return tuple(twin.qube_twin(n, seed=seed))
+    return tuple(sj.qube_twin(n, seed=seed))
 
 
 def test_format():
@@ -82,11 +76,11 @@ def test_start_at_rest_detected():
 def test_deterministic_and_prefix_stable():
     # Bitwise: 4 runs (one record, batch padded to 8) are the first 4 of 40 (ten, padded to 16).
     a = runs(40)
-    b = twin.qube_twin(4, seed=0)
+    b = sj.qube_twin(4, seed=0)
     for x, y in zip(a[:4], b):
         np.testing.assert_array_equal(np.asarray(x.q), np.asarray(y.q))
         np.testing.assert_array_equal(np.asarray(x.v), np.asarray(y.v))
-    c = twin.qube_twin(1, seed=1)
+    c = sj.qube_twin(1, seed=1)
     assert not np.array_equal(np.asarray(c[0].v), np.asarray(a[0].v))
 
 
@@ -109,37 +103,6 @@ def test_integration_matches_simulate():
 
 def test_twin_arguments():
     with pytest.raises(ValueError, match="`n_runs`"):
-        twin.qube_twin(0)
+        sj.qube_twin(0)
     with pytest.raises(ValueError, match="`delay`"):
-        twin.qube_twin(1, delay=-0.001)
-
-
-def test_fit_pem_stays_near_the_truth():
-    # From the true parameters, friction and delay, the prediction-error fit moves only by its
-    # bias: the window start states come from a Savitzky-Golay filter of quantised angles at
-    # 125 Hz (velocity errors ~0.1 rad/s), which the fit absorbs partly into the parameters.
-    # The inertias, gravity moment and arm damping are well determined by 0.2 s predictions
-    # (measured < 1 % on these 2 runs); the pendulum damping (b2/k ~ 0.006, a torque ~100x
-    # smaller than gravity's at these speeds) is not (measured 13 %), hence its looser bound.
-    data = twin.qube_twin(2, seed=0)
-    true = np.asarray(twin.TRUE_PARAMS.to_vector())
-    fit = fit_pem(data, true, start_friction=0.02, start_delay=0.004)
-    rel = np.abs(fit["theta"] / true - 1)
-    assert fit["success"]
-    assert rel[:5].max() < 0.10, rel
-    assert rel[5] < 0.5, rel
-    assert abs(fit["delay"] - 0.004) < 5e-4
-    assert 0.0 <= fit["friction"] < 0.1
-    # ... and the fit is worth running: the residual is near the filter's start-state error
-    # floor, not a diverged prediction (0.2 s predictions of a 20 rad/s swing).
-    assert fit["rms"] < 0.03
-
-
-def test_fit_pem_arguments():
-    data = list(runs())[:1]
-    with pytest.raises(ValueError, match="positive"):
-        fit_pem(data, np.r_[np.asarray(twin.TRUE_PARAMS.to_vector())[:5], -1.0])
-    with pytest.raises(ValueError, match="six parameters"):
-        fit_pem(data, np.ones(5))
-    with pytest.raises(ValueError, match="`savgol_window`"):
-        fit_pem(data, twin.TRUE_PARAMS, savgol_window=4)
+        sj.qube_twin(1, delay=-0.001)

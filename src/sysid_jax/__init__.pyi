@@ -50,5 +50,6 @@ from ._rig.record import RecordError, RecordReport, list_ports, record
 from ._rig.simdevice import SimDevice
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth
 from ._simulate.simulate import simulate
+from ._simulate.twin import qube_twin
 
 __version__: str

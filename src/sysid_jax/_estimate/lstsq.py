@@ -34,7 +34,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_solve, solve_triangular
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .._model.model import PARAM_NAMES
 
@@ -104,9 +104,9 @@ def _covariance(s2, Vt, sinv2, safe):
 
 
 def solve_lstsq(
-    A: Float[Array, "rows p"],
-    d: Float[Array, " rows"],
-    w: Float[Array, " rows"],
+    A: Float[ArrayLike, "rows p"],
+    d: Float[ArrayLike, " rows"],
+    w: Float[ArrayLike, " rows"],
     qr: str = "cholesky",
 ) -> LstsqSolution:
     """Minimise sum_i w_i^2 (d_i - A_i theta)^2 (rows with w = 0 are ignored)."""
@@ -130,7 +130,7 @@ def solve_lstsq(
     x = jnp.where(ok, x_qr, x_eig)
     theta = x / safe
     resid2 = jnp.sum((dw - Aw @ theta) ** 2)
-    n_rows = jnp.sum(w > 0)
+    n_rows = jnp.sum(w > 0, dtype=A.dtype)  # a float count: no int-float promotion below
     dof = jnp.maximum(n_rows - A.shape[1], 1)
     s2 = resid2 / dof
     cov = _covariance(s2, Vt, Sinv**2, safe)
@@ -147,8 +147,8 @@ def solve_lstsq(
 
 
 def solve_normal(
-    M: Float[Array, "*batch k rows"],
-    w: Float[Array, "*batch rows"],
+    M: Float[ArrayLike, "*batch k rows"],
+    w: Float[ArrayLike, "*batch rows"],
     *,
     joint: bool = False,
     center: bool = False,

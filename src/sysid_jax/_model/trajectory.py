@@ -89,11 +89,12 @@ class Trajectory(eqx.Module):
     - `convention`: the angle convention of `q` and `qd`. Static.
     """
 
-    t: Float[Array, "*batch time"]
-    q: Float[Array, "*batch time 2"]
-    v: Float[Array, "*batch time"]
-    qd: Float[Array, "*batch time 2"] | None = None
-    mask: Bool[Array, "*batch time"] | None = None
+    # NumPy or JAX arrays, stored as given (no conversion: data read from files stay NumPy).
+    t: Float[Array | np.ndarray, "*batch time"]
+    q: Float[Array | np.ndarray, "*batch time 2"]
+    v: Float[Array | np.ndarray, "*batch time"]
+    qd: Float[Array | np.ndarray, "*batch time 2"] | None = None
+    mask: Bool[Array | np.ndarray, "*batch time"] | None = None
     hold: Hold = eqx.field(static=True, default="zoh")
     convention: Convention = eqx.field(static=True, default=SEED)
 
