@@ -16,6 +16,7 @@ import bench_energy  # noqa: E402
 from scipy_pem import fit_pem  # noqa: E402
 
 
+@pytest.mark.statistical
 def test_bench_energy_compares_both_sides_and_summarises(capsys):
     bench_energy.main(["--sizes", "2", "--rounds", "2"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
@@ -38,6 +39,7 @@ def test_bench_energy_rejects_bad_sizes(bad, capsys):
     assert "expected positive batch sizes" in capsys.readouterr().err
 
 
+@pytest.mark.statistical
 def test_fit_pem_stays_near_the_truth():
     # From the true parameters, friction and delay, the prediction-error fit moves only by its
     # bias: the window start states come from a Savitzky-Golay filter of quantised angles at

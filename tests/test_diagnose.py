@@ -40,6 +40,7 @@ def true_model(effects: dict) -> Model:
     return Model(sj.qube_servo2(), effects.get("input_delay", (0.0,))[0], union)
 
 
+@pytest.mark.statistical
 @pytest.mark.parametrize(
     "effect",
     [e if e in FAST else pytest.param(e, marks=pytest.mark.slow) for e in REFERENCE_MAGNITUDE],
@@ -66,6 +67,7 @@ def test_single_effect_is_found(effect):
     assert abs(value["value"] - truth) <= max(3 * (value["std"] or 0), 0.1 * abs(truth))
 
 
+@pytest.mark.statistical
 def test_nothing_withheld_gives_empty_verdict(tmp_path):
     # Acceptance 2 (one seed; the benchmark runs ten and two input kinds): no effect in the
     # plant, no effect in the verdict. The report is complete and JSON-serialisable.

@@ -24,6 +24,7 @@ def smooth_rig():
     return params, sj.simulate(params, t, v, hold="continuous")
 
 
+@pytest.mark.statistical
 def test_noiseless_accuracy_beats_seed(smooth_rig):
     # Acceptance 1: exact velocities, smooth input, 10 s at 1 kHz. The interval rule's error is
     # O(dt^4) per interval against the trapezoid's O(dt^2): measured ~6e-9 against ~9e-6 here.
@@ -39,6 +40,7 @@ def test_noiseless_accuracy_beats_seed(smooth_rig):
     assert 0.5 * seed < trapezoid < 2 * seed
 
 
+@pytest.mark.statistical
 def test_noiseless_zoh_accuracy():
     # Zero-order hold: the power integral is exact from the angles (v_k * (q1[k+1] - q1[k])).
     params, traj = reference_rig()
@@ -73,6 +75,7 @@ def test_quantised_accuracy(seed):
     assert err[5] <= 4 * std[5], (err[5], std[5])
 
 
+@pytest.mark.statistical
 def test_convergence_order_of_quadrature():
     # The interval rule is fourth order per interval (third overall): halving dt on a smooth
     # problem must shrink the row error by ~8x at least. The trapezoid shrinks ~4x (second).
@@ -98,6 +101,7 @@ def _experiments():
     return params, out
 
 
+@pytest.mark.statistical
 def test_batch_loop_and_joint_agree():
     # Acceptance 4: vmapped batch (padded, different lengths) == loop of single fits to 1e-10.
     params, exps = _experiments()
@@ -110,6 +114,7 @@ def test_batch_loop_and_joint_agree():
     assert np.max(np.abs(rel_err(joint, params.to_vector()))) <= 1e-6
 
 
+@pytest.mark.statistical
 def test_windowed_rows():
     params, traj = reference_rig()
     fit = sj.fit_energy(traj, rows="windowed", window=500)
@@ -118,6 +123,7 @@ def test_windowed_rows():
         sj.fit_energy(traj, rows="windowed", window=10**6)
 
 
+@pytest.mark.statistical
 def test_row_stride():
     # Rows every 10th sample (integrals still over every sample): on exact data the estimate
     # stays at quadrature accuracy, and the row count drops tenfold.
@@ -132,6 +138,7 @@ def test_row_stride():
         sj.fit_energy(traj, stride="x")
 
 
+@pytest.mark.statistical
 def test_auto_stride_spaces_rows_10_ms_apart():
     def traj(rate, seconds=10.0):
         t = np.arange(int(seconds * rate)) / rate
@@ -197,6 +204,7 @@ def test_gram_solver_matches_qr(joint):
                                rtol=1e-6, atol=1e-12 * np.abs(np.asarray(qr.covariance)).max())
 
 
+@pytest.mark.statistical
 def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
     # Above `fast_condition` the fast path says so; fit_energy then re-solves those experiments
     # with the QR, so the reported condition number is the QR's, not the Gram's.
@@ -257,6 +265,7 @@ print("SHARDED-OK")
 """
 
 
+@pytest.mark.statistical
 def test_sharded_batch_agrees():
     # Acceptance 4, sharded: two host devices forced through XLA_FLAGS in a fresh process
     # (the device count is fixed at JAX start-up). Three experiments on two devices also
@@ -267,6 +276,7 @@ def test_sharded_batch_agrees():
     assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
 
 
+@pytest.mark.statistical
 def test_pendulum_never_swings_is_flagged():
     # Pendulum held still (arm only): the pendulum columns vanish; the fit must refuse and name
     # the parameters the data cannot determine.
@@ -280,6 +290,7 @@ def test_pendulum_never_swings_is_flagged():
         sj.fit_energy(frozen)
 
 
+@pytest.mark.statistical
 def test_weak_input_warns():
     # A tiny input on encoder data: the regressor is well conditioned but the signal drowns in
     # quantisation noise; that must come out as a warning naming the parameters.

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.statistical  # end to end, on the shared real logs
+
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 # Examples that take minutes run only with the slow marker.
 SLOW = {"diagnose_real_logs.py"}

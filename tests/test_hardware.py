@@ -48,6 +48,7 @@ def clean_recording(tmp_path_factory):
     return path, report, sent
 
 
+@pytest.mark.statistical
 def test_recording_is_exact(clean_recording):
     path, report, sent = clean_recording
     assert report.completed and report.frames == 10001 and report.seconds == pytest.approx(10.0)
@@ -74,6 +75,7 @@ def test_recording_is_exact(clean_recording):
     assert np.allclose(np.diff(np.asarray(tr.t)), 1e-3, atol=1e-9)
 
 
+@pytest.mark.statistical
 def test_energy_fit_recovers_parameters(clean_recording):
     path, _, _ = clean_recording
     tr = sj.read_trajectory(path)
@@ -98,6 +100,7 @@ def test_shooting_fit_recovers_parameters(clean_recording):
     assert err <= 2e-3, err
 
 
+@pytest.mark.statistical
 def test_faults_keep_valid_frames_report_and_exit_on_disconnect(tmp_path):
     path = tmp_path / "faults.csv"
     with SimDevice(speed=10.0, corrupt=0.01, drop=(3.0, 0.1), disconnect=7.0, seed=1) as dev:
@@ -124,6 +127,7 @@ def test_faults_keep_valid_frames_report_and_exit_on_disconnect(tmp_path):
     assert info.value.__cause__ is not None
 
 
+@pytest.mark.statistical
 def test_fault_report_counts(tmp_path):
     path = tmp_path / "f.csv"
     with SimDevice(speed=10.0, corrupt=0.01, drop=(1.0, 0.05), seed=2) as dev:
@@ -134,6 +138,7 @@ def test_fault_report_counts(tmp_path):
     assert "dropped" in rep.summary() and "late commands" in rep.summary()
 
 
+@pytest.mark.statistical
 def test_ctrl_c_leaves_file_and_zeroes_motor(tmp_path):
     path = tmp_path / "int.csv"
     calls = []
@@ -162,6 +167,7 @@ def test_record_validation(tmp_path):
         record("unused", 1.0, tmp_path / "x.csv", excitation="banana")
 
 
+@pytest.mark.statistical
 def test_host_limit_clips_commands(tmp_path):
     path = tmp_path / "lim.csv"
     with SimDevice(speed=10.0) as dev:
@@ -171,6 +177,7 @@ def test_host_limit_clips_commands(tmp_path):
     assert math.isclose(np.abs(v).max(), 1.5)
 
 
+@pytest.mark.statistical
 def test_cli_record_simulated_and_disconnect(tmp_path, capsys):
     from sysid_jax.cli import main
 

@@ -120,6 +120,7 @@ def test_unknowns_partition_by_name():
         make_unknowns(Model(sj.FurutaParams(1, 1, -1, 1, 1, 1)), ["coupling"], 0.01)
 
 
+@pytest.mark.statistical
 @pytest.mark.parametrize("delay", [0.0031, 0.0125])
 def test_segment_delay_is_exact_and_fifth_order(delay):
     # 125 Hz, a bang-bang input, a delay of a fraction of a sample and of one and a half (a

@@ -56,6 +56,7 @@ def test_convention_bad_values():
         sj.Convention("up", 2)
 
 
+@pytest.mark.statistical
 @pytest.mark.parametrize(
     "conv", [sj.Convention("down"), sj.Convention("down", 1, -1), sj.Convention("up", -1, -1)]
 )

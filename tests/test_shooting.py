@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import QSTEP, quantise, quantised, reference_rig, rel_err
+from helpers import QSTEP, quantise, quantised, reference_rig, rel_err, unchecked
 from sysid_jax._data import excitation as excitation
 from sysid_jax._estimate.shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
 
@@ -18,6 +18,7 @@ def short_rig():
     return params, quantised(traj)
 
 
+@pytest.mark.statistical
 def test_recovers_quantised_rig_from_50_percent_off():
     # Acceptance 1: 10 s at 1 kHz, 2048 counts/rev, angles only, every parameter 50 % off.
     # The quantisation noise (step/sqrt(12) = 0.9 mrad on 20,000 angles) gives standard
@@ -35,6 +36,7 @@ def test_recovers_quantised_rig_from_50_percent_off():
     assert float(fit.residual_rms) == pytest.approx(QSTEP / np.sqrt(12), rel=0.05)
 
 
+@pytest.mark.statistical
 def test_exact_angles_recovered_to_integrator_accuracy():
     # Exact (unquantised) angles, start from the default energy fit: only the integrator error
     # (Tsit5, 1 ms steps: ~1e-9 rad) and the continuity penalty remain.
@@ -44,6 +46,7 @@ def test_exact_angles_recovered_to_integrator_accuracy():
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 1e-6
 
 
+@pytest.mark.statistical
 def test_fixed_parameters_stay_at_start(short_rig):
     params, data = short_rig
     true = np.asarray(params.to_vector())
@@ -58,6 +61,7 @@ def test_fixed_parameters_stay_at_start(short_rig):
     assert np.max(np.abs(rel_err(fit.theta, true))) < 1e-2
 
 
+@pytest.mark.statistical
 def test_input_delay_estimated(short_rig):
     params, _ = short_rig
     t = np.arange(3001) * 1e-3
@@ -76,6 +80,7 @@ def test_input_delay_estimated(short_rig):
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
 
 
+@pytest.mark.statistical
 def test_joint_fit_of_two_experiments(short_rig):
     params, data = short_rig
     other = sj.simulate(params, np.arange(2001) * 1e-3,
@@ -86,6 +91,7 @@ def test_joint_fit_of_two_experiments(short_rig):
     assert fit.segment_states.shape == (12 + 8, 4)  # 3 s and 2 s in 0.25 s segments
 
 
+@pytest.mark.statistical
 def test_continuity_penalty_converges_to_the_constraint(short_rig):
     # A heavier penalty shrinks the continuity defects roughly as 1 / weight^2 ... and the
     # parameters converge (their change falls with the weight).
@@ -99,6 +105,7 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
     assert d2 < d1
 
 
+@pytest.mark.statistical
 def test_non_convergence_is_reported(short_rig):
     params, data = short_rig
     start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
@@ -113,6 +120,7 @@ def test_non_convergence_is_reported(short_rig):
         fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0)
 
 
+@pytest.mark.statistical
 def test_undetermined_direction_is_named():
     # No input, the rig at rest hanging down, 1 mrad sensor noise: the angles are the same for
     # any parameters, so no direction is determined: infinite std, named in a warning.
@@ -145,10 +153,11 @@ def test_argument_errors(short_rig, kwargs, match):
 def test_argument_errors_data():
     with pytest.raises(ValueError, match="holds no experiments"):
         fit_shooting([])
-    with pytest.raises(TypeError, match="not a Trajectory"):
+    with unchecked(), pytest.raises(TypeError, match="not a Trajectory"):
         fit_shooting([np.zeros(3)])
 
 
+@pytest.mark.statistical
 def test_energy_bootstrap_removes_the_velocity_filter_bias():
     from sysid_jax._judge.bootstrap import energy_bootstrap, quantisation_step
 
@@ -209,6 +218,7 @@ def test_standard_deviations_are_honest():
         assert np.all(np.sqrt(np.mean(z**2, axis=0)) > 0.5), z
 
 
+@pytest.mark.statistical
 def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeypatch, capsys):
     # Acceptance 6 through the command line: the fit is forced to fail (2 LM steps).
     import sysid_jax._estimate.shooting as shooting

@@ -112,6 +112,7 @@ def test_validation_messages():
         VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
 
 
+@pytest.mark.statistical
 def test_estimators_on_shared_real_log_keep_time_base():
     """Acceptance 5: jittered real stamps (gaps up to 23x the median) need no resampling."""
     tr = sj.read_trajectory(DATA / "hardware_pure_joint1_oscillations.csv.gz",
@@ -132,6 +133,7 @@ def test_estimators_on_shared_real_log_keep_time_base():
         assert c > 0.97, (method, c)
 
 
+@pytest.mark.statistical
 def test_choose_velocity_scores():
     # (Its speed, which makes it fit_energy's default, is the benchmarks' to measure.)
     params, exact = reference_rig()
@@ -155,6 +157,7 @@ def test_choose_velocity_scores():
     assert "standard errors worse" in overruled.reason
 
 
+@pytest.mark.statistical
 def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     # The choice serves a fit on estimated velocities, which has a row at every sample and the
     # four-point rule; the automatic settings of given velocities (rows 10 ms apart, the
@@ -171,6 +174,7 @@ def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     assert scores[3] != scores[0] and scores[4] != scores[0]
 
 
+@pytest.mark.statistical
 def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # Acceptance 4 on 2048 counts/rev at 1 kHz, over 10 random encoder offsets: the automatic
     # choice's mean worst parameter error is within 10 % of the best fixed setting's mean.

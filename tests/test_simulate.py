@@ -7,6 +7,7 @@ import sysid_jax as sj
 from helpers import reference_rig, unchecked
 
 
+@pytest.mark.statistical
 def test_energy_conserved_without_input_and_damping():
     # Acceptance: relative drift <= 1e-9 over 10 s. Dopri8 at rtol = atol = 1e-12 with 1 ms
     # steps has a local error far below that; the bound leaves room for round-off accumulation
@@ -22,6 +23,7 @@ def test_energy_conserved_without_input_and_damping():
     assert np.ptp(np.asarray(traj.q)[:, 1]) > 1.0
 
 
+@pytest.mark.statistical
 def test_energy_balance_with_input_and_damping():
     # The simulator and the regressor agree: with exact velocities the energy-balance rows
     # evaluated at the true parameters vanish to quadrature accuracy (O(dt^4) per interval).

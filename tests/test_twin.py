@@ -17,6 +17,7 @@ def runs(n: int = 8, seed: int = 0) -> tuple:
     return tuple(sj.qube_twin(n, seed=seed))
 
 
+@pytest.mark.statistical
 def test_format():
     for tr in runs():
         t = np.asarray(tr.t)
@@ -26,6 +27,7 @@ def test_format():
         assert set(np.unique(np.asarray(tr.v))) == {-7.0, 7.0}
 
 
+@pytest.mark.statistical
 def test_angles_on_the_encoder_grid():
     # Quantised to 2048 counts/rev with one sub-count offset per encoder: the fractional count
     # is the same at every sample (to float64 rounding of ~30 rad / 3 mrad), and the offset is
@@ -40,6 +42,7 @@ def test_angles_on_the_encoder_grid():
     assert np.ptp(np.asarray(fracs)) > 0  # offsets differ between records/encoders
 
 
+@pytest.mark.statistical
 def test_switching_statistics():
     intervals, switches = [], []
     for tr in runs():
@@ -52,6 +55,7 @@ def test_switching_statistics():
     assert 60 <= np.median(switches) <= 120
 
 
+@pytest.mark.statistical
 def test_motion_statistics():
     stats = twin.twin_stats(list(runs()))
     # Report: median pendulum span ~3.6 rad, speeds ~25 rad/s; the arm within ~+-2 rad.
@@ -61,6 +65,7 @@ def test_motion_statistics():
     assert stats["fraction_start_in_motion"] >= 0.75
 
 
+@pytest.mark.statistical
 def test_start_at_rest_detected():
     # twin_stats judges "starts at rest" from the angles alone; it must agree with the plan:
     # a record's first run is at rest exactly when the record starts from power-on.
@@ -73,6 +78,7 @@ def test_start_at_rest_detected():
     assert stats["fraction_start_in_motion"] == pytest.approx(1 - at_rest / n)
 
 
+@pytest.mark.statistical
 def test_deterministic_and_prefix_stable():
     # Bitwise: 4 runs (one record, batch padded to 8) are the first 4 of 40 (ten, padded to 16).
     a = runs(40)
@@ -84,6 +90,7 @@ def test_deterministic_and_prefix_stable():
     assert not np.array_equal(np.asarray(c[0].v), np.asarray(a[0].v))
 
 
+@pytest.mark.statistical
 def test_integration_matches_simulate():
     # The closed loop is integrated by fixed-step RK4 (32 steps per sample); the library's
     # adaptive simulator (Dopri8, rtol 1e-10, exact jumps) on the same input and start must

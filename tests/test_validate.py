@@ -55,6 +55,7 @@ def rig():
     return params, quantised(traj)
 
 
+@pytest.mark.statistical
 def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     params, data = rig
     good = validate(params, data)
@@ -75,6 +76,7 @@ def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     assert s["confidence"] == 0.99 and s["horizon_samples"] == 200
 
 
+@pytest.mark.statistical
 def test_free_run_and_convention_invariance(rig):
     params, data = rig
     val = validate(params, data, residuals="simulation", horizon=0.05)
@@ -86,6 +88,7 @@ def test_free_run_and_convention_invariance(rig):
     assert np.allclose(val2.fit_simulation, val.fit_simulation, atol=1e-6)
 
 
+@pytest.mark.statistical
 def test_figure_is_written(rig, tmp_path):
     from sysid_jax._report.validation_figure import validation_figure
 
@@ -121,6 +124,7 @@ def test_model_from_json_forms():
         model_from_json({"theta": theta, "effects": [0.1]})
 
 
+@pytest.mark.statistical
 def test_effects_and_fit_results_are_simulated(rig):
     # A plant with Coulomb friction on the arm, exact velocities: the model that has the
     # effect predicts it to the solver's accuracy (measured 99.99996 %; Tsit5 with 1 ms
@@ -143,6 +147,7 @@ def test_effects_and_fit_results_are_simulated(rig):
     assert np.all(delayed.fit_prediction < 99.9)
 
 
+@pytest.mark.statistical
 def test_kstep_prediction_at_125_hz_and_with_a_delay():
     # On exact (unquantised) data the true model's k-step error is the integrator's alone.
     # At 125 Hz one Tsit5 step per 8 ms sample leaves up to 7.6e-6 rad; the two 4 ms steps of
@@ -177,6 +182,7 @@ def test_validate_argument_errors(rig):
         validate(params, sj.Trajectory(data.t[:50], data.q[:50], data.v[:50]))
 
 
+@pytest.mark.statistical
 def test_cli_validate(rig, tmp_path, capsys):
     import json
 

@@ -176,7 +176,7 @@ class _Segments(eqx.Module):
     w: Float[Array, "S n1"]
     X0: Float[Array, "S 4"]
     link: Float[Array, " L"]
-    cscale: Float[Array, 4]
+    cscale: Float[Array, " 4"]
     margin: int = eqx.field(static=True)
     zoh: bool = eqx.field(static=True)
     delayed: bool = eqx.field(static=True)

@@ -64,12 +64,12 @@ class FurutaParams(eqx.Module):
     - `pendulum_damping`: b_2 / k.
     """
 
-    arm_inertia: Float[Array, "*rigs"]
-    pendulum_inertia: Float[Array, "*rigs"]
-    coupling: Float[Array, "*rigs"]
-    gravity_moment: Float[Array, "*rigs"]
-    arm_damping: Float[Array, "*rigs"]
-    pendulum_damping: Float[Array, "*rigs"]
+    arm_inertia: Float[Array, "*batch"]
+    pendulum_inertia: Float[Array, "*batch"]
+    coupling: Float[Array, "*batch"]
+    gravity_moment: Float[Array, "*batch"]
+    arm_damping: Float[Array, "*batch"]
+    pendulum_damping: Float[Array, "*batch"]
 
     def __init__(
         self,
@@ -88,7 +88,7 @@ class FurutaParams(eqx.Module):
         self.pendulum_damping = jnp.asarray(pendulum_damping, dtype=float)
 
     @classmethod
-    def from_vector(cls, theta: Float[ArrayLike, "*rigs 6"]) -> FurutaParams:
+    def from_vector(cls, theta: Float[ArrayLike, "*batch 6"] | Sequence[float]) -> FurutaParams:
         """Build from a vector `theta` in the seed's order (`PARAM_NAMES`)."""
         theta = jnp.asarray(theta, dtype=float)
         if theta.shape[-1:] != (6,):
@@ -98,7 +98,7 @@ class FurutaParams(eqx.Module):
             )
         return cls(*(theta[..., i] for i in range(6)))
 
-    def to_vector(self) -> Float[Array, "*rigs 6"]:
+    def to_vector(self) -> Float[Array, "*batch 6"]:
         """The parameters as a vector in the seed's order (`PARAM_NAMES`)."""
         return jnp.stack(
             [
@@ -151,13 +151,13 @@ def energy(
 
 def mass_and_forces(
     params: FurutaParams,
-    q: Float[ArrayLike, 2],
-    qd: Float[ArrayLike, 2],
-    v: Float[ArrayLike, ""],
-    arm_torque: Float[ArrayLike, ""] = 0.0,
-    pendulum_torque: Float[ArrayLike, ""] = 0.0,
-    extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
-) -> tuple[Float[Array, "2 2"], Float[Array, 2]]:
+    q: Float[ArrayLike, " 2"],
+    qd: Float[ArrayLike, " 2"],
+    v: Float[ArrayLike, ""] | float,
+    arm_torque: Float[ArrayLike, ""] | float = 0.0,
+    pendulum_torque: Float[ArrayLike, ""] | float = 0.0,
+    extra_pendulum_inertia: Float[ArrayLike, ""] | float = 0.0,
+) -> tuple[Float[Array, "2 2"], Float[Array, " 2"]]:
     """The equations of motion as M(q) qdd = f(q, qd, v): the mass matrix and the right side.
 
     Extra generalised forces (divided by k) and extra q2d^2 inertia (a thick pendulum) are the
@@ -184,13 +184,13 @@ def mass_and_forces(
 
 def accelerations(
     params: FurutaParams,
-    q: Float[ArrayLike, 2],
-    qd: Float[ArrayLike, 2],
-    v: Float[ArrayLike, ""],
-    arm_torque: Float[ArrayLike, ""] = 0.0,
-    pendulum_torque: Float[ArrayLike, ""] = 0.0,
-    extra_pendulum_inertia: Float[ArrayLike, ""] = 0.0,
-) -> Float[Array, 2]:
+    q: Float[ArrayLike, " 2"],
+    qd: Float[ArrayLike, " 2"],
+    v: Float[ArrayLike, ""] | float,
+    arm_torque: Float[ArrayLike, ""] | float = 0.0,
+    pendulum_torque: Float[ArrayLike, ""] | float = 0.0,
+    extra_pendulum_inertia: Float[ArrayLike, ""] | float = 0.0,
+) -> Float[Array, " 2"]:
     """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations (seed convention).
 
     Arguments as `mass_and_forces`.
@@ -228,7 +228,7 @@ class Model(eqx.Module):
         if any(e.shifts_input for e in self.effects):
             raise ValueError("the input delay is `Model.delay`, not an entry of `effects`.")
 
-    def vector_field(self, x: Float[Array, 4], u: Float[Array, ""]) -> Float[Array, 4]:
+    def vector_field(self, x: Float[Array, " 4"], u: Float[Array, ""]) -> Float[Array, " 4"]:
         """d/dt (q1, q2, q1d, q2d) at state `x` when the (already delayed) voltage `u` is
         commanded: the effects, in order, then the Euler-Lagrange equations."""
         q, qd = x[:2], x[2:]

@@ -70,9 +70,9 @@ def _parts(model: Model, data: dict, margin: int, zoh: bool, delayed: bool):
     return lengths, a, b
 
 
-def simulate_segment(model: Model, x0: Float[Array, 4], data: dict, *, margin: int = 0,
+def simulate_segment(model: Model, x0: Float[Array, " 4"], data: dict, *, margin: int = 0,
                      zoh: bool = True, delayed: bool | None = None, substeps: int = 1,
-                     solver=None) -> Float[Array, "steps1 4"]:
+                     solver=None) -> Float[Array, "n1 4"]:
     """States at the segment's sample times, from `x0` at its first sample.
 
     **Arguments:**

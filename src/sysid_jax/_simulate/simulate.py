@@ -50,8 +50,8 @@ def simulate(
     params: FurutaParams | Model,
     t: Float[ArrayLike, " time"],
     v: Float[ArrayLike, " time"],
-    q0: Float[ArrayLike, 2] = (0.0, jnp.pi),
-    qd0: Float[ArrayLike, 2] = (0.0, 0.0),
+    q0: Float[ArrayLike, " 2"] | tuple[float, float] = (0.0, jnp.pi),
+    qd0: Float[ArrayLike, " 2"] | tuple[float, float] = (0.0, 0.0),
     *,
     hold: Hold = "zoh",
     convention: Convention = SEED,
@@ -59,7 +59,7 @@ def simulate(
     atol: float = 1e-10,
     max_steps: int | None = None,
     delay: float | None = None,
-    effects: Sequence[Effect | tuple[str | Effect, ArrayLike]] = (),
+    effects: Sequence[Effect | tuple[str | Effect, ArrayLike | Sequence[float]]] = (),
 ) -> Trajectory:
     """Simulate the rig for the input samples `v` at times `t`.
 
