@@ -144,7 +144,8 @@ class LMResult(NamedTuple):
 def levenberg_marquardt(
     linearise: Callable, cost_of: Callable, z0, x0, *, active, max_steps: int,
     ftol: float, xtol: float, progress: Callable | None = None, progress_args=(),
-    lam0: float = 1e-3, window: int = 15, plateau: float = 1e-6, crawl: float | Float[Array, ""] = 3e-3,
+    lam0: float = 1e-3, window: int = 15, plateau: float = 1e-6,
+    crawl: float | Float[Array, ""] = 3e-3,
 ) -> LMResult:
     """Minimise 1/2 |residuals|^2 over (z, x).
 
