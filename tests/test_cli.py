@@ -83,6 +83,7 @@ def test_velocity_choices_match_the_estimators():
 # --------------------------------------------------------------------------------------- demo
 
 
+@pytest.mark.statistical
 def test_demo_end_to_end(tmp_path):
     res = subprocess.run([*_script(), "demo"], cwd=tmp_path, capture_output=True, text=True,
                          timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
@@ -103,6 +104,7 @@ def test_demo_end_to_end(tmp_path):
 # --------------------------------------------------------------------------- simulate -> fit
 
 
+@pytest.mark.statistical
 def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     # A hanging-zero file with exact velocities and a non-default gravity moment (via --params).
     path = _simulate(tmp_path / "sim.csv", "--pendulum-zero", "down",
@@ -123,6 +125,7 @@ def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 1e-5
 
 
+@pytest.mark.statistical
 def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     a = _simulate(tmp_path / "swing.npz")
     b = _simulate(tmp_path / "multisine.npz", "--excitation", "multisine", "--amplitude", "3")
@@ -145,6 +148,7 @@ def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     assert np.max(np.abs(theta / true - 1)) < 1e-5
 
 
+@pytest.mark.statistical
 def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
     path = _simulate(tmp_path / "enc.csv.gz", "--counts-per-rev", "2048", "--no-velocities")
     out = tmp_path / "fit.json"
@@ -159,6 +163,7 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
     assert np.max(np.abs(np.asarray(record["theta"]) / true - 1)) < 0.05
 
 
+@pytest.mark.statistical
 def test_fit_bootstrap_reports_an_honest_std(tmp_path, capsys):
     # --bootstrap: the table's std becomes the bootstrap's, and the JSON carries std, bias and
     # the bias-corrected estimate.
