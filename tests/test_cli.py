@@ -202,6 +202,7 @@ def test_fit_missing_file(tmp_path, capsys):
     assert rc == 2 and str(missing) in err and not (tmp_path / "fit.json").exists()
 
 
+@pytest.mark.statistical
 def test_unidentifiable_data_fails_without_output(tmp_path, capsys):
     # A rig at rest (zero input): every regressor column is zero, IdentifiabilityError.
     rest = _simulate(tmp_path / "rest.csv", "--excitation", "step", "--amplitude", "0")

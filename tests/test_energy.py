@@ -306,9 +306,8 @@ def test_weak_input_warns():
 
 
 def test_too_few_samples():
-    params = sj.qube_servo2()
     t = np.arange(6) * 1e-3
-    traj = sj.simulate(params, t, np.ones(6))
+    traj = sj.Trajectory(t, np.zeros((6, 2)), np.ones(6), qd=np.zeros((6, 2)))
     with pytest.raises(ValueError, match="more samples than parameters"):
         sj.fit_energy(traj)
 
@@ -317,7 +316,8 @@ def test_fit_and_trajectory_cross_jit():
     # Trajectory and EnergyFit are pytrees (arrays as leaves, settings static): they cross a
     # jit boundary both ways unchanged, and jitted code on them gives the eager numbers (the
     # same float64 operations, fused differently: rounding only, ~1e-16 relative per row).
-    params, traj = reference_rig(seconds=2.0)
+    # (3 s: the rig the shooting tests' `short_rig` simulates too.)
+    params, traj = reference_rig(3.0)
     fit = sj.fit_energy(traj)
 
     @eqx.filter_jit

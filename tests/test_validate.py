@@ -172,8 +172,10 @@ def test_kstep_prediction_at_125_hz_and_with_a_delay():
                                         margin=1))
 
 
-def test_validate_argument_errors(rig):
-    params, data = rig
+def test_validate_argument_errors():
+    # The arguments are checked before anything is simulated: a rig at rest will do.
+    params, t = sj.qube_servo2(), np.arange(1001) * 1e-3
+    data = sj.Trajectory(t, np.tile([0.0, np.pi], (t.size, 1)), np.zeros(t.size))
     with unchecked(), pytest.raises(ValueError, match="`residuals`"):
         validate(params, data, residuals="free")
     with pytest.raises(TypeError, match="`model`"):
