@@ -183,19 +183,21 @@ def _random_problem(rng, batch=3, rows=400, cond=1e2):
 def test_gram_solver_matches_qr(joint):
     # The fast path (Gram matrix, Cholesky, one refinement step) against the CholeskyQR2 path
     # on the same centred problems. At condition number 1e3 unrefined normal equations would
-    # lose ~eps * cond^2 ~ 1e-10 relative; refined, both agree to ~1e-12.
+    # lose ~eps * cond^2 ~ 1e-10 relative; refined, both agree to ~1e-12. Both jitted, as
+    # fit_energy runs them (and compiled whole, not op by op: half the test's time).
     from sysid_jax._estimate.lstsq import solve_lstsq, solve_normal
 
     M, w = _random_problem(np.random.default_rng(0), cond=1e3)
-    fast, ok = solve_normal(M, w, joint=joint, center=True)
+    fast, ok = jax.jit(solve_normal, static_argnames=("joint", "center"))(M, w, joint=joint,
+                                                                          center=True)
     assert np.all(np.asarray(ok))
     mu = (M * w[:, None]).sum(-1, keepdims=True) / w.sum(-1)[:, None, None]
     Mc = M - mu
     A, d = np.swapaxes(Mc[:, :6], 1, 2), Mc[:, 6]
     if joint:
-        qr = solve_lstsq(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
+        qr = jax.jit(solve_lstsq)(A.reshape(-1, 6), d.reshape(-1), w.reshape(-1))
     else:
-        qr = jax.vmap(solve_lstsq)(A, d, w)
+        qr = jax.jit(jax.vmap(solve_lstsq))(A, d, w)
     np.testing.assert_allclose(np.asarray(fast.theta), np.asarray(qr.theta), rtol=1e-10)
     for field in ("residual_rms", "condition_number", "singular_values", "n_rows"):
         np.testing.assert_allclose(np.asarray(getattr(fast, field)),

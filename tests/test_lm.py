@@ -3,6 +3,7 @@ ones, the unknowns pytree, and the segment simulator's exact input delay."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,6 +14,10 @@ from sysid_jax._estimate.unknowns import make_unknowns, mask_of
 from sysid_jax._model.effects import ArmSpring, CoulombArm
 from sysid_jax._model.model import Model
 from sysid_jax._simulate.segments import simulate_segment, substeps_for
+
+# Jitted, as the fit runs them (compiled whole rather than op by op: the tests' time halves).
+_assemble = jax.jit(lm.assemble)
+_schur_solve = jax.jit(lm.schur_solve)
 
 
 def _random_problem(S=5, n=6, P=3, seed=0, links=(1, 1, 0, 1)):
@@ -51,7 +56,7 @@ def _dense(A, B, r, Cz, Cx, cn, c):
 
 def test_schur_step_equals_dense_solve():
     A, B, r, Cz, Cx, cn, c = _random_problem()
-    blocks = lm.assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
+    blocks = _assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
     J, res = _dense(A, B, r, Cz, Cx, cn, c)
     H = J.T @ J
     g = J.T @ res
@@ -59,7 +64,7 @@ def test_schur_step_equals_dense_solve():
     lam = 0.3
     dz_diag = np.diag(H)[:P]
     dx_diag = np.diag(H)[P:].reshape(-1, 4)
-    dz, dx, pred = lm.schur_solve(blocks, lam, jnp.asarray(dz_diag), jnp.asarray(dx_diag),
+    dz, dx, pred = _schur_solve(blocks, lam, jnp.asarray(dz_diag), jnp.asarray(dx_diag),
                                   jnp.ones(P))
     delta = np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)
     # Both are direct solves of a well-conditioned 23 x 23 system in float64: agreement to
@@ -74,7 +79,7 @@ def test_inactive_unknowns_are_removed_before_the_solve():
     # Holding a shared unknown (active 0) must give the step of the problem without it, not
     # the full problem's step with that entry zeroed afterwards.
     A, B, r, Cz, Cx, cn, c = _random_problem(seed=2)
-    blocks = lm.assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
+    blocks = _assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
     J, res = _dense(A, B, r, Cz, Cx, cn, c)
     P = A.shape[-1]
     keep = np.r_[0, 2, P:J.shape[1]]  # unknown 1 held
@@ -84,7 +89,7 @@ def test_inactive_unknowns_are_removed_before_the_solve():
     delta = np.linalg.solve(H + lam * np.diag(np.diag(H)), -g)
     full = J.T @ J
     active = jnp.array([1.0, 0.0, 1.0])
-    dz, dx, _ = lm.schur_solve(blocks, lam, jnp.asarray(np.diag(full)[:P]),
+    dz, dx, _ = _schur_solve(blocks, lam, jnp.asarray(np.diag(full)[:P]),
                                jnp.asarray(np.diag(full)[P:].reshape(-1, 4)), active)
     assert float(dz[1]) == 0.0
     np.testing.assert_allclose(np.concatenate([np.asarray(dz)[[0, 2]], np.asarray(dx).ravel()]),
@@ -93,7 +98,7 @@ def test_inactive_unknowns_are_removed_before_the_solve():
 
 def test_marginal_information_equals_dense_schur_complement():
     A, B, r, Cz, Cx, cn, c = _random_problem(seed=1, links=(1, 0, 1, 1))
-    blocks = lm.assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
+    blocks = _assemble(*(jnp.asarray(x) for x in (r, c, A, B, Cz, Cx, cn)))
     J, _ = _dense(A, B, r, Cz, Cx, cn, c)
     H = J.T @ J
     P = A.shape[-1]
