@@ -90,6 +90,7 @@ def _theta(record: dict) -> np.ndarray:
 # --------------------------------------------------------------------------------------- demo
 
 
+@pytest.mark.statistical
 def test_demo_end_to_end(tmp_path):
     res = subprocess.run([*_script(), "demo"], cwd=tmp_path, capture_output=True, text=True,
                          timeout=300, env={**os.environ, "MPLBACKEND": "Agg"})
@@ -110,6 +111,7 @@ def test_demo_end_to_end(tmp_path):
 # --------------------------------------------------------------------------- simulate -> fit
 
 
+@pytest.mark.statistical
 def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     # A hanging-zero file with exact velocities and a non-default gravity moment (via --params).
     path = _simulate(tmp_path / "sim.csv", "--pendulum-zero", "down",
@@ -133,6 +135,7 @@ def test_simulate_fit_round_trip_exact_velocities(tmp_path, capsys):
     assert np.max(np.abs(_theta(record) / true - 1)) < 1e-5
 
 
+@pytest.mark.statistical
 def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     a = _simulate(tmp_path / "swing.npz")
     b = _simulate(tmp_path / "multisine.npz", "--excitation", "multisine", "--amplitude", "3")
@@ -155,6 +158,7 @@ def test_fit_two_files_jointly_and_independently(tmp_path, capsys):
     assert np.max(np.abs(theta / true - 1)) < 1e-5
 
 
+@pytest.mark.statistical
 def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
     path = _simulate(tmp_path / "enc.csv.gz", "--counts-per-rev", "2048", "--no-velocities")
     out = tmp_path / "fit.json"
@@ -189,6 +193,7 @@ def test_fit_without_velocities_chooses_them(tmp_path, capsys, monkeypatch):
     assert "(auto: " in json.loads(out.read_text())["velocity"]
 
 
+@pytest.mark.statistical
 def test_fit_bootstrap_reports_an_honest_std(tmp_path, capsys):
     # --bootstrap: the table's std becomes the bootstrap's, and the JSON carries std, bias and
     # the bias-corrected estimate.
@@ -226,6 +231,7 @@ def test_fit_missing_file(tmp_path, capsys):
     assert rc == 2 and str(missing) in err and not (tmp_path / "fit.json").exists()
 
 
+@pytest.mark.statistical
 def test_unidentifiable_data_fails_without_output(tmp_path, capsys):
     # A rig at rest (zero input): every regressor column is zero, IdentifiabilityError.
     rest = _simulate(tmp_path / "rest.csv", "--excitation", "step", "--amplitude", "0")

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import QSTEP, quantised, reference_rig, rel_err
+from helpers import QSTEP, quantised, reference_rig, rel_err, unchecked
 from sysid_jax._data import excitation as excitation
 from sysid_jax._estimate.shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
 
@@ -21,6 +18,7 @@ def short_rig():
     return params, quantised(traj)
 
 
+@pytest.mark.statistical
 def test_recovers_quantised_rig_from_50_percent_off():
     # Acceptance 1: 10 s at 1 kHz, 2048 counts/rev, angles only, every parameter 50 % off.
     # The quantisation noise (step/sqrt(12) = 0.9 mrad on 20,000 angles) gives standard
@@ -38,6 +36,7 @@ def test_recovers_quantised_rig_from_50_percent_off():
     assert float(fit.residual_rms) == pytest.approx(QSTEP / np.sqrt(12), rel=0.05)
 
 
+@pytest.mark.statistical
 def test_exact_angles_recovered_to_integrator_accuracy():
     # Exact (unquantised) angles, start from the default energy fit: only the integrator error
     # (Tsit5, 1 ms steps: ~1e-9 rad) and the continuity penalty remain.
@@ -47,6 +46,7 @@ def test_exact_angles_recovered_to_integrator_accuracy():
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 1e-6
 
 
+@pytest.mark.statistical
 def test_fixed_parameters_stay_at_start(short_rig):
     params, data = short_rig
     true = np.asarray(params.to_vector())
@@ -61,6 +61,7 @@ def test_fixed_parameters_stay_at_start(short_rig):
     assert np.max(np.abs(rel_err(fit.theta, true))) < 1e-2
 
 
+@pytest.mark.statistical
 def test_input_delay_estimated(short_rig):
     params, _ = short_rig
     t = np.arange(3001) * 1e-3
@@ -71,11 +72,15 @@ def test_input_delay_estimated(short_rig):
     data = sj.Trajectory(t, sj.quantise(traj.q, QSTEP), v)
     fit = fit_shooting(data, start=params, estimate_delay=True, warmup=None)
     assert "input_delay" in fit.estimated
+    # The covariance rows are named: the six parameters, then the delay.
+    assert fit.names == SHOOTING_NAMES == (*sj.PARAM_NAMES, "input_delay")
+    assert fit.covariance.shape == (7, 7) and float(fit.std[6]) > 0.0
     # Quantisation limits the delay to ~1e-5 s (fit.std); 1e-4 s is a tenth of a sample.
     assert float(fit.delay) == pytest.approx(lag * 1e-3, abs=1e-4)
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
 
 
+@pytest.mark.statistical
 def test_joint_fit_of_two_experiments(short_rig):
     params, data = short_rig
     other = sj.simulate(params, np.arange(2001) * 1e-3,
@@ -86,6 +91,7 @@ def test_joint_fit_of_two_experiments(short_rig):
     assert fit.segment_states.shape == (12 + 8, 4)  # 3 s and 2 s in 0.25 s segments
 
 
+@pytest.mark.statistical
 def test_continuity_penalty_converges_to_the_constraint(short_rig):
     # A heavier penalty shrinks the continuity defects roughly as 1 / weight^2 ... and the
     # parameters converge (their change falls with the weight).
@@ -99,6 +105,7 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
     assert d2 < d1
 
 
+@pytest.mark.statistical
 def test_non_convergence_is_reported(short_rig):
     params, data = short_rig
     start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
@@ -113,6 +120,7 @@ def test_non_convergence_is_reported(short_rig):
         fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0)
 
 
+@pytest.mark.statistical
 def test_undetermined_direction_is_named():
     # No input, the rig at rest hanging down, 1 mrad sensor noise: the angles are the same for
     # any parameters, so no direction is determined: infinite std, named in a warning.
@@ -145,14 +153,11 @@ def test_argument_errors(short_rig, kwargs, match):
 def test_argument_errors_data():
     with pytest.raises(ValueError, match="holds no experiments"):
         fit_shooting([])
-    with pytest.raises(TypeError, match="not a Trajectory"):
+    with unchecked(), pytest.raises(TypeError, match="not a Trajectory"):
         fit_shooting([np.zeros(3)])
 
 
-def test_names():
-    assert SHOOTING_NAMES[:6] == sj.PARAM_NAMES and SHOOTING_NAMES[6] == "input_delay"
-
-
+@pytest.mark.statistical
 def test_energy_bootstrap_removes_the_velocity_filter_bias():
     from sysid_jax._judge.bootstrap import energy_bootstrap
     from sysid_jax._signals.quantise import encoder_step
@@ -214,6 +219,7 @@ def test_standard_deviations_are_honest():
         assert np.all(np.sqrt(np.mean(z**2, axis=0)) > 0.5), z
 
 
+@pytest.mark.statistical
 def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeypatch, capsys):
     # Acceptance 6 through the command line: the fit is forced to fail (2 LM steps).
     import sysid_jax._estimate.shooting as shooting
@@ -238,17 +244,13 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
 
 # ---------------------------------------------------------------- real-rig-like data (twin)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from twin import TRUE_PARAMS, qube_twin  # noqa: E402
-
-
 def _twin_fit(seed: int):
-    runs = qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
+    runs = sj.qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
     return fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
 
 
 def _twin_ok(fit) -> tuple[bool, str]:
-    err = rel_err(fit.theta, TRUE_PARAMS.to_vector())
+    err = rel_err(fit.theta, sj.qube_servo2().to_vector())  # the twin's true parameters
     delay_err = abs(float(fit.delay) - 0.004)
     ok = fit.converged and np.max(np.abs(err)) <= 0.02 and delay_err <= 1e-3
     return ok, f"{fit.message}; errors {np.round(err, 4)}, delay off {1e3 * delay_err:.3f} ms"

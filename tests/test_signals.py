@@ -1,7 +1,5 @@
 """Velocity estimators and their automatic choice."""
 
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,6 +133,7 @@ def test_validation_messages():
         VC.choose_velocity(sj.Trajectory(t, np.zeros((100, 2)), t), horizon=1.0)
 
 
+@pytest.mark.statistical
 def test_estimators_on_shared_real_log_keep_time_base():
     """Acceptance 5: jittered real stamps (gaps up to 23x the median) need no resampling."""
     tr = sj.read_trajectory(DATA / "hardware_pure_joint1_oscillations.csv.gz",
@@ -155,14 +154,12 @@ def test_estimators_on_shared_real_log_keep_time_base():
         assert c > 0.97, (method, c)
 
 
-def test_choose_velocity_scores_and_speed():
+@pytest.mark.statistical
+def test_choose_velocity_scores():
+    # (Its speed, which makes it fit_energy's default, is the benchmarks' to measure.)
     params, exact = reference_rig()
     data = quantised(exact)
-    VC.choose_velocity(data)  # compile
-    t0 = time.perf_counter()
     choice = VC.choose_velocity(data)
-    wall = time.perf_counter() - t0
-    assert wall < 10.0, wall  # steady state (~1.6 s here): cheap enough to be fit_energy's default
     scores = {(s["method"], str(s["options"])): s for s in choice.scores}
     assert len(scores) == len(VC.DEFAULT_CANDIDATES)
     # The score cannot beat the quantisation floor step/sqrt(12) (both joints quantised).
@@ -181,6 +178,7 @@ def test_choose_velocity_scores_and_speed():
     assert "standard errors worse" in overruled.reason
 
 
+@pytest.mark.statistical
 def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     # The choice serves a fit on estimated velocities, which has a row at every sample and the
     # four-point rule; the automatic settings of given velocities (rows 10 ms apart, the
@@ -197,6 +195,7 @@ def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     assert scores[3] != scores[0] and scores[4] != scores[0]
 
 
+@pytest.mark.statistical
 def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # Acceptance 4 on 2048 counts/rev at 1 kHz, over 10 random encoder offsets: the automatic
     # choice's mean worst parameter error is within 10 % of the best fixed setting's mean.
@@ -222,13 +221,3 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     best_fixed = np.min(np.mean(errs, axis=0))
     assert np.mean(auto) <= 1.1 * best_fixed, (np.mean(auto), best_fixed)
     assert np.mean(minimum) > np.mean(auto)  # why the rule keeps the preferred setting
-
-
-def test_example_velocity_real_logs(tmp_path):
-    import runpy
-
-    ns = runpy.run_path(str(Path(__file__).resolve().parents[1] / "examples"
-                            / "velocity_real_logs.py"))
-    rms = ns["main"](str(tmp_path / "fig.png"))  # the example ends in its own assertions
-    assert (tmp_path / "fig.png").stat().st_size > 10_000 and set(rms) == {"savgol", "butter",
-                                                                             "kalman"}

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import reference_rig
+from helpers import reference_rig, unchecked
 
 
+@pytest.mark.statistical
 def test_energy_conserved_without_input_and_damping():
     # Acceptance: relative drift <= 1e-9 over 10 s. Dopri8 at rtol = atol = 1e-12 with 1 ms
     # steps has a local error far below that; the bound leaves room for round-off accumulation
@@ -22,6 +23,7 @@ def test_energy_conserved_without_input_and_damping():
     assert np.ptp(np.asarray(traj.q)[:, 1]) > 1.0
 
 
+@pytest.mark.statistical
 def test_energy_balance_with_input_and_damping():
     # The simulator and the regressor agree: with exact velocities the energy-balance rows
     # evaluated at the true parameters vanish to quadrature accuracy (O(dt^4) per interval).
@@ -46,5 +48,5 @@ def test_zoh_jumps_are_respected():
 
 def test_simulate_argument_errors():
     p = sj.qube_servo2()
-    with pytest.raises(ValueError, match="`t` and `v` must be 1-D of equal length"):
+    with unchecked(), pytest.raises(ValueError, match="`t` and `v` must be 1-D of equal length"):
         sj.simulate(p, np.arange(10.0), np.zeros(9))

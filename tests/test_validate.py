@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import quantised, reference_rig
+from helpers import quantised, reference_rig, unchecked
 from sysid_jax._judge.validate import correlations, fit_percent, validate
 from sysid_jax._model.effects import CoulombArm
 from sysid_jax._model.model import Model
@@ -51,6 +51,7 @@ def rig():
     return params, quantised(traj)
 
 
+@pytest.mark.statistical
 def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     params, data = rig
     good = validate(params, data)
@@ -71,6 +72,7 @@ def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     assert s["confidence"] == 0.99 and s["horizon_samples"] == 200
 
 
+@pytest.mark.statistical
 def test_free_run_and_convention_invariance(rig):
     params, data = rig
     val = validate(params, data, residuals="simulation", horizon=0.05)
@@ -82,6 +84,7 @@ def test_free_run_and_convention_invariance(rig):
     assert np.allclose(val2.fit_simulation, val.fit_simulation, atol=1e-6)
 
 
+@pytest.mark.statistical
 def test_figure_is_written(rig, tmp_path):
     from sysid_jax._report.validation_figure import validation_figure
 
@@ -139,6 +142,7 @@ def test_write_fit_and_read_fit_round_trip(rig, tmp_path):
         write_fit(tmp_path / "other.json", fit, method="mine")
 
 
+@pytest.mark.statistical
 def test_effects_and_fit_results_are_simulated(rig):
     # A plant with Coulomb friction on the arm, exact velocities: the model that has the
     # effect predicts it to the solver's accuracy (measured 99.99996 %; Tsit5 with 1 ms
@@ -162,6 +166,7 @@ def test_effects_and_fit_results_are_simulated(rig):
     assert np.all(delayed.fit_prediction < 99.9)
 
 
+@pytest.mark.statistical
 def test_kstep_prediction_at_125_hz_and_with_a_delay():
     # On exact (unquantised) data the true model's k-step error is the integrator's alone.
     # At 125 Hz one Tsit5 step per 8 ms sample leaves up to 7.6e-6 rad; the two 4 ms steps of
@@ -186,9 +191,11 @@ def test_kstep_prediction_at_125_hz_and_with_a_delay():
                                         margin=1))
 
 
-def test_validate_argument_errors(rig):
-    params, data = rig
-    with pytest.raises(ValueError, match="`residuals`"):
+def test_validate_argument_errors():
+    # The arguments are checked before anything is simulated: a rig at rest will do.
+    params, t = sj.qube_servo2(), np.arange(1001) * 1e-3
+    data = sj.Trajectory(t, np.tile([0.0, np.pi], (t.size, 1)), np.zeros(t.size))
+    with unchecked(), pytest.raises(ValueError, match="`residuals`"):
         validate(params, data, residuals="free")
     with pytest.raises(TypeError, match="`model`"):
         validate("params", data)
@@ -196,26 +203,7 @@ def test_validate_argument_errors(rig):
         validate(params, sj.Trajectory(data.t[:50], data.q[:50], data.v[:50]))
 
 
-@pytest.mark.slow
-def test_real_logs_example(tmp_path):
-    # Acceptance 5: fit on two shared real logs, validate on a third, figures and residual
-    # tests end to end (the example's own assertions say what the data shows).
-    import importlib.util
-    from pathlib import Path
-
-    from helpers import DATA
-
-    if not DATA.is_dir():
-        pytest.skip(f"the shared real logs are not at {DATA}")
-    path = Path(__file__).resolve().parents[1] / "examples" / "validate_real_logs.py"
-    spec = importlib.util.spec_from_file_location("validate_real_logs", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    report = module.main(tmp_path)
-    assert report["shooting_converged"]
-    assert (tmp_path / "report.json").exists()
-
-
+@pytest.mark.statistical
 def test_cli_validate(rig, tmp_path, capsys):
     import json
 

@@ -57,5 +57,6 @@ from ._rig.simdevice import SimDevice
 from ._signals.quantise import quantise
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth, velocity
 from ._simulate.simulate import simulate
+from ._simulate.twin import qube_twin
 
 __version__: str
