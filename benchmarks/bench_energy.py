@@ -1,13 +1,13 @@
-"""Energy regressor: jitted + vmapped JAX batch against the seed's algorithm in a NumPy loop.
+"""Energy regressor: jitted + vmapped JAX batch against the lab's algorithm in a NumPy loop.
 
 Both sides get the same B trajectories of 10,000 samples with velocities (so the benchmark
-times the regressor, not the velocity filter). The NumPy side is the seed's algorithm as a user
+times the regressor, not the velocity filter). The NumPy side is the lab's algorithm as a user
 would write it: cumulative trapezoid rows (scipy.integrate.cumulative_trapezoid) and
 numpy.linalg.lstsq, one trajectory at a time. The JAX side is `sysid_jax.fit_energy(batch,
 joint=False)`: one jitted, vmapped call for the whole batch, interval quadrature, the Gram
 solver (QR fallback), identifiability checks included. It runs as a user gets it
 (`stride="auto"`: a row every 10 ms, every 10th sample here) and with a row at every sample
-(`stride=1`, the seed's row count). Compile time is reported apart from the steady state (min
+(`stride=1`, the lab's row count). Compile time is reported apart from the steady state (min
 of several repeats).
 
 One JSON line per case; the last line is a summary with "speedup_vs_numpy" (the largest
@@ -66,7 +66,7 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
     params, exps = make_batch(B)
     batch = sj.stack(exps)
     true = np.asarray(params.to_vector())
-    # The baseline gets plain NumPy arrays, as a user of the seed's script would have them.
+    # The baseline gets plain NumPy arrays, as a user of the lab's script would have them.
     arrays = [tuple(np.asarray(x) for x in (e.t, e.q, e.qd, e.v)) for e in exps]
 
     def jax_fit():
@@ -83,7 +83,7 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
     # third over tens of seconds, so the speed-up is the median of the rounds' own ratios,
     # each taken from the two sides measured within a fraction of a second of each other.
     def numpy_loop():
-        return [sj.seed_numpy(*a) for a in arrays]
+        return [sj.lab_numpy(*a) for a in arrays]
 
     np_repeats = max(1, 16 // B)
     jax_t, np_t = [], []
@@ -92,7 +92,7 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
         np_t.append(time_min(numpy_loop, np_repeats))
     ratios = np.asarray(np_t) / np.asarray(jax_t)
     jax_s, np_s = min(jax_t), min(np_t)
-    seed_theta = np.stack([sj.seed_numpy(*a) for a in arrays])
+    seed_theta = np.stack([sj.lab_numpy(*a) for a in arrays])
     return {
         "case": f"B={B} stride={stride}" + (f" ({used})" if stride == "auto" else ""),
         "batch": B,

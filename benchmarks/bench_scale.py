@@ -44,7 +44,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-SEED = 0
+LAB = 0
 DELAY = 0.004
 FRICTION = 0.02
 
@@ -259,7 +259,7 @@ def main(argv=None) -> None:
     from sysid_jax import qube_twin
 
     start = time.perf_counter()
-    runs = qube_twin(max(sizes), seed=SEED, delay=DELAY, friction=FRICTION)
+    runs = qube_twin(max(sizes), seed=LAB, delay=DELAY, friction=FRICTION)
     gen_s = time.perf_counter() - start
     print(f"generated {len(runs)} twin runs in {gen_s:.1f} s", flush=True)
     machine = _machine()
@@ -272,7 +272,7 @@ def main(argv=None) -> None:
                  v=np.stack([np.asarray(r.v) for r in runs]))
         for n in sizes:
             row = {"runs": n, "samples": n * runs[0].n_samples, "rate_hz": 125.0,
-                   "seconds_per_run": 4.0, "seed": SEED, "true_delay_ms": DELAY * 1e3,
+                   "seconds_per_run": 4.0, "seed": LAB, "true_delay_ms": DELAY * 1e3,
                    "true_friction": FRICTION, **machine}
             print(f"[{n} runs] shooting ...", flush=True)
             row["shooting"] = _spawn("shooting", path, n, args.timeout, args.dry_run)
@@ -299,7 +299,7 @@ def main(argv=None) -> None:
             print(json.dumps(row), flush=True)
 
     print()
-    print(f"QUBE twin, seed {SEED}; {machine['machine']}, {machine['cpu_count']} CPUs, "
+    print(f"QUBE twin, seed {LAB}; {machine['machine']}, {machine['cpu_count']} CPUs, "
           f"jax {machine['jax']}, {machine['date']}")
     print(_table(rows))
     for r in rows:

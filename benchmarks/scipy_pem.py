@@ -7,7 +7,7 @@ vectorised over all windows at once; the residuals are the predicted minus the m
 at the window's samples. `scipy.optimize.least_squares` (dogbox, 2-point finite differences)
 moves the unknowns:
 
-- the six base parameters, as logarithms (they are positive in the seed convention);
+- the six base parameters, as logarithms (they are positive in the lab convention);
 - with `friction=True`, the arm's Coulomb friction Fc [V-equivalent], torque
   -Fc tanh(q1d / 0.05) (the library's `CoulombArm`), bounded below by 0;
 - with `delay=True`, the input delay tau [s], bounded to [0, one sample interval): the motor
@@ -35,7 +35,7 @@ COULOMB_EPS = 0.05  # rad/s, as sysid_jax._model.effects.COULOMB_EPS
 
 
 def accelerations(theta, friction, q2, w1, w2, u):
-    """(q1dd, q2dd) of the Furuta pendulum (REFERENCE.md section 1, seed convention) with
+    """(q1dd, q2dd) of the Furuta pendulum (REFERENCE.md section 1, lab convention) with
     Coulomb arm friction, for arrays of states and inputs (any common shape)."""
     a1, a2, a3, a4, a5, a6 = theta
     s = np.sin(q2)
@@ -135,9 +135,9 @@ def fit_pem(
 
     **Arguments:**
 
-    - `trajs`: a list of `sysid_jax.Trajectory` (angles and input; seed convention, zero-order
+    - `trajs`: a list of `sysid_jax.Trajectory` (angles and input; lab convention, zero-order
       hold, one common sample interval). Velocities, if present, are ignored.
-    - `start_theta`: starting six parameters (a `FurutaParams` or a vector in the seed's order),
+    - `start_theta`: starting six parameters (a `FurutaParams` or a vector in the lab's order),
       all positive.
     - `horizon`: prediction window [s] (0.2 s = 25 samples at 125 Hz).
     - `stride`: samples between window starts; default one window per `horizon`

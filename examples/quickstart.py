@@ -34,7 +34,7 @@ def main(out_dir: Path) -> dict:
     path = sj.write_trajectory(out_dir / "run.csv", recorded)
 
     # 3. Load and identify. Velocities are estimated (Savitzky-Golay) since the file has none;
-    #    the parameters come back in the seed convention (pendulum zero upright).
+    #    the parameters come back in the lab convention (pendulum zero upright).
     data = sj.read_trajectory(path)
     fit = sj.fit_energy(data)
     est = fit.params.as_dict()

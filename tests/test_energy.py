@@ -30,12 +30,12 @@ def test_noiseless_accuracy_beats_seed(smooth_rig):
     # O(dt^4) per interval against the trapezoid's O(dt^2): measured ~6e-9 against ~9e-6 here.
     params, traj = smooth_rig
     ours = np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector())))
-    seed = np.max(np.abs(rel_err(sj.fit_energy_seed(traj), params.to_vector())))
+    seed = np.max(np.abs(rel_err(sj.fit_energy_lab(traj), params.to_vector())))
     trapezoid = np.max(np.abs(rel_err(sj.fit_energy(traj, quadrature="trapezoid").theta,
                                       params.to_vector())))
     assert ours <= 1e-6
     assert seed > 1e-6 and seed > 100 * ours
-    # Our trapezoid option has the seed's O(dt^2) error (its rows are centred, not anchored at
+    # Our trapezoid option has the lab's O(dt^2) error (its rows are centred, not anchored at
     # t0, so the number differs a little).
     assert 0.5 * seed < trapezoid < 2 * seed
 

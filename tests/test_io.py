@@ -18,7 +18,7 @@ from helpers import DATA
 from sysid_jax._data import formats as _formats
 from sysid_jax._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
 from sysid_jax._data.files import read_trajectory, write_trajectory
-from sysid_jax._model.trajectory import SEED, Convention, Trajectory, stack
+from sysid_jax._model.trajectory import LAB, Convention, Trajectory, stack
 
 SUFFIXES = (".csv", ".csv.gz", ".npz", ".mat")
 LOGS = sorted(p.name.removesuffix(".csv.gz") for p in DATA.glob("*.csv.gz"))
@@ -37,7 +37,7 @@ def swing(n=600, rate=1000.0, jitter=0.0, seed=0):
     return t, q, v, qd
 
 
-def make(qd=True, convention=SEED, hold="zoh", **kw) -> Trajectory:
+def make(qd=True, convention=LAB, hold="zoh", **kw) -> Trajectory:
     t, q, v, w = swing(**kw)
     return Trajectory(t, q, v, w if qd else None, hold=hold, convention=convention)
 
@@ -101,7 +101,7 @@ def test_defaults_without_metadata(tmp_path):
     t, q, v, _ = swing()
     path = write_csv(tmp_path / "plain.csv", "t,q1,q2,v", np.column_stack([t, q, v]))
     traj = read_trajectory(path)
-    assert traj.convention == SEED and traj.hold == "zoh" and traj.qd is None
+    assert traj.convention == LAB and traj.hold == "zoh" and traj.qd is None
     np.testing.assert_array_equal(np.asarray(traj.q), q)
 
 
@@ -111,9 +111,9 @@ def test_arguments_override_metadata(tmp_path):
     assert traj.convention == Convention("up", -1, -1) and traj.hold == "continuous"
 
 
-def test_to_seed_of_down_file_shifts_pendulum_by_pi(tmp_path):
+def test_to_lab_of_down_file_shifts_pendulum_by_pi(tmp_path):
     traj = make(convention=Convention("down"))
-    seed = read_trajectory(write_trajectory(tmp_path / "d.csv", traj)).to_seed()
+    seed = read_trajectory(write_trajectory(tmp_path / "d.csv", traj)).to_lab()
     np.testing.assert_allclose(np.asarray(seed.q[:, 1]), np.asarray(traj.q[:, 1]) + np.pi,
                                rtol=0, atol=1e-15)
     np.testing.assert_array_equal(np.asarray(seed.q[:, 0]), np.asarray(traj.q[:, 0]))
@@ -325,8 +325,8 @@ def test_load_every_log(name):
     np.testing.assert_array_equal(np.asarray(traj.v), v)
     assert traj.qd is None and traj.hold == "zoh"
     assert traj.convention == Convention("down", arm_sign=1, pendulum_sign=-1)
-    # Seed convention: q2 = 0 upright; the log's 0 is hanging down and its direction is flipped.
-    np.testing.assert_allclose(np.asarray(traj.to_seed().q[:, 1]), np.pi - cols["theta_pend"],
+    # Lab convention: q2 = 0 upright; the log's 0 is hanging down and its direction is flipped.
+    np.testing.assert_allclose(np.asarray(traj.to_lab().q[:, 1]), np.pi - cols["theta_pend"],
                                rtol=0, atol=1e-12)
 
 
@@ -359,16 +359,16 @@ def test_start_drops_unlogged_interval():
 
 @pytest.mark.parametrize("name", ["hardware_step_response_2V", "hardware_step_response_0575"])
 def test_signs_make_physical_sense(name):
-    """In the seed convention a step of positive voltage on the hanging pendulum at rest gives
+    """In the lab convention a step of positive voltage on the hanging pendulum at rest gives
     q1'' > 0 and q2'' = (coupling / pendulum_inertia) q1'' > 0 (coupling > 0)."""
-    traj = load_macstepien(name).to_seed()
+    traj = load_macstepien(name).to_lab()
     t, q, v = np.asarray(traj.t), np.asarray(traj.q), np.asarray(traj.v)
     k = int(np.argmax(v > 0))
     after = (t > t[k]) & (t < t[k] + 0.1)
     assert np.all(q[k - 50:k, 0] == q[k, 0])  # at rest before the step
     assert np.all(q[after, 0] >= q[k, 0]) and q[after, 0][-1] - q[k, 0] > 0.3
     assert q[after, 1][-1] - q[k, 1] > 0.2
-    # and the hanging pendulum is at q2 = pi (mod 2 pi) in the seed convention
+    # and the hanging pendulum is at q2 = pi (mod 2 pi) in the lab convention
     assert abs(np.cos(q[k, 1]) + 1) < 1e-2
 
 

@@ -18,6 +18,8 @@ from sysid_jax.cli import main
 
 TRUE = np.asarray(sj.qube_servo2().to_vector())
 
+pytestmark = pytest.mark.statistical  # end to end: one command-line fit per case
+
 
 @pytest.fixture(scope="module")
 def rig():

@@ -45,8 +45,8 @@ def test_from_physical_rejects_nonpositive():
 def test_convention_round_trip():
     q = np.random.default_rng(0).normal(size=(50, 2))
     for conv in (sj.Convention("down"), sj.Convention("up", -1, -1), sj.Convention("down", 1, -1)):
-        assert np.allclose(np.asarray(conv.q_from_seed(conv.q_to_seed(q))), q, atol=1e-15)
-    assert np.allclose(np.asarray(sj.Convention("down").q_to_seed(q))[:, 1], q[:, 1] + np.pi)
+        assert np.allclose(np.asarray(conv.q_from_lab(conv.q_to_lab(q))), q, atol=1e-15)
+    assert np.allclose(np.asarray(sj.Convention("down").q_to_lab(q))[:, 1], q[:, 1] + np.pi)
 
 
 def test_convention_bad_values():
@@ -62,7 +62,7 @@ def test_convention_bad_values():
 )
 def test_fit_reports_seed_convention(conv):
     # The same experiment expressed in another convention must give the same parameters
-    # (seed convention) to float rounding: the estimator converts before building rows.
+    # (lab convention) to float rounding: the estimator converts before building rows.
     params, traj = reference_rig()
     data = quantised(traj)
     ref = sj.fit_energy(data).theta

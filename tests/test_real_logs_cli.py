@@ -16,6 +16,8 @@ from sysid_jax.cli import main
 COLUMNS = "q1=theta_arm,q2=theta_pend,v=u_effort"  # the README's example
 LOGS = sorted(p.name for p in DATA.glob("*.csv.gz"))
 
+pytestmark = pytest.mark.statistical  # end to end: real logs, subprocesses, signals
+
 
 def _fit(capsys, tmp_path, name):
     out = tmp_path / f"{name}.json"
@@ -95,7 +97,8 @@ def _first_stderr_line(cmd: list[str]) -> tuple[float, str]:
 
 @pytest.mark.parametrize("command", [
     ["fit", "FILE"], ["fit", "FILE", "--bootstrap", "3"],
-    ["validate", "FILE", "--params", "[0.046, 0.027, 0.026, 0.31, 0.14, 0.006]"], ["diagnose", "FILE", "--json", "OUT"],
+    ["validate", "FILE", "--params", "[0.046, 0.027, 0.026, 0.31, 0.14, 0.006]"],
+    ["diagnose", "FILE", "--json", "OUT"],
     ["simulate", "--out", "OUT", "--seconds", "2000"], ["demo"]])
 def test_long_commands_show_progress_at_once(tmp_path, command):
     # The first line comes before JAX is imported. (A wall-clock bound on a shared machine is

@@ -23,7 +23,7 @@ def test_format():
         t = np.asarray(tr.t)
         assert t.shape == (501,) and t[0] == 0.0
         np.testing.assert_allclose(np.diff(t), 1 / 125, rtol=1e-12)
-        assert tr.qd is None and tr.hold == "zoh" and tr.convention == sj.SEED
+        assert tr.qd is None and tr.hold == "zoh" and tr.convention == sj.LAB
         assert set(np.unique(np.asarray(tr.v))) == {-7.0, 7.0}
 
 

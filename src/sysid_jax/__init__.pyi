@@ -9,8 +9,8 @@ from ._estimate.energy import (
     auto_stride,
     energy_rows,
     fit_energy,
-    fit_energy_seed,
-    seed_numpy,
+    fit_energy_lab,
+    lab_numpy,
     shard_batch,
 )
 from ._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
@@ -47,7 +47,7 @@ from ._model.model import (
     to_physical,
 )
 from ._model.plausibility import Plausibility, check_physical
-from ._model.trajectory import SEED, Convention, Trajectory, stack
+from ._model.trajectory import LAB, Convention, Trajectory, stack
 from ._report.diagnosis_figure import diagnosis_figure
 from ._report.fit_json import read_fit, write_fit
 from ._report.validation_figure import validation_figure

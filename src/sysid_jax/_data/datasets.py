@@ -25,9 +25,9 @@ Sign conventions, from the step responses: positive `u_effort` turns the arm pos
 step file spins up to a positive steady speed, 3.9 rad/s at 0.1 to 19.7 rad/s at 6), so
 `arm_sign=+1`. When the arm accelerates positively from rest (`_0575`, `_2V`, and
 `hardware_signal_response` at 4.90 s), `theta_pend` first decreases (2V: -0.59 rad while the
-arm turns +0.82 rad in the first 0.14 s). In the seed convention (coupling > 0) a hanging
+arm turns +0.82 rad in the first 0.14 s). In the lab convention (coupling > 0) a hanging
 pendulum starts with q2'' = (coupling / pendulum_inertia) q1'' > 0, as `simulate` reproduces;
-so `pendulum_sign=-1`: seed q2 = pi - theta_pend.
+so `pendulum_sign=-1`: lab q2 = pi - theta_pend.
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def load_macstepien(
       `"command"` does exactly that where a command is missing (and keeps every sample of a
       complete log).
 
-    **Returns:** the `Trajectory`, in the log's own convention (`.to_seed()` to convert).
+    **Returns:** the `Trajectory`, in the log's own convention (`.to_lab()` to convert).
 
     **Warns:** `DataQualityWarning` when the arm turns more than 0.5 rad before the first
     logged command (the command that moved it is missing from the log) and `start` does not

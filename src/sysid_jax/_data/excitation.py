@@ -9,7 +9,7 @@ KINDS = ("swing", "multisine", "chirp", "step")
 
 def swing(t, amplitude: float = 6.0, limit: float = 4.0, f_swing: float = 1.6,
           f_slow: float = 0.23) -> np.ndarray:
-    """A saturated swinging input in the spirit of the seed: two sines, clipped at `limit` [V].
+    """A saturated swinging input like the lab's: two sines, clipped at `limit` [V].
 
     The fast sine sits near the hanging pendulum's natural frequency (about 1.7 Hz on a
     QUBE-Servo 2), so the pendulum swings up to large angles; the slow one moves the arm both

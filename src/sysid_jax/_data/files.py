@@ -4,7 +4,7 @@ Only NumPy (and SciPy for `.mat`) is imported at module level; `Trajectory` and 
 when a trajectory is built, so that a command line that merely imports this module stays fast.
 
 Files keep their own angle convention: the returned `Trajectory` carries it (`Convention`) and
-estimators convert with `Trajectory.to_seed()`. Time stamps are kept exactly as recorded (jittered
+estimators convert with `Trajectory.to_lab()`. Time stamps are kept exactly as recorded (jittered
 stamps are never resampled). Every problem with a file raises `ValueError` naming the file, the
 column or argument at fault and what was expected. Parsing lives in `_formats.py`, the shared
 real logs in `_datasets.py` (re-exported here).
@@ -240,7 +240,7 @@ def read_trajectory(
     - `time_unit`: the unit of the time column, "s" (default), "ms" or "us" (velocity
       columns are then per that unit too).
 
-    **Returns:** a `Trajectory` in the file's own convention (call `to_seed()` to convert),
+    **Returns:** a `Trajectory` in the file's own convention (call `to_lab()` to convert),
     with the recorded time stamps unchanged. Arrays are built with `jnp.asarray`: enable x64
     to keep them in float64.
 

@@ -1,6 +1,6 @@
 """The energy regressor: one linear equation per sample, d = A theta, solved in closed form.
 
-Energy balance between two times ta < tb (seed convention, REFERENCE.md section 1):
+Energy balance between two times ta < tb (lab convention, REFERENCE.md section 1):
 
     H(tb) - H(ta) + a5 int q1d^2 + a6 int q2d^2 = int v q1d,
 
@@ -60,11 +60,11 @@ def _prefix_sum(x: Float[Array, "... n"]) -> Float[Array, "... n"]:
 def energy_columns(
     traj: Trajectory, quadrature: Rule | None = None, stride: int = 1
 ) -> tuple[Float[Array, "7 grid"], Bool[Array, " grid"]]:
-    """The energy balance from t0 to every `stride`-th sample, column by column (seed convention).
+    """The energy balance from t0 to every `stride`-th sample, column by column (lab convention).
 
     **Returns:** `C` (7, grid) with rows [the four energy basis functions at the grid sample,
     int q1d^2, int q2d^2 and int v q1d from t0 to it], and the grid samples' validity. Row k of
-    the seed's regressor is C[:6, k] - C[:6, 0] with right-hand side C[6, k]; `energy_rows`
+    the lab's regressor is C[:6, k] - C[:6, 0] with right-hand side C[6, k]; `energy_rows`
     builds rows from these columns. The long axis is last, which keeps every pass over it a
     contiguous loop.
     """
@@ -77,7 +77,7 @@ def energy_columns(
         raise ValueError("`energy_rows` takes one trajectory; use jax.vmap for a batch.")
     if stride < 1:
         raise ValueError(f"`stride` must be a positive integer, got {stride}.")
-    tr = traj.to_seed()
+    tr = traj.to_lab()
     if quadrature is None:
         quadrature = "interval"
     valid = tr.valid()
@@ -108,7 +108,7 @@ def _balance(traj, rows, window, quadrature, stride) -> tuple[Array, Array]:
     """The regressor's six columns and d stacked (7, rows), and the row weights."""
     C, vg = energy_columns(traj, quadrature, stride)
     if rows == "cumulative":
-        # Balances from one common reference time to every sample. The seed takes the energy
+        # Balances from one common reference time to every sample. The lab's code takes the energy
         # at t0 from the data, so the error of the first sample's velocity estimate (the
         # filter's least reliable, at the edge) enters every row; here the reference energy is
         # fitted instead (rows centred on their mean, the least-squares intercept), so no single
@@ -137,13 +137,13 @@ def energy_rows(
     quadrature: Rule | None = None,
     stride: int = 1,
 ) -> tuple[Float[Array, "rows 6"], Float[Array, " rows"], Float[Array, " rows"]]:
-    """Regressor rows (A, d, weights) of one trajectory with velocities, in the seed convention.
+    """Regressor rows (A, d, weights) of one trajectory with velocities, in the lab convention.
 
     **Arguments:**
 
     - `traj`: a single (unbatched) trajectory with `qd`; any convention.
-    - `rows`: "cumulative" (from t0, the seed's) or "windowed" (`window` samples long).
-    - `quadrature`: "trapezoid" (the seed's), "cubic" or "interval" (see `sysid_jax._quadrature`);
+    - `rows`: "cumulative" (from t0, the lab's) or "windowed" (`window` samples long).
+    - `quadrature`: "trapezoid" (the lab's), "cubic" or "interval" (see `sysid_jax._quadrature`);
       default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
     - `stride`: one row every `stride` samples (the integrals still use every sample), which
       cuts the work after the integrals by `stride`. With exact or smooth velocities rows up
@@ -165,7 +165,7 @@ class EnergyFit(Fit):
 
     **Fields:**
 
-    - `params`: identified `FurutaParams` (seed convention); batched for independent fits.
+    - `params`: identified `FurutaParams` (lab convention); batched for independent fits.
     - `solution`: the least-squares solution: `theta`, `covariance` (plain OLS formula, which
       ignores the correlation of cumulative rows, so it is optimistic: `energy_bootstrap`
       measures it), `residual_rms`, `condition_number` (of the column-scaled regressor),
@@ -383,7 +383,7 @@ def fit_energy(
       coupling or gravity moment, see `sysid_jax.check_physical`) instead of raising
       `UnphysicalFitError`; it is labelled (`fit.physical` is False).
 
-    **Returns:** an `EnergyFit`, parameters in the seed convention whatever the data's.
+    **Returns:** an `EnergyFit`, parameters in the lab convention whatever the data's.
 
     **Raises:** `IdentifiabilityError` when the data cannot determine the parameters (a
     constant input among others); `UnphysicalFitError` as above.
@@ -444,10 +444,10 @@ def check_input_varies(batch: Trajectory, joint: bool) -> None:
             "fixes only their ratios). Fit a recording with a varying input.")
 
 
-def seed_numpy(t, q, qd, v) -> np.ndarray:
-    """The seed's algorithm in plain NumPy/SciPy: cumulative rows, trapezoid rule, `lstsq`.
+def lab_numpy(t, q, qd, v) -> np.ndarray:
+    """The lab's algorithm in plain NumPy/SciPy: cumulative rows, trapezoid rule, `lstsq`.
 
-    Arrays in the seed convention: `t` (time,), `q` and `qd` (time, 2), `v` (time,). The
+    Arrays in the lab convention: `t` (time,), `q` and `qd` (time, 2), `v` (time,). The
     baseline for tests and benchmarks.
     """
     from scipy.integrate import cumulative_trapezoid
@@ -465,10 +465,10 @@ def seed_numpy(t, q, qd, v) -> np.ndarray:
     return theta
 
 
-def fit_energy_seed(traj: Trajectory) -> np.ndarray:
-    """`seed_numpy` on one unbatched trajectory with velocities (any convention)."""
-    tr = traj.to_seed()
-    return seed_numpy(*(np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v)))
+def fit_energy_lab(traj: Trajectory) -> np.ndarray:
+    """`lab_numpy` on one unbatched trajectory with velocities (any convention)."""
+    tr = traj.to_lab()
+    return lab_numpy(*(np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v)))
 
 
 def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
@@ -499,5 +499,5 @@ def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
     return jax.device_put(batch, sharding), n
 
 
-__all__ = ["EnergyFit", "auto_stride", "energy_rows", "fit_energy", "fit_energy_seed", "seed_numpy",
+__all__ = ["EnergyFit", "auto_stride", "energy_rows", "fit_energy", "fit_energy_lab", "lab_numpy",
            "shard_batch", "PARAM_NAMES"]

@@ -3,7 +3,7 @@
 Three rules, each giving the integral over every interval [t_k, t_k+1] (cumulative sums then
 give integrals from t0):
 
-- `"trapezoid"`: the seed's rule, O(dt^2).
+- `"trapezoid"`: the lab's rule, O(dt^2).
 - `"cubic"`: the cubic through four neighbouring samples, integrated exactly (two-point Gauss),
   on any time grid; O(dt^4) for smooth integrands. One-sided stencils at the ends.
 - `"interval"`: uses only the interval's own two samples plus the angle change over it: the
@@ -60,7 +60,7 @@ def _two_point(left, right, hold: str, rule: Rule):
     (ta, qa, wa, va), (tb, qb, wb, vb) = left, right
     h = tb - ta
     if rule == "trapezoid":
-        # The seed integrated the held voltage with the trapezoid too; kept faithfully.
+        # The lab's code integrated the held voltage with the trapezoid too; kept faithfully.
         return (0.5 * h * (va * wa[..., 0] + vb * wb[..., 0]),
                 0.5 * h * (wa[..., 0] ** 2 + wb[..., 0] ** 2),
                 0.5 * h * (wa[..., 1] ** 2 + wb[..., 1] ** 2))

@@ -30,7 +30,7 @@ class Fit(eqx.Module):
     **Fields:**
 
     - `method`: the estimator's name ("energy", "shooting").
-    - `params`: the identified `FurutaParams` (seed convention); batched for independent fits.
+    - `params`: the identified `FurutaParams` (lab convention); batched for independent fits.
     - `model`: the identified `Model` (`params`, and the delay and effects the fit estimated).
     - `names`: the names of the quantities the covariance covers: the six parameters first
       (`PARAM_NAMES`), then whatever else the fit estimates.

@@ -30,7 +30,7 @@ linearly with the data (150 runs of 4 s at 125 Hz: `benchmarks/bench_scale.py`).
 
 When it still fails, the message says which segments fit worst and which quantity moved most.
 
-Parameterisation: theta_i = start_i * exp(z_i) for the six parameters (positive in the seed
+Parameterisation: theta_i = start_i * exp(z_i) for the six parameters (positive in the lab
 convention), the delay in samples, effect parameters in units of their `param_scales`.
 """
 
@@ -394,7 +394,7 @@ def _start_model(start, trajs, effects, delay) -> Model:
         if not theta[i] > 0:
             raise ValueError(
                 f"`start` has {PARAM_NAMES[i]} = {theta[i]:.4g}, but it must be positive in the "
-                "seed convention; check the data's `Convention` (pendulum_zero, signs)."
+                "lab convention; check the data's `Convention` (pendulum_zero, signs)."
             )
     # Damping is kept positive by the log parameterisation; a start at or below zero (the energy
     # fit can return one for a nearly undamped joint, or on real data) is lifted to a small
@@ -574,7 +574,7 @@ class _Plan:
 
     **Fields:**
 
-    - `trajs`: the experiments (seed convention).
+    - `trajs`: the experiments (lab convention).
     - `names`: every quantity of the model (`leaf_names`); `free`: those not held;
       `on`: (len(free),) 1 for the estimated ones among `free`, 0 for inactive effects.
     - `dt`: sample interval [s]; `seg_s`: segment length [s] (None: single shooting);
@@ -820,7 +820,7 @@ def _experiments(data) -> list[Trajectory]:
     holds = {tr.hold for tr in trajs}
     if len(holds) != 1:
         raise ValueError(f"all experiments must share one `hold`, got {sorted(holds)}.")
-    return [tr.to_seed() for tr in trajs]
+    return [tr.to_lab() for tr in trajs]
 
 
 __all__ = ["ShootingFit", "ConvergenceError", "fit_shooting", "SHOOTING_NAMES"]

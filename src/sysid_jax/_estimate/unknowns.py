@@ -110,7 +110,7 @@ def make_unknowns(start: Model, free: Sequence[str], dt: float) -> Unknowns:
         if i < 6:
             if not values[i] > 0:
                 raise ValueError(f"the start has {n} = {values[i]:.4g}; a free base parameter "
-                                 "must start positive (seed convention).")
+                                 "must start positive (lab convention).")
             scale.append(values[i])
             log.append(True)
         else:

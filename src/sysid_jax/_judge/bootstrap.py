@@ -30,7 +30,7 @@ from .velocity_choice import choose_velocity
 
 
 class EnergyBootstrap:
-    """Result of `energy_bootstrap` (plain NumPy; seed convention).
+    """Result of `energy_bootstrap` (plain NumPy; lab convention).
 
     - `theta`: the bias-corrected estimate theta_hat - bias.
     - `theta_raw`: the energy fit's own estimate theta_hat.
@@ -96,7 +96,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
             "`data` has velocities, but energy_bootstrap models velocities estimated from the "
             "angles; pass `data.with_velocities(None)` to bootstrap that fit."
         )
-    tr = data.to_seed()
+    tr = data.to_lab()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     step = encoder_step(q) if step is None else float(step)
     if fit_options.get("velocity", "auto") == "auto":

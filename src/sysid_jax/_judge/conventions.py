@@ -171,7 +171,7 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
     zero = given.get("pendulum_zero", rest or "down")
     first = Convention(pendulum_zero=zero, arm_sign=int(arm), pendulum_sign=1)
     data = Trajectory(traj.t, traj.q, traj.v, traj.qd, hold=traj.hold, convention=first)
-    theta = _energy_theta(data.to_seed())
+    theta = _energy_theta(data.to_lab())
     if theta is None:
         evidence.append("signs: the energy fit cannot identify the rig from these data")
         flips = dict.fromkeys(PARTS, False)

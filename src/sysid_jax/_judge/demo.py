@@ -25,7 +25,7 @@ from .validate import fit_percent
 
 
 class DemoResult(eqx.Module):
-    """What `run_demo` found (NumPy arrays, seed convention). Final.
+    """What `run_demo` found (NumPy arrays, lab convention). Final.
 
     **Fields:**
 

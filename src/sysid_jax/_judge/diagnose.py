@@ -373,7 +373,7 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
               delayed=delayed)
     synthetic = []
     for tr in held:
-        tr = tr.to_seed()
+        tr = tr.to_lab()
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
         step = encoder_step(q)
         x0 = np.concatenate([q[0], estimate(t[:200], q[:200], "savgol")[0]])

@@ -34,7 +34,7 @@ from .._simulate.segments import Segment, simulate_segment, substeps_for
 
 
 class Validation(eqx.Module):
-    """Result of `validate` (arrays in the seed convention, NumPy).
+    """Result of `validate` (arrays in the lab convention, NumPy).
 
     **Fields:**
 
@@ -203,7 +203,7 @@ def validate(
     if delay is not None:
         model = Model(model.params, float(delay), model.effects)
     delay = float(model.delay)
-    tr = data.to_seed()
+    tr = data.to_lab()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     n = t.shape[0]
     dt = float(np.mean(np.diff(t)))

@@ -115,7 +115,7 @@ def choose_velocity(
     """
     if not 0 < holdout <= 0.5:
         raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
-    trajs = [tr.to_seed() for tr in _as_list(data)]
+    trajs = [tr.to_lab() for tr in _as_list(data)]
     folds = _folds(trajs, holdout, horizon, observe, spacing)
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
     cands = _candidates(DEFAULT_CANDIDATES if candidates is None else candidates, fs)

@@ -23,7 +23,7 @@ JOINTS = ("arm", "pendulum")
 def gap_series(windows, errors: np.ndarray) -> dict[str, np.ndarray]:
     """Flatten k-step `errors` (W, k, 2) of `windows` into samples tagged with the state.
 
-    **Returns:** NumPy arrays `t`, `q`, `qd` (seed convention, velocities by Savitzky-Golay
+    **Returns:** NumPy arrays `t`, `q`, `qd` (lab convention, velocities by Savitzky-Golay
     along each window), `v`, `e` (samples, 2) [rad], and `window` (which window each sample is
     from), plus `correlation_samples`.
     """

@@ -3,7 +3,7 @@
 Everything in the package (simulator, energy regressor, shooting fit) reads the physics from
 this one module, so that a simulator and an estimator can never disagree about a sign.
 
-Convention (the *seed* convention, see `Convention` for data in other conventions): q1 is the arm
+Convention (the *lab* convention, see `Convention` for data in other conventions): q1 is the arm
 angle, q2 the pendulum angle with q2 = 0 upright, both in radians; the input v is the motor
 voltage; positive v accelerates q1 positively. All six parameters are divided by the motor gain
 k (torque per volt), so the input power is v * q1dot.
@@ -26,7 +26,7 @@ from .effects import Effect, get_effect, with_values
 #: Gravitational acceleration [m/s^2] used everywhere in the package.
 G = 9.81
 
-#: Names of the six base parameters, in the seed's order.
+#: Names of the six base parameters, in the lab's order.
 PARAM_NAMES: tuple[str, ...] = (
     "arm_inertia",
     "pendulum_inertia",
@@ -54,7 +54,7 @@ class FurutaParams(eqx.Module):
     rigs). Construct from a vector with `FurutaParams.from_vector`, from physical quantities with
     `from_physical`, or take the QUBE-Servo 2 preset `qube_servo2()`.
 
-    **Fields** (seed convention, q2 = 0 upright):
+    **Fields** (lab convention, q2 = 0 upright):
 
     - `arm_inertia`: (J_arm + m_p L_r^2) / k, multiplies 1/2 q1d^2 in the energy.
     - `pendulum_inertia`: J_p,pivot / k, multiplies 1/2 (sin^2 q2 q1d^2 + q2d^2).
@@ -89,7 +89,7 @@ class FurutaParams(eqx.Module):
 
     @classmethod
     def from_vector(cls, theta: Float[ArrayLike, "*batch 6"] | Sequence[float]) -> FurutaParams:
-        """Build from a vector `theta` in the seed's order (`PARAM_NAMES`)."""
+        """Build from a vector `theta` in the lab's order (`PARAM_NAMES`)."""
         theta = jnp.asarray(theta, dtype=float)
         if theta.shape[-1:] != (6,):
             raise ValueError(
@@ -99,7 +99,7 @@ class FurutaParams(eqx.Module):
         return cls(*(theta[..., i] for i in range(6)))
 
     def to_vector(self) -> Float[Array, "*batch 6"]:
-        """The parameters as a vector in the seed's order (`PARAM_NAMES`)."""
+        """The parameters as a vector in the lab's order (`PARAM_NAMES`)."""
         return jnp.stack(
             [
                 self.arm_inertia,
@@ -125,7 +125,7 @@ def energy_basis(
 ) -> Float[Array, "*time 4"]:
     """The four functions of the state that the energy is linear in.
 
-    H = theta[:4] . energy_basis(q, qd), seed convention (q2 = 0 upright).
+    H = theta[:4] . energy_basis(q, qd), lab convention (q2 = 0 upright).
     """
     q = jnp.asarray(q)
     qd = jnp.asarray(qd)
@@ -191,7 +191,7 @@ def accelerations(
     pendulum_torque: Float[ArrayLike, ""] | float = 0.0,
     extra_pendulum_inertia: Float[ArrayLike, ""] | float = 0.0,
 ) -> Float[Array, " 2"]:
-    """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations (seed convention).
+    """Joint accelerations (q1dd, q2dd) from the Euler-Lagrange equations (lab convention).
 
     Arguments as `mass_and_forces`.
     """
@@ -212,7 +212,7 @@ class Model(eqx.Module):
 
     **Fields:**
 
-    - `params`: the six base parameters (`FurutaParams`, seed convention).
+    - `params`: the six base parameters (`FurutaParams`, lab convention).
     - `delay`: input delay [s]: the motor sees v(t - delay).
     - `effects`: the `Effect`s the nominal model is extended with (at most one of each name).
     """
@@ -366,7 +366,7 @@ def to_physical(
 
 
 def qube_servo2() -> FurutaParams:
-    """Nominal QUBE-Servo 2 parameters (seed convention), from Quanser's published values.
+    """Nominal QUBE-Servo 2 parameters (lab convention), from Quanser's published values.
 
     Rm 8.4 ohm, kt = km 0.042; arm 0.095 kg, 0.085 m (J about its pivot m L^2 / 12 as in
     Quanser's workbook); pendulum 0.024 kg, 0.129 m, a uniform rod pivoting at its end.

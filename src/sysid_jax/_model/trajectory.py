@@ -23,12 +23,12 @@ Hold = Literal["zoh", "continuous"]
 
 
 class Convention(eqx.Module):
-    """How the angles of a data set relate to the seed convention.
+    """How the angles of a data set relate to the lab convention.
 
-    seed q1 = arm_sign * q1_data;
-    seed q2 = pendulum_sign * q2_data + (pi if pendulum_zero == "down" else 0).
+    lab q1 = arm_sign * q1_data;
+    lab q2 = pendulum_sign * q2_data + (pi if pendulum_zero == "down" else 0).
 
-    The seed convention is q2 = 0 upright, positive voltage accelerating q1 positively, and the
+    The lab convention is q2 = 0 upright, positive voltage accelerating q1 positively, and the
     pendulum direction chosen so that the coupling parameter is positive. The QUBE-Servo and most
     logs use `pendulum_zero="down"`.
     """
@@ -50,27 +50,27 @@ class Convention(eqx.Module):
     def offset(self) -> float:
         return math.pi if self.pendulum_zero == "down" else 0.0
 
-    def q_to_seed(self, q: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
+    def q_to_lab(self, q: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
         q = jnp.asarray(q)
         return jnp.stack(
             [self.arm_sign * q[..., 0], self.pendulum_sign * q[..., 1] + self.offset], axis=-1
         )
 
-    def q_from_seed(self, q: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
+    def q_from_lab(self, q: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
         q = jnp.asarray(q)
         return jnp.stack(
             [self.arm_sign * q[..., 0], self.pendulum_sign * (q[..., 1] - self.offset)], axis=-1
         )
 
-    def qd_to_seed(self, qd: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
+    def qd_to_lab(self, qd: Float[ArrayLike, "*time 2"]) -> Float[Array, "*time 2"]:
         qd = jnp.asarray(qd)
         sign = jnp.array([self.arm_sign, self.pendulum_sign], dtype=qd.dtype)
         return qd * sign.reshape((1,) * (qd.ndim - 1) + (2,))
 
-    qd_from_seed = qd_to_seed  # the sign flips are their own inverse
+    qd_from_lab = qd_to_lab  # the sign flips are their own inverse
 
 
-SEED = Convention()
+LAB = Convention()
 
 
 class Trajectory(eqx.Module):
@@ -96,7 +96,7 @@ class Trajectory(eqx.Module):
     qd: Float[Array | np.ndarray, "*batch time 2"] | None = None
     mask: Bool[Array | np.ndarray, "*batch time"] | None = None
     hold: Hold = eqx.field(static=True, default="zoh")
-    convention: Convention = eqx.field(static=True, default=SEED)
+    convention: Convention = eqx.field(static=True, default=LAB)
 
     def __check_init__(self):
         if self.hold not in ("zoh", "continuous"):
@@ -129,27 +129,27 @@ class Trajectory(eqx.Module):
         """The mask, or all True."""
         return jnp.ones(self.t.shape, bool) if self.mask is None else self.mask
 
-    def to_seed(self) -> Trajectory:
-        """The same data in the seed convention (q2 = 0 upright)."""
+    def to_lab(self) -> Trajectory:
+        """The same data in the lab convention (q2 = 0 upright)."""
         c = self.convention
         return Trajectory(
             t=self.t,
-            q=c.q_to_seed(self.q),
+            q=c.q_to_lab(self.q),
             v=self.v,
-            qd=None if self.qd is None else c.qd_to_seed(self.qd),
+            qd=None if self.qd is None else c.qd_to_lab(self.qd),
             mask=self.mask,
             hold=self.hold,
-            convention=SEED,
+            convention=LAB,
         )
 
     def in_convention(self, convention: Convention) -> Trajectory:
         """The same data expressed in another angle convention."""
-        s = self.to_seed()
+        s = self.to_lab()
         return Trajectory(
             t=s.t,
-            q=convention.q_from_seed(s.q),
+            q=convention.q_from_lab(s.q),
             v=s.v,
-            qd=None if s.qd is None else convention.qd_from_seed(s.qd),
+            qd=None if s.qd is None else convention.qd_from_lab(s.qd),
             mask=s.mask,
             hold=s.hold,
             convention=convention,

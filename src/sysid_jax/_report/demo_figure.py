@@ -47,7 +47,7 @@ def demo_figure(
 
     - `path`: PNG file to write (its folder is created).
     - `t`: sample times [s], shape (time,).
-    - `q_measured`, `q_resimulated`: angles [rad], seed convention, shape (time, 2).
+    - `q_measured`, `q_resimulated`: angles [rad], lab convention, shape (time, 2).
     - `names`, `relative_error`: parameter names and identified / true - 1, shape (6,).
     - `fit_percent`: fit % of the re-simulation for (arm, pendulum).
     - `horizon`: time [s] at which the re-simulation first departs by more than `tolerance`

@@ -21,7 +21,7 @@ from .._model.effects import get_effect, with_values
 from .._model.model import PARAM_NAMES, PARAM_UNITS, FurutaParams, Model
 
 CONVENTION_NOTE = (
-    "theta is in the seed convention: q1 arm angle, q2 pendulum angle with q2 = 0 upright, both "
+    "theta is in the lab convention: q1 arm angle, q2 pendulum angle with q2 = 0 upright, both "
     "in rad; positive voltage accelerates q1 positively; the pendulum direction makes the "
     "coupling positive. Every parameter is divided by the motor gain k [N m/V], so the input "
     "power is v * dq1/dt."

@@ -14,7 +14,7 @@ def validation_figure(validation, path: str | os.PathLike, title: str | None = N
     """Draw `validation` (a `Validation` from `sysid_jax._validate.validate`) to `path`.
 
     Layout, one column per joint (arm, pendulum): angles (measured, free run, k-step
-    prediction, seed convention), the residuals used by the tests, and their autocorrelation
+    prediction, lab convention), the residuals used by the tests, and their autocorrelation
     and input cross-correlation against the confidence band.
 
     **Returns:** the path written.

@@ -36,7 +36,7 @@ G = 9.81  # the same constant as sysid_jax._model.G (that module imports JAX)
 
 
 def accelerations(theta, q2: float, w1: float, w2: float, v: float) -> tuple[float, float]:
-    """(q1dd, q2dd): `sysid_jax._model.accelerations` for plain floats (seed convention)."""
+    """(q1dd, q2dd): `sysid_jax._model.accelerations` for plain floats (lab convention)."""
     a1, a2, a3, a4, a5, a6 = theta
     s, c = math.sin(q2), math.cos(q2)
     m11, m12, m22 = a1 + a2 * s * s, a3 * c, a2
@@ -65,7 +65,7 @@ class SimDevice:
 
     **Arguments:**
 
-    - `params`: `FurutaParams` or a 6-vector (seed convention); default `qube_servo2()`.
+    - `params`: `FurutaParams` or a 6-vector (lab convention); default `qube_servo2()`.
     - `rate`: loop rate [Hz]. `counts_per_rev`: encoder resolution (both joints).
     - `speed`: simulated seconds per wall-clock second (1 = real time).
     - `limit`: the device's own voltage limit [V].

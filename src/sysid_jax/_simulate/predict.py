@@ -48,7 +48,7 @@ def cut_windows(trajs: list[Trajectory], *, horizon: float = 0.2, observe: float
                 step: float | None = None, margin: int = 0) -> Windows:
     """Windows of `observe` + `horizon` seconds every `step` (default horizon / 2) seconds.
 
-    Trajectories are converted to the seed convention. `margin` samples of input before each
+    Trajectories are converted to the lab convention. `margin` samples of input before each
     window are kept for a delayed input.
     """
 
@@ -59,7 +59,7 @@ def cut_windows(trajs: list[Trajectory], *, horizon: float = 0.2, observe: float
     s = max(int(round((horizon / 2 if step is None else step) / dt)), 1)
     length = n_obs + k + 1
     for i, tr in enumerate(trajs):
-        tr = tr.to_seed()
+        tr = tr.to_lab()
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
         if t.size < length:
             continue
@@ -117,7 +117,7 @@ def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps
 
 def predict(model: Model | FurutaParams, windows: Windows, *, zoh: bool = True,
             iterations: int = 6) -> np.ndarray:
-    """Predicted angles for every window (seed convention).
+    """Predicted angles for every window (lab convention).
 
     **Arguments:**
 

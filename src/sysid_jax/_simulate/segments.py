@@ -97,7 +97,7 @@ def simulate_segment(model: Model, x0: Float[Array, " 4"], data: Segment, *, mar
 
     **Arguments:**
 
-    - `model`: the `Model` (seed convention).
+    - `model`: the `Model` (lab convention).
     - `x0`: (q1, q2, q1d, q2d) at `data.t[0]`.
     - `data`: the `Segment` (times, input from `margin` samples before its start, and `dt`).
     - `margin`: input samples kept before the start (at least the delay in samples plus 1).

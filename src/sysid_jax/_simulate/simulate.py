@@ -19,7 +19,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .._model.effects import Effect, get_effect
 from .._model.model import FurutaParams, Model, as_model
-from .._model.trajectory import SEED, Convention, Hold, Trajectory
+from .._model.trajectory import LAB, Convention, Hold, Trajectory
 
 
 def input_at(t: Float[Array, ""], ts: Float[Array, " time"], v: Float[Array, " time"],
@@ -54,7 +54,7 @@ def simulate(
     qd0: Float[ArrayLike, " 2"] | tuple[float, float] = (0.0, 0.0),
     *,
     hold: Hold = "zoh",
-    convention: Convention = SEED,
+    convention: Convention = LAB,
     rtol: float = 1e-10,
     atol: float = 1e-10,
     max_steps: int | None = None,
@@ -68,14 +68,14 @@ def simulate(
 
     **Arguments:**
 
-    - `params`: the model's parameters (seed convention): `FurutaParams`, or a whole `Model`
+    - `params`: the model's parameters (lab convention): `FurutaParams`, or a whole `Model`
       (parameters, delay and effects).
     - `t`: sample times [s], strictly increasing.
     - `v`: input voltage [V] at those times.
-    - `q0`, `qd0`: initial angles [rad] and velocities [rad/s], seed convention (the default is
+    - `q0`, `qd0`: initial angles [rad] and velocities [rad/s], lab convention (the default is
       the pendulum hanging at rest).
     - `hold`: "zoh" or "continuous" (see `Trajectory`).
-    - `convention`: convention of the returned angles (the simulation itself runs in the seed's).
+    - `convention`: convention of the returned angles (the simulation itself runs in the lab's).
     - `rtol`, `atol`: tolerances of the adaptive 8th-order Dormand-Prince solver.
     - `max_steps`: solver step limit; default 20 per sample plus 10,000.
     - `delay`: input delay [s] (default: the model's, else 0): the motor sees v(t - delay),
@@ -105,8 +105,8 @@ def simulate(
         pairs.append(e)
     model = as_model(params, delay=delay, effects=pairs)
     ys = _solve(model, t, v, y0, hold, rtol, atol, max_steps)
-    traj = Trajectory(t=t, q=ys[:, :2], v=v, qd=ys[:, 2:], hold=hold, convention=SEED)
-    return traj if convention == SEED else traj.in_convention(convention)
+    traj = Trajectory(t=t, q=ys[:, :2], v=v, qd=ys[:, 2:], hold=hold, convention=LAB)
+    return traj if convention == LAB else traj.in_convention(convention)
 
 
 @eqx.filter_jit

@@ -11,7 +11,7 @@ The traits follow a user's report of 150 real recordings:
   the top in a few runs;
 - Coulomb friction on the arm and an input delay of a few ms;
 - angles quantised to `counts_per_rev` counts on both encoders, with a random sub-count offset
-  per encoder; only angles and input come back (no velocities), in the seed convention.
+  per encoder; only angles and input come back (no velocities), in the lab convention.
 
 How the input is made: a closed-loop "operator" decides the sign at every sample from the state:
 energy pumping toward a randomly changing target swing (a few seconds per target, sometimes
@@ -69,7 +69,7 @@ AGREE_SHAPE = 0.25  # exponent of the agreement in the hazard (< 1: long holds s
 
 
 def true_model(delay: float = 0.004, friction: float = 0.02) -> Model:
-    """The twin's plant: the QUBE-Servo 2 preset (`qube_servo2()`, seed convention, the
+    """The twin's plant: the QUBE-Servo 2 preset (`qube_servo2()`, lab convention, the
     twin's true base parameters), input `delay` [s], Coulomb arm `friction` [V]."""
     return Model(qube_servo2(), delay, (CoulombArm(friction),))
 
@@ -216,7 +216,7 @@ def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float =
     **Arguments:**
 
     - `n_runs`: number of runs.
-    - `seed`: the runs are a deterministic function of the seed (and the other arguments);
+    - `seed`: the runs are a deterministic function of the lab's code (and the other arguments);
       the first runs do not depend on `n_runs`.
     - `seconds`, `rate`: length of one run [s] and sampling rate [Hz].
     - `delay`: input delay [s] (the motor sees v(t - delay)); `friction`: Coulomb friction on
@@ -224,7 +224,7 @@ def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float =
     - `voltage`: the bang-bang input's level [V].
     - `counts_per_rev`: encoder resolution (both encoders).
 
-    **Returns:** a list of `Trajectory` (seed convention, `qd=None`), each with time
+    **Returns:** a list of `Trajectory` (lab convention, `qd=None`), each with time
     starting at 0, `seconds * rate + 1` samples, quantised angles and the input.
     """
     if n_runs < 1:
