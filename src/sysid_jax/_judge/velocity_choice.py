@@ -61,6 +61,17 @@ class VelocityChoice(VelocitySetting):
                          f"({s['excess']:+.1f} SE)" for s in rows)
 
 
+def _middle(tr: Trajectory, max_samples: int | None) -> Trajectory:
+    """The middle `max_samples` samples of `tr` (all of them if it is not longer)."""
+    if max_samples is None or tr.n_samples <= max_samples:
+        return tr
+    a = (tr.n_samples - max_samples) // 2
+    part = slice(a, a + max_samples)
+    return Trajectory(tr.t[part], tr.q[part], tr.v[part],
+                      None if tr.qd is None else tr.qd[part], hold=tr.hold,
+                      convention=tr.convention)
+
+
 def _as_list(data) -> list[Trajectory]:
     if isinstance(data, Trajectory):
         return data.unpad() if data.batch_shape else [data]
@@ -78,6 +89,7 @@ def choose_velocity(
     prefer: tuple[str, dict] | None = PREFERRED_VELOCITY,
     fit_options: dict | None = None,
     progress: bool = False,
+    max_samples: int | None = 100_000,
 ) -> VelocityChoice:
     """Choose the velocity estimator by how well the identified model predicts held-out data.
 
@@ -110,12 +122,16 @@ def choose_velocity(
     - `fit_options`: keyword arguments for `fit_energy` (rows, window, quadrature, stride, ...),
       as for the fit the choice serves; by default those of a fit on estimated velocities.
     - `progress`: a progress bar over the candidates on stderr.
+    - `max_samples`: the choice is made on at most this many samples per experiment (the
+      middle of a longer one): a filter's merit is a property of the rate, the encoder and the
+      motion, which a long record repeats, while the choice's cost grows with its length.
+      None uses everything.
 
     **Returns:** a `VelocityChoice`.
     """
     if not 0 < holdout <= 0.5:
         raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
-    trajs = [tr.to_lab() for tr in _as_list(data)]
+    trajs = [_middle(tr.to_lab(), max_samples) for tr in _as_list(data)]
     folds = _folds(trajs, holdout, horizon, observe, spacing)
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
     cands = _candidates(DEFAULT_CANDIDATES if candidates is None else candidates, fs)

@@ -8,6 +8,7 @@ Continuous inputs are linear between samples; their kinks are passed the same wa
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 
 import diffrax
@@ -16,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
+from tqdm.auto import tqdm
 
 from .._model.effects import Effect, get_effect
 from .._model.model import FurutaParams, Model, as_model
@@ -60,6 +62,7 @@ def simulate(
     max_steps: int | None = None,
     delay: float | None = None,
     effects: Sequence[Effect | tuple[str | Effect, ArrayLike | Sequence[float]]] = (),
+    progress: bool = False,
 ) -> Trajectory:
     """Simulate the rig for the input samples `v` at times `t`.
 
@@ -83,6 +86,10 @@ def simulate(
     - `effects`: unmodelled effects the simulated plant has, `Effect`s with their parameters
       (`sysid_jax.CoulombArm(0.02)`) or `(name, values)` pairs; applied in order to the
       delayed input. Used to build data whose effect the nominal model lacks.
+    - `progress`: a progress bar on stderr (long records are solved in pieces of `PIECE`
+      samples, each restarting at a sample time).
+    - `progress`: a progress bar on stderr (long records are solved in pieces of `PIECE`
+      samples, each restarting at a sample time).
 
     **Returns:** a `Trajectory` with exact velocities `qd` at the sample times.
     """
@@ -104,17 +111,23 @@ def simulate(
             continue
         pairs.append(e)
     model = as_model(params, delay=delay, effects=pairs)
-    ys = _solve(model, t, v, y0, hold, rtol, atol, max_steps)
+    pieces = _pieces(model, t)
+    if pieces is None:
+        ys = _solve(model, t, t, v, y0, hold, rtol, atol, max_steps)
+    else:
+        ys = _solve_in_pieces(model, t, v, y0, hold, rtol, atol, pieces, progress)
     traj = Trajectory(t=t, q=ys[:, :2], v=v, qd=ys[:, 2:], hold=hold, convention=LAB)
     return traj if convention == LAB else traj.in_convention(convention)
 
 
 @eqx.filter_jit
-def _solve(model, t, v, y0, hold, rtol, atol, max_steps):
-    field = _VectorField(model, t, v, hold)
+def _solve(model, t, ts, v, y0, hold, rtol, atol, max_steps):
+    """The states at times `t`, from `y0` at `t[0]`, under the input samples `v` at `ts`
+    (`ts` covers `t`, and reaches back by the input delay)."""
+    field = _VectorField(model, ts, v, hold)
     # The input switches at the sample times, shifted by the input delay.
     controller = diffrax.ClipStepSizeController(
-        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=t[1:-1] + model.delay
+        diffrax.PIDController(rtol=rtol, atol=atol), jump_ts=ts[1:-1] + model.delay
     )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
@@ -128,6 +141,48 @@ def _solve(model, t, v, y0, hold, rtol, atol, max_steps):
         max_steps=max_steps,
     )
     return sol.ys
+
+
+#: Samples per piece of a long record. The step-size controller's list of input switches
+#: costs time in proportion to its length at every step, so one solve over a whole record
+#: grows with the square of its length (100 s at 1 kHz: 23 s, 200 s: 85 s); pieces keep it
+#: linear. A piece restarts the solver at a sample time, where a held input switches anyway.
+PIECE = 2000
+
+
+def _pieces(model: Model, t) -> tuple[int, int] | None:
+    """(samples per piece, input samples kept before each), or None for one solve: short
+    records, and traced ones (under `jax.vmap`), whose delay is not a number yet."""
+    n = t.shape[0]
+    if n <= 2 * PIECE or isinstance(t, jax.core.Tracer):
+        return None
+    try:
+        delay = float(model.delay)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return None
+    dt = float(np.min(np.diff(np.asarray(t))))
+    margin = int(np.ceil(max(delay, 0.0) / dt)) + 2
+    return (PIECE, margin) if n > PIECE + 1 + margin else None
+
+
+def _solve_in_pieces(model, t, v, y0, hold, rtol, atol, pieces, progress):
+    """`_solve` piece by piece, each from a state of the one before. All pieces have one
+    shape (the last one overlaps its neighbour), so they share one compilation."""
+    piece, margin = pieces
+    n = t.shape[0]
+    starts = list(range(0, n - 1 - piece, piece)) + [n - 1 - piece]
+    width = piece + 1 + margin
+    chunks = [y0[None]]
+    prev, prev_start = y0[None], 0  # the last piece's states, and its first sample
+    for a in tqdm(starts, desc="simulate", unit="piece", file=sys.stderr,
+                  disable=not progress, leave=False):
+        s = int(np.clip(a - margin, 0, n - width))
+        out = _solve(model, t[a:a + piece + 1], t[s:s + width], v[s:s + width],
+                     prev[a - prev_start], hold, rtol, atol, 20 * (piece + 1) + 10_000)
+        known = prev_start + prev.shape[0] - 1  # the last sample with a state so far
+        chunks.append(out[known - a + 1:])
+        prev, prev_start = out, a
+    return jnp.concatenate(chunks)
 
 
 def simulate_batch(params: FurutaParams, t, v, q0, qd0, **kwargs) -> Trajectory:

@@ -58,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
     opts = {} if args.amplitude is None else {"amplitude": args.amplitude}
     v = excitation.make(args.excitation, t, **opts)
     conv = Convention(pendulum_zero=args.pendulum_zero)
-    traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv)
+    traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv,
+                    progress=getattr(args, "show_progress", False))
     q, qd = np.asarray(traj.q), None if args.no_velocities else np.asarray(traj.qd)
     if args.counts_per_rev is not None:
         from .._signals.quantise import quantise
