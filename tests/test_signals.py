@@ -221,3 +221,18 @@ def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     best_fixed = np.min(np.mean(errs, axis=0))
     assert np.mean(auto) <= 1.1 * best_fixed, (np.mean(auto), best_fixed)
     assert np.mean(minimum) > np.mean(auto)  # why the rule keeps the preferred setting
+
+
+def test_kalman_in_pieces_is_the_whole_record_smoother(monkeypatch):
+    # Long records are smoothed in overlapping pieces; the middles must be the one-piece
+    # estimate. Relative bounds 1e-8 (angle, velocity) and 1e-7 (acceleration): the banded
+    # solve's own rounding on 2048-count angles, which grows with each derivative (measured
+    # 2e-10, 3e-9, 6e-8), far below the encoder's noise.
+    t = np.arange(30_000) / 1000.0
+    x = sj.quantise(3.0 * np.sin(2 * np.pi * 0.7 * t), counts_per_rev=2048)
+    monkeypatch.setattr(S, "KALMAN_CHUNK", 5_000)
+    pieces = S.kalman_smooth(t, x, cutoff=45.0)
+    monkeypatch.setattr(S, "KALMAN_CHUNK", 10**9)
+    whole = S.kalman_smooth(t, x, cutoff=45.0)
+    scale = np.abs(whole).max(axis=0)
+    assert np.all(np.abs(pieces - whole).max(axis=0) <= np.array([1e-8, 1e-8, 1e-7]) * scale)

@@ -169,6 +169,28 @@ def kalman_smooth(t: np.ndarray, x: np.ndarray, cutoff: float | None = None,
         cutoff = (jerk / (step**2 / 12 * dt_m)) ** (1 / 6) / (2 * math.pi)
     if not cutoff > 0:
         raise ValueError(f"`cutoff` must be positive, got {cutoff}.")
+    if n <= 2 * KALMAN_CHUNK:
+        return _kalman_banded(t, x, cutoff, dt_m)
+    # In overlapping pieces: the smoother's memory of a sample decays within a few periods of
+    # its cut-off, so a piece's middle, `overlap` samples from its ends, is the whole record's
+    # estimate (to 1e-8 of the velocity, measured: far below an encoder count's noise); one
+    # banded system of a 2,000,000-sample record takes gigabytes.
+    overlap = max(1000, int(math.ceil(20.0 / (2 * math.pi * cutoff * dt_m))))
+    out = np.empty((*x.shape, 3))
+    for a in range(0, n, KALMAN_CHUNK):
+        b = min(a + KALMAN_CHUNK, n)
+        lo, hi = max(a - overlap, 0), min(b + overlap, n)
+        out[a:b] = _kalman_banded(t[lo:hi], x[lo:hi], cutoff, dt_m)[a - lo:b - lo]
+    return out
+
+
+#: Samples per piece of the Kalman smoother on long records (see `kalman_smooth`).
+KALMAN_CHUNK = 100_000
+
+
+def _kalman_banded(t: np.ndarray, x: np.ndarray, cutoff: float, dt_m: float) -> np.ndarray:
+    """The smoother's mean as one banded least-squares solve (see the module docstring)."""
+    n = t.shape[0]
     # Work in time units of the median interval with R = 1: only S / (R dt) shapes the mean.
     s_tau = (2 * math.pi * cutoff * dt_m) ** 6
     d = np.diff(t) / dt_m  # (n-1,)
