@@ -7,6 +7,7 @@ Standard library only at module level (`sysid-jax --help` must not import JAX).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from .._model.names import VELOCITY_METHODS
@@ -52,6 +53,9 @@ def add_convention_options(p) -> None:
                    help="direction of the pendulum angle (default: the file's, else detected)")
     p.add_argument("--time-unit", choices=("s", "ms", "us"), default="s",
                    help="unit of the time column (default s)")
+    p.add_argument("--no-unit-check", action="store_true",
+                   help="keep angles that look like degrees and times that do not look like "
+                   "seconds (they are checked by default)")
 
 
 def add_reading_options(p, velocity: bool) -> None:
@@ -70,9 +74,15 @@ def add_reading_options(p, velocity: bool) -> None:
 
 
 # Library argument names as the command line spells them, for messages raised below it.
+_FLAG_PATTERNS = (
+    (re.compile(r"`columns=\{'(\w+)': '?([^'}]*)'?\}`"),
+     lambda m: f"--columns {m[1]}={'NAME' if m[2].strip() == '...' else m[2]}"),
+    (re.compile(r"`counts_per_rev=[^`]*`"), "--counts-per-rev N"),
+    (re.compile(r"`check_units=False`"), "--no-unit-check"),
+)
 _FLAG_WORDS = (
     ("`time_unit='ms'`", "--time-unit ms"), ("`time_unit='us'`", "--time-unit us"),
-    ("`check_units=False` to keep them", "--time-unit to say what they are"),
+    ("`check_units=False` to keep them", "--no-unit-check to keep them"),
     ("`degrees=True`", "--degrees"), ("`counts_per_rev=`", "--counts-per-rev"),
     ("`counts_per_rev`", "--counts-per-rev"), ("`columns`", "--columns"),
     ("`allow_unphysical=True`", "--allow-unphysical"), ("`pendulum_zero`", "--pendulum-zero"),
@@ -84,6 +94,8 @@ def in_flags(message: str) -> str:
     """A library message with its argument names replaced by the command line's flags."""
     for python, flag in _FLAG_WORDS:
         message = message.replace(python, flag)
+    for pattern, flag in _FLAG_PATTERNS:
+        message = pattern.sub(flag, message)
     return message
 
 
@@ -104,6 +116,7 @@ def read_all(args: argparse.Namespace) -> list:
                 path, columns=args.columns, degrees=args.degrees,
                 counts_per_rev=args.counts_per_rev, hold=args.hold,
                 use_velocities=args.velocity is None, time_unit=getattr(args, "time_unit", "s"),
+                check_units=not getattr(args, "no_unit_check", False),
                 **{k: (None if x == "auto" else x) for k, x in flagged.items()})
         except (ValueError, OSError, KeyError) as e:
             msg = in_flags(one_line(e))
