@@ -78,3 +78,13 @@ def test_mass_matrix_checked_at_the_visited_angles():
     assert not check_physical(theta).physical
     assert check_physical(theta, q2=np.linspace(1.2, 1.9, 50)).physical  # near horizontal
     assert check_physical(theta, q2=np.array([0.0, 1.5])).violations[0].quantity == "mass matrix"
+
+
+def test_a_delay_near_minus_half_a_sample_names_hold_continuous():
+    # The diagnosis's signature of a continuous input read as held (-dt/2), said in flags.
+    from sysid_jax._judge.diagnose import _hold_note
+
+    row = lambda d: [{"name": "input_delay", "params": {"delay": {"value": d, "std": 1e-5}}}]  # noqa: E731
+    assert "--hold continuous" in _hold_note(row(-0.49e-3), 1e-3, True)
+    assert _hold_note(row(+2e-3), 1e-3, True) == "" and _hold_note(row(-2e-3), 1e-3, True) == ""
+    assert _hold_note(row(-0.5e-3), 1e-3, False) == ""  # read as continuous already

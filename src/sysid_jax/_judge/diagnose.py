@@ -641,7 +641,8 @@ def _diagnosis(inputs: _Inputs, split: _Split, bench: _Bench, criteria: _Criteri
     final_out["reduction"] = criteria.reduction(m_nom, float(np.mean(final.err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(final.err**2) / m_nom)
     nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(criteria.floor))
-    conclusion = _conclude(verdict, groups, rounds[0], final_out) + _hold_note(effects, bench)
+    conclusion = (_conclude(verdict, groups, rounds[0], final_out)
+                  + _hold_note(effects, bench.dt, bench.zoh))
     return Diagnosis(
         verdict=verdict, effects=effects, rounds=rounds, groups=groups, where=where.report,
         nominal=nominal_out, final=final_out, conclusion=conclusion, split=split.info,
@@ -704,18 +705,18 @@ def _model_summary(model: Model, err: np.ndarray, converged: bool, held: list[Tr
     }
 
 
-def _hold_note(effects: list[dict], bench: _Bench) -> str:
+def _hold_note(effects: list[dict], dt: float, zoh: bool) -> str:
     """A sentence when the input delay's estimate sits near minus half a sample: the mark of an
     input that was continuous (linear between samples) but is read as held."""
     row = next((e for e in effects if e["name"] == "input_delay"), None)
-    if row is None or not bench.zoh:
+    if row is None or not zoh:
         return ""
     first = next(iter(row["params"].values()), None)  # {"value": ..., "std": ...}
     delay = None if first is None else first["value"]
-    if delay is None or not -0.75 * bench.dt <= delay <= -0.25 * bench.dt:
+    if delay is None or not -0.75 * dt <= delay <= -0.25 * dt:
         return ""
     return (f" The input delay estimate, {1e3 * delay:.3g} ms, is about minus half a sample "
-            f"({-0.5e3 * bench.dt:.3g} ms): no rig has a negative delay, but an input that is "
+            f"({-0.5e3 * dt:.3g} ms): no rig has a negative delay, but an input that is "
             "continuous between samples, read as held, looks like one. If the input was not "
             "held (a simulation, an analogue drive), read the files with --hold continuous.")
 
