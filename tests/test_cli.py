@@ -188,7 +188,7 @@ def test_fit_without_velocities_chooses_them(tmp_path, capsys, monkeypatch):
     out = tmp_path / "fit.json"
     rc, stdout, err = _fit(capsys, str(path), "--json", str(out))
     assert rc == 0, err
-    assert seen == [{"fit_options": {"rows": "cumulative"}}]
+    assert seen == [{"fit_options": {"rows": "cumulative"}, "progress": False}]
     assert "velocities " in stdout and "(auto: " in stdout
     assert "(auto: " in json.loads(out.read_text())["velocity"]
 

@@ -80,7 +80,7 @@ def test_energy_fit_recovers_parameters(clean_recording):
     path, _, _ = clean_recording
     tr = sj.read_trajectory(path)
     true = sj.qube_servo2().to_vector()
-    fit = sj.fit_energy(tr)
+    fit = sj.fit_energy(tr, velocity=sj.choose_velocity(tr))  # as `sysid-jax fit` does
     err = np.abs(rel_err(fit.theta, true)).max()
     late = clean_recording[1].late
     # the foundation tolerance at 2048 counts/rev, 1 kHz
