@@ -30,8 +30,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
+from sysid_jax import REFERENCE_MAGNITUDE  # noqa: E402
+from sysid_jax import withheld_data as withheld  # noqa: E402
 from sysid_jax._judge.diagnose import diagnose  # noqa: E402
-from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
 
 
 def run(effect, scale, seed, kind) -> dict:

@@ -3,21 +3,18 @@
 two run by default; the others carry the slow marker (`pytest -m slow`)."""
 
 import json
-import sys
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import sysid_jax as sj
+from sysid_jax import REFERENCE_MAGNITUDE  # noqa: E402
+from sysid_jax import withheld_data as withheld  # noqa: E402
 from sysid_jax._judge.diagnose import diagnose
 from sysid_jax._model.effects import EFFECTS, with_values
 from sysid_jax._model.model import Model
 from sysid_jax._simulate.predict import cut_windows, kstep_errors
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from withheld import REFERENCE_MAGNITUDE, withheld  # noqa: E402
 
 # Test magnitude: 1.5x the reference one, so the premise (the nominal model's held-out error
 # at least doubles) holds with margin; checked below, since the test is meaningless without it.

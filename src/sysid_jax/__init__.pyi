@@ -58,5 +58,6 @@ from ._signals.quantise import quantise
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth, velocity
 from ._simulate.simulate import simulate
 from ._simulate.twin import qube_twin
+from ._simulate.withheld import REFERENCE_MAGNITUDE, withheld_data
 
 __version__: str
