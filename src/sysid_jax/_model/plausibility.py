@@ -103,7 +103,8 @@ def check_physical(
         if not theta[i] > 0:
             v.append(Violation(PARAMS[i], float(theta[i]), what))
     for i in (4, 5):
-        if not theta[i] >= -tolerance * sd[i]:
+        # An undetermined damping (std infinite, or huge) is consistent with zero.
+        if not (theta[i] >= 0 or -theta[i] <= tolerance * min(sd[i], np.finfo(float).max / 4)):
             v.append(Violation(PARAMS[i], float(theta[i]),
                                "damping takes energy out; a negative one puts it in"
                                + (f" ({-theta[i] / sd[i]:.1f} standard errors below zero)"
