@@ -28,7 +28,7 @@ import numpy as np
 
 from .._estimate.energy import fit_energy
 from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
-from .._model.plausibility import check_physical, convention_flips
+from .._model.plausibility import check_physical, convention_flips, undo_flips
 from .._model.trajectory import Convention, Trajectory
 from .._signals.velocity import savgol_derivative
 
@@ -185,24 +185,12 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
         else ("up" if first.pendulum_zero == "down" else "down"),
         arm_sign=-first.arm_sign if flips["arm_sign"] else first.arm_sign,
         pendulum_sign=-1 if flips["pendulum_sign"] else 1)
-    physical = theta is not None and check_physical(_flip(theta, flips)).physical
+    physical = theta is not None and check_physical(undo_flips(theta, flips)).physical
     report = ConventionReport(convention, drive, rest, flips, physical, tuple(evidence))
     # The fit's own reading of the arm or the zero must agree with the direct evidence.
     conflict = (flips["arm_sign"] and drive is not None) or (
         flips["pendulum_zero"] and rest is not None)
     return report, bool(conflict)
-
-
-def _flip(theta: np.ndarray, flips: Mapping[str, bool]) -> np.ndarray:
-    """`theta` as the fit would have given it with the flips undone."""
-    s = np.ones(6)
-    if flips["arm_sign"]:
-        s *= np.array([-1, -1, 1, -1, -1, -1])
-    if flips["pendulum_zero"]:
-        s *= np.array([1, 1, -1, -1, 1, 1])
-    if flips["pendulum_sign"]:
-        s *= np.array([1, 1, -1, 1, 1, 1])
-    return theta * s
 
 
 _FLAG = {"arm_sign": "--arm-sign", "pendulum_zero": "--pendulum-zero",

@@ -27,6 +27,13 @@ from jaxtyping import Float
 PARAMS = ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
           "pendulum_damping")
 
+#: The sign each convention flip gives an otherwise exact energy fit's six parameters.
+FLIP_SIGNS = {
+    "arm_sign": np.array([-1.0, -1.0, 1.0, -1.0, -1.0, -1.0]),
+    "pendulum_zero": np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0]),
+    "pendulum_sign": np.array([1.0, 1.0, -1.0, 1.0, 1.0, 1.0]),
+}
+
 
 @dataclass(frozen=True)
 class Violation:
@@ -71,6 +78,15 @@ def convention_flips(theta: Float[np.ndarray, "6"]) -> dict[str, bool]:
     zero = t[3] < 0
     pend = (t[2] < 0) != zero  # a wrong zero flips the coupling too
     return {"arm_sign": bool(arm), "pendulum_zero": bool(zero), "pendulum_sign": bool(pend)}
+
+
+def undo_flips(theta: Float[np.ndarray, "6"], flips: dict[str, bool]) -> np.ndarray:
+    """`theta` as the fit would have given it without the convention `flips`."""
+    signs = np.ones(6)
+    for part, flipped in flips.items():
+        if flipped:
+            signs = signs * FLIP_SIGNS[part]
+    return np.asarray(theta, dtype=float) * signs
 
 
 def check_physical(
