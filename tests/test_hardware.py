@@ -151,8 +151,11 @@ def test_ctrl_c_leaves_file_and_zeroes_motor(tmp_path):
     with SimDevice(speed=5.0) as dev:
         with pytest.raises(KeyboardInterrupt):
             record(dev.port, 10.0, path, progress=progress)
-        time.sleep(0.2)
-        # The last commands arrived: 0 V and STOP.
+        # The last commands arrive: 0 V and STOP (the device thread may be slow to read them
+        # on a loaded machine, so wait for them rather than for a fixed time).
+        deadline = time.perf_counter() + 5.0
+        while (dev.command != 0.0 or dev.streaming) and time.perf_counter() < deadline:
+            time.sleep(0.05)
         assert dev.command == 0.0 and not dev.streaming
     tr = sj.read_trajectory(path)
     assert tr.n_samples >= calls[-1] > 900

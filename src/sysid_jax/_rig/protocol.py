@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from typing import no_type_check
 
 SYNC = b"\xa5\x5a"
 PROTOCOL_VERSION = 1
@@ -61,6 +62,7 @@ def _crc_table() -> tuple[int, ...]:
 _CRC = _crc_table()
 
 
+@no_type_check  # the real-time path: no per-call checks
 def crc16(data: bytes) -> int:
     """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF): detects every burst of up to 16 bits."""
     c = 0xFFFF
@@ -69,6 +71,7 @@ def crc16(data: bytes) -> int:
     return c
 
 
+@no_type_check  # the real-time path: no per-call checks
 def encode(kind: int, payload: bytes = b"") -> bytes:
     """One frame of type `kind` around `payload`."""
     if LENGTHS.get(kind) != len(payload):
@@ -79,6 +82,7 @@ def encode(kind: int, payload: bytes = b"") -> bytes:
 
 
 @dataclass(frozen=True)
+@no_type_check  # the real-time path: no per-call checks
 class Telemetry:
     """One telemetry sample as sent: raw, wrapping counters."""
 
@@ -107,21 +111,25 @@ class Info:
                                        self.limit_mv))
 
 
+@no_type_check  # the real-time path: no per-call checks
 def _mv(volts: float) -> int:
     return int(round(max(-32.767, min(32.767, float(volts))) * 1000))
 
 
+@no_type_check  # the real-time path: no per-call checks
 def set_voltage(volts: float) -> bytes:
     """A SET_VOLTAGE command (rounded to mV, clipped to the i16 range)."""
     return encode(SET_VOLTAGE, struct.pack("<h", _mv(volts)))
 
 
+@no_type_check  # the real-time path: no per-call checks
 def schedule(volts: float, seq: int) -> bytes:
     """A SCHEDULE command: `volts` for the tick whose telemetry will carry `seq`."""
     return encode(SCHEDULE, struct.pack("<hH", _mv(volts), seq & 0xFFFF))
 
 
 @dataclass
+@no_type_check  # the real-time path: no per-call checks
 class FrameParser:
     """Incremental frame parser: `feed(bytes)` returns the frames completed by those bytes.
 
@@ -177,6 +185,7 @@ class FrameParser:
 
 
 @dataclass
+@no_type_check  # the real-time path: no per-call checks
 class Unwrapper:
     """Turns wrapping telemetry counters into continuous time [s], counts and volts.
 

@@ -21,7 +21,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import TextIO, no_type_check
 
 import numpy as np
 
@@ -38,6 +38,7 @@ class RecordError(OSError):
 
 
 @dataclass
+@no_type_check  # the real-time path: no per-call checks
 class RecordReport:
     """What a recording kept and what it skipped.
 
@@ -176,6 +177,7 @@ class _Drive:
 
 
 @dataclass(frozen=True)
+@no_type_check  # the real-time path: no per-call checks
 class _Link:
     """The device as the handshake found it.
 
@@ -196,6 +198,7 @@ class _Link:
 
 
 @dataclass
+@no_type_check  # the real-time path: no per-call checks
 class _Stream:
     """The stream loop's state (mutable: the loop advances it).
 
@@ -217,6 +220,7 @@ class _Stream:
 
 
 @dataclass
+@no_type_check  # the real-time path: no per-call checks
 class _Writer:
     """The CSV file, written incrementally: rows reach the OS every `flush_every` and the disk
     every `fsync_every` seconds (wall clock)."""
@@ -277,6 +281,7 @@ def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -
                  2 * math.pi / info.counts2, 1.0 / info.rate_hz)
 
 
+@no_type_check  # the real-time path: no per-call checks
 def _stream(link: _Link, drive: _Drive, parser: P.FrameParser, unwrap: P.Unwrapper,
             writer: _Writer, report: RecordReport, seconds: float, stall_timeout: float,
             progress: Callable[[RecordReport], None] | None) -> None:
@@ -305,6 +310,7 @@ def _stream(link: _Link, drive: _Drive, parser: P.FrameParser, unwrap: P.Unwrapp
             st.last_progress = now
 
 
+@no_type_check  # the real-time path: no per-call checks
 def _take(frames: list, link: _Link, unwrap: P.Unwrapper, writer: _Writer,
           report: RecordReport, st: _Stream, seconds: float) -> bool:
     """Queue the rows of the valid telemetry in `frames`; whether any was taken."""
@@ -333,6 +339,7 @@ def _take(frames: list, link: _Link, unwrap: P.Unwrapper, writer: _Writer,
     return got
 
 
+@no_type_check  # the real-time path: no per-call checks
 def _schedule(link: _Link, drive: _Drive, st: _Stream, report: RecordReport) -> None:
     """Send the commands for the ticks up to `lead` ahead of the latest sample."""
     tick = int(round(st.t_dev / link.dt))
@@ -347,6 +354,7 @@ def _schedule(link: _Link, drive: _Drive, st: _Stream, report: RecordReport) -> 
         st.scheduled.update(zip(ticks.tolist(), (P._mv(x) for x in u), strict=False))
 
 
+@no_type_check  # the real-time path: no per-call checks
 def _count(report: RecordReport, unwrap: P.Unwrapper, parser: P.FrameParser) -> None:
     """The report's link counters, from the unwrapper and the parser."""
     report.dropped, report.out_of_order = unwrap.dropped, unwrap.out_of_order

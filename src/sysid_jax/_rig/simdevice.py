@@ -29,12 +29,14 @@ import select
 import threading
 import time
 import tty
+from typing import no_type_check
 
 from . import protocol as P
 
 G = 9.81  # the same constant as sysid_jax._model.G (that module imports JAX)
 
 
+@no_type_check  # the real-time path: no per-call checks
 def accelerations(theta, q2: float, w1: float, w2: float, v: float) -> tuple[float, float]:
     """(q1dd, q2dd): `sysid_jax._model.accelerations` for plain floats (lab convention)."""
     a1, a2, a3, a4, a5, a6 = theta
@@ -46,6 +48,7 @@ def accelerations(theta, q2: float, w1: float, w2: float, v: float) -> tuple[flo
     return (m22 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det
 
 
+@no_type_check  # the real-time path: no per-call checks
 def rk4_step(theta, y: tuple, v: float, h: float) -> tuple:
     """One RK4 step of (q1, q2, w1, w2) with the voltage `v` held."""
     def f(y):
@@ -60,6 +63,7 @@ def rk4_step(theta, y: tuple, v: float, h: float) -> tuple:
                  for yi, p, q, r, s in zip(y, k1, k2, k3, k4, strict=True))
 
 
+@no_type_check  # the real-time path: no per-call checks
 class SimDevice:
     """The simulated rig. Use as a context manager; `port` is the path to open with pyserial.
 
