@@ -87,6 +87,7 @@ class Fit(eqx.Module):
         theta = np.asarray(self.params.to_vector(), dtype=float)
         delay, effects = self.delay_and_effects()
         std = np.moveaxis(self.std, -1, 0)
+        checks = self.plausibility  # once: `physical` would check every set again
         return {
             "method": self.method,
             "names": list(self.names),
@@ -97,9 +98,8 @@ class Fit(eqx.Module):
                         for e, values in effects.items()},
             "std": {n: _finite_or_none(s) for n, s in zip(self.names, std, strict=True)},
             "converged": bool(self.converged),
-            "physical": self.physical,
-            "violations": [v.quantity + ": " + v.meaning for p in self.plausibility
-                           for v in p.violations],
+            "physical": all(p.physical for p in checks),
+            "violations": [v.quantity + ": " + v.meaning for p in checks for v in p.violations],
             "details": self.details(),
         }
 
