@@ -81,10 +81,15 @@ def test_energy_fit_recovers_parameters(clean_recording):
     tr = sj.read_trajectory(path)
     true = sj.qube_servo2().to_vector()
     fit = sj.fit_energy(tr, velocity=sj.choose_velocity(tr))  # as `sysid-jax fit` does
-    err = np.abs(rel_err(fit.theta, true)).max()
+    err = np.abs(rel_err(fit.theta, true))
+    std = np.sqrt(np.diagonal(np.asarray(fit.solution.covariance))) / np.asarray(true)
     late = clean_recording[1].late
-    # the foundation tolerance at 2048 counts/rev, 1 kHz
-    assert err <= 2e-3, (err, late, fit.velocity)
+    # The foundation tolerance at 2048 counts/rev, 1 kHz, for the five parameters that are not
+    # noise-limited. The pendulum damping is (tests/test_energy.py's quantised-accuracy test:
+    # its spread over encoder offsets is the fit's own std, ~0.09 %, so 0.2 % is ~2.2 sigma; a
+    # recording here once gave 0.207 %): it is held to 4 of its standard deviations.
+    assert err[:5].max() <= 2e-3, (err, late, fit.velocity)
+    assert err[5] <= 4 * std[5], (err[5], std[5], late, fit.velocity)
 
 
 @pytest.mark.slow
