@@ -131,7 +131,7 @@ class ShootingFit(Fit):
     @property
     def effect_params(self) -> Float[Array, " k"]:
         """The effects' parameters, in the order of `names[7:]`."""
-        leaves = jax.tree_util.tree_leaves(self.model.effects)
+        leaves = [getattr(e, n) for e in self.model.effects for n in e.param_names]
         return jnp.stack(leaves) if leaves else jnp.zeros(0)
 
     @property
@@ -262,9 +262,12 @@ def _solve(seg: _Segments, unk: Unknowns, x0, active, stage, crawl, prior, max_s
 
 @eqx.filter_jit
 def _final(seg: _Segments, unk: Unknowns, z, x):
+    """The linearisation at (z, x): cost, residuals, Jacobians, and the marginal information
+    F, Hxx^-1 U^T and gradient of z with the segment states profiled out (Gauss-Newton)."""
     cost, blocks, r, c, A, B = seg.linearise(unk, z, x)
     F, Yz = lm.marginal_information(blocks)
-    return cost, r, c, A, B, F, Yz
+    g = blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
+    return cost, r, c, A, B, F, Yz, g
 
 
 @eqx.filter_jit
@@ -748,7 +751,7 @@ def _result(plan: _Plan, cut: _Cut, stage: _Stage, steps: int, *, weak_threshold
     """The `ShootingFit` of the last solve: covariances, residual statistics, message."""
     seg, unk, out = stage.seg, stage.unk, stage.out
     status = stage.status
-    cost, r, c, A, B, F, Yz = _final(seg, unk, out.z, out.x)
+    cost, r, c, A, B, F, Yz, _ = _final(seg, unk, out.z, out.x)
     r_ang = np.asarray(r)
     defect = np.asarray(c)
     on_free = [k for k, o in enumerate(plan.on) if o]

@@ -32,14 +32,24 @@ DELAY = "input_delay"
 _ZMAX = 23.0
 
 
-def leaf_names(model: Model) -> tuple[str, ...]:
-    """Names of every leaf of `model`, in pytree order: the six parameters, the delay, then
-    each effect's parameters."""
-    names = (*PARAM_NAMES, DELAY, *(n for e in model.effects for n in e.param_names))
-    if len(names) != len(jax.tree_util.tree_leaves(model)):
+def _leaf_table(model: Model) -> list[tuple[str | None, float | None]]:
+    """Per leaf of `model`, in pytree order: (name, scale of one unit of z) of a quantity, or
+    (None, None) for an effect's setting (data, never estimated). The six parameters' scale is
+    their start (log leaves); the delay's is filled in by `make_unknowns`."""
+    table = [(n, None) for n in (*PARAM_NAMES, DELAY)]
+    for e in model.effects:
+        scales = iter(e.param_scales)
+        table += [(None, None) if n is None else (n, next(scales)) for n in e.leaf_kinds()]
+    if len(table) != len(jax.tree_util.tree_leaves(model)):
         raise TypeError("a Model's leaves must be its six parameters, its delay and its "
-                        "effects' parameter fields (an effect has a non-scalar field?).")
-    return names
+                        "effects' fields, one array each (an effect has a nested field?).")
+    return table
+
+
+def leaf_names(model: Model) -> tuple[str, ...]:
+    """Names of every quantity of `model`, in pytree order: the six parameters, the delay, then
+    each effect's parameters (its settings, which are data, are not among them)."""
+    return tuple(n for n, _ in _leaf_table(model) if n is not None)
 
 
 def mask_of(model: Model, free: Sequence[str]) -> Model:
@@ -49,7 +59,7 @@ def mask_of(model: Model, free: Sequence[str]) -> Model:
     if unknown:
         raise ValueError(f"unknown names {unknown}; the model's quantities are {list(names)}.")
     leaves, treedef = jax.tree_util.tree_flatten(model)
-    flags = [n in free for n in names]
+    flags = [n is not None and n in free for n, _ in _leaf_table(model)]
     return jax.tree_util.tree_unflatten(treedef, flags)
 
 
@@ -97,24 +107,24 @@ class Unknowns(eqx.Module):
 def make_unknowns(start: Model, free: Sequence[str], dt: float) -> Unknowns:
     """The unknowns for the `free` names of `start`, with one sample `dt` [s] as the delay's
     unit."""
-    names_all = leaf_names(start)
-    flags = tuple(n in free for n in names_all)
+    table = _leaf_table(start)
+    flags = tuple(n is not None and n in free for n, _ in table)
     mask_of(start, free)  # checks the names
-    values = np.asarray([float(x) for x in jax.tree_util.tree_leaves(start)])
-    scales = [None] * 7 + [s for e in start.effects for s in e.param_scales]
+    leaves = jax.tree_util.tree_leaves(start)
     names, scale, log = [], [], []
-    for i, n in enumerate(names_all):
-        if n not in free:
+    for i, ((n, step), flag) in enumerate(zip(table, flags, strict=True)):
+        if not flag:
             continue
         names.append(n)
         if i < 6:
-            if not values[i] > 0:
-                raise ValueError(f"the start has {n} = {values[i]:.4g}; a free base parameter "
+            value = float(leaves[i])
+            if not value > 0:
+                raise ValueError(f"the start has {n} = {value:.4g}; a free base parameter "
                                  "must start positive (lab convention).")
-            scale.append(values[i])
+            scale.append(value)
             log.append(True)
         else:
-            scale.append(dt if i == 6 else scales[i])
+            scale.append(dt if i == 6 else step)
             log.append(False)
     return Unknowns(start, jnp.asarray(np.array(scale, dtype=float)), flags, tuple(names),
                     tuple(log))

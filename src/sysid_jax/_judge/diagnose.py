@@ -16,8 +16,11 @@ Procedure (`diagnose`):
    The *gap* is the k-step MSE above the noise floor, which is measured by letting the model
    simulate the held-out experiments itself, quantising like the data and predicting those
    (`_noise_floor`); "reduction" is the fraction of that gap an effect removes.
-4. **Candidates.** Each effect of the library (`sysid_jax._effects`) extends the model; the
-   extended model is refitted on the fitting part and its held-out gap measured.
+4. **Candidates** (`selection`). Each effect of the library (`sysid_jax._model.effects`)
+   is screened by its score statistic at the model's fit (`sysid_jax._estimate.score_test`:
+   one linearisation of the shooting fit, milliseconds); the best `screen_top` are refitted
+   on the fitting part (a refit that does not converge is retried once, with a warm-up and
+   more steps) and their held-out gap measured. The others are reported with their score.
 5. **Evidence.** An effect is *real* when (a) the held-out mean squared error falls, per
    prediction window, by more than chance allows: a one-sided test that the mean log ratio of
    the windows' errors (before / after) exceeds zero, with a Newey-West standard error
@@ -26,14 +29,22 @@ Procedure (`diagnose`):
    one of its parameters differs from zero by more than `min_param_z` standard deviations (the
    shooting fit's HAC covariance). Held-out improvement guards against overfitting better than an
    in-sample likelihood ratio, whose chi-square calibration fails for serially correlated
-   quantisation residuals.
+   quantisation residuals. (d) The fit converged, and (e) the estimate is physical: a delay,
+   a friction or a deadzone below zero is not selected, and the report says what it suggests
+   (`evidence.BOUNDS`).
 6. **Groups.** Effects that pass but whose held-out errors are not significantly worse than the
    best one's (paired test, z < `group_z`, or less than 5 % worse) are reported with it as a
    group the data cannot tell apart, not as a confident single answer. Within a group the
    effect with the fewest parameters is the one selected (parsimony).
 7. **Forward selection.** The best effect joins the model; the next best few (`retry`) are
-   tried again on top, until no further one passes (at most `max_effects`).
-8. **Where.** The nominal model's k-step errors on all the data (`sysid_jax._where`), by
+   tried again on top, until no further one passes (at most `max_effects`). After each
+   addition, **backward elimination**: every earlier effect is refitted out of the model, and
+   dropped when its removal no longer makes the held-out errors worse beyond chance.
+8. **Discovery** (`discover`). When the verdict's model still leaves a held-out error above
+   the noise floor, a residual torque is searched for in a dictionary of features
+   (`sysid_jax._model.dictionary`): screened by score, the best refitted by shooting and kept
+   only by the same held-out test (`Diagnosis.unexplained`).
+9. **Where.** The nominal model's k-step errors on all the data (`sysid_jax._where`), by
    joint, time window, state region and frequency band.
 """
 
@@ -48,19 +59,19 @@ import equinox as eqx
 import numpy as np
 from scipy.stats import norm
 
-from .._estimate.covariance import newey_west
-from .._estimate.shooting import ShootingFit, fit_shooting
 from .._model.effects import COULOMB_EPS, EFFECTS, Effect, get_effect, with_values
-from .._model.model import PARAM_NAMES, FurutaParams, Model
+from .._model.model import FurutaParams, Model
+from .._model.residual import ResidualTorque
 from .._model.trajectory import Trajectory
 from .._signals.quantise import encoder_step, quantise
 from .._signals.velocity import velocity as estimate
-from .._simulate.predict import Windows, cut_windows, kstep_errors, nrmse, predict
+from .._simulate.predict import Windows, cut_windows, kstep_errors, predict
 from .._simulate.segments import Segment, simulate_segment, substeps_for
+from .discover import Unexplained, discover
+from .evidence import JOINTS, MAX_DELAY, Base, Bench, Criteria, Refit, shift
+from .selection import CandidateTest, Round, Selection, forward_select
 from .validate import fit_percent
 from .where import locate
-
-JOINTS = ("arm", "pendulum")
 
 
 class Diagnosis(eqx.Module):
@@ -80,6 +91,9 @@ class Diagnosis(eqx.Module):
       `delay` [s]; `effects`, `{name: {parameter: value}}` of the effects with a non-zero
       parameter; held-out gap as k-step NRMSE per joint; free-run fit % per joint from the
       state fitted to the first `observe` seconds of each held-out experiment).
+    - `unexplained`: what the verdict leaves (`gap_share`, the share of the nominal held-out
+      gap above the noise floor) and what the dictionary search found in it (`discovered`:
+      joint, features, description, reduction, terms), `discover.Unexplained.to_json`.
     - `conclusion`: the verdict in a sentence, with its uncertainty.
     - `split`, `settings`, `seconds`.
     """
@@ -92,6 +106,7 @@ class Diagnosis(eqx.Module):
     nominal: dict
     final: dict
     conclusion: str
+    unexplained: dict
     split: dict
     settings: dict
     seconds: float
@@ -101,16 +116,13 @@ class Diagnosis(eqx.Module):
         return {
             "verdict": self.verdict, "conclusion": self.conclusion, "effects": self.effects,
             "groups": self.groups, "rounds": self.rounds, "where": self.where,
-            "nominal": self.nominal, "final": self.final, "split": self.split,
+            "nominal": self.nominal, "final": self.final, "unexplained": self.unexplained,
+            "split": self.split,
             "settings": self.settings, "seconds": self.seconds,
         }
 
 
 # ------------------------------------------------------------------ the steps' records
-
-# Largest input delay the fits support [s]; sets the windows' input margin.
-_MAX_DELAY = 0.05
-
 
 @dataclass(frozen=True)
 class _Inputs:
@@ -137,154 +149,6 @@ class _Split:
     fit: list[Trajectory]
     held: list[Trajectory]
     info: dict
-
-
-@dataclass(frozen=True)
-class _Bench:
-    """The held-out prediction windows and how a model is scored on them.
-
-    **Fields:**
-
-    - `windows`: k-step prediction windows on the held-out part.
-    - `zoh`: whether the input is held between samples.
-    - `dt`: sample interval [s]; `margin`: input samples kept before each window.
-    - `horizon`, `observe`: prediction horizon and state-estimation window [s].
-    """
-
-    windows: Windows
-    zoh: bool
-    dt: float
-    margin: int
-    horizon: float
-    observe: float
-
-    def errors(self, model: Model) -> np.ndarray:
-        """k-step errors [rad] of `model` on the windows, (windows, horizon, 2)."""
-        return kstep_errors(model, self.windows, zoh=self.zoh)
-
-    def nrmse(self, err: np.ndarray) -> dict[str, float]:
-        """Per-joint NRMSE of the errors `err`."""
-        return dict(zip(JOINTS, map(float, nrmse(err, self.windows))))
-
-
-@dataclass(frozen=True)
-class _Criteria:
-    """The evidence thresholds (module doc, step 5) and the noise floor they judge against.
-
-    `z_critical` is the one-sided normal quantile of `alpha` over the number of candidates;
-    `floor` the k-step MSE [rad^2] a perfect model would leave (`_noise_floor`).
-    """
-
-    alpha: float
-    z_critical: float
-    min_reduction: float
-    min_param_z: float
-    group_z: float
-    floor: float
-
-    def reduction(self, before: float, after: float) -> float:
-        """Fraction of the gap (the k-step MSE above the noise floor) that is removed."""
-        excess = before - self.floor
-        if excess <= 0.05 * self.floor:  # nothing above noise to explain
-            return 0.0
-        return float(1.0 - max(after - self.floor, 0.0) / excess)
-
-
-@dataclass(frozen=True)
-class _Refit:
-    """Shooting fits of the union model on the fitting part (one compiled solver for all)."""
-
-    data: list[Trajectory]
-    effects: tuple[Effect, ...]
-    segment: float
-
-    def __call__(self, active: list[str], start: Model | None, **options) -> ShootingFit:
-        return fit_shooting(self.data, active=active, start=start, effects=self.effects,
-                            segment=self.segment, max_delay=_MAX_DELAY, throw=False, **options)
-
-
-@dataclass(frozen=True)
-class _Base:
-    """A model the candidates are tried on top of: its fit, its held-out k-step errors [rad]
-    and the names it estimates besides the six parameters."""
-
-    fit: ShootingFit
-    err: np.ndarray
-    active: list[str]
-
-
-@dataclass(frozen=True)
-class _CandidateTest:
-    """One candidate effect refitted on top of a base model, scored on the held-out windows.
-
-    **Fields:**
-
-    - `effect`: the candidate; `fit`: the refit (the base's quantities and the candidate's).
-    - `err`: the refit's k-step errors [rad], (windows, horizon, 2); `mse`: their mean square
-      per window [rad^2].
-    - `gap_before`, `gap_after`: held-out NRMSE per joint of the base and of the refit.
-    - `reduction`: fraction of the gap above the noise floor removed; `mse_reduction`:
-      fraction of the held-out MSE removed.
-    - `z`: HAC z score of the mean per-window log ratio of the MSEs (base / refit).
-    - `param_z`: the largest |value| / std of the candidate's parameters; `params`:
-      `{parameter: {"value", "std"}}`.
-    - `parameter_shift`: relative change of the six parameters from the base fit.
-    - `passes`: whether all evidence conditions hold.
-    """
-
-    effect: Effect
-    fit: ShootingFit
-    err: np.ndarray
-    mse: np.ndarray
-    gap_before: dict
-    gap_after: dict
-    reduction: float
-    mse_reduction: float
-    z: float
-    param_z: float
-    params: dict
-    parameter_shift: dict
-    passes: bool
-
-    @property
-    def name(self) -> str:
-        return self.effect.name
-
-
-@dataclass(frozen=True)
-class _Round:
-    """One forward-selection round.
-
-    **Fields:**
-
-    - `tests`: the candidates tried, best first (by gap reduction, then MSE reduction).
-    - `selected`: the one added to the model; None when no candidate passes.
-    - `group`: names the data cannot tell apart, the selected one first (empty when none
-      passes; just the selected one when it stands alone).
-    - `versus_best`: `{name: (z, relative MSE excess)}` of the passing candidates after the
-      top one, against it.
-    """
-
-    tests: list[_CandidateTest]
-    selected: _CandidateTest | None
-    group: list[str]
-    versus_best: dict[str, tuple[float, float]]
-
-
-@dataclass(frozen=True)
-class _Selection:
-    """The forward selection: its rounds and the final model (the nominal one if none)."""
-
-    rounds: list[_Round]
-    final: _Base
-
-    @property
-    def verdict(self) -> list[str]:
-        return [r.selected.name for r in self.rounds if r.selected is not None]
-
-    @property
-    def groups(self) -> list[list[str]]:
-        return [r.group for r in self.rounds if len(r.group) > 1]
 
 
 @dataclass(frozen=True)
@@ -339,10 +203,10 @@ def _split(trajs: list[Trajectory], holdout: float) -> _Split:
 
 
 def _bench(trajs: list[Trajectory], held: list[Trajectory], horizon: float,
-           observe: float) -> _Bench:
+           observe: float) -> Bench:
     """The held-out prediction windows; at least 8 of them, for the evidence test."""
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
-    margin = int(np.ceil(_MAX_DELAY / dt)) + 2
+    margin = int(np.ceil(MAX_DELAY / dt)) + 2
     # Predictions every quarter horizon: more windows, more power; the overlap is accounted for
     # by the Newey-West standard error.
     windows = cut_windows(held, horizon=horizon, observe=observe, margin=margin,
@@ -352,7 +216,7 @@ def _bench(trajs: list[Trajectory], held: list[Trajectory], horizon: float,
             f"the held-out data gives only {windows.t.shape[0]} prediction windows; the evidence "
             "test needs at least 8: give a longer record or several experiments."
         )
-    return _Bench(windows, trajs[0].hold == "zoh", dt, margin, horizon, observe)
+    return Bench(windows, trajs[0].hold == "zoh", dt, margin, horizon, observe)
 
 
 @eqx.filter_jit
@@ -388,52 +252,10 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
     return float(np.mean(kstep_errors(model, w, zoh=zoh) ** 2))
 
 
-def _shift(fit, reference) -> dict:
-    """Relative change of each of the six parameters from `reference` to `fit`."""
-    return {n: float(a / b - 1) for n, a, b in
-            zip(PARAM_NAMES, np.asarray(fit.params.to_vector()),
-                np.asarray(reference.params.to_vector()), strict=True)}
-
-
-def _hac_z(d: np.ndarray, lags: int = 4) -> float:
-    """Mean of `d` over its Newey-West standard error (Bartlett weights)."""
-    d = np.asarray(d, dtype=float)
-    n = d.size
-    var = float(newey_west((d - d.mean())[None, :, None], lags)[0, 0]) / n
-    se = np.sqrt(max(var, 1e-300) / n)
-    return float(d.mean() / se)
-
-
-def _active_names(effect: Effect) -> list[str]:
-    return ["input_delay"] if effect.shifts_input else list(effect.param_names)
-
-
-def _effect_params(fit, effect: Effect) -> dict:
-    """`{parameter: {"value", "std"}}` of `effect` in a fit of the union model (the delay for
-    the input-delay marker); std is the HAC one, None where undetermined."""
-    model = fit.model
-    # fit.names: the six parameters, "input_delay", then each effect's parameters in
-    # model.effects order; keyed by (effect, parameter) since two effects may share a name.
-    keys = [("input_delay", "input_delay")] + [(e.name, n) for e in model.effects
-                                               for n in e.param_names]
-    if [k[1] for k in keys] != list(fit.names[6:]):
-        raise ValueError(f"the fit's `names` {list(fit.names[6:])} do not follow its model's "
-                         f"effects {[k[1] for k in keys]}.")
-    std = dict(zip(keys, np.asarray(fit.std_hac)[6:], strict=True))
-    if effect.shifts_input:
-        values = {"input_delay": float(model.delay)}
-    else:
-        values = next(e for e in model.effects if e.name == effect.name).values()
-    out = {}
-    for n, value in values.items():
-        s = float(std[("input_delay" if effect.shifts_input else effect.name, n)])
-        out[n] = {"value": value, "std": s if np.isfinite(s) else None}
-    return out
-
-
 def _union(params: FurutaParams, cands: Sequence[Effect]) -> Model:
     """The nominal model inside the union of the candidates (at zero): no delay."""
-    return Model(params, 0.0, tuple(c for c in cands if not c.shifts_input))
+    return Model(params, 0.0, tuple(c for c in cands if not c.shifts_input)
+                 + (ResidualTorque(),))
 
 
 def diagnose(
@@ -449,6 +271,8 @@ def diagnose(
     group_z: float = 2.0,
     max_effects: int = 3,
     retry: int = 3,
+    screen_top: int = 3,
+    discover_top: int = 3,
     segment: float = 0.25,
     start: Model | FurutaParams | None = None,
     progress: Callable[[str], None] | None = None,
@@ -469,6 +293,9 @@ def diagnose(
     - `max_effects`: most effects forward selection adds.
     - `retry`: how many of the previous round's best remaining candidates (by held-out
       reduction) are tried again on top of a selected effect; None tries all of them.
+    - `screen_top`: how many candidates, by score, are refitted in the first round (one fewer
+      in later rounds, at least one).
+    - `discover_top`: how many feature families, by score, are refitted per discovery pass.
     - `segment`: the shooting fits' segment length [s].
     - `start`: starting parameters of the nominal fit (a `Model`, e.g. a fit's, or
       `FurutaParams`); default the energy fit's. Only the six parameters are taken: the
@@ -482,23 +309,26 @@ def diagnose(
     inputs = _check_inputs(data, candidates, holdout, start)
     split = _split(inputs.trajs, holdout)
     bench = _bench(inputs.trajs, split.held, horizon, observe)
-    refit = _Refit(split.fit, inputs.candidates, segment)
+    refit = Refit(split.fit, inputs.candidates + (ResidualTorque(),), segment)
     say("fitting the nominal model (multiple shooting) ...")
     nominal = _fit_nominal(refit, bench, inputs.candidates, start)
-    criteria = _Criteria(
+    criteria = Criteria(
         alpha=alpha, z_critical=float(norm.ppf(1 - alpha / len(inputs.candidates))),
         min_reduction=min_reduction, min_param_z=min_param_z, group_z=group_z,
         floor=_noise_floor(nominal.fit.model, split.held, bench.windows, bench.zoh, horizon,
                            observe, bench.margin))
-    selection = _forward_select(nominal, inputs.candidates, refit, bench, criteria,
-                                max_effects, retry, say)
+    selection = forward_select(nominal, inputs.candidates, refit, bench, criteria,
+                               max_effects, retry, screen_top, say)
+    unexplained = discover(selection.final, nominal, refit, bench, criteria, say,
+                           top=discover_top)
     where = _localise(inputs.trajs, bench, nominal.fit.model)
-    return _diagnosis(inputs, split, bench, criteria, nominal, selection, where,
-                      segment=segment, start_given=start is not None, t_start=t_start)
+    return _diagnosis(inputs, split, bench, criteria, nominal, selection, unexplained, where,
+                      segment=segment, start_given=start is not None, t_start=t_start,
+                      screen_top=screen_top, discover_top=discover_top)
 
 
-def _fit_nominal(refit: _Refit, bench: _Bench, cands: Sequence[Effect],
-                 start: Model | FurutaParams | None) -> _Base:
+def _fit_nominal(refit: Refit, bench: Bench, cands: Sequence[Effect],
+                 start: Model | FurutaParams | None) -> Base:
     """The nominal model, fitted as the union model with every candidate held at zero."""
     nominal_start = None if start is None else _union(
         start.params if isinstance(start, Model) else start, cands)
@@ -506,107 +336,10 @@ def _fit_nominal(refit: _Refit, bench: _Bench, cands: Sequence[Effect],
     if not fit.converged:
         # stacklevel 3: the caller of `diagnose`.
         warnings.warn(f"the nominal fit did not converge: {fit.message}", stacklevel=3)
-    return _Base(fit, bench.errors(fit.model), [])
+    return Base(fit, bench.errors(fit.model), [])
 
 
-def _test_candidate(effect: Effect, base: _Base, m_base: np.ndarray, refit: _Refit,
-                    bench: _Bench, criteria: _Criteria) -> _CandidateTest:
-    """`effect` added to `base`, refitted and judged on the held-out windows."""
-    # From the model so far: its delay and effect values (the candidate's at zero).
-    fit = refit(base.active + _active_names(effect), base.fit.model, warmup=None)
-    err = bench.errors(fit.model)
-    m = np.mean(err**2, axis=(1, 2))
-    mse_reduction = 1.0 - m.sum() / m_base.sum()
-    reduction = criteria.reduction(float(m_base.mean()), float(m.mean()))
-    # Per-window log ratio: the windows' errors differ by orders of magnitude (a swing
-    # through upright against a slow stretch), the ratio much less, so the test is
-    # not carried by a few windows.
-    z = _hac_z(np.log(m_base / m))
-    params = _effect_params(fit, effect)
-    # At least one of the effect's parameters clearly non-zero (a spring's rest angle,
-    # say, may well be zero while its stiffness is not).
-    pz = max((abs(p["value"]) / p["std"] if p["std"] else 0.0) for p in params.values())
-    passes = bool(fit.converged and z > criteria.z_critical
-                  and mse_reduction >= criteria.min_reduction and pz >= criteria.min_param_z)
-    return _CandidateTest(
-        effect=effect, fit=fit, err=err, mse=m, gap_before=bench.nrmse(base.err),
-        gap_after=bench.nrmse(err), reduction=float(reduction),
-        mse_reduction=float(mse_reduction), z=z, param_z=float(pz), params=params,
-        parameter_shift=_shift(fit, base.fit), passes=passes)
-
-
-def _test_candidates(base: _Base, pool: Sequence[Effect], refit: _Refit, bench: _Bench,
-                     criteria: _Criteria, say: Callable[[str], None]) -> list[_CandidateTest]:
-    """Every effect of `pool` tried on top of `base`, best first."""
-    m_base = np.mean(base.err**2, axis=(1, 2))
-    tests = []
-    start = time.perf_counter()
-    for i, effect in enumerate(pool):
-        took = time.perf_counter() - start
-        left = f", about {took / i * (len(pool) - i):.0f} s left in this round" if i else ""
-        say(f"  candidate {i + 1} of {len(pool)}: {effect.name} ({took:.0f} s so far{left})")
-        tests.append(_test_candidate(effect, base, m_base, refit, bench, criteria))
-    return sorted(tests, key=lambda c: (-c.reduction, -c.mse_reduction))
-
-
-def _select(tests: list[_CandidateTest], group_z: float) -> _Round:
-    """The round's answer: the passing candidates the data cannot tell apart from the best
-    one form a group, and the simplest of the group is selected."""
-    passing = [c for c in tests if c.passes]
-    if not passing:
-        return _Round(tests, None, [], {})
-    group, versus = _group(passing[0], passing[1:], group_z)
-    # Within a group the data cannot tell apart, the simplest effect (fewest
-    # parameters) is the answer: an arm spring's constant term is an input offset, so
-    # the spring always fits an offset at least as well, with one parameter more.
-    best = min(group, key=lambda c: (max(len(_active_names(c.effect)), 1), -c.reduction))
-    names = [best.name] + [c.name for c in group if c is not best]
-    return _Round(tests, best, names, versus)
-
-
-def _group(top: _CandidateTest, others: list[_CandidateTest], group_z: float
-           ) -> tuple[list[_CandidateTest], dict[str, tuple[float, float]]]:
-    """`top` with those of `others` not clearly worse on the held-out windows (paired
-    test), and each other's (z, relative MSE excess) against `top`."""
-    group, versus = [top], {}
-    for other in others:
-        z_bo = _hac_z(np.log(other.mse / top.mse))
-        worse = float(other.mse.sum() / top.mse.sum() - 1.0)
-        versus[other.name] = (z_bo, worse)
-        # Not significantly worse, or worse by a practically nil margin (a consistent
-        # but microscopic difference is "significant" over many windows).
-        if z_bo < group_z or worse < 0.05:
-            group.append(other)
-    return group, versus
-
-
-def _forward_select(nominal: _Base, cands: Sequence[Effect], refit: _Refit, bench: _Bench,
-                    criteria: _Criteria, max_effects: int, retry: int | None,
-                    say: Callable[[str], None]) -> _Selection:
-    """Rounds of candidate tests, each adding its selected effect to the model, until none
-    passes (at most `max_effects` rounds)."""
-    base, pool, rounds = nominal, list(cands), []
-    for r in range(max_effects):
-        selected = [x.selected.name for x in rounds]
-        say(f"round {r + 1}: {len(pool)} candidate(s) on top of "
-            f"{'the nominal model' if not selected else ' + '.join(selected)}")
-        tests = _test_candidates(base, pool, refit, bench, criteria, say)
-        rounds.append(_select(tests, criteria.group_z))
-        best = rounds[-1].selected
-        if best is None:
-            break
-        base = _Base(best.fit, best.err, base.active + _active_names(best.effect))
-        # Effects that did nothing on their own rarely start mattering on top of another; the
-        # best few are tried again (`retry`), which halves the cost of a round.
-        ranked = [c.name for c in tests if c.name != best.name]
-        keep = set(ranked if retry is None else ranked[:retry])
-        pool = [c for c in pool if c.name in keep]
-        if not pool:
-            break
-    return _Selection(rounds, base)
-
-
-def _localise(trajs: list[Trajectory], bench: _Bench, model: Model) -> _Where:
+def _localise(trajs: list[Trajectory], bench: Bench, model: Model) -> _Where:
     """Localise on every experiment, fitting part included: "where" describes the nominal
     model's failure, and three times the samples sharpen the state bins."""
     windows = cut_windows(trajs, horizon=bench.horizon, observe=bench.observe,
@@ -618,9 +351,10 @@ def _localise(trajs: list[Trajectory], bench: _Bench, model: Model) -> _Where:
 # ---------------------------------------------------------------------- the JSON
 
 
-def _diagnosis(inputs: _Inputs, split: _Split, bench: _Bench, criteria: _Criteria,
-               nominal: _Base, selection: _Selection, where: _Where, *, segment: float,
-               start_given: bool, t_start: float) -> Diagnosis:
+def _diagnosis(inputs: _Inputs, split: _Split, bench: Bench, criteria: Criteria,
+               nominal: Base, selection: Selection, unexplained: Unexplained, where: _Where,
+               *, segment: float, start_given: bool, t_start: float, screen_top: int,
+               discover_top: int) -> Diagnosis:
     """The `Diagnosis`: every record of the steps shaped into its JSON-ready fields
     (`t_start`: `time.perf_counter()` when `diagnose` began)."""
     rounds = [[_test_json(c, r, criteria) for c in r.tests] for r in selection.rounds]
@@ -637,45 +371,56 @@ def _diagnosis(inputs: _Inputs, split: _Split, bench: _Bench, criteria: _Criteri
     final_out = _model_summary(final.fit.model, final.err, final.fit.converged, split.held,
                                bench)
     m_nom = float(np.mean(nominal.err**2))
-    final_out["parameter_shift_from_nominal"] = _shift(final.fit, nominal.fit)
+    final_out["parameter_shift_from_nominal"] = shift(final.fit, nominal.fit)
     final_out["reduction"] = criteria.reduction(m_nom, float(np.mean(final.err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(final.err**2) / m_nom)
     nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(criteria.floor))
     conclusion = (_conclude(verdict, groups, rounds[0], final_out)
-                  + _hold_note(effects, bench.dt, bench.zoh))
+                  + _repairs_note(selection, criteria) + _hold_note(effects, bench.dt, bench.zoh))
     return Diagnosis(
         verdict=verdict, effects=effects, rounds=rounds, groups=groups, where=where.report,
-        nominal=nominal_out, final=final_out, conclusion=conclusion, split=split.info,
+        nominal=nominal_out, final=final_out, conclusion=conclusion,
+        unexplained=unexplained.to_json(criteria), split=split.info,
         settings={"horizon_s": bench.horizon, "observe_s": bench.observe,
                   "alpha": criteria.alpha, "min_reduction": criteria.min_reduction,
                   "min_param_z": criteria.min_param_z, "group_z": criteria.group_z,
                   "candidates": inputs.names, "segment_s": segment,
                   "start": "given" if start_given else "energy fit",
-                  "coulomb_eps_rad_s": COULOMB_EPS},
+                  "coulomb_eps_rad_s": COULOMB_EPS, "screen_top": screen_top,
+                  "discover_top": discover_top},
         seconds=time.perf_counter() - t_start,
         _series={"windows": bench.windows, "e_nominal": nominal.err, "e_final": final.err,
-                 "all_windows": where.windows, "e_all": where.errors},
+                 "all_windows": where.windows, "e_all": where.errors,
+                 "discovered": unexplained.series},
     )
 
 
-def _test_json(test: _CandidateTest, rnd: _Round, criteria: _Criteria) -> dict:
-    """A candidate's row of `Diagnosis.effects` / `rounds`."""
-    evidence = {"z": test.z, "z_critical": criteria.z_critical,
-                "p_value": float(norm.sf(test.z)), "mse_reduction": test.mse_reduction,
-                "param_z": test.param_z, "converged": bool(test.fit.converged),
-                "passes": test.passes}
+def _test_json(test: CandidateTest, rnd: Round, criteria: Criteria) -> dict:
+    """A candidate's row of `Diagnosis.effects` / `rounds` (a candidate the screen left out
+    has its score and no held-out figures)."""
+    evidence = {"score": test.score, "refitted": test.refitted, "z": test.z,
+                "z_critical": criteria.z_critical,
+                "p_value": None if test.z is None else float(norm.sf(test.z)),
+                "mse_reduction": test.mse_reduction if test.refitted else None,
+                "param_z": test.param_z if test.refitted else None,
+                "converged": None if not test.refitted else bool(test.fit.converged),
+                "retried": test.retried, "bound": test.bound, "passes": test.passes}
     if test.name in rnd.versus_best:
         evidence["z_vs_best"], evidence["mse_vs_best"] = rnd.versus_best[test.name]
     row = {"name": test.name, "description": test.effect.description,
            "gap_before": test.gap_before, "gap_after": test.gap_after,
-           "reduction": test.reduction, "params": test.params, "evidence": evidence,
-           "parameter_shift": test.parameter_shift}
+           "reduction": test.reduction if test.refitted else None, "params": test.params,
+           "evidence": evidence, "parameter_shift": test.parameter_shift}
     if test.name in rnd.group:
         row["group"] = rnd.group
+    if rnd.removals and rnd.selected is test:
+        row["backward"] = [{"name": m.name, "dropped": m.dropped, "z": m.verdict.z,
+                            "mse_reduction": m.verdict.mse_reduction}
+                           for m in rnd.removals]
     return row
 
 
-def _free_run_fit(model: Model, held: list[Trajectory], bench: _Bench) -> dict:
+def _free_run_fit(model: Model, held: list[Trajectory], bench: Bench) -> dict:
     """MATLAB-compare fit % of a free run over each held-out experiment, from the state
     fitted to its first `observe` seconds (pooled over experiments, per joint)."""
     ys, yh = [], []
@@ -691,7 +436,7 @@ def _free_run_fit(model: Model, held: list[Trajectory], bench: _Bench) -> dict:
 
 
 def _model_summary(model: Model, err: np.ndarray, converged: bool, held: list[Trajectory],
-                   bench: _Bench) -> dict:
+                   bench: Bench) -> dict:
     """`Diagnosis.nominal` / `final`, before the entries that compare the two."""
     return {
         "free_run_fit_percent": _free_run_fit(model, held, bench),
@@ -719,6 +464,30 @@ def _hold_note(effects: list[dict], dt: float, zoh: bool) -> str:
             f"({-0.5e3 * dt:.3g} ms): no rig has a negative delay, but an input that is "
             "continuous between samples, read as held, looks like one. If the input was not "
             "held (a simulation, an analogue drive), read the files with --hold continuous.")
+
+
+def _repairs_note(selection: Selection, criteria: Criteria) -> str:
+    """Sentences on what the selection could not judge or would not select: refits that did
+    not converge after their retry, estimates outside their physical bounds, effects the
+    backward step dropped."""
+    notes, seen = [], set()
+    for rnd in selection.rounds:
+        for c in rnd.tests:
+            if not c.refitted or c.name in seen:
+                continue
+            if not c.fit.converged:
+                seen.add(c.name)
+                notes.append(f" The refit with {c.name} did not converge, even retried "
+                             f"({c.fit.message.split(':')[0]}): its evidence is not judged.")
+            elif c.bound is not None and c.verdict.beyond_chance(criteria):
+                seen.add(c.name)
+                notes.append(f" {c.name} would improve the held-out error, but {c.bound}.")
+        for m in rnd.removals:
+            if m.dropped:
+                notes.append(f" {m.name} was dropped again once {rnd.selected.name} was in "
+                             "the model (its removal no longer makes the held-out error worse "
+                             "beyond chance).")
+    return "".join(notes)
 
 
 def _conclude(selected, groups, first_round, final) -> str:

@@ -69,17 +69,26 @@ class Effect(eqx.Module):
       unknowns (not bounds).
     - `description`: one line for reports.
     - `shifts_input`: True only for the `InputDelay` marker (its parameter is `Model.delay`).
+    - `settings`: names of fields that are data, not parameters (never estimated; arrays that
+      change without recompiling, as the residual torque's feature choice,
+      `sysid_jax._model.residual`). Default none.
     """
 
     name: eqx.AbstractClassVar[str]
     param_scales: eqx.AbstractClassVar[tuple[float, ...]]
     description: eqx.AbstractClassVar[str]
     shifts_input: ClassVar[bool] = False
+    settings: ClassVar[tuple[str, ...]] = ()
 
     @property
     def param_names(self) -> tuple[str, ...]:
-        """Names of the parameters: the fields, in order."""
-        return tuple(f.name for f in dataclasses.fields(self))
+        """Names of the parameters: the fields that are not `settings`, in order."""
+        return tuple(f.name for f in dataclasses.fields(self) if f.name not in self.settings)
+
+    def leaf_kinds(self) -> tuple[str | None, ...]:
+        """Per field, in pytree order: the parameter's name, or None for a setting."""
+        return tuple(None if f.name in self.settings else f.name
+                     for f in dataclasses.fields(self))
 
     def values(self) -> dict[str, float]:
         """The parameters as plain floats, by name (for printing and JSON)."""

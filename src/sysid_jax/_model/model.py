@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from . import fastmath as fastmath
-from .effects import Effect, get_effect, with_values
+from .effects import Effect, EffectTerms, get_effect, with_values
 
 #: Gravitational acceleration [m/s^2] used everywhere in the package.
 G = 9.81
@@ -232,6 +232,13 @@ class Model(eqx.Module):
         """d/dt (q1, q2, q1d, q2d) at state `x` when the (already delayed) voltage `u` is
         commanded: the effects, in order, then the Euler-Lagrange equations."""
         q, qd = x[:2], x[2:]
+        u, tau1, tau2, extra = self.effect_terms(q, qd, u)
+        return jnp.concatenate([qd, accelerations(self.params, q, qd, u, tau1, tau2, extra)])
+
+    def effect_terms(self, q: Float[Array, " 2"], qd: Float[Array, " 2"],
+                     u: Float[Array, ""]) -> EffectTerms:
+        """The effects' sum at one state: the voltage the motor sees (each effect passes its
+        `u` to the next, in order), the extra torques and the extra pendulum inertia."""
         tau1 = tau2 = extra = 0.0
         for effect in self.effects:
             terms = effect.terms(q, qd, u)
@@ -239,7 +246,7 @@ class Model(eqx.Module):
             tau1 = tau1 + terms.arm_torque
             tau2 = tau2 + terms.pendulum_torque
             extra = extra + terms.pendulum_inertia
-        return jnp.concatenate([qd, accelerations(self.params, q, qd, u, tau1, tau2, extra)])
+        return EffectTerms(u, tau1, tau2, extra)
 
     def effect_values(self) -> dict[str, dict[str, float]]:
         """`{effect name: {parameter: value}}` (for JSON and printing)."""

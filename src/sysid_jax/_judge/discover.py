@@ -1,0 +1,295 @@
+"""Discovery: a residual torque from the feature dictionary, for the gap no library effect
+explains (`diagnose`'s last step).
+
+1. The feature families (`sysid_jax._model.dictionary`) are normalised on the fitting data
+   (each feature divided by its RMS there, so a coefficient is an RMS torque in volts).
+2. **Screening.** Each family's score statistic at the final model's fit (`score_tests`: one
+   linearisation of the shooting fit per batch of up to four features, angles only, nothing
+   refitted or recompiled) ranks the families. An energy-balance screen with filtered
+   velocities was tried first and dropped: at the library's reference magnitudes it ranked the
+   withheld effect 4th-7th of 7 for Coulomb friction and an extra pendulum inertia (see the
+   issue note); the trajectory linearisation ranks from the same residuals the fit uses.
+3. **Refit and judge.** The best few families are refitted by multiple shooting on top of the
+   final model, one at a time, and judged on the held-out windows by the same test as the
+   library's candidates (`diagnose._judge`); the best that passes is kept, and the search
+   goes on once more on top of it (at most `SLOTS` features in all).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._estimate.score_test import score_tests
+from .._estimate.shooting import ShootingFit
+from .._model.dictionary import Family, dictionary
+from .._model.model import Model, mass_and_forces
+from .._model.residual import SLOTS, ResidualTorque, feature_values, slot_names, with_features
+from .._model.trajectory import Trajectory
+from .._signals.velocity import savgol_derivative
+from .._signals.velocity import velocity as estimate
+from .evidence import MAX_DELAY, Base, Bench, Criteria, Refit, Verdict, compare
+
+
+def _samples(trajs: Sequence[Trajectory]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angles, filtered velocities and input of every sample (lab convention), stacked."""
+    q, qd, v = [], [], []
+    for tr in trajs:
+        tr = tr.to_lab()
+        t, qq = np.asarray(tr.t, dtype=float), np.asarray(tr.q, dtype=float)
+        q.append(qq)
+        qd.append(estimate(t, qq, "savgol"))
+        v.append(np.asarray(tr.v, dtype=float))
+    return np.concatenate(q), np.concatenate(qd), np.concatenate(v)
+
+
+def families_for(trajs: Sequence[Trajectory]) -> list[Family]:
+    """The dictionary for these data, each feature divided by its RMS on them (a feature that
+    is zero on them, a saturation level above the input, say, is left out)."""
+    q, qd, v = _samples(trajs)
+    out = []
+    for fam in dictionary(float(np.max(np.abs(v)))):
+        feats = []
+        for f in fam.features:
+            spec = jnp.asarray([dataclasses.replace(f, norm=1.0).row()])
+            val = np.asarray(feature_values(spec, jnp.asarray(q), jnp.asarray(qd),
+                                            jnp.asarray(v)))[:, 0]
+            rms = float(np.sqrt(np.mean(val**2)))
+            feats.append(dataclasses.replace(f, norm=rms))
+        if all(f.norm > 1e-12 for f in feats):
+            out.append(dataclasses.replace(fam, features=tuple(feats)))
+    return out
+
+
+def with_residual(model: Model, features, keep: int = 0) -> Model:
+    """`model` with its `ResidualTorque` holding `features`: the first `keep` slots keep
+    their coefficients (features found before), the others start at zero."""
+    def place(e):
+        new = with_features(e, list(features))
+        for i in range(keep):
+            name = f"c{i + 1}"
+            new = eqx.tree_at(lambda r, n=name: getattr(r, n), new, getattr(e, name))
+        return new
+
+    effects = tuple(place(e) if isinstance(e, ResidualTorque) else e for e in model.effects)
+    if not any(isinstance(e, ResidualTorque) for e in effects):
+        raise ValueError("the model has no ResidualTorque: the diagnosis's union model has one.")
+    return Model(model.params, model.delay, effects)
+
+
+def screen(fit: ShootingFit, trajs: Sequence[Trajectory], families: Sequence[Family], *,
+           kept: Sequence = (), segment: float, max_delay: float) -> list[tuple[Family, float]]:
+    """Every family's score statistic on top of `fit` (whose residual torque holds `kept`),
+    best first, by its excess over its degrees of freedom in their own units."""
+    free = SLOTS - len(kept)
+    scored, batch = [], []
+
+    def flush():
+        if not batch:
+            return
+        feats = list(kept) + [f for fam in batch for f in fam.features]
+        model = with_residual(fit.model, feats, keep=len(kept))
+        names = slot_names(feats)
+        labels, at = {}, len(kept)
+        for fam in batch:
+            labels[fam.label] = names[at: at + len(fam.features)]
+            at += len(fam.features)
+        scores = score_tests(fit, trajs, labels, model=model, segment=segment,
+                             max_delay=max_delay)
+        scored.extend((fam, scores[fam.label]) for fam in batch)
+        batch.clear()
+
+    for fam in families:
+        if sum(len(f.features) for f in batch) + len(fam.features) > free:
+            flush()
+        batch.append(fam)
+    flush()
+    k = lambda fam: len(fam.features)  # noqa: E731
+    return sorted(scored, key=lambda fs: -(fs[1] - k(fs[0])) / np.sqrt(2 * k(fs[0])))
+
+
+def terms_of(fit: ShootingFit, family: Family, at: int) -> list[dict]:
+    """The family's terms in a fit whose residual torque holds it from slot `at`: the
+    coefficient per unit of the feature (V-equivalent) and its HAC std."""
+    residual = next(e for e in fit.model.effects if isinstance(e, ResidualTorque))
+    std = dict(zip(fit.names, np.asarray(fit.std_hac), strict=True))
+    out = []
+    for i, f in enumerate(family.features):
+        name = f"c{at + i + 1}"
+        s = float(std[name])
+        out.append({"name": f.name, "coefficient": float(getattr(residual, name)) / f.norm,
+                    "std": s / f.norm if np.isfinite(s) else None})
+    return out
+
+
+def series(final: Model, found: Model, family: Family, at: int,
+           trajs: Sequence[Trajectory]) -> dict:
+    """For the figure: the family's torque and the final model's torque residual (from
+    filtered accelerations) on its joint, against its first variable, over the samples."""
+    joint = 0 if family.joint == "arm" else 1
+    q, qd, v = _samples(trajs)
+    qdd = np.concatenate([savgol_derivative(np.asarray(tr.t, dtype=float),
+                                            np.asarray(tr.to_lab().q, dtype=float), 0.03,
+                                            deriv=2) for tr in trajs])
+    residual = next(e for e in found.effects if isinstance(e, ResidualTorque))
+    c = jnp.stack([getattr(residual, n) for n in residual.param_names])
+    vals = np.asarray(feature_values(residual.spec, jnp.asarray(q), jnp.asarray(qd),
+                                     jnp.asarray(v)))
+    mine = list(range(at, at + len(family.features)))
+    torque = vals[:, mine] @ np.asarray(c)[mine]
+    need = _torque_residual(final, q, qd, qdd, v)[:, joint]
+    x_name = family.variables[0]
+    x = {"q1": q[:, 0], "q2": q[:, 1], "q1d": qd[:, 0], "q2d": qd[:, 1], "v": v}[x_name]
+    return {"x": x, "x_name": x_name, "torque": torque, "residual": need,
+            "joint": family.joint}
+
+
+@eqx.filter_jit
+def _required(model: Model, q, qd, qdd, v):
+    import jax
+
+    def one(q, qd, qdd, v):
+        u, t1, t2, extra = model.effect_terms(q, qd, v)
+        M, f = mass_and_forces(model.params, q, qd, u, t1, t2, extra)
+        return M @ qdd - f
+
+    return jax.vmap(one)(q, qd, qdd, v)
+
+
+def _torque_residual(model: Model, q, qd, qdd, v) -> np.ndarray:
+    """(n, 2) M qdd - f: the torque (V-equivalent) the model lacks at each sample (the input
+    is taken undelayed: a figure's approximation)."""
+    return np.asarray(_required(model, *(jnp.asarray(a) for a in (q, qd, qdd, v))))
+
+
+@dataclass(frozen=True)
+class Found:
+    """A family refitted on top of a model and judged on the held-out windows.
+
+    **Fields:** `family`; `at` (its first slot); `score` (its screening statistic); `fit`
+    (the refit); `retried`; `verdict` (against the model it extends); `terms` (`terms_of`);
+    `param_z` (the largest |coefficient| / std); `passes`.
+    """
+
+    family: Family
+    at: int
+    score: float
+    fit: ShootingFit
+    retried: bool
+    verdict: Verdict
+    terms: list[dict]
+    param_z: float
+    passes: bool
+
+    def to_json(self, criteria: Criteria) -> dict:
+        return {
+            "joint": self.family.joint, "features": self.family.variables,
+            "description": self.family.describe([t["coefficient"] for t in self.terms]),
+            "reduction": self.verdict.reduction, "terms": self.terms,
+            "evidence": {"score": self.score, "z": self.verdict.z,
+                         "z_critical": criteria.z_critical,
+                         "mse_reduction": self.verdict.mse_reduction,
+                         "param_z": self.param_z, "converged": bool(self.fit.converged),
+                         "retried": self.retried, "passes": self.passes},
+        }
+
+
+@dataclass(frozen=True)
+class Unexplained:
+    """What the verdict leaves, and what the dictionary search found in it.
+
+    **Fields:**
+
+    - `gap_share`: the share of the nominal held-out gap above the noise floor that the
+      verdict's model leaves.
+    - `over_floor`: the verdict's held-out k-step MSE over the noise floor.
+    - `searched`: whether the search ran (not when the remaining gap is within noise).
+    - `found`: the families kept, in order; `tried`: every family refitted.
+    - `final`: the model with them (the verdict's when none).
+    - `series`: per kept family, the figure's arrays (`series`).
+    """
+
+    gap_share: float
+    over_floor: float
+    searched: bool
+    found: list[Found]
+    tried: list[Found]
+    final: Base
+    series: list[dict]
+
+    def to_json(self, criteria: Criteria) -> dict:
+        return {"gap_share": self.gap_share, "over_noise_floor": self.over_floor,
+                "searched": self.searched,
+                "discovered": [f.to_json(criteria) for f in self.found],
+                "tried": [{k: v for k, v in f.to_json(criteria).items() if k != "terms"}
+                          for f in self.tried]}
+
+
+def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, bench: Bench,
+           criteria: Criteria) -> Found:
+    feats = kept + list(fam.features)
+    start = with_residual(base.fit.model, feats, keep=len(kept))
+    active = base.active + slot_names(feats)[len(kept):]
+    fit, retried = refit.retried(active, start)
+    verdict = compare(fit.model, base, bench, criteria)
+    terms = terms_of(fit, fam, len(kept))
+    pz = max(((abs(t["coefficient"]) / t["std"]) if t["std"] else 0.0) for t in terms)
+    passes = bool(fit.converged and verdict.beyond_chance(criteria)
+                  and pz >= criteria.min_param_z)
+    return Found(fam, len(kept), score, fit, retried, verdict, terms, float(pz), passes)
+
+
+def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: Criteria,
+             say: Callable[[str], None], *, top: int = 3, max_found: int = 2,
+             min_over_floor: float = 1.25) -> Unexplained:
+    """The dictionary search on top of the verdict's model `final` (module doc).
+
+    - `top`: families refitted per pass (the best by score).
+    - `max_found`: most families kept (passes of the search).
+    - `min_over_floor`: the search runs only when the verdict leaves a held-out k-step MSE
+      at least this many times the noise floor.
+    """
+    floor = criteria.floor
+    m_nom, m_fin = float(nominal.mse.mean()), float(final.mse.mean())
+    gap_share = (0.0 if m_nom - floor <= 0.05 * floor
+                 else float(min(max(m_fin - floor, 0.0) / (m_nom - floor), 1.0)))
+    over = m_fin / floor
+    if over < min_over_floor:
+        say(f"discovery: the verdict leaves {over:.2f} x the noise floor; not searched")
+        return Unexplained(gap_share, over, False, [], [], final, [])
+    families = families_for(refit.data)
+    base, kept, found, tried = final, [], [], []
+    for _ in range(max_found):
+        pool = [f for f in families if len(f.features) <= SLOTS - len(kept)
+                and f not in [x.family for x in found]]
+        if not pool:
+            break
+        ranked = screen(base.fit, refit.data, pool, kept=kept, segment=refit.segment,
+                        max_delay=MAX_DELAY)
+        say("discovery: screened " + f"{len(pool)} feature families; best "
+            + ", ".join(f"{f.label} {s:.0f}" for f, s in ranked[:top]))
+        chosen = [(f, s) for f, s in ranked[:top] if s > 2 * len(f.features)]
+        results = []
+        for i, (fam, s) in enumerate(chosen):
+            say(f"  family {i + 1} of {len(chosen)}: {fam.label}")
+            results.append(_judge(fam, s, base, kept, refit, bench, criteria))
+        tried += results
+        passing = [r for r in results if r.passes]
+        if not passing:
+            break
+        best = max(passing, key=lambda r: (r.verdict.reduction, r.verdict.mse_reduction))
+        found.append(best)
+        kept += list(best.family.features)
+        base = Base(best.fit, best.verdict.err,
+                    base.active + slot_names(kept)[best.at:])
+    plots = [series(final.fit.model, f.fit.model, f.family, f.at, refit.data) for f in found]
+    return Unexplained(gap_share, over, True, found, tried, base, plots)
+
+
+__all__ = ["families_for", "with_residual", "screen", "terms_of", "series", "discover",
+           "Unexplained", "Found"]

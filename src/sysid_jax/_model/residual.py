@@ -1,0 +1,158 @@
+"""A residual generalised torque from a dictionary of state and input features: what the
+diagnosis fits when no library effect explains the gap (`sysid_jax._judge.discover`).
+
+A *feature* is one function of the state and the input, acting on one joint:
+
+| shape | value | parameter a | parameter b |
+|---|---|---|---|
+| `harmonic` | sin(a x + b) | harmonic number (per turn) | phase: 0 (sin) or pi/2 (cos) |
+| `stribeck` | tanh(x / eps) exp(-(x / a)^2) | Stribeck velocity [rad/s] | |
+| `drag` | x abs(x) | | |
+| `cube` | x^3 | | |
+| `saturation` | clip(x, -a, a) - x | the level | |
+| `product` | x abs(y) | | index of y |
+
+x and y are among `VARIABLES` (q1, q2, q1d, q2d, v), in the lab convention; v is the voltage
+the motor would see without this torque (after the delay and the model's other effects).
+Each value is divided by a norm (its RMS on the data), so a coefficient is the torque's RMS in
+volts-equivalent (every torque is divided by the motor gain, like the six parameters). A
+saturated amplifier, say, is an arm torque of 1 x (clip(v, -a, a) - v): the motor sees the
+clipped voltage.
+
+`ResidualTorque` holds up to `SLOTS` features at once. Its feature choice (`spec`) is data,
+not a parameter (`Effect.settings`): trying another feature changes an array, so the compiled
+fits and predictors serve every choice without recompiling.
+"""
+
+# No `from __future__ import annotations`: equinox must see the ClassVar unstringified.
+from dataclasses import dataclass
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .effects import COULOMB_EPS, Effect, EffectTerms
+
+#: The variables a feature may depend on, in the order of `spec`'s variable indices.
+VARIABLES: tuple[str, ...] = ("q1", "q2", "q1d", "q2d", "v")
+#: The feature shapes, in the order of `spec`'s shape codes (module doc's table).
+SHAPES: tuple[str, ...] = ("harmonic", "stribeck", "drag", "cube", "saturation", "product")
+#: The joints a feature may act on, in the order of `spec`'s joint codes.
+JOINTS: tuple[str, ...] = ("arm", "pendulum")
+#: How many features one `ResidualTorque` holds: enough for one periodic family (sine and
+#: cosine) or two single features. Each slot costs every simulation step a few transcendental
+#: functions, union model or not (measured: four slots made each diagnosis refit 1.8 times
+#: slower than none).
+SLOTS = 2
+
+
+@dataclass(frozen=True)
+class Feature:
+    """One dictionary feature: `shape` of `variable` (and `other`, for a product), with the
+    shape's parameter `a` (and phase `b`), on `joint`; `norm` divides its value."""
+
+    shape: str
+    variable: str
+    joint: str
+    a: float = 0.0
+    b: float = 0.0
+    other: str | None = None
+    norm: float = 1.0
+
+    @property
+    def variables(self) -> tuple[str, ...]:
+        return (self.variable,) if self.other is None else (self.variable, self.other)
+
+    @property
+    def name(self) -> str:
+        x = self.variable
+        if self.shape == "harmonic":
+            n = f"{self.a:g} " if self.a != 1 else ""
+            return f"{'cos' if self.b else 'sin'}({n}{x})"
+        return {"stribeck": f"sign({x}) exp(-({x}/{self.a:g})^2)", "drag": f"{x}|{x}|",
+                "cube": f"{x}^3", "saturation": f"clip({x}, +-{self.a:.3g}) - {x}",
+                "product": f"{x}|{self.other}|"}[self.shape]
+
+    def row(self) -> list[float]:
+        """The feature as one row of `ResidualTorque.spec`."""
+        b = VARIABLES.index(self.other) if self.shape == "product" else self.b
+        return [float(SHAPES.index(self.shape)), float(VARIABLES.index(self.variable)),
+                float(self.a), float(b), float(JOINTS.index(self.joint)), float(self.norm)]
+
+
+def feature_values(spec: Float[Array, "slots 6"], q: Float[Array, "*n 2"],
+                   qd: Float[Array, "*n 2"], u: Float[Array, "*n"]) -> Float[Array, "*n slots"]:
+    """The value of each row of `spec` (a feature, `Feature.row`) at the states `q`, `qd`
+    and inputs `u` (any leading shape), divided by its norm."""
+    shape, var, a, b, norm = (spec[:, i] for i in (0, 1, 2, 3, 5))
+    xs = jnp.stack([q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], u], axis=-1)[..., None, :]
+    pick = lambda idx: jnp.sum(  # noqa: E731  (a one-hot sum: no gather in the vector field)
+        xs * (idx.astype(int)[:, None] == jnp.arange(len(VARIABLES))), axis=-1)
+    x, y = pick(var), pick(b)
+    # Every branch is finite for any spec (safe parameters where a shape is not in use), so
+    # the derivatives of the chosen one are not poisoned by the others'.
+    sa = jnp.where((shape == 1) | (shape == 4), a, 1.0)
+    values = jnp.stack([
+        jnp.sin(a * x + b),
+        jnp.tanh(x / COULOMB_EPS) * jnp.exp(-((x / sa) ** 2)),
+        x * jnp.abs(x),
+        x**3,
+        jnp.clip(x, -sa, sa) - x,
+        x * jnp.abs(y),
+    ], axis=-1)
+    chosen = jnp.sum(values * (shape.astype(int)[:, None] == jnp.arange(len(SHAPES))),
+                     axis=-1)
+    return chosen / jnp.where(norm > 0, norm, 1.0)
+
+
+def _coefficient():
+    return eqx.field(default=0.0, converter=lambda x: jnp.asarray(x, dtype=float))
+
+
+def _empty_spec():
+    return eqx.field(default_factory=lambda: jnp.zeros((SLOTS, 6)),
+                     converter=lambda x: jnp.asarray(x, dtype=float))
+
+
+class ResidualTorque(Effect):
+    """Up to `SLOTS` dictionary features, each times its coefficient, as torques on their
+    joints. Final. `spec` (a setting): one `Feature.row` per slot; an all-zero row is
+    sin(0) = 0, an empty slot."""
+
+    c1: Float[Array, ""] = _coefficient()
+    c2: Float[Array, ""] = _coefficient()
+    spec: Float[Array, "2 6"] = _empty_spec()
+    name = "residual"
+    param_scales = (0.05,) * SLOTS
+    description = "a residual torque from the feature dictionary"
+    settings: ClassVar[tuple[str, ...]] = ("spec",)
+
+    def terms(self, q, qd, u):
+        c = jnp.stack([self.c1, self.c2])
+        torque = c * feature_values(self.spec, q, qd, u)
+        on_arm = self.spec[:, 4] == 0
+        return EffectTerms(u=u, arm_torque=jnp.sum(jnp.where(on_arm, torque, 0.0)),
+                           pendulum_torque=jnp.sum(jnp.where(on_arm, 0.0, torque)))
+
+
+def with_features(effect: ResidualTorque, features: "list[Feature]") -> ResidualTorque:
+    """`effect` with its slots holding `features` (the rest empty) and every coefficient at
+    zero."""
+    if len(features) > SLOTS:
+        raise ValueError(f"a ResidualTorque holds at most {SLOTS} features, got {len(features)}.")
+    spec = np.zeros((SLOTS, 6))
+    for i, f in enumerate(features):
+        spec[i] = f.row()
+    return ResidualTorque(spec=spec)
+
+
+def slot_names(features: "list[Feature]") -> list[str]:
+    """The coefficient names (`c1`, ...) of `features` placed by `with_features`."""
+    return [f"c{i + 1}" for i in range(len(features))]
+
+
+
+__all__ = ["Feature", "ResidualTorque", "feature_values", "with_features", "slot_names",
+           "VARIABLES", "SHAPES", "JOINTS", "SLOTS"]
