@@ -6,7 +6,8 @@ fitted by multiple shooting on angles only; every candidate effect is tried and 
 it shrinks the held-out 0.2 s-ahead prediction error beyond chance.
 
 Run: `python examples/diagnose_real_logs.py [--out-dir DIR]` (about two minutes on 2 cores);
-writes report.json and diagnosis.png, prints the verdict.
+writes report.json and diagnosis.png, prints the verdict and what it leaves unexplained
+(the share of the gap, and the residual torques discovered beyond the candidate effects).
 """
 
 from __future__ import annotations
@@ -43,6 +44,20 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
         print("  where:", line)
     final = diag.final
     print(f"final model: delay {1e3 * final['delay']:.2f} ms, effects {final['effects'] or 'none'}")
+    # What no candidate explains: the share of the gap left, and the residual torques found.
+    left = diag.unexplained
+    print(f"unexplained: {100 * left['gap_share']:.0f} % of the nominal held-out gap "
+          "(above the noise floor)")
+    if not left["searched"]:
+        print("  the remaining gap is within noise (not searched)")
+    elif not left["discovered"]:
+        print(f"  nothing significant left ({len(left['tried'])} tried)")
+    for d in left["discovered"]:
+        print(f"  {d['joint']:8s} {d['description']}: removes {100 * d['reduction']:.0f} % of "
+              f"the remaining gap (depends on {', '.join(d['features'])})")
+        for term in d["terms"]:
+            std = "" if term["std"] is None else f" +- {term['std']:.3g}"
+            print(f"           {term['name']:20s} {term['coefficient']:+.3g}{std}")
     # The report is complete whatever the verdict, and the figure was drawn.
     assert {e["name"] for e in diag.effects} >= {"coulomb_arm", "input_delay", "deadzone"}
     assert (out_dir / "diagnosis.png").stat().st_size > 10_000
@@ -51,6 +66,14 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
     assert diag.nominal["delay"] == 0.0 and diag.nominal["effects"] == {}
     assert ("input_delay" in diag.verdict) == (diag.final["delay"] != 0.0)
     assert set(diag.final["effects"]) <= set(diag.verdict)
+    # The unexplained part is reported (issue 14): a share of the gap, and on these logs, where
+    # the candidates leave most of it, a search of the residual torque.
+    assert "unexplained" in report and 0.0 <= left["gap_share"] <= 1.0
+    assert left["searched"] or not left["discovered"]
+    for d in left["discovered"]:
+        assert d["joint"] in ("arm", "pendulum") and d["terms"], d
+        assert set(d["features"]) <= {"q1", "q2", "q1d", "q2d", "v"}, d
+        assert 0.0 < d["reduction"] <= 1.0, d
     return report
 
 

@@ -18,7 +18,8 @@ def add(subparsers) -> None:
         "(Coulomb friction, input delay, deadzone, input offset, arm spring, pendulum inertia) "
         "and keep those that shrink the held-out k-step prediction error beyond chance. "
         "Several files = several experiments of one rig (every third is held out); one file "
-        "is split in time.",
+        "is split in time. When a significant gap remains, a residual torque is fitted from "
+        "a dictionary of state and input features and reported as what is left unexplained.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
     p.add_argument("--json", type=Path, required=True, metavar="OUT", help="the report")
@@ -55,11 +56,13 @@ def run(args: argparse.Namespace) -> int:
     print()
     print(table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z / needed",
                  ""], rows))
-    print(f"\nverdict: {diag.verdict or 'none'}\n{diag.conclusion}")
+    print(f"\nverdict: {', '.join(diag.verdict) or 'none'}\n{diag.conclusion}")
     if diag.where["strongest_regions"]:
         print("where (nominal model):")
         for line in diag.where["strongest_regions"][:4]:
             print(f"  - {line}")
+    for line in unexplained_lines(diag.unexplained):
+        print(line)
     print(f"({diag.seconds:.0f} s)")
     record = {**diag.to_json(), "files": [str(f) for f in args.files]}
     if args.plot is not None:
@@ -68,3 +71,24 @@ def run(args: argparse.Namespace) -> int:
         wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
     wrote(write_json(args.json, record))
     return 0
+
+
+def unexplained_lines(unexplained: dict) -> list[str]:
+    """What the verdict leaves, in lines to print: the share of the nominal held-out gap
+    above the noise floor, then each discovered residual torque (`Diagnosis.unexplained`)."""
+    lines = [f"unexplained: the verdict leaves {100 * unexplained['gap_share']:.0f} % of the "
+             "nominal held-out gap (above the noise floor)"]
+    found = unexplained["discovered"]
+    if not unexplained["searched"]:
+        lines.append("  the remaining gap is within noise (not searched)")
+    elif not found:
+        tried = unexplained["tried"]
+        best = max(tried, key=lambda t: t["z"], default=None)
+        lines.append("  nothing significant left" + (
+            "" if best is None else f" ({len(tried)} tried; the strongest: {best['joint']}, "
+            f"{best['description']}, {100 * best['reduction']:.0f} %, z {best['z']:.1f})"))
+    for d in found:
+        lines.append(f"  - {d['joint']}: {d['description']}; removes "
+                     f"{100 * d['reduction']:.0f} % of the remaining gap "
+                     f"(depends on {', '.join(d['features'])})")
+    return lines
