@@ -254,8 +254,7 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
 
 def _union(params: FurutaParams, cands: Sequence[Effect]) -> Model:
     """The nominal model inside the union of the candidates (at zero): no delay."""
-    return Model(params, 0.0, tuple(c for c in cands if not c.shifts_input)
-                 + (ResidualTorque(),))
+    return Model(params, 0.0, tuple(c for c in cands if not c.shifts_input))
 
 
 def diagnose(
@@ -309,7 +308,7 @@ def diagnose(
     inputs = _check_inputs(data, candidates, holdout, start)
     split = _split(inputs.trajs, holdout)
     bench = _bench(inputs.trajs, split.held, horizon, observe)
-    refit = Refit(split.fit, inputs.candidates + (ResidualTorque(),), segment)
+    refit = Refit(split.fit, inputs.candidates, segment)
     say("fitting the nominal model (multiple shooting) ...")
     nominal = _fit_nominal(refit, bench, inputs.candidates, start)
     criteria = Criteria(
@@ -319,7 +318,11 @@ def diagnose(
                            observe, bench.margin))
     selection = forward_select(nominal, inputs.candidates, refit, bench, criteria,
                                max_effects, retry, screen_top, say)
-    unexplained = discover(selection.final, nominal, refit, bench, criteria, say,
+    # The dictionary search fits the union with a residual torque besides: its own compiled
+    # solver, built only when the search runs (the residual makes every step of a fit
+    # about half again as costly).
+    searcher = Refit(split.fit, inputs.candidates + (ResidualTorque(),), segment)
+    unexplained = discover(selection.final, nominal, searcher, bench, criteria, say,
                            top=discover_top)
     where = _localise(inputs.trajs, bench, nominal.fit.model)
     return _diagnosis(inputs, split, bench, criteria, nominal, selection, unexplained, where,

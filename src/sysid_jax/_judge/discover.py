@@ -67,8 +67,9 @@ def families_for(trajs: Sequence[Trajectory]) -> list[Family]:
 
 
 def with_residual(model: Model, features, keep: int = 0) -> Model:
-    """`model` with its `ResidualTorque` holding `features`: the first `keep` slots keep
-    their coefficients (features found before), the others start at zero."""
+    """`model` with its `ResidualTorque` (one is appended when it has none) holding
+    `features`: the first `keep` slots keep their coefficients (features found before), the
+    others start at zero."""
     def place(e):
         new = with_features(e, list(features))
         for i in range(keep):
@@ -76,10 +77,13 @@ def with_residual(model: Model, features, keep: int = 0) -> Model:
             new = eqx.tree_at(lambda r, n=name: getattr(r, n), new, getattr(e, name))
         return new
 
-    effects = tuple(place(e) if isinstance(e, ResidualTorque) else e for e in model.effects)
+    effects = model.effects
     if not any(isinstance(e, ResidualTorque) for e in effects):
-        raise ValueError("the model has no ResidualTorque: the diagnosis's union model has one.")
-    return Model(model.params, model.delay, effects)
+        if keep:
+            raise ValueError("`keep` needs a model with a ResidualTorque to keep from.")
+        effects = (*effects, ResidualTorque())
+    return Model(model.params, model.delay,
+                 tuple(place(e) if isinstance(e, ResidualTorque) else e for e in effects))
 
 
 def screen(fit: ShootingFit, trajs: Sequence[Trajectory], families: Sequence[Family], *,
@@ -226,8 +230,8 @@ class Unexplained:
         return {"gap_share": self.gap_share, "over_noise_floor": self.over_floor,
                 "searched": self.searched,
                 "discovered": [f.to_json(criteria) for f in self.found],
-                "tried": [{k: v for k, v in f.to_json(criteria).items() if k != "terms"}
-                          for f in self.tried]}
+                "tried": [{**{k: v for k, v in f.to_json(criteria).items() if k != "terms"},
+                           "z": f.verdict.z, "passes": f.passes} for f in self.tried]}
 
 
 def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, bench: Bench,
@@ -246,13 +250,15 @@ def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, benc
 
 def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: Criteria,
              say: Callable[[str], None], *, top: int = 3, max_found: int = 2,
-             min_over_floor: float = 1.25) -> Unexplained:
+             min_over_floor: float = 1.25, enough: float = 0.8) -> Unexplained:
     """The dictionary search on top of the verdict's model `final` (module doc).
 
     - `top`: families refitted per pass (the best by score).
     - `max_found`: most families kept (passes of the search).
     - `min_over_floor`: the search runs only when the verdict leaves a held-out k-step MSE
       at least this many times the noise floor.
+    - `enough`: a family that passes and removes this share of the remaining gap ends its
+      pass (the families after it by score are not refitted).
     """
     floor = criteria.floor
     m_nom, m_fin = float(nominal.mse.mean()), float(final.mse.mean())
@@ -278,6 +284,8 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
         for i, (fam, s) in enumerate(chosen):
             say(f"  family {i + 1} of {len(chosen)}: {fam.label}")
             results.append(_judge(fam, s, base, kept, refit, bench, criteria))
+            if results[-1].passes and results[-1].verdict.reduction >= enough:
+                break  # the next by score could remove at most the little that is left
         tried += results
         passing = [r for r in results if r.passes]
         if not passing:

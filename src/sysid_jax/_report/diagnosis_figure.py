@@ -86,7 +86,7 @@ def _figure(diag, title: str):
     a.grid(alpha=0.3, axis="y")
 
     a = ax[1, 1]
-    eff = diag.effects
+    eff = [e for e in diag.effects if e["evidence"]["refitted"]]
     red = [100 * e["reduction"] for e in eff]
     colors = ["tab:green" if e["selected"] else ("tab:orange" if e["evidence"]["passes"]
                                                   else "tab:gray") for e in eff]
@@ -95,7 +95,7 @@ def _figure(diag, title: str):
                                          for e in eff], fontsize=8)
     a.axvline(100 * diag.settings["min_reduction"], color="k", ls=":", lw=0.8)
     a.set_xlabel("held-out gap reduction once added [%] (green: selected)")
-    a.set_title("which: candidate effects, first round")
+    a.set_title("which: candidate effects refitted in the first round")
     a.grid(alpha=0.3, axis="x")
 
     entries = diag.unexplained["discovered"] if found else []

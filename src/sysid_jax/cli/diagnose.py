@@ -47,15 +47,9 @@ def run(args: argparse.Namespace) -> int:
     diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
                     progress=(lambda line: print(line, file=sys.stderr, flush=True))
                     if getattr(args, "show_progress", False) else None, **start)
-    rows = [[e["name"], f"{e['gap_before']['arm']:.2e} / {e['gap_before']['pendulum']:.2e}",
-             f"{e['gap_after']['arm']:.2e} / {e['gap_after']['pendulum']:.2e}",
-             f"{100 * e['reduction']:.0f} %",
-             f"{e['evidence']['z']:.3f} / {e['evidence']['z_critical']:.3f}",
-             "selected" if e["selected"] else ("passes" if e["evidence"]["passes"] else "")]
-            for e in diag.effects]
     print()
-    print(table(["effect", "gap before (arm / pend.)", "gap after", "reduction", "z / needed",
-                 ""], rows))
+    print(table(["effect", "score", "gap before (arm / pend.)", "gap after", "reduction",
+                 "z / needed", ""], [_row(e) for e in diag.effects]))
     print(f"\nverdict: {', '.join(diag.verdict) or 'none'}\n{diag.conclusion}")
     if diag.where["strongest_regions"]:
         print("where (nominal model):")
@@ -71,6 +65,21 @@ def run(args: argparse.Namespace) -> int:
         wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
     wrote(write_json(args.json, record))
     return 0
+
+
+def _row(e: dict) -> list[str]:
+    """A candidate's row of the table: a candidate the screen did not refit has its score
+    only."""
+    ev = e["evidence"]
+    gap = lambda g: f"{g['arm']:.2e} / {g['pendulum']:.2e}"  # noqa: E731
+    if not ev["refitted"]:
+        return [e["name"], f"{ev['score']:.0f}", gap(e["gap_before"]), "-", "-", "-",
+                "not refitted"]
+    note = ("selected" if e["selected"] else "passes" if ev["passes"] else
+            "did not converge" if not ev["converged"] else
+            "unphysical" if ev["bound"] else "")
+    return [e["name"], f"{ev['score']:.0f}", gap(e["gap_before"]), gap(e["gap_after"]),
+            f"{100 * e['reduction']:.0f} %", f"{ev['z']:.3f} / {ev['z_critical']:.3f}", note]
 
 
 def unexplained_lines(unexplained: dict) -> list[str]:
