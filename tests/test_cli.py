@@ -281,3 +281,19 @@ def test_shooting_through_the_cli(tmp_path, capsys):
     # Shooting on 2048-count angles over 3 s: measured worst error about 4e-4 (pendulum
     # damping); 1 % only guards the dispatch, the estimator's own tests check its accuracy.
     assert np.max(np.abs(_theta(record) / true - 1)) < 0.01
+
+
+def test_compilation_cache_location_follows_the_environment(monkeypatch, tmp_path):
+    from pathlib import Path
+
+    from sysid_jax.cli import cache_dir
+
+    monkeypatch.setenv("SYSID_JAX_CACHE", str(tmp_path / "c"))
+    assert cache_dir() == tmp_path / "c"
+    monkeypatch.setenv("SYSID_JAX_CACHE", "off")
+    assert cache_dir() is None
+    monkeypatch.delenv("SYSID_JAX_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "sysid_jax" / "jax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cache_dir() == Path.home() / ".cache" / "sysid_jax" / "jax"

@@ -65,9 +65,29 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 
 def _enable_x64() -> None:
+    """float64, and JAX's persistent compilation cache (`cache_dir`): the second run of a
+    command on a machine loads what the first compiled instead of compiling it again."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    where = cache_dir()
+    if where is not None:
+        jax.config.update("jax_compilation_cache_dir", str(where))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def cache_dir():
+    """Where the command line keeps JAX's compiled programs: `$SYSID_JAX_CACHE`, else
+    `$XDG_CACHE_HOME/sysid_jax/jax` (default `~/.cache/sysid_jax/jax`); None when
+    `SYSID_JAX_CACHE` is `off`."""
+    import os
+    from pathlib import Path
+
+    env = os.environ.get("SYSID_JAX_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in ("off", "0", "no", "") else Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "sysid_jax" / "jax"
 
 
 def _interrupted_message() -> str:

@@ -1,0 +1,69 @@
+"""Discovery and the selection's repairs, end to end (each case a full diagnosis: ~15-30 s
+once compiled, so they carry the statistical marker)."""
+
+from functools import cache
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sysid_jax as sj
+from sysid_jax._data import excitation
+from sysid_jax._judge.diagnose import diagnose
+from sysid_jax._model.residual import Feature, ResidualTorque, with_features
+
+STEP = 2 * np.pi / 2048
+
+
+def _quantised(traj, seed, hold="zoh"):
+    rng = np.random.default_rng(seed)
+    q = sj.quantise(traj.q, STEP, offset=rng.uniform(0, STEP, 2))
+    return sj.Trajectory(traj.t, q, traj.v, hold=hold)
+
+
+@cache
+def cogging_case(amplitude: float = 0.05, per_turn: int = 8, seed: int = 0):
+    """A cogging torque a sin(n q1 + 0.3) on the arm: no library effect has it."""
+    r = with_features(ResidualTorque(), [Feature("harmonic", "q1", "arm", a=per_turn, b=0.3)])
+    r = eqx.tree_at(lambda e: e.c1, r, jnp.asarray(amplitude, dtype=float))
+    t = np.arange(10001) / 1000.0
+    v = excitation.swing(t, f_swing=1.6, f_slow=0.23)
+    data = _quantised(sj.simulate(sj.qube_servo2(), t, v, effects=[r]), seed)
+    return diagnose(data)
+
+
+@pytest.mark.statistical
+def test_cogging_is_discovered_on_the_arm_as_periodic_in_q1():
+    d = cogging_case()
+    un = d.to_json()["unexplained"]
+    assert d.verdict == [], d.conclusion  # no library effect is a cogging torque
+    assert un["searched"] and un["gap_share"] > 0.9
+    (found,) = un["discovered"]
+    assert found["joint"] == "arm" and found["features"] == ["q1"]
+    assert "8 per turn" in found["description"]
+    assert found["reduction"] >= 0.5
+    # The amplitude is recovered: sqrt(s^2 + c^2) of the two terms, within 5 % (the fit's
+    # std is ~0.1 %; the rest is what the nominal parameters absorb of it).
+    s, c = (t["coefficient"] for t in found["terms"])
+    assert np.hypot(s, c) == pytest.approx(0.05, rel=0.05)
+    assert {t["name"] for t in found["terms"]} == {"sin(8 q1)", "cos(8 q1)"}
+    series = d._series["discovered"][0]
+    assert series["x_name"] == "q1" and series["torque"].shape == series["residual"].shape
+
+
+@pytest.mark.statistical
+def test_a_negative_delay_is_not_selected_and_the_report_says_why():
+    # A continuous input (linear between samples) read as held looks like a delay of minus
+    # half a sample; no rig has one, so it is not evidence, and the report names the hold.
+    t = np.arange(10001) / 1000.0
+    v = excitation.multisine(t, amplitude=3.0, seed=3)
+    plant = sj.simulate(sj.qube_servo2(), t, v, hold="continuous")
+    d = diagnose(_quantised(plant, 1, hold="zoh"))
+    row = next(e for e in d.effects if e["name"] == "input_delay")
+    assert "input_delay" not in d.verdict, d.conclusion
+    assert row["evidence"]["refitted"], "the delay should be screened as promising"
+    delay = row["params"]["input_delay"]["value"]
+    assert -0.75e-3 < delay < -0.25e-3  # about minus half a sample
+    assert row["evidence"]["bound"] is not None and "hold continuous" in row["evidence"]["bound"]
+    assert "--hold continuous" in d.conclusion
