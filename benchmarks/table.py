@@ -3,6 +3,7 @@
     python benchmarks/table.py fits benchmarks/results/bench_fits_full.jsonl
     python benchmarks/table.py energy benchmarks/results/bench_energy.jsonl
     python benchmarks/table.py diagnose benchmarks/results/diagnose_quick.jsonl
+    python benchmarks/table.py outside benchmarks/results/diagnose_outside.jsonl
 """
 
 from __future__ import annotations
@@ -77,6 +78,47 @@ def diagnose(path):
                                      if summary else "."))
 
 
+def outside(path):
+    """The discovery benchmark (`bench_diagnose.py --outside`): per outside effect, how often
+    it was discovered (right joint, its variable among the features, reduction >= 0.5), per
+    input; then the nulls (how often nothing was discovered)."""
+    from outside import OUTSIDE_MAGNITUDE, TRUTH
+
+    data = rows(path)
+    summary = next((r for r in data if r.get("summary") and r.get("mode") == "outside"), None)
+    runs = [r for r in data if r.get("mode") == "outside" and not r.get("summary")]
+    inputs = sorted({r["input"] for r in runs}, reverse=True)  # swing, multisine
+
+    def cell(sel):
+        return f"{sum(r['correct'] for r in sel)}/{len(sel)}" if sel else "-"
+
+    print("| effect | joint, variable | magnitude | " + " | ".join(
+        f"discovered ({k})" for k in inputs) + " | all | median best reduction | errors |")
+    print("|---|---|---|" + "---|" * len(inputs) + "---|---|---|")
+    for effect, truth in TRUTH.items():
+        rs = [r for r in runs if r["effect"] == effect]
+        if not rs:
+            continue
+        best = [max([e["reduction"] for e in r.get("discovered", []) if e["joint"] == truth.joint]
+                    or [0.0]) for r in rs if "error" not in r]
+        med = f"{sorted(best)[len(best) // 2]:.2f}" if best else "-"
+        print(f"| {effect} | {truth.joint}, {truth.feature} | {OUTSIDE_MAGNITUDE[effect]:g} | "
+              + " | ".join(cell([r for r in rs if r["input"] == k]) for k in inputs)
+              + f" | {cell(rs)} | {med} | {sum('error' in r for r in rs)} |")
+    for lib in sorted({r["library"] or "" for r in runs if r["effect"] is None}):
+        rs = [r for r in runs if r["effect"] is None and (r["library"] or "") == lib]
+        name = f"null: {lib} (library)" if lib else "null: nothing withheld"
+        print(f"| {name} | - | - | " + " | ".join(
+            cell([r for r in rs if r["input"] == k]) for k in inputs)
+            + f" | {cell(rs)} (nothing discovered) | - | {sum('error' in r for r in rs)} |")
+    secs = sorted(r["seconds"] for r in runs)
+    if secs:
+        print(f"\nRun time per diagnosis (10 s, 1 kHz): median {secs[len(secs) // 2]:.0f} s, "
+              f"max {secs[-1]:.0f} s" + (f"; measured {summary['date']} on "
+                                         f"{summary['machine']}." if summary else "."))
+
+
 if __name__ == "__main__":
     sys.path.insert(0, __file__.rsplit("/", 1)[0])
-    {"fits": fits, "energy": energy, "diagnose": diagnose}[sys.argv[1]](sys.argv[2])
+    {"fits": fits, "energy": energy, "diagnose": diagnose,
+     "outside": outside}[sys.argv[1]](sys.argv[2])
