@@ -41,6 +41,15 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
+from sysid_jax.cli import cache_dir  # noqa: E402
+
+# As the command line does: JAX's persistent compilation cache, so that only a machine's first
+# run compiles (its first diagnosis then takes a minute or two longer; the summary says
+# whether the cache was on).
+if cache_dir() is not None:
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
 sys.path.insert(0, str(Path(__file__).parent))
 import outside  # noqa: E402
 from sysid_jax import REFERENCE_MAGNITUDE  # noqa: E402
@@ -56,6 +65,7 @@ def run(effect, scale, seed, kind) -> dict:
         d = diagnose(data)
         out = {"verdict": d.verdict, "groups": d.groups,
                "reduction": d.final["reduction"],
+               "discovered": [e["description"] for e in d.unexplained["discovered"]],
                "best": d.effects[0]["name"], "best_z": d.effects[0]["evidence"]["z"]}
     except Exception as e:  # a failed case is reported, not hidden
         out = {"error": f"{type(e).__name__}: {e}"}
@@ -138,6 +148,7 @@ def main_outside(args, emit):
         emit(r)
     summary = {"summary": True, "mode": "outside", "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+               "compilation_cache": cache_dir() is not None,
                "seeds_per_effect": len(seeds), "null_seeds": len(null_seeds),
                "errors": sum("error" in r for r in results)}
     per = {}
@@ -211,6 +222,7 @@ def main(argv=None):
                 emit(r)
     summary = {"summary": True, "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+               "compilation_cache": cache_dir() is not None,
                "seeds_per_case": len(seeds)}
     fp = [r for r in results if r["effect"] is None]
     summary["false_positive_rate"] = float(np.mean([not r["correct"] for r in fp]))

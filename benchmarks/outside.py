@@ -284,7 +284,7 @@ def nominal_ratio(data: sj.Trajectory) -> tuple[float, float]:
     inputs = dg._check_inputs(data, None, holdout, None)
     split = dg._split(inputs.trajs, holdout)
     bench = dg._bench(inputs.trajs, split.held, horizon, observe)
-    refit = dg._Refit(split.fit, inputs.candidates, 0.25)
+    refit = dg.Refit(split.fit, inputs.candidates, 0.25)
     nominal = dg._fit_nominal(refit, bench, inputs.candidates, None)
     floor = dg._noise_floor(nominal.fit.model, split.held, bench.windows, bench.zoh, horizon,
                             observe, bench.margin)

@@ -67,3 +67,31 @@ def test_a_negative_delay_is_not_selected_and_the_report_says_why():
     assert -0.75e-3 < delay < -0.25e-3  # about minus half a sample
     assert row["evidence"]["bound"] is not None and "hold continuous" in row["evidence"]["bound"]
     assert "--hold continuous" in d.conclusion
+
+
+@pytest.mark.statistical
+def test_a_wrong_first_pick_is_repaired_to_the_exact_set(monkeypatch):
+    # Coulomb friction on the arm and an input delay. In 16 two-effect diagnoses (8 pairs, 2
+    # seeds) the first round never took a wrong effect of its own accord, so the first pick
+    # is made wrong here: a deadzone, which absorbs part of both (a voltage-dependent torque
+    # against the motion). The later rounds add the true effects; the backward step must then
+    # drop the deadzone, which no longer earns its place, leaving exactly the withheld pair.
+    from sysid_jax._judge import selection as sel
+
+    real_select, calls = sel.select, []
+
+    def wrong_first(tests, group_z):
+        calls.append(1)
+        if len(calls) > 1:
+            return real_select(tests, group_z)
+        dz = next(c for c in tests if c.name == "deadzone")
+        assert dz.refitted and dz.reduction > 0.1, "the deadzone should explain part of it"
+        return sel.Round(tests, dz, ["deadzone"], {})
+
+    monkeypatch.setattr(sel, "select", wrong_first)
+    R = sj.REFERENCE_MAGNITUDE
+    data = sj.withheld_data({"coulomb_arm": R["coulomb_arm"], "input_delay": R["input_delay"]},
+                            seed=1, scale=1.5)
+    d = diagnose(data, screen_top=7)  # every candidate refitted in the first round
+    assert sorted(d.verdict) == ["coulomb_arm", "input_delay"], d.conclusion
+    assert "deadzone was dropped again" in d.conclusion

@@ -36,8 +36,8 @@ Procedure (`diagnose`):
    best one's (paired test, z < `group_z`, or less than 5 % worse) are reported with it as a
    group the data cannot tell apart, not as a confident single answer. Within a group the
    effect with the fewest parameters is the one selected (parsimony).
-7. **Forward selection.** The best effect joins the model; the next best few (`retry`) are
-   tried again on top, until no further one passes (at most `max_effects`). After each
+7. **Forward selection.** The best effect joins the model; every other is screened again on
+   top of it, until none passes (at most `max_effects` rounds). After each
    addition, **backward elimination**: every earlier effect is refitted out of the model, and
    dropped when its removal no longer makes the held-out errors worse beyond chance.
 8. **Discovery** (`discover`). When the verdict's model still leaves a held-out error above
@@ -269,7 +269,6 @@ def diagnose(
     min_param_z: float = 3.0,
     group_z: float = 2.0,
     max_effects: int = 3,
-    retry: int = 3,
     screen_top: int = 3,
     discover_top: int = 3,
     segment: float = 0.25,
@@ -290,8 +289,6 @@ def diagnose(
     - `horizon`, `observe`: k-step prediction horizon and state-estimation window [s].
     - `alpha`, `min_reduction`, `min_param_z`, `group_z`: the evidence thresholds (module doc).
     - `max_effects`: most effects forward selection adds.
-    - `retry`: how many of the previous round's best remaining candidates (by held-out
-      reduction) are tried again on top of a selected effect; None tries all of them.
     - `screen_top`: how many candidates, by score, are refitted in the first round (one fewer
       in later rounds, at least one).
     - `discover_top`: how many feature families, by score, are refitted per discovery pass.
@@ -317,7 +314,7 @@ def diagnose(
         floor=_noise_floor(nominal.fit.model, split.held, bench.windows, bench.zoh, horizon,
                            observe, bench.margin))
     selection = forward_select(nominal, inputs.candidates, refit, bench, criteria,
-                               max_effects, retry, screen_top, say)
+                               max_effects, screen_top, say)
     # The dictionary search fits the union with a residual torque besides: its own compiled
     # solver, built only when the search runs (the residual makes every step of a fit
     # about half again as costly).

@@ -105,12 +105,12 @@ class Refit:
 
     def retried(self, active: list[str], start: Model) -> tuple[ShootingFit, bool]:
         """A refit from `start` without warm-up; one that does not converge is tried once
-        more, with a warm-up (another path to the optimum), three times the steps and more
-        restarts. Returns the fit and whether it was retried."""
+        more, with a warm-up (another path to the optimum) and twice the steps. Returns the
+        fit and whether it was retried."""
         fit = self(active, start, warmup=None)
         if fit.converged:
             return fit, False
-        again = self(active, start, max_steps=300, restarts=4)
+        again = self(active, start, max_steps=200)
         return (again if again.converged or again.cost <= fit.cost else fit), True
 
 

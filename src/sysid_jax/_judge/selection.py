@@ -251,7 +251,7 @@ def backward(base: Base, selected: list[Effect], refit: Refit, bench: Bench,
 
 
 def forward_select(nominal: Base, cands: Sequence[Effect], refit: Refit, bench: Bench,
-                   criteria: Criteria, max_effects: int, retry: int | None, top: int,
+                   criteria: Criteria, max_effects: int, top: int,
                    say: Callable[[str], None]) -> Selection:
     """Rounds of candidate tests, each adding its selected effect to the model (then a
     backward look), until none passes (at most `max_effects` rounds)."""
@@ -272,12 +272,10 @@ def forward_select(nominal: Base, cands: Sequence[Effect], refit: Refit, bench: 
         rounds.append(Round(rnd.tests, rnd.selected, rnd.group, rnd.versus_best, removals))
         gone = {m.name for m in removals if m.dropped}
         inside = [e for e in inside if e.name not in gone]
-        # Effects that did nothing on their own rarely start mattering on top of another; the
-        # best few are tried again (`retry`), which halves the cost of a round. A dropped
-        # effect may come back.
-        ranked = [c.name for c in tests if c.name != best.name]
-        keep = set(ranked if retry is None else ranked[:retry]) | gone
-        pool = [c for c in cands if c.name in keep and c not in inside]
+        # Every effect not in the model is screened again on top of it (a dropped one may come
+        # back): screening costs one linearisation, and an effect that did nothing on its
+        # own can matter on top of another (a deadzone under Coulomb friction).
+        pool = [c for c in cands if c not in inside]
         if not pool:
             break
     return Selection(rounds, base)

@@ -10,7 +10,7 @@ On the arm:
   falls off with speed);
 - `drag`: q1d |q1d|; `cubic damping`: q1d^3;
 - `cubic spring`: q1^3 (a cable that stiffens as it winds up);
-- `saturation`: clip(v, -c, c) - v at c = 50, 60, 70, 80, 90 % of the largest |v| (an
+- `saturation`: clip(v, -c, c) - v at c = 25, 30, ..., 95 % of the largest |v| (an
   amplifier that cannot deliver the commanded voltage: the motor sees the clipped one);
 - `gain nonlinearity`: v |v| and v^3 (a motor gain that depends on the voltage);
 - `speed-dependent gain`: v |q1d| (back-EMF or current limiting);
@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 from .residual import SLOTS, Feature
 
@@ -97,7 +99,7 @@ def dictionary(v_max: float) -> list[Family]:
     arm = (_harmonics("q1", "arm", 16) + _speed("q1d", "arm")
            + [Family("cubic spring", "arm", (Feature("cube", "q1", "arm"),), "q1^3")]
            + [Family("saturation", "arm", (Feature("saturation", "v", "arm", a=f * v_max),),
-                     f"at +-{f * v_max:.3g} V") for f in (0.5, 0.6, 0.7, 0.8, 0.9)]
+                     f"at +-{f * v_max:.3g} V") for f in np.arange(0.25, 0.951, 0.05)]
            + [Family("gain nonlinearity", "arm", (Feature("product", "v", "arm", other="v"),),
                      "v|v|"),
               Family("gain nonlinearity", "arm", (Feature("cube", "v", "arm"),), "v^3"),
