@@ -38,8 +38,13 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
     diagnosis_figure(diag, out_dir / "diagnosis.png", title="macstepien sine responses")
     print(f"\nverdict: {diag.verdict}\n{diag.conclusion}")
     for e in diag.effects:
-        print(f"  {e['name']:17s} reduction {100 * e['reduction']:6.1f} %   "
-              f"z {e['evidence']['z']:6.1f}   {'selected' if e['selected'] else ''}")
+        ev = e["evidence"]
+        if not ev["refitted"]:  # screened out: its score at the fit only
+            print(f"  {e['name']:17s} score {ev['score']:8.0f}   (not refitted)")
+            continue
+        print(f"  {e['name']:17s} score {ev['score']:8.0f}   reduction "
+              f"{100 * e['reduction']:6.1f} %   z {ev['z']:6.1f}   "
+              f"{'selected' if e['selected'] else ''}")
     for line in diag.where["strongest_regions"][:4]:
         print("  where:", line)
     final = diag.final
@@ -52,6 +57,9 @@ def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
         print("  the remaining gap is within noise (not searched)")
     elif not left["discovered"]:
         print(f"  nothing significant left ({len(left['tried'])} tried)")
+        for t in left["tried"]:
+            print(f"    tried {t['joint']}: {t['description']}: reduction "
+                  f"{100 * t['reduction']:.0f} %, z {t['z']:.1f}")
     for d in left["discovered"]:
         print(f"  {d['joint']:8s} {d['description']}: removes {100 * d['reduction']:.0f} % of "
               f"the remaining gap (depends on {', '.join(d['features'])})")

@@ -1,7 +1,6 @@
 """How a diagnosis is presented (command line, figure), on a made-up `Diagnosis`: no diagnosis
 runs here, so these take a second, not minutes."""
 
-import dataclasses
 import json
 
 import numpy as np
@@ -29,29 +28,6 @@ NEAR_MISS = {"joint": "pendulum", "features": ["q2d"], "description": "sign of q
              "reduction": 0.03, "z": 1.4, "passes": False}
 
 
-@dataclasses.dataclass(frozen=True)
-class _StandIn:
-    """`Diagnosis` with the `unexplained` field, while the class itself lacks it."""
-
-    verdict: list
-    effects: list
-    rounds: list
-    groups: list
-    where: dict
-    nominal: dict
-    final: dict
-    conclusion: str
-    split: dict
-    settings: dict
-    seconds: float
-    unexplained: dict
-    _series: dict
-
-    def to_json(self) -> dict:
-        return {"verdict": self.verdict, "conclusion": self.conclusion,
-                "unexplained": self.unexplained}
-
-
 def _series(entry: dict, rng, n: int = 12_000) -> dict:
     x = rng.uniform(-np.pi, np.pi, n)
     torque = 0.4 * np.sin(8 * x)
@@ -69,11 +45,18 @@ def fake_diagnosis(discovered: list, *, searched: bool = True, tried: list = ())
                       observe=obs, horizon=k, margin=0)
     gap = {"arm": 0.1, "pendulum": 0.2}
     effect = {"name": "coulomb_arm", "gap_before": gap, "gap_after": gap, "reduction": 0.32,
-              "evidence": {"z": 4.4, "z_critical": 2.7, "passes": True}, "selected": True}
+              "evidence": {"z": 4.4, "z_critical": 2.7, "passes": True, "refitted": True,
+                           "score": 950.0, "converged": True, "bound": None},
+              "selected": True}
+    screened = {"name": "deadzone", "gap_before": gap, "gap_after": None, "reduction": None,
+                "evidence": {"z": None, "z_critical": 2.7, "passes": False, "refitted": False,
+                             "score": 1.5, "converged": None, "bound": None},
+                "selected": False}
     region = {"equation": "arm", "label": "low arm speed", "mean": 1e-3, "z": 4.0}
     bands = [{"band_hz": [0, 2], "power_share": 0.7}, {"band_hz": [2, None], "power_share": 0.3}]
     values = dict(
-        verdict=["coulomb_arm"], effects=[effect], rounds=[[effect]], groups=[],
+        verdict=["coulomb_arm"], effects=[effect, screened], rounds=[[effect, screened]],
+        groups=[],
         where={"regions": [region], "frequency": {"arm": bands, "pendulum": bands},
                "strongest_regions": ["arm, low arm speed"]},
         nominal={}, final={}, conclusion="Coulomb friction on the arm.", split={},
@@ -84,9 +67,7 @@ def fake_diagnosis(discovered: list, *, searched: bool = True, tried: list = ())
                  "e_final": rng.normal(0, 5e-4, (n_w, k, 2)),
                  "discovered": [_series(d, rng) for d in discovered]},
     )
-    if "unexplained" in {f.name for f in dataclasses.fields(Diagnosis)}:
-        return Diagnosis(**values)
-    return _StandIn(**values)
+    return Diagnosis(**values)
 
 
 def test_cli_prints_the_gap_share_and_each_discovered_torque():
@@ -123,6 +104,9 @@ def test_cli_run_prints_the_unexplained_part(tmp_path, capsys, monkeypatch):
     assert "the verdict leaves 34 % of the nominal held-out gap" in printed
     assert "  - arm: periodic in q1, 8 per turn" in printed
     assert printed.index("verdict:") < printed.index("unexplained:")
+    # A candidate the screen did not refit shows its score and no held-out figures.
+    row = next(line for line in printed.splitlines() if line.lstrip().startswith("deadzone"))
+    assert "not refitted" in row and "2" in row.split()[1]
     assert json.loads(out.read_text())["unexplained"]["discovered"][0]["joint"] == "arm"
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

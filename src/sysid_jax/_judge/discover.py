@@ -271,8 +271,10 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
     families = families_for(refit.data)
     base, kept, found, tried = final, [], [], []
     for _ in range(max_found):
+        # Another pass looks for another mechanism: the families of a kind already found (the
+        # neighbouring saturation levels, say) would only refine it.
         pool = [f for f in families if len(f.features) <= SLOTS - len(kept)
-                and f not in [x.family for x in found]]
+                and (f.joint, f.kind) not in {(x.family.joint, x.family.kind) for x in found}]
         if not pool:
             break
         ranked = screen(base.fit, refit.data, pool, kept=kept, segment=refit.segment,
