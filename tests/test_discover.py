@@ -1,5 +1,6 @@
-"""Discovery and the selection's repairs, end to end (each case a full diagnosis: ~15-30 s
-once compiled, so they carry the statistical marker)."""
+"""Discovery and the selection's repairs, end to end. Each case is a full diagnosis (~30 s once
+compiled, and the first compiles the dictionary search's solver for ~40 s), so the default
+suite runs the discovery of a cogging torque and leaves the repairs to `pytest -m slow`."""
 
 from functools import cache
 
@@ -52,7 +53,7 @@ def test_cogging_is_discovered_on_the_arm_as_periodic_in_q1():
     assert series["x_name"] == "q1" and series["torque"].shape == series["residual"].shape
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_a_negative_delay_is_not_selected_and_the_report_says_why():
     # A continuous input (linear between samples) read as held looks like a delay of minus
     # half a sample; no rig has one, so it is not evidence, and the report names the hold.
@@ -69,7 +70,7 @@ def test_a_negative_delay_is_not_selected_and_the_report_says_why():
     assert "--hold continuous" in d.conclusion
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_a_wrong_first_pick_is_repaired_to_the_exact_set(monkeypatch):
     # Coulomb friction on the arm and an input delay. In 16 two-effect diagnoses (8 pairs, 2
     # seeds) the first round never took a wrong effect of its own accord, so the first pick

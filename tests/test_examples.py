@@ -10,8 +10,9 @@ import pytest
 pytestmark = pytest.mark.statistical  # end to end, on the shared real logs
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-# Examples that take minutes run only with the slow marker.
-SLOW = {"diagnose_real_logs.py"}
+# Examples that take minutes run only with the slow marker. The real-log diagnosis (about two
+# minutes) runs by default: issue 14 asks the suite to report its unexplained part.
+SLOW: set[str] = set()
 
 
 @pytest.mark.parametrize(

@@ -297,6 +297,8 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
         kept += list(best.family.features)
         base = Base(best.fit, best.verdict.err,
                     base.active + slot_names(kept)[best.at:])
+        if float(base.mse.mean()) / floor < min_over_floor:
+            break  # what is left is within noise: the test that started the search
     plots = [series(final.fit.model, f.fit.model, f.family, f.at, refit.data) for f in found]
     return Unexplained(gap_share, over, True, found, tried, base, plots)
 
