@@ -71,11 +71,11 @@ def test_a_negative_delay_is_not_selected_and_the_report_says_why():
 
 
 @pytest.mark.slow
-def test_a_wrong_first_pick_is_repaired_to_the_exact_set(monkeypatch):
-    # Coulomb friction on the arm and an input delay. In 16 two-effect diagnoses (8 pairs, 2
-    # seeds) the first round never took a wrong effect of its own accord, so the first pick
-    # is made wrong here: a deadzone, which absorbs part of both (a voltage-dependent torque
-    # against the motion). The later rounds add the true effects; the backward step must then
+def test_a_forced_wrong_first_pick_is_dropped_by_the_backward_step(monkeypatch):
+    # Coulomb friction on the arm and an input delay. The backward step on its own: the
+    # first pick is made wrong here, a deadzone, which absorbs part of both (a
+    # voltage-dependent torque against the motion). (The one natural wrong first pick seen in
+    # 16 two-effect diagnoses is the next test's.) The later rounds add the true effects; the backward step must then
     # drop the deadzone, which no longer earns its place, leaving exactly the withheld pair.
     from sysid_jax._judge import selection as sel
 
@@ -96,3 +96,19 @@ def test_a_wrong_first_pick_is_repaired_to_the_exact_set(monkeypatch):
     d = diagnose(data, screen_top=7)  # every candidate refitted in the first round
     assert sorted(d.verdict) == ["coulomb_arm", "input_delay"], d.conclusion
     assert "deadzone was dropped again" in d.conclusion
+
+
+@pytest.mark.slow
+def test_a_spring_taken_first_for_an_offset_gives_way_to_it():
+    # A deadzone and an input offset (1.5x their reference magnitudes). With the deadzone still
+    # missing, a spring's stiffness helps too, so the first round takes arm_spring, which
+    # contains the offset, over input_offset itself (measured: both remove ~100 % of the gap,
+    # the spring significantly more). Once the deadzone is in, the simpler offset must take the
+    # spring's place: the exact set.
+    R = sj.REFERENCE_MAGNITUDE
+    data = sj.withheld_data({"deadzone": R["deadzone"], "input_offset": R["input_offset"]},
+                            seed=0, scale=1.5)
+    d = diagnose(data)
+    assert d.rounds[0][0]["name"] == "arm_spring" and d.rounds[0][0]["evidence"]["passes"]
+    assert sorted(d.verdict) == ["deadzone", "input_offset"], d.conclusion
+    assert "input_offset took the place of arm_spring" in d.conclusion

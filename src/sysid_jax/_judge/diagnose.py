@@ -414,8 +414,8 @@ def _test_json(test: CandidateTest, rnd: Round, criteria: Criteria) -> dict:
     if test.name in rnd.group:
         row["group"] = rnd.group
     if rnd.removals and rnd.selected is test:
-        row["backward"] = [{"name": m.name, "dropped": m.dropped, "z": m.verdict.z,
-                            "mse_reduction": m.verdict.mse_reduction}
+        row["backward"] = [{"name": m.name, "dropped": m.dropped, "instead": m.instead,
+                            "z": m.verdict.z, "mse_reduction": m.verdict.mse_reduction}
                            for m in rnd.removals]
     return row
 
@@ -483,7 +483,11 @@ def _repairs_note(selection: Selection, criteria: Criteria) -> str:
                 seen.add(c.name)
                 notes.append(f" {c.name} would improve the held-out error, but {c.bound}.")
         for m in rnd.removals:
-            if m.dropped:
+            if m.dropped and m.instead:
+                notes.append(f" {m.instead} took the place of {m.name}, which contains it, "
+                             f"once {rnd.selected.name} was in the model (the larger effect "
+                             "no longer makes the held-out error smaller beyond chance).")
+            elif m.dropped:
                 notes.append(f" {m.name} was dropped again once {rnd.selected.name} was in "
                              "the model (its removal no longer makes the held-out error worse "
                              "beyond chance).")

@@ -101,6 +101,7 @@ class Removal:
     fit: ShootingFit
     err: np.ndarray
     dropped: bool
+    instead: str | None = None  # a simplification: the simpler effect tried in its place
 
 
 @dataclass(frozen=True)
@@ -134,10 +135,16 @@ class Selection:
 
     @property
     def verdict(self) -> list[str]:
-        """The effects in the final model, in the order they were added."""
-        dropped = {m.name for r in self.rounds for m in r.removals if m.dropped}
-        return [r.selected.name for r in self.rounds
-                if r.selected is not None and r.selected.name not in dropped]
+        """The effects in the final model, in the order they were added (a simplified one
+        under the simpler effect's name)."""
+        out = []
+        for r in self.rounds:
+            if r.selected is not None:
+                out.append(r.selected.name)
+            for m in r.removals:
+                if m.dropped and m.name in out:
+                    out[out.index(m.name)] = m.instead
+        return [n for n in out if n is not None]
 
     @property
     def groups(self) -> list[list[str]]:
@@ -250,6 +257,40 @@ def backward(base: Base, selected: list[Effect], refit: Refit, bench: Bench,
     return base, removals
 
 
+#: Effects that contain a simpler one: an arm spring -k q1 + k q1_0 at k = 0 is an input
+#: offset (on the arm, a constant torque is a constant voltage).
+NESTED = {"arm_spring": "input_offset"}
+
+
+def simplify(base: Base, inside: list[Effect], cands: Sequence[Effect], refit: Refit,
+             bench: Bench, criteria: Criteria, say: Callable[[str], None]
+             ) -> tuple[Base, list[Effect], list[Removal]]:
+    """Each effect of the model that contains a simpler candidate (`NESTED`) is refitted as
+    that one instead; when the model with the larger effect is not better beyond chance, the
+    simpler one takes its place. (A spring picked first for the constant torque of an input
+    offset, say, while another missing effect made a stiffness look useful.)"""
+    swaps = []
+    by_name = {c.name: c for c in cands}
+    for effect in list(inside):
+        simpler = by_name.get(NESTED.get(effect.name, ""))
+        if simpler is None or simpler in inside:
+            continue
+        names = active_names(effect)
+        active = [n for n in base.active if n not in names] + active_names(simpler)
+        say(f"  simpler: {simpler.name} instead of {effect.name}?")
+        fit, _ = refit.retried(active, _without(base.fit.model, effect))
+        err = bench.errors(fit.model)
+        other = Base(fit, err, active)
+        verdict = compare(base.fit.model, other, bench, criteria)
+        swapped = bool(fit.converged and not verdict.beyond_chance(criteria)
+                       and param_z(effect_params(fit, simpler)) >= criteria.min_param_z)
+        swaps.append(Removal(effect.name, verdict, fit, err, swapped, simpler.name))
+        if swapped:
+            base = other
+            inside = [simpler if e is effect else e for e in inside]
+    return base, inside, swaps
+
+
 def forward_select(nominal: Base, cands: Sequence[Effect], refit: Refit, bench: Bench,
                    criteria: Criteria, max_effects: int, top: int,
                    say: Callable[[str], None]) -> Selection:
@@ -269,9 +310,11 @@ def forward_select(nominal: Base, cands: Sequence[Effect], refit: Refit, bench: 
         base = Base(best.fit, best.verdict.err, base.active + active_names(best.effect))
         inside.append(best.effect)
         base, removals = backward(base, inside, refit, bench, criteria, say)
-        rounds.append(Round(rnd.tests, rnd.selected, rnd.group, rnd.versus_best, removals))
         gone = {m.name for m in removals if m.dropped}
         inside = [e for e in inside if e.name not in gone]
+        base, inside, swaps = simplify(base, inside, cands, refit, bench, criteria, say)
+        rounds.append(Round(rnd.tests, rnd.selected, rnd.group, rnd.versus_best,
+                            removals + swaps))
         # Every effect not in the model is screened again on top of it (a dropped one may come
         # back): screening costs one linearisation, and an effect that did nothing on its
         # own can matter on top of another (a deadzone under Coulomb friction).
@@ -282,4 +325,4 @@ def forward_select(nominal: Base, cands: Sequence[Effect], refit: Refit, bench: 
 
 
 __all__ = ["CandidateTest", "Round", "Selection", "Removal", "test_candidates", "select",
-           "backward", "forward_select"]
+           "backward", "simplify", "forward_select", "NESTED"]
