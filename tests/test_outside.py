@@ -195,7 +195,7 @@ def test_runs_are_scored_against_the_truth(monkeypatch):
 
 # ------------------------------------------------------------------ the twins' strength
 
-@pytest.mark.statistical
+@pytest.mark.slow
 @pytest.mark.parametrize("name, kind", [("cogging", "multisine"), ("pendulum_drag", "multisine")])
 def test_reference_magnitude_leaves_a_gap_twice_the_floor(name, kind):
     # Premise of the discovery benchmark: at the reference magnitude the *fitted* nominal
