@@ -72,6 +72,11 @@ def diagnose(path):
         mag = REFERENCE_MAGNITUDE[effect]
         print(f"| {effect} | {mag[0]:g} | " + " | ".join(cells) + " | "
               + (f"{first * mag[0]:g}" if first is not None else "not reached") + " |")
+    with_key = [r for r in runs if "discovered" in r]
+    if with_key:
+        print(f"\nThe dictionary search (issue 14) discovered nothing in "
+              f"{sum(not r['discovered'] for r in with_key)} of {len(with_key)} of these runs "
+              "(every one has a library effect or nothing withheld).")
     secs = sorted(r["seconds"] for r in runs)
     print(f"\nRun time per diagnosis (10 s, 1 kHz): median {secs[len(secs) // 2]:.0f} s, "
           f"max {secs[-1]:.0f} s" + (f"; measured {summary['date']} on {summary['machine']}."
