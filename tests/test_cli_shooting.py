@@ -336,9 +336,11 @@ class _Diagnose:
         self.calls.append(kwargs)
         if isinstance(self.result, BaseException):
             raise self.result
-        return types.SimpleNamespace(effects=[], verdict=None, conclusion="nothing to add",
-                                     where={"strongest_regions": []}, seconds=1.0,
-                                     to_json=lambda: {"verdict": None})
+        return types.SimpleNamespace(
+            effects=[], verdict=[], conclusion="nothing to add",
+            where={"strongest_regions": []}, seconds=1.0,
+            unexplained={"gap_share": 0.0, "searched": False, "discovered": [], "tried": []},
+            to_json=lambda: {"verdict": []})
 
 
 @pytest.mark.parametrize("with_params", [False, True])

@@ -1,6 +1,7 @@
 """Discovery and the selection's repairs, end to end. Each case is a full diagnosis (~30 s once
-compiled, and the first compiles the dictionary search's solver for ~40 s), so the default
-suite runs the discovery of a cogging torque and leaves the repairs to `pytest -m slow`."""
+compiled, and the first compiles the dictionary search's solver for ~40 s), so they run with
+`pytest -m slow`; the default suite reaches the search through the real-log example, and the
+benchmark (`bench_diagnose.py --outside`) runs six outside effects over six seeds."""
 
 from functools import cache
 
@@ -34,7 +35,7 @@ def cogging_case(amplitude: float = 0.05, per_turn: int = 8, seed: int = 0):
     return diagnose(data)
 
 
-@pytest.mark.statistical
+@pytest.mark.slow  # ~60 s; the benchmark runs 6 seeds, the real-log example the search
 def test_cogging_is_discovered_on_the_arm_as_periodic_in_q1():
     d = cogging_case()
     un = d.to_json()["unexplained"]
@@ -75,8 +76,9 @@ def test_a_forced_wrong_first_pick_is_dropped_by_the_backward_step(monkeypatch):
     # Coulomb friction on the arm and an input delay. The backward step on its own: the
     # first pick is made wrong here, a deadzone, which absorbs part of both (a
     # voltage-dependent torque against the motion). (The one natural wrong first pick seen in
-    # 16 two-effect diagnoses is the next test's.) The later rounds add the true effects; the backward step must then
-    # drop the deadzone, which no longer earns its place, leaving exactly the withheld pair.
+    # 16 two-effect diagnoses is the next test's.) The later rounds add the true effects; the
+    # backward step must then drop the deadzone, which no longer earns its place, leaving
+    # exactly the withheld pair.
     from sysid_jax._judge import selection as sel
 
     real_select, calls = sel.select, []

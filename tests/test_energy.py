@@ -75,7 +75,7 @@ def test_quantised_accuracy(seed):
     assert err[5] <= 4 * std[5], (err[5], std[5])
 
 
-@pytest.mark.statistical
+@pytest.mark.slow  # ~14 s
 def test_convergence_order_of_quadrature():
     # The interval rule is fourth order per interval (third overall): halving dt on a smooth
     # problem must shrink the row error by ~8x at least. The trapezoid shrinks ~4x (second).
@@ -206,7 +206,7 @@ def test_gram_solver_matches_qr(joint):
                                rtol=1e-6, atol=1e-12 * np.abs(np.asarray(qr.covariance)).max())
 
 
-@pytest.mark.statistical
+@pytest.mark.slow  # ~21 s
 def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
     # Above `fast_condition` the fast path says so; fit_energy then re-solves those experiments
     # with the QR, so the reported condition number is the QR's, not the Gram's.
@@ -267,7 +267,7 @@ print("SHARDED-OK")
 """
 
 
-@pytest.mark.statistical
+@pytest.mark.slow  # ~22 s
 def test_sharded_batch_agrees():
     # Acceptance 4, sharded: two host devices forced through XLA_FLAGS in a fresh process
     # (the device count is fixed at JAX start-up). Three experiments on two devices also

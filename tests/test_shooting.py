@@ -46,7 +46,7 @@ def test_exact_angles_recovered_to_integrator_accuracy():
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 1e-6
 
 
-@pytest.mark.statistical
+@pytest.mark.slow  # ~22 s
 def test_fixed_parameters_stay_at_start(short_rig):
     params, data = short_rig
     true = np.asarray(params.to_vector())
