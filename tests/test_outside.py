@@ -179,13 +179,18 @@ def test_a_report_without_unexplained_is_an_error_of_its_run(monkeypatch):
         bench_diagnose.unexplained({"unexplained": {"gap_share": 0.5}})
 
 
-def test_runs_are_scored_against_the_truth(monkeypatch):
+def _fake_pendulum_drag_found(monkeypatch):
+    """Every run's diagnosis finds a pendulum drag (no data simulated, nothing fitted)."""
     found = {"gap_share": 0.2, "discovered": [{**ENTRY, "features": ["q2d"],
                                                "joint": "pendulum"}]}
     monkeypatch.setattr(outside, "outside_data", lambda *a, **k: None)
     monkeypatch.setattr(bench_diagnose, "withheld", lambda *a, **k: None)
     monkeypatch.setattr(bench_diagnose, "diagnose",
                         lambda data: _FakeDiagnosis({"unexplained": found}))
+
+
+def test_runs_are_scored_against_the_truth(monkeypatch):
+    _fake_pendulum_drag_found(monkeypatch)
     assert bench_diagnose.run_outside("pendulum_drag", 0, "swing")["correct"]
     assert not bench_diagnose.run_outside("arm_drag", 0, "swing")["correct"]
     null = bench_diagnose.run_outside(None, 0, "swing", library="coulomb_arm")
@@ -206,12 +211,7 @@ def test_reference_magnitude_leaves_a_gap_twice_the_floor(name, kind):
 
 
 def test_table_counts_per_effect_input_and_null(monkeypatch, tmp_path, capsys):
-    found = {"gap_share": 0.2, "discovered": [{**ENTRY, "features": ["q2d"],
-                                               "joint": "pendulum"}]}
-    monkeypatch.setattr(outside, "outside_data", lambda *a, **k: None)
-    monkeypatch.setattr(bench_diagnose, "withheld", lambda *a, **k: None)
-    monkeypatch.setattr(bench_diagnose, "diagnose",
-                        lambda data: _FakeDiagnosis({"unexplained": found}))
+    _fake_pendulum_drag_found(monkeypatch)
     runs = [bench_diagnose.run_outside("pendulum_drag", s, k)
             for s, k in [(0, "swing"), (1, "multisine"), (2, "swing")]]
     runs += [bench_diagnose.run_outside("arm_drag", 0, "swing"),
