@@ -41,14 +41,12 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from sysid_jax.cli import cache_dir  # noqa: E402
+from sysid_jax.cli import use_compilation_cache  # noqa: E402
 
 # As the command line does: JAX's persistent compilation cache, so that only a machine's first
 # run compiles (its first diagnosis then takes a minute or two longer; the summary says
 # whether the cache was on).
-if cache_dir() is not None:
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir()))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+CACHE = use_compilation_cache()
 
 sys.path.insert(0, str(Path(__file__).parent))
 import outside  # noqa: E402
@@ -148,7 +146,7 @@ def main_outside(args, emit):
         emit(r)
     summary = {"summary": True, "mode": "outside", "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-               "compilation_cache": cache_dir() is not None,
+               "compilation_cache": CACHE,
                "seeds_per_effect": len(seeds), "null_seeds": len(null_seeds),
                "errors": sum("error" in r for r in results)}
     per = {}
@@ -222,7 +220,7 @@ def main(argv=None):
                 emit(r)
     summary = {"summary": True, "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-               "compilation_cache": cache_dir() is not None,
+               "compilation_cache": CACHE,
                "seeds_per_case": len(seeds)}
     fp = [r for r in results if r["effect"] is None]
     summary["false_positive_rate"] = float(np.mean([not r["correct"] for r in fp]))

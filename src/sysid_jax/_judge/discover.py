@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -155,8 +156,6 @@ def series(final: Model, found: Model, family: Family, at: int,
 
 @eqx.filter_jit
 def _required(model: Model, q, qd, qdd, v):
-    import jax
-
     def one(q, qd, qdd, v):
         u, t1, t2, extra = model.effect_terms(q, qd, v)
         M, f = mass_and_forces(model.params, q, qd, u, t1, t2, extra)

@@ -70,10 +70,20 @@ def _enable_x64() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    use_compilation_cache()
+
+
+def use_compilation_cache() -> bool:
+    """Point JAX's persistent compilation cache at `cache_dir` (programs that took at least
+    1 s to compile); False when it is off."""
+    import jax
+
     where = cache_dir()
-    if where is not None:
-        jax.config.update("jax_compilation_cache_dir", str(where))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if where is None:
+        return False
+    jax.config.update("jax_compilation_cache_dir", str(where))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return True
 
 
 def cache_dir():
