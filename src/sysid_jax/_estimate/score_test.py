@@ -23,14 +23,60 @@ by trajectory, where the held-out test decides.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Float
 
 from .._model.model import Model
+from .._model.residual import ResidualTorque
 from .._model.trajectory import Trajectory
-from .shooting import _XSCALE, ShootingFit, _experiments, _final, _plan, _prepare, _segments
-from .unknowns import make_unknowns
+from . import lm
+from .shooting import (_XSCALE, ShootingFit, _experiments, _final, _plan, _prepare, _segments,
+                       _Segments)
+from .unknowns import Unknowns, make_unknowns
+
+
+@dataclass(frozen=True)
+class _At:
+    """The fit's segments and unknowns, ready to linearise at its optimum."""
+
+    seg: _Segments
+    unk: Unknowns
+    x: jnp.ndarray
+    n_ang: int
+
+
+def _at(fit: ShootingFit, data, model: Model, segment, max_delay, continuity_weight,
+        velocity) -> _At:
+    trajs = _experiments(data)
+    plan = _plan(trajs, model, fixed=(), estimate_delay=True, active=None, segment=segment,
+                 max_delay=max_delay, substeps=None, continuity_weight=continuity_weight,
+                 velocity=velocity, velocity_options=None, rtol=1e-8, atol=1e-6,
+                 max_steps=1, progress=None)
+    cut = _prepare(plan.trajs, plan.seg_len, plan.margin, plan.velocity, None)
+    states = np.asarray(fit.segment_states)
+    if states.shape != cut.X0.shape:
+        raise ValueError(f"`fit` has {states.shape[0]} segments, these data and settings give "
+                         f"{cut.X0.shape[0]}: pass the data and `segment` the fit was run with.")
+    seg = _segments(cut, margin=plan.margin, zoh=plan.zoh, delayed=plan.delayed,
+                    substeps=plan.substeps, continuity_weight=plan.continuity_weight)
+    unk = make_unknowns(model, plan.free, plan.dt)
+    return _At(seg, unk, jnp.asarray((states - cut.X0) / _XSCALE[None, :]), cut.n_ang)
+
+
+def _statistic(F: np.ndarray, g: np.ndarray, k: int, sigma2: float) -> float:
+    """g_c^T [F^-1]_cc g_c / sigma2 for the last `k` rows of F (the rest estimated)."""
+    if k == 0:
+        return 0.0
+    # Scaled to unit diagonal: the six parameters' and an effect's units differ widely.
+    d = np.sqrt(np.maximum(np.diag(F), 1e-300))
+    inv = np.linalg.pinv(F / np.outer(d, d), rcond=1e-10) / np.outer(d, d)
+    gc = g[-k:]
+    return float(gc @ inv[-k:, -k:] @ gc / max(sigma2, 1e-300))
 
 
 def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
@@ -51,38 +97,83 @@ def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
     **Returns:** `{label: statistic}` (about chi-square with len(names) degrees of freedom
     under no effect, were the residuals independent).
     """
-    trajs = _experiments(data)
-    model = fit.model if model is None else model
-    plan = _plan(trajs, model, fixed=(), estimate_delay=True, active=None, segment=segment,
-                 max_delay=max_delay, substeps=None, continuity_weight=continuity_weight,
-                 velocity=velocity, velocity_options=None, rtol=1e-8, atol=1e-6,
-                 max_steps=1, progress=None)
-    cut = _prepare(plan.trajs, plan.seg_len, plan.margin, plan.velocity, None)
-    states = np.asarray(fit.segment_states)
-    if states.shape != cut.X0.shape:
-        raise ValueError(f"`fit` has {states.shape[0]} segments, these data and settings give "
-                         f"{cut.X0.shape[0]}: pass the data and `segment` the fit was run with.")
-    seg = _segments(cut, margin=plan.margin, zoh=plan.zoh, delayed=plan.delayed,
-                    substeps=plan.substeps, continuity_weight=plan.continuity_weight)
-    unk = make_unknowns(model, plan.free, plan.dt)
-    x = jnp.asarray((states - cut.X0) / _XSCALE[None, :])
-    cost, *_, F, _, g = _final(seg, unk, jnp.zeros(unk.size), x)
+    at = _at(fit, data, fit.model if model is None else model, segment, max_delay,
+             continuity_weight, velocity)
+    cost, *_, F, _, g = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
     F, g = np.asarray(F), np.asarray(g)
-    sigma2 = 2.0 * float(cost) / max(2 * cut.n_ang, 1)
-    names = list(unk.names)
+    sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
+    names = list(at.unk.names)
     base = [names.index(n) for n in fit.estimated]
     out = {}
     for label, free in candidates.items():
-        c = [names.index(n) for n in free]
-        idx = base + [k for k in c if k not in base]
-        sub = F[np.ix_(idx, idx)]
-        # Scaled to unit diagonal: the six parameters' and an effect's units differ widely.
-        d = np.sqrt(np.maximum(np.diag(sub), 1e-300))
-        inv = np.linalg.pinv(sub / np.outer(d, d), rcond=1e-10) / np.outer(d, d)
-        k = len(base)
-        gc = g[idx[k:]]
-        out[label] = float(gc @ inv[k:, k:] @ gc / max(sigma2, 1e-300))
+        idx = base + [k for k in (names.index(n) for n in free) if k not in base]
+        out[label] = _statistic(F[np.ix_(idx, idx)], g[idx], len(idx) - len(base), sigma2)
     return out
 
 
-__all__ = ["score_tests"]
+def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
+                         model: Model, specs: Float[np.ndarray, "batches slots 6"],
+                         groups: Sequence[Sequence[Sequence[str]]], *, segment: float,
+                         max_delay: float, continuity_weight: float = 10.0,
+                         velocity: str = "savgol") -> list[list[float]]:
+    """The score statistics of many feature choices of `model`'s `ResidualTorque`, at
+    `fit`'s optimum, from one linearisation.
+
+    The coefficients of the slots being tried are zero at the optimum, so the fit's own
+    Jacobian is the same for every choice: it is computed once, and each choice (`specs[b]`,
+    a `spec` for the residual) adds only its slots' columns, a forward pass with one tangent
+    per slot. The statistic is then `score_tests`' for each group.
+
+    **Arguments:**
+
+    - `fit`, `data`, `segment`, ...: as `score_tests`; `model`: `fit.model` with a
+      `ResidualTorque` whose kept slots (estimated in `fit`) are filled.
+    - `specs`: one residual `spec` per choice; the kept slots' rows equal `model`'s.
+    - `groups`: per choice, the coefficient names (`c1`, ...) each candidate frees.
+
+    **Returns:** per choice, the statistic of each of its groups.
+    """
+    at = _at(fit, data, model, segment, max_delay, continuity_weight, velocity)
+    names = list(at.unk.names)
+    residual_at = next(i for i, e in enumerate(model.effects) if isinstance(e, ResidualTorque))
+    slots = list(model.effects[residual_at].param_names)
+    # Every slot's column, kept or not, so that one compiled program serves every pass.
+    cost, F, g = _slot_information(at.seg, at.unk, at.x, jnp.asarray(specs, dtype=float),
+                                   tuple(names.index(n) for n in slots), residual_at)
+    F, g = np.asarray(F), np.asarray(g)
+    sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
+    base = [names.index(n) for n in fit.estimated]
+    out = []
+    for b, gs in enumerate(groups):
+        row = []
+        for names_c in gs:
+            tried = [len(names) + slots.index(n) for n in names_c if n not in fit.estimated]
+            idx = base + tried
+            row.append(_statistic(F[b][np.ix_(idx, idx)], g[b][idx], len(tried), sigma2))
+        out.append(row)
+    return out
+
+
+@eqx.filter_jit
+def _slot_information(seg: _Segments, unk: Unknowns, x, specs, cols: tuple[int, ...],
+                      residual_at: int):
+    """(cost, F, g) per spec: the marginal information and gradient of every unknown, then
+    of the residual's slots `cols` again with its spec set to each of `specs` in turn (the
+    unknowns' own columns are those of the first spec; they do not depend on the spec where
+    the slots' coefficients are zero)."""
+    r, c, A, B, Cz, Cx, cn = seg.jacobians(unk, jnp.zeros(unk.size), x)
+
+    def one(spec):
+        u = eqx.tree_at(lambda u: u.start.effects[residual_at].spec, unk, spec)
+        A_c, Cz_c = seg.columns(u, x, cols)
+        blocks = lm.assemble(r, c, jnp.concatenate([A, A_c], axis=-1), B,
+                             jnp.concatenate([Cz, Cz_c], axis=-1), Cx, cn)
+        F, Yz = lm.marginal_information(blocks)
+        return F, blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
+
+    # In batches: each choice's Jacobian rows are as large as the data.
+    F, g = jax.lax.map(one, specs, batch_size=8)
+    return 0.5 * (jnp.sum(r**2) + jnp.sum(c**2)), F, g
+
+
+__all__ = ["score_tests", "score_residual_slots"]

@@ -200,8 +200,9 @@ class _Segments(eqx.Module):
         r, c = self.residuals(self.states(unk, z, x), x)
         return 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
 
-    def linearise(self, unk, z, x):
-        """(cost, blocks, r, c, A, B): the residuals with their per-segment Jacobians."""
+    def jacobians(self, unk, z, x):
+        """(r, c, A, B, Cz, Cx, cn): the residuals and their Jacobians (`lm.assemble`'s
+        arguments)."""
         model_of = unk.to_model
 
         def one(z, x0, data):
@@ -213,12 +214,35 @@ class _Segments(eqx.Module):
                                     in_axes=(None, 0, 0))(z, X0, self.data)
         r, c = self.residuals(states, x)
         xs = jnp.asarray(_XSCALE)
-        A = Jz[..., :2, :] * self.w[..., None, None]
+        A, Cz = self._z_rows(Jz)
         B = Jx[..., :2, :] * xs[None, None, None, :] * self.w[..., None, None]
         rows = (self.cscale[None, :] * self.link[:, None])  # (L, 4)
-        Cz = Jz[:-1, -1] * rows[..., None]
         Cx = Jx[:-1, -1] * xs[None, None, :] * rows[..., None]
         cn = -xs[None, :] * rows
+        return r, c, A, B, Cz, Cx, cn
+
+    def _z_rows(self, Jz):
+        """The angle and continuity rows (A, Cz) of the states' Jacobian (S, n1, 4, P)."""
+        A = Jz[..., :2, :] * self.w[..., None, None]
+        rows = (self.cscale[None, :] * self.link[:, None])  # (L, 4)
+        return A, Jz[:-1, -1] * rows[..., None]
+
+    def columns(self, unk, x, cols):
+        """(A, Cz) for the unknowns `cols` alone, at z = 0: a forward pass with len(cols)
+        tangents instead of one per unknown and state."""
+        X0 = self.X0 + x * _XSCALE[None, :]
+        cols = jnp.asarray(cols)
+
+        def one(cv, x0, data):
+            return self.simulate(unk.to_model(jnp.zeros(unk.size).at[cols].set(cv)), x0, data)
+
+        Jc = jax.vmap(jax.jacfwd(one), in_axes=(None, 0, 0))(jnp.zeros(cols.shape[0]), X0,
+                                                              self.data)
+        return self._z_rows(Jc)
+
+    def linearise(self, unk, z, x):
+        """(cost, blocks, r, c, A, B): the residuals with their per-segment Jacobians."""
+        r, c, A, B, Cz, Cx, cn = self.jacobians(unk, z, x)
         blocks = lm.assemble(r, c, A, B, Cz, Cx, cn)
         cost = 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
         return cost, blocks, r, c, A, B

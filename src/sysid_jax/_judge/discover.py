@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._estimate.score_test import score_tests
+from .._estimate.score_test import score_residual_slots
 from .._estimate.shooting import ShootingFit
 from .._model.dictionary import Family, dictionary
 from .._model.model import Model, mass_and_forces
@@ -87,33 +87,47 @@ def with_residual(model: Model, features, keep: int = 0) -> Model:
                  tuple(place(e) if isinstance(e, ResidualTorque) else e for e in effects))
 
 
+#: Choices of features in a screen of the whole dictionary with every slot free (the
+#: families packed two features a choice).
+_FIRST_PASS_BATCHES = -(-sum(len(f.features) for f in dictionary(1.0)) // SLOTS)
+
+
 def screen(fit: ShootingFit, trajs: Sequence[Trajectory], families: Sequence[Family], *,
            kept: Sequence = (), segment: float, max_delay: float) -> list[tuple[Family, float]]:
     """Every family's score statistic on top of `fit` (whose residual torque holds `kept`),
-    best first, by its excess over its degrees of freedom in their own units."""
+    best first, by its excess over its degrees of freedom in their own units. The families
+    are packed into the free slots, a choice of features per batch, and scored from one
+    linearisation (`score_residual_slots`)."""
     free = SLOTS - len(kept)
-    scored, batch = [], []
-
-    def flush():
-        if not batch:
-            return
+    # First fit, largest families first: as few choices as the slots allow.
+    batches: list[list[Family]] = []
+    for fam in sorted(families, key=lambda f: -len(f.features)):
+        room = [b for b in batches if sum(len(f.features) for f in b) + len(fam.features) <= free]
+        if room:
+            room[0].append(fam)
+        else:
+            batches.append([fam])
+    if not batches:
+        return []
+    specs, groups = [], []
+    for batch in batches:
         feats = list(kept) + [f for fam in batch for f in fam.features]
-        model = with_residual(fit.model, feats, keep=len(kept))
-        names = slot_names(feats)
-        labels, at = {}, len(kept)
+        specs.append(np.asarray(with_features(ResidualTorque(), feats).spec))
+        names, at, labels = slot_names(feats), len(kept), []
         for fam in batch:
-            labels[fam.label] = names[at: at + len(fam.features)]
+            labels.append(names[at: at + len(fam.features)])
             at += len(fam.features)
-        scores = score_tests(fit, trajs, labels, model=model, segment=segment,
-                             max_delay=max_delay)
-        scored.extend((fam, scores[fam.label]) for fam in batch)
-        batch.clear()
-
-    for fam in families:
-        if sum(len(f.features) for f in batch) + len(fam.features) > free:
-            flush()
-        batch.append(fam)
-    flush()
+        groups.append(labels)
+    # Padded (empty choices, scored and dropped) to the batches of a first pass over the
+    # whole dictionary, so that every pass runs one compiled program.
+    pad = max(_FIRST_PASS_BATCHES, len(specs)) - len(specs)
+    specs += [specs[-1]] * pad
+    groups += [[]] * pad
+    model = with_residual(fit.model, list(kept), keep=len(kept))
+    scores = score_residual_slots(fit, trajs, model, np.stack(specs), groups,
+                                  segment=segment, max_delay=max_delay)
+    scored = [(fam, s) for batch, row in zip(batches, scores[:len(batches)], strict=True)
+              for fam, s in zip(batch, row, strict=True)]
     k = lambda fam: len(fam.features)  # noqa: E731
     return sorted(scored, key=lambda fs: -(fs[1] - k(fs[0])) / np.sqrt(2 * k(fs[0])))
 
@@ -252,7 +266,8 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
              min_over_floor: float = 1.25, enough: float = 0.8) -> Unexplained:
     """The dictionary search on top of the verdict's model `final` (module doc).
 
-    - `top`: families refitted per pass (the best by score).
+    - `top`: families refitted in the first pass (the best by score); later passes refit
+      one fewer (at least one), as forward selection does in its later rounds.
     - `max_found`: most families kept (passes of the search).
     - `min_over_floor`: the search runs only when the verdict leaves a held-out k-step MSE
       at least this many times the noise floor.
@@ -269,7 +284,7 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
         return Unexplained(gap_share, over, False, [], [], final, [])
     families = families_for(refit.data)
     base, kept, found, tried = final, [], [], []
-    for _ in range(max_found):
+    for k in range(max_found):
         # Another pass looks for another mechanism: the families of a kind already found (the
         # neighbouring saturation levels, say) would only refine it.
         pool = [f for f in families if len(f.features) <= SLOTS - len(kept)
@@ -278,9 +293,10 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
             break
         ranked = screen(base.fit, refit.data, pool, kept=kept, segment=refit.segment,
                         max_delay=MAX_DELAY)
+        n_top = top if k == 0 else max(top - 1, 1)
         say("discovery: screened " + f"{len(pool)} feature families; best "
-            + ", ".join(f"{f.label} {s:.0f}" for f, s in ranked[:top]))
-        chosen = [(f, s) for f, s in ranked[:top] if s > 2 * len(f.features)]
+            + ", ".join(f"{f.label} {s:.0f}" for f, s in ranked[:n_top]))
+        chosen = [(f, s) for f, s in ranked[:n_top] if s > 2 * len(f.features)]
         results = []
         for i, (fam, s) in enumerate(chosen):
             say(f"  family {i + 1} of {len(chosen)}: {fam.label}")

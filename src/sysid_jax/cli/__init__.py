@@ -82,7 +82,7 @@ def use_compilation_cache() -> bool:
     if where is None:
         return False
     jax.config.update("jax_compilation_cache_dir", str(where))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return True
 
 
