@@ -140,7 +140,11 @@ def test_fault_report_counts(tmp_path):
     assert rep.completed
     assert rep.dropped >= 50 and 10 < rep.corrupted < 60
     assert rep.dropped == 3001 - rep.frames  # every missing sample is accounted for
-    assert "dropped" in rep.summary() and "late commands" in rep.summary()
+    assert "dropped" in rep.summary() and "late ticks" in rep.summary()
+    # Each run of lost frames is marked in the file before the row after it.
+    marks = [ln for ln in path.read_text().splitlines() if ln.startswith("# sysid_jax gap:")]
+    assert len(marks) == rep.gaps >= 2
+    assert sum(int(m.rsplit("lost=", 1)[1]) for m in marks) == rep.dropped
 
 
 @pytest.mark.statistical

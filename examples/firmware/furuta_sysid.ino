@@ -1,4 +1,6 @@
-// Reference firmware for sysid_jax's serial protocol (docs/protocol.md), Arduino Uno/Nano class.
+// Reference firmware for sysid_jax's serial protocol, version 2 (docs/protocol.md), Arduino
+// Uno/Nano class. tests/firmware_port.py ports its parser, schedule and watchdog to Python line
+// by line, and tests them against the document's rules.
 //
 // - Quadrature decoding by interrupt: the arm encoder on pins 2/3 (INT0/INT1, both edges: x4),
 //   the pendulum encoder on pins 4/5 by pin-change interrupt (PCINT20/21, x4).
@@ -6,7 +8,7 @@
 //   powered from SUPPLY_MV; the applied voltage is reported as what the PWM duty produces.
 // - A fixed-rate loop (Timer2-free: micros() scheduling, RATE_HZ) that samples the counters,
 //   applies the scheduled or latest command, and sends one TELEMETRY frame per tick.
-// - Watchdog: no command for 250 ms -> 0 V.
+// - Watchdog: no command for 250 ms while streaming -> 0 V, latched until START or STOP.
 // Counts per revolution are x4 quadrature counts (a 512-line encoder gives 2048).
 
 #include <Arduino.h>
@@ -15,6 +17,7 @@ static const uint16_t RATE_HZ = 1000;
 static const uint16_t COUNTS1 = 2048, COUNTS2 = 2048;
 static const int16_t LIMIT_MV = 10000;   // the device's own limit
 static const int16_t SUPPLY_MV = 12000;  // H-bridge supply
+static const uint16_t PWM_TOP = 255;     // analogWrite's duty steps: SUPPLY_MV / 255 = 47 mV
 static const uint32_t WATCHDOG_US = 250000UL;
 static const uint8_t PIN_PWM = 9, PIN_DIR = 8;
 
@@ -55,9 +58,10 @@ void sendFrame(uint8_t type, const uint8_t *payload, uint8_t n) {
   Serial.write(buf, n + 6);
 }
 
-// ---- command parser (same framing as the host's)
-uint8_t rx[12]; uint8_t rxn = 0;
+// ---- command parser (the same rules as the host's, docs/protocol.md "Parsing")
+uint8_t rx[10]; uint8_t rxn = 0;  // the longest command frame: 6 + 4 bytes
 bool streaming = false;
+bool tripped = false;  // the watchdog latched: 0 V until START or STOP
 int16_t cmd_mv = 0;
 uint32_t last_cmd_us = 0;
 uint16_t seq = 0;
@@ -72,48 +76,70 @@ uint8_t expectedLength(uint8_t type) {
   }
 }
 
+void clearSchedule() {
+  for (int i = 0; i < 256; i++) qseq[i] = (uint16_t)(i + 1);  // no slot matches its tick
+}
+
 void handle(uint8_t type, const uint8_t *p) {
-  last_cmd_us = micros();
+  last_cmd_us = micros();  // every valid command restarts the watchdog
   if (type == T_SET) {
     cmd_mv = (int16_t)(p[0] | (p[1] << 8));
+    clearSchedule();  // no scheduled slot overrides it
   } else if (type == T_SCHEDULE) {
     uint16_t s = p[2] | (p[3] << 8);
     qmv[s & 0xFF] = (int16_t)(p[0] | (p[1] << 8));
     qseq[s & 0xFF] = s;
   } else if (type == T_START) {
+    seq = 0; cmd_mv = 0; tripped = false;
+    clearSchedule();
     streaming = true;
   } else if (type == T_STOP) {
-    streaming = false; cmd_mv = 0;
-    for (int i = 0; i < 256; i++) qseq[i] = (uint16_t)(i + 1);  // no slot matches
+    streaming = false; cmd_mv = 0; tripped = false;
+    clearSchedule();
   } else if (type == T_GET_INFO) {
-    uint8_t info[9] = {1, RATE_HZ & 0xFF, RATE_HZ >> 8, COUNTS1 & 0xFF, COUNTS1 >> 8,
-                       COUNTS2 & 0xFF, COUNTS2 >> 8, LIMIT_MV & 0xFF, LIMIT_MV >> 8};
-    sendFrame(T_INFO, info, 9);
+    uint8_t info[13] = {2, RATE_HZ & 0xFF, RATE_HZ >> 8, COUNTS1 & 0xFF, COUNTS1 >> 8,
+                        COUNTS2 & 0xFF, COUNTS2 >> 8, LIMIT_MV & 0xFF, LIMIT_MV >> 8,
+                        SUPPLY_MV & 0xFF, SUPPLY_MV >> 8, PWM_TOP & 0xFF, PWM_TOP >> 8};
+    sendFrame(T_INFO, info, 13);
+  }
+}
+
+void drop(uint8_t k) {  // forget the first k bytes of rx
+  memmove(rx, rx + k, rxn - k);
+  rxn -= k;
+}
+
+void parse() {  // handle every complete frame at the start of rx; drop what cannot be one
+  for (;;) {
+    if (rxn < 1) return;
+    if (rx[0] != 0xA5) { drop(1); continue; }
+    if (rxn < 2) return;
+    if (rx[1] != 0x5A) { drop(1); continue; }
+    if (rxn < 4) return;
+    uint8_t n = expectedLength(rx[2]);
+    if (n == 0xFF || n != rx[3]) { drop(1); continue; }  // resync one byte later
+    if (rxn < 6 + n) return;
+    uint16_t c = rx[4 + n] | (rx[5 + n] << 8);
+    if (c != crc16(rx + 2, n + 2)) { drop(1); continue; }  // resync one byte later
+    handle(rx[2], rx + 4);
+    drop(6 + n);
   }
 }
 
 void pollSerial() {
   while (Serial.available()) {
-    uint8_t b = Serial.read();
-    if (rxn == 0 && b != 0xA5) continue;
-    if (rxn == 1 && b != 0x5A) { rxn = (b == 0xA5); continue; }
-    rx[rxn++] = b;
-    if (rxn == 4 && expectedLength(rx[2]) != rx[3]) { rxn = 0; continue; }
-    if (rxn >= 4 && rxn == 6 + rx[3]) {
-      uint16_t c = rx[4 + rx[3]] | (rx[5 + rx[3]] << 8);
-      if (c == crc16(rx + 2, rx[3] + 2)) handle(rx[2], rx + 4);
-      rxn = 0;
-    }
+    rx[rxn++] = Serial.read();  // parse() leaves at most 9 bytes: never overflows
+    parse();
   }
 }
 
 int16_t applyVoltage(int16_t mv, uint8_t *flags) {
   if (mv > LIMIT_MV) { mv = LIMIT_MV; *flags |= 1; }
   if (mv < -LIMIT_MV) { mv = -LIMIT_MV; *flags |= 1; }
-  uint8_t duty = (uint8_t)((uint32_t)abs(mv) * 255 / SUPPLY_MV);
+  uint8_t duty = (uint8_t)((uint32_t)abs(mv) * PWM_TOP / SUPPLY_MV);
   digitalWrite(PIN_DIR, mv < 0);
   analogWrite(PIN_PWM, duty);
-  int32_t applied = (int32_t)duty * SUPPLY_MV / 255;  // what the bridge really applies
+  int32_t applied = (int32_t)duty * SUPPLY_MV / PWM_TOP;  // what the bridge really applies
   return (int16_t)(mv < 0 ? -applied : applied);
 }
 
@@ -127,8 +153,9 @@ void setup() {
   attachInterrupt(digitalPinToInterrupt(2), isrArm, CHANGE);
   attachInterrupt(digitalPinToInterrupt(3), isrArm, CHANGE);
   PCICR |= _BV(PCIE2); PCMSK2 |= _BV(PCINT20) | _BV(PCINT21);
-  for (int i = 0; i < 256; i++) qseq[i] = (uint16_t)(i + 1);
-  applyVoltage(0, 0);
+  clearSchedule();
+  uint8_t none = 0;
+  applyVoltage(0, &none);
 }
 
 void loop() {
@@ -143,7 +170,8 @@ void loop() {
   uint8_t flags = 0;
   if (qseq[seq & 0xFF] == seq) cmd_mv = qmv[seq & 0xFF];
   int16_t mv = cmd_mv;
-  if (now - last_cmd_us > WATCHDOG_US) { mv = 0; flags |= 2; }
+  if (streaming && now - last_cmd_us > WATCHDOG_US) tripped = true;  // latches
+  if (tripped) { mv = 0; flags |= 2; }
   if (!streaming) mv = 0;
   int16_t applied = applyVoltage(mv, &flags);
   if (!streaming) return;

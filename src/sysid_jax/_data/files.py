@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .formats import READERS, WRITERS, assemble, file_suffix
+from .formats import READERS, WRITERS, assemble, file_suffix, gaps_of
 from .formats import SUFFIXES as SUFFIXES
 
 if TYPE_CHECKING:  # annotations only: importing jaxtyping's jax names would import jax
@@ -196,8 +196,9 @@ def read_trajectory(
     use_velocities: bool = True,
     check_units: bool = True,
     time_unit: str = "s",
+    gaps: str = "warn",
     _with_metadata: bool = False,
-) -> Trajectory:
+) -> Trajectory | list[Trajectory]:
     """Read one experiment from a `.csv`, `.csv.gz`, `.npz` or `.mat` file.
 
     Our names are `t` [s], `q1`, `q2` (arm and pendulum angle [rad]), `v` [V] and optionally
@@ -239,10 +240,15 @@ def read_trajectory(
       that cannot be seconds (a sample rate outside 10 Hz - 100 kHz).
     - `time_unit`: the unit of the time column, "s" (default), "ms" or "us" (velocity
       columns are then per that unit too).
+    - `gaps`: what to do where the file marks lost samples (`# sysid_jax gap: ...` lines,
+      written by `sysid-jax record`; under `hold=zoh` the row before a gap would claim its
+      voltage for the whole gap): "warn" (default) loads the file whole and warns with each
+      gap's times; "split" returns the pieces between the gaps, a list of `Trajectory`
+      (one piece when there is no gap); "ignore" loads it whole, silently.
 
     **Returns:** a `Trajectory` in the file's own convention (call `to_lab()` to convert),
-    with the recorded time stamps unchanged. Arrays are built with `jnp.asarray`: enable x64
-    to keep them in float64.
+    with the recorded time stamps unchanged (a list of them with `gaps="split"`). Arrays are
+    built with `jnp.asarray`: enable x64 to keep them in float64.
 
     **Raises:** `ValueError` naming the file and the column or argument (see `check_arrays`).
     """
@@ -261,6 +267,8 @@ def read_trajectory(
         raise ValueError(f"`counts_per_rev` must be a positive count, got {counts_per_rev!r}.")
     if time_unit not in TIME_UNITS:
         raise ValueError(f"`time_unit` must be one of {tuple(TIME_UNITS)}, got {time_unit!r}.")
+    if gaps not in GAP_CHOICES:
+        raise ValueError(f"`gaps` must be one of {GAP_CHOICES}, got {gaps!r}.")
     entries, meta = READERS[suffix](path)
     t, q, v, qd = assemble(entries, path, columns, use_velocities)
     t = np.asarray(t, dtype=float) * TIME_UNITS[time_unit]
@@ -273,8 +281,43 @@ def read_trajectory(
     names = {k: columns.get(k, k) for k in NAMES}
     t, q, v, qd = check_arrays(t, q, v, qd, str(path), names=names, check_units=check_units)
     convention = _convention(path, meta, pendulum_zero, arm_sign, pendulum_sign, hold)
-    traj = _build(t, q, v, qd, *convention)
+    marked = gaps_of(meta)
+    if gaps == "split":
+        cuts = _cuts(t, marked, path)
+        traj = [_build(t[a:b], q[a:b], v[a:b], None if qd is None else qd[a:b], *convention)
+                for a, b in zip([0, *cuts], [*cuts, len(t)], strict=True)]
+    else:
+        if marked and gaps == "warn":
+            _warn_gaps(path, marked)
+        traj = _build(t, q, v, qd, *convention)
     return (traj, meta) if _with_metadata else traj
+
+
+#: The choices of `read_trajectory(gaps=...)`.
+GAP_CHOICES = ("warn", "split", "ignore")
+
+
+def _cuts(t: np.ndarray, marked, path: Path) -> list[int]:
+    """The index of the first row after each marked gap."""
+    cuts = []
+    for _, after, _ in marked:
+        i = int(np.searchsorted(t, after - 1e-9))
+        if not (0 < i < len(t)) or abs(t[i] - after) > 1e-6:
+            raise ValueError(f"{path}: a gap line names the row at t = {after}, which the file "
+                             "does not have; was it edited? Read it with `gaps='ignore'`.")
+        cuts.append(i)
+    return sorted(set(cuts))
+
+
+def _warn_gaps(path: Path, marked) -> None:
+    import warnings
+
+    shown = ", ".join(f"{a:.3f}-{b:.3f} s ({n} lost)" for a, b, n in marked[:5])
+    more = f" and {len(marked) - 5} more" if len(marked) > 5 else ""
+    warnings.warn(
+        f"{path}: {len(marked)} gap(s) in the recording, where samples were lost: {shown}{more}. "
+        "The row before each gap does not hold its voltage over the gap; read it with "
+        "`gaps='split'` to fit the pieces as separate experiments.", stacklevel=3)
 
 
 def read_with_metadata(path: str | os.PathLike, **options) -> tuple[Trajectory, dict[str, str]]:

@@ -21,6 +21,9 @@ import numpy as np
 
 SUFFIXES = (".csv", ".csv.gz", ".npz", ".mat")
 METADATA_PREFIX = "# sysid_jax:"
+#: The comment line `sysid-jax record` writes before the first row after lost frames.
+GAP_PREFIX = "# sysid_jax gap:"
+_GAP = re.compile(r"after_t=(?P<a>\S+)\s+next_t=(?P<b>\S+)\s+lost=(?P<n>\d+)")
 _INDEXED = re.compile(r"^(?P<base>.+)\[(?P<col>\d+)\]$")
 
 
@@ -66,6 +69,9 @@ def _read_csv(path: Path) -> tuple[dict[str, _Entry], dict[str, str]]:
             "line naming the columns, e.g. `t,q1,q2,v`."
         )
     body = [ln for ln in lines[k + 1:] if ln.strip() and not ln.lstrip().startswith("#")]
+    gaps = [ln for ln in lines[k + 1:] if ln.startswith(GAP_PREFIX)]
+    if gaps:
+        meta = {**meta, "gaps": ";".join(_gap(ln, path) for ln in gaps)}
     try:
         data = np.loadtxt(body, delimiter=",", ndmin=2) if body else np.empty((0, len(header)))
     except ValueError:
@@ -83,6 +89,24 @@ def _read_csv(path: Path) -> tuple[dict[str, _Entry], dict[str, str]]:
             f"{path}: the data have {data.shape[1]} columns but the header names {len(header)}."
         )
     return {h: _Entry(data[:, i], None, "column") for i, h in enumerate(header)}, meta
+
+
+def _gap(line: str, path: Path) -> str:
+    """A gap line as `after_t,next_t,lost`."""
+    m = _GAP.search(line)
+    if m is None:
+        raise ValueError(f"{path}: the gap line {line!r} is not `{GAP_PREFIX} after_t=T0 "
+                         "next_t=T1 lost=N`.")
+    return f"{float(m['a'])!r},{float(m['b'])!r},{int(m['n'])}"
+
+
+def gaps_of(meta: Mapping[str, str]) -> list[tuple[float, float, int]]:
+    """The gaps a file marks: (time of the row before, time of the row after, frames lost)."""
+    out = []
+    for g in filter(None, meta.get("gaps", "").split(";")):
+        a, b, n = g.split(",")
+        out.append((float(a), float(b), int(n)))
+    return out
 
 
 def _is_number(s: str) -> bool:

@@ -8,7 +8,8 @@ Every frame, in both directions, is
 
 with the CRC over type, length and payload. All integers are little-endian. Device to host:
 `TELEMETRY` (seq u16, t_us u32, enc1 u16, enc2 u16, applied mV i16, flags u8) at the loop rate,
-and `INFO` (version u8, rate Hz u16, counts/rev u16 x2, limit mV u16) on request. Host to
+and `INFO` (version u8, rate Hz u16, counts/rev u16 x2, limit mV u16, supply mV u16, PWM top
+u16) on request. Host to
 device: `SET_VOLTAGE` (mV i16, applied at the next tick), `SCHEDULE` (mV i16, seq u16: applied
 at the tick that will carry that sequence number), `START`, `STOP` and `GET_INFO` (no payload).
 
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from typing import no_type_check
 
 SYNC = b"\xa5\x5a"
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 BAUD = 1_000_000
 
 TELEMETRY = 0x54  # 'T'
@@ -36,7 +37,7 @@ STOP = 0x53  # 'S'
 GET_INFO = 0x3F  # '?'
 
 _TELEMETRY = struct.Struct("<HIHHhB")
-_INFO = struct.Struct("<BHHHH")
+_INFO = struct.Struct("<BHHHHHH")
 LENGTHS = {TELEMETRY: _TELEMETRY.size, INFO: _INFO.size, SET_VOLTAGE: 2, SCHEDULE: 4, START: 0,
            STOP: 0, GET_INFO: 0}
 MAX_FRAME = 6 + max(LENGTHS.values())
@@ -99,16 +100,33 @@ class Telemetry:
 
 
 @dataclass(frozen=True)
+@no_type_check  # the real-time path: no per-call checks
 class Info:
+    """The device's INFO reply: protocol version, loop rate [Hz], counts per revolution of
+    the arm and pendulum encoders, its voltage limit [mV], and its output's resolution
+    (`supply_mv` / `pwm_top` per duty step; `pwm_top` 0: every mV exactly)."""
+
     version: int
     rate_hz: int
     counts1: int
     counts2: int
     limit_mv: int
+    supply_mv: int = 0
+    pwm_top: int = 0
 
     def encode(self) -> bytes:
         return encode(INFO, _INFO.pack(self.version, self.rate_hz, self.counts1, self.counts2,
-                                       self.limit_mv))
+                                       self.limit_mv, self.supply_mv, self.pwm_top))
+
+    def applied(self, mv: int) -> int:
+        """The mV the device applies for a command of `mv`: its limit, then its output's
+        resolution (integer divisions towards zero, as docs/protocol.md states)."""
+        m = max(-self.limit_mv, min(self.limit_mv, int(mv)))
+        if not self.pwm_top or not self.supply_mv:
+            return m
+        duty = abs(m) * self.pwm_top // self.supply_mv
+        a = duty * self.supply_mv // self.pwm_top
+        return -a if m < 0 else a
 
 
 @no_type_check  # the real-time path: no per-call checks
@@ -198,15 +216,20 @@ class Unwrapper:
 
     dropped: int = 0
     out_of_order: int = 0
+    lost: int = 0  # frames lost just before the last one pushed (0: none)
+    tick: int = 0  # the last kept frame's sequence number counted from the first (unwrapped)
     _last: Telemetry | None = None
     _t: int = 0
     _e1: int = 0
     _e2: int = 0
 
     def push(self, f: Telemetry) -> tuple[float, int, int, float] | None:
-        """(t [s] from the first frame, arm counts, pendulum counts, applied V) or None."""
+        """(t [s] from the first frame, arm counts, pendulum counts, applied V) or None; then
+        `tick` is the frame's tick (its seq counted from the first frame's) and `lost` the
+        frames lost just before it."""
         if self._last is None:
             self._last = f
+            self.tick = self.lost = 0
             return 0.0, 0, 0, f.mv / 1000
         ds = (f.seq - self._last.seq) & 0xFFFF
         if ds == 0 or ds >= 0x8000:
@@ -220,6 +243,8 @@ class Unwrapper:
                 "a new recording."
             )
         self.dropped += ds - 1
+        self.lost = ds - 1
+        self.tick += ds
         wrap = lambda a, b: ((a - b + 0x8000) & 0xFFFF) - 0x8000  # noqa: E731
         self._t += dt
         self._e1 += wrap(f.enc1, self._last.enc1)

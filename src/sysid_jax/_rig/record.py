@@ -5,11 +5,21 @@ voltage commands scheduled `lead` ticks ahead (each for the tick with a given se
 so the applied input is the excitation sampled at every tick whatever the host's and the USB
 link's latency; clipped to a host-side limit), and appends every valid sample to a CSV file
 that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`, pendulum hanging = 0, zero-order hold).
-The file is written incrementally (flushed every `flush_every` seconds, `os.fsync` every
-`fsync_every`), so Ctrl-C or a lost link leaves every sample received so far on disk. Whatever
-ends the run -- the requested duration, an error, Ctrl-C -- the last commands sent are
-SET_VOLTAGE 0 and STOP, while the port is still open (and the firmware's watchdog zeroes the
-output if even those cannot arrive).
+
+- The excitation is computed once for the whole recording at the device's rate (a chirp sweeps
+  once over the record), and commands are paced by the host's own timer, against the tick it
+  estimates the device is at: a USB delivery stall neither starves the schedule nor the
+  device's watchdog.
+- A frame's tick is its sequence number counted from the first frame; a tick is *late* when the
+  applied voltage differs from what its scheduled command gives at the device's output
+  resolution (INFO), so PWM rounding is never counted.
+- Lost frames leave a `# sysid_jax gap: ...` line in the file before the next row.
+- The file is written incrementally (flushed every `flush_every` seconds, `os.fsync` every
+  `fsync_every`), so Ctrl-C or a lost link leaves every sample received so far on disk.
+- Whatever ends the run -- the requested duration, an error, Ctrl-C -- the last commands sent
+  are SET_VOLTAGE 0 and STOP, while the port is still open (and the firmware's watchdog zeroes
+  the output if even those cannot arrive), and the report is complete: `RecordError` and
+  `RecordInterrupted` carry it.
 """
 
 from __future__ import annotations
@@ -34,7 +44,22 @@ HEADER = csv_header({"pendulum_zero": "down", "hold": "zoh", "arm_sign": "1",
 
 
 class RecordError(OSError):
-    """The recording stopped early (lost link, no device); the file holds what was received."""
+    """The recording stopped early (lost link, no device, a device restart, a tripped
+    watchdog). `report` is the `RecordReport` up to then (None when it failed before the
+    port opened); the file holds every sample received when `report.file_written`."""
+
+    def __init__(self, message: str, report: RecordReport | None = None):
+        super().__init__(message)
+        self.report = report
+
+
+class RecordInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a recording: the motor was commanded to 0 V, the file closed; `report`
+    is the `RecordReport` up to then."""
+
+    def __init__(self, report: RecordReport):
+        super().__init__("interrupted")
+        self.report = report
 
 
 @dataclass
@@ -45,9 +70,12 @@ class RecordReport:
     `frames`: samples written; `seconds`: device time of the last one; `dropped`: frames the
     device sent but that never arrived intact (sequence gaps, corrupted ones included);
     `corrupted`: frames with a bad CRC, length or type; `out_of_order`: stale or duplicate
-    frames skipped; `skipped_bytes`: bytes discarded between frames; `clipped`: commands the
-    host limit clipped; `device_limited`, `watchdog`: frames flagged by the device; `late`:
-    ticks that applied an older value because their scheduled command came too late.
+    frames skipped; `skipped_bytes`: bytes discarded between frames; `gaps`: runs of lost
+    frames (each marked in the file); `clipped`: commands the host limit clipped;
+    `device_limited`, `watchdog`: frames flagged by the device; `late`: ticks that applied an
+    older value because their scheduled command came too late; `completed`: the requested
+    duration was recorded; `file_written`: the file exists (with its header and every row
+    kept).
     """
 
     path: Path
@@ -61,13 +89,18 @@ class RecordReport:
     device_limited: int = 0
     watchdog: int = 0
     late: int = 0
+    gaps: int = 0
     completed: bool = False
+    file_written: bool = False
 
     def summary(self) -> str:
-        return (f"{self.frames} samples over {self.seconds:.3f} s in {self.path}; skipped: "
-                f"{self.dropped} dropped, {self.corrupted} corrupted, {self.out_of_order} out of "
-                f"order frames, {self.skipped_bytes} stray bytes; {self.clipped} commands clipped "
-                f"to the limit, {self.watchdog} watchdog frames, {self.late} late commands")
+        where = f"in {self.path}" if self.file_written else "(no file written)"
+        return (f"{self.frames} samples over {self.seconds:.3f} s {where}; skipped: "
+                f"{self.dropped} dropped in {self.gaps} gaps, {self.corrupted} corrupted, "
+                f"{self.out_of_order} out of order frames, {self.skipped_bytes} stray bytes; "
+                f"{self.clipped} commands clipped by the host limit, {self.device_limited} "
+                f"frames limited by the device, {self.watchdog} watchdog frames, {self.late} "
+                "late ticks")
 
 
 def list_ports() -> list[tuple[str, str]]:
@@ -83,7 +116,7 @@ def _open(port, baud: int):
     import serial
 
     try:
-        return serial.Serial(os.fspath(port), baud, timeout=0.02, write_timeout=1.0)
+        return serial.Serial(os.fspath(port), baud, timeout=_PACE, write_timeout=1.0)
     except serial.SerialException as e:
         raise RecordError(f"cannot open serial port {port}: {e}; list ports with "
                           "`sysid-jax ports`.") from e
@@ -98,7 +131,8 @@ def _info(ser, parser: P.FrameParser, timeout: float) -> P.Info:
             if isinstance(f, P.Info):
                 return f
     raise RecordError(f"no INFO reply from {getattr(ser, 'port', ser)} within {timeout} s: is "
-                      f"the sysid_jax firmware running, at {P.BAUD} baud?")
+                      f"the sysid_jax firmware (protocol version {P.PROTOCOL_VERSION}) "
+                      f"running, at {P.BAUD} baud?")
 
 
 def record(
@@ -115,7 +149,7 @@ def record(
     fsync_every: float = 1.0,
     progress: Callable[[RecordReport], None] | None = None,
     info_timeout: float = 2.0,
-    stall_timeout: float = 2.0,
+    stall_timeout: float = 5.0,
 ) -> RecordReport:
     """Drive the rig with an excitation for `seconds` (device time) and record it to `out`.
 
@@ -124,21 +158,24 @@ def record(
     - `port`: serial port path (or an open pyserial-like object).
     - `seconds`: duration [s] in the device's own clock.
     - `out`: CSV file to write (overwritten).
-    - `excitation`: a name from `sysid_jax._excitation.KINDS` or a function of time [s] -> V.
+    - `excitation`: a name from `sysid_jax._data.excitation.KINDS` or a function of time [s]
+      -> V, evaluated once over the whole recording at the device's rate.
     - `limit`: host-side voltage limit [V]; every command is clipped to +-limit.
-    - `lead`: how many ticks ahead commands are scheduled (250 = 0.25 s at 1 kHz, within the
-      device's 256-slot ring; the host must
-      never fall further behind than this, else the device holds the last value).
+    - `lead`: how many ticks ahead of the device's estimated tick commands are scheduled
+      (250 = 0.25 s at 1 kHz; at most `MAX_LEAD`, the device's 256-slot ring less one).
     - `flush_every`, `fsync_every`: how often [s, wall clock] rows reach the OS and the disk.
-    - `progress`: called with the running `RecordReport` about ten times a second.
+    - `progress`: called with the running `RecordReport` about ten times a second, and once
+      more with the final one on every exit path.
     - `stall_timeout`: wall seconds without a valid frame after which the link counts as lost.
 
     **Returns:** the `RecordReport` (`completed` True).
 
-    **Raises:** `RecordError` when the link is lost or the device does not answer (the file
-    then holds every sample received before); `KeyboardInterrupt` passes through, after the
-    motor was commanded to zero and the file closed.
+    **Raises:** `RecordError` (with `.report`) when the link is lost, the device does not
+    answer, restarts or trips its watchdog (the file then holds every sample received);
+    `RecordInterrupted` (a `KeyboardInterrupt`, with `.report`) on Ctrl-C, after the motor
+    was commanded to zero and the file closed.
     """
+    _check_timing(seconds, lead, stall_timeout)
     drive = _drive(seconds, limit, lead, excitation, excitation_options)
     path = Path(out)
     report = RecordReport(path)
@@ -149,10 +186,16 @@ def record(
     try:
         link = _handshake(ser, port, parser, info_timeout, limit)
         writer = _Writer.create(path, flush_every, fsync_every)
-        ser.write(P.set_voltage(0.0) + P.encode(P.START))
-        _stream(link, drive, parser, unwrap, writer, report, seconds, stall_timeout, progress)
+        report.file_written = True
+        plan = drive.plan(seconds, link.dt)
+        _stream(link, plan, parser, unwrap, writer, report, seconds, stall_timeout, progress)
         report.completed = True
         return report
+    except RecordError as e:
+        e.report = report
+        raise
+    except KeyboardInterrupt:
+        raise RecordInterrupted(report) from None
     finally:
         # Motor to zero first, on every exit path; never let a failure here hide the cause.
         _zero_motor(ser)
@@ -164,6 +207,28 @@ def record(
             except Exception:  # noqa: BLE001
                 pass
         _count(report, unwrap, parser)
+        if progress is not None:
+            progress(report)  # the final state: the rows the file now holds
+
+
+#: The most ticks a command may be scheduled ahead: the device's ring has 256 slots, and a
+#: slot must not be overwritten before its tick.
+MAX_LEAD = 255
+# The host's command timer [s]: commands are scheduled (and the watchdog fed) this often,
+# whether or not frames arrive.
+_PACE = 0.01
+# With nothing new to schedule, a command is repeated this often [s] to feed the watchdog.
+_KEEPALIVE = 0.05
+
+
+def _check_timing(seconds, lead, stall_timeout) -> None:
+    if not seconds > 0:
+        raise ValueError(f"`seconds` must be positive, got {seconds}.")
+    if not (isinstance(lead, int) and 1 <= lead <= MAX_LEAD):
+        raise ValueError(f"`lead` must be a whole number of ticks in 1..{MAX_LEAD} (the "
+                         f"device's schedule ring), got {lead!r}.")
+    if not stall_timeout > 0:
+        raise ValueError(f"`stall_timeout` must be positive seconds, got {stall_timeout}.")
 
 
 @dataclass(frozen=True)
@@ -174,6 +239,29 @@ class _Drive:
     excitation: Callable[[np.ndarray], np.ndarray]
     limit: float
     lead: int
+
+    def plan(self, seconds: float, dt: float) -> _Plan:
+        """The commands of every tick of the recording, at the device's tick `dt`: the
+        excitation evaluated once over the whole record (a chirp sweeps once), clipped."""
+        n = int(math.floor(seconds / dt + 1e-9)) + 1
+        u = np.asarray(self.excitation(np.arange(n) * dt), dtype=float).reshape(-1)
+        clipped = int(np.sum(np.abs(u) > self.limit))
+        mv = [P._mv(x) for x in np.clip(u, -self.limit, self.limit)]
+        return _Plan(mv, clipped, self.lead)
+
+
+@dataclass(frozen=True)
+@no_type_check  # the real-time path: no per-call checks
+class _Plan:
+    """The commanded mV of each tick (0 V after the last), how many the host limit clipped,
+    and the lead [ticks]."""
+
+    mv: list[int]
+    clipped: int
+    lead: int
+
+    def at(self, tick: int) -> int:
+        return self.mv[tick] if tick < len(self.mv) else 0
 
 
 @dataclass(frozen=True)
@@ -204,18 +292,22 @@ class _Stream:
 
     **Fields:**
 
-    - `first_seq`: sequence number of the first sample (None before it).
     - `planned`: ticks 0 .. planned - 1 have been scheduled.
-    - `scheduled`: tick -> commanded mV, until its frame arrives.
-    - `t_dev`: device time of the latest sample [s].
-    - `last_frame`, `last_progress`: wall-clock times of the last valid frame and progress call.
+    - `tick`, `tick_wall`: the latest tick received and the wall-clock time it arrived (at
+      the start, tick 0 and the time of START): the host's estimate of the device's tick is
+      `tick + (now - tick_wall) / dt`.
+    - `t_dev`: device time of the latest sample [s]; `t_row`: of the latest row written.
+    - `last_frame`, `last_sent`, `last_progress`: wall-clock times of the last valid frame,
+      command and progress call.
     """
 
-    first_seq: int | None = None
     planned: int = 0
-    scheduled: dict[int, int] = field(default_factory=dict)
+    tick: int = 0
+    tick_wall: float = 0.0
     t_dev: float = 0.0
+    t_row: float | None = None
     last_frame: float = 0.0
+    last_sent: float = 0.0
     last_progress: float = 0.0
 
 
@@ -260,19 +352,28 @@ class _Writer:
 
 
 def _drive(seconds, limit, lead, excitation, excitation_options) -> _Drive:
-    """The checked arguments; a bad excitation name fails here, before anything moves."""
-    if not seconds > 0:
-        raise ValueError(f"`seconds` must be positive, got {seconds}.")
+    """The checked arguments; a bad excitation fails here, before anything moves (it is
+    tried over the whole record at 1 kHz)."""
     if not limit > 0:
         raise ValueError(f"`limit` must be a positive voltage, got {limit}.")
     opts = dict(excitation_options or {})
     drive = (lambda t: make(excitation, t, **opts)) if isinstance(excitation, str) else excitation
-    drive(np.zeros(1))
+    t = np.arange(int(math.floor(seconds * 1000)) + 2) / 1000.0
+    u = np.asarray(drive(t), dtype=float).reshape(-1)
+    if u.shape != t.shape or not np.all(np.isfinite(u)):
+        raise ValueError(f"the excitation must give one finite voltage per time, got shape "
+                         f"{u.shape} for {t.shape[0]} times.")
     return _Drive(drive, limit, lead)
 
 
 def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -> _Link:
     info = _info(ser, parser, timeout)
+    if info.version != P.PROTOCOL_VERSION:
+        raise RecordError(f"the device on {getattr(ser, 'port', port)} speaks protocol version "
+                          f"{info.version}, this host version {P.PROTOCOL_VERSION}: flash "
+                          "examples/firmware/furuta_sysid.ino (docs/protocol.md).")
+    if not info.rate_hz > 0 or not info.counts1 > 0 or not info.counts2 > 0:
+        raise RecordError(f"the device's INFO reply is not usable: {info}.")
     if limit * 1000 > info.limit_mv:
         warnings.warn(f"`limit`={limit} V is above the device's own limit "
                       f"{info.limit_mv / 1000} V, which applies as well.",
@@ -282,37 +383,50 @@ def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _stream(link: _Link, drive: _Drive, parser: P.FrameParser, unwrap: P.Unwrapper,
+def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper,
             writer: _Writer, report: RecordReport, seconds: float, stall_timeout: float,
             progress: Callable[[RecordReport], None] | None) -> None:
-    """Read samples and schedule commands until device time `seconds`."""
+    """Start the stream and read samples until device time `seconds`, scheduling commands
+    by the host's timer."""
+    report.clipped = plan.clipped
     now = time.monotonic()
-    st = _Stream(last_frame=now, last_progress=now)
+    st = _Stream(tick_wall=now, last_frame=now, last_sent=now, last_progress=now)
     writer.last_flush = writer.last_sync = now
-    while st.t_dev < seconds:
-        try:
+    # START (seq 0, schedule cleared) with the first commands behind it: tick 0 on.
+    try:
+        link.ser.write(P.set_voltage(0.0) + P.encode(P.START)
+                       + _commands(plan, st, min(plan.lead, MAX_LEAD)))
+        while st.t_dev < seconds:
             data = link.ser.read(max(1, link.ser.in_waiting))
-        except OSError as e:  # pyserial's SerialException is an OSError
-            raise RecordError(f"lost the serial link to {link.name} at "
-                              f"t = {st.t_dev:.3f} s ({e})") from e
-        got = _take(parser.feed(data), link, unwrap, writer, report, st, seconds)
-        now = time.monotonic()
-        if got:
-            st.last_frame = now
-            _schedule(link, drive, st, report)
-        elif now - st.last_frame > stall_timeout:
-            raise RecordError(f"no valid frame from {link.name} for "
-                              f"{stall_timeout} s at t = {st.t_dev:.3f} s: link lost?")
-        _count(report, unwrap, parser)
-        writer.tick(now)
-        if progress is not None and now - st.last_progress >= 0.1:
-            progress(report)
-            st.last_progress = now
+            now = time.monotonic()
+            try:
+                got = _take(parser.feed(data), link, plan, unwrap, writer, report, st, seconds,
+                            now)
+            except P.ProtocolError as e:
+                raise RecordError(f"the device restarted at t = {st.t_dev:.3f} s ({e})") from e
+            if got:
+                st.last_frame = now
+            elif now - st.last_frame > stall_timeout:
+                raise RecordError(f"no valid frame from {link.name} for {stall_timeout:g} s "
+                                  f"at t = {st.t_dev:.3f} s: link lost? (`stall_timeout`, "
+                                  "`--stall-timeout`)")
+            if now - st.last_sent >= _PACE:
+                _schedule(link, plan, st, now)
+            _count(report, unwrap, parser)
+            writer.tick(now)
+            if progress is not None and now - st.last_progress >= 0.1:
+                progress(report)
+                st.last_progress = now
+    except OSError as e:  # pyserial's SerialException is an OSError
+        if isinstance(e, RecordError):
+            raise
+        raise RecordError(f"lost the serial link to {link.name} at t = {st.t_dev:.3f} s "
+                          f"({e})") from e
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _take(frames: list, link: _Link, unwrap: P.Unwrapper, writer: _Writer,
-          report: RecordReport, st: _Stream, seconds: float) -> bool:
+def _take(frames: list, link: _Link, plan: _Plan, unwrap: P.Unwrapper, writer: _Writer,
+          report: RecordReport, st: _Stream, seconds: float, now: float) -> bool:
     """Queue the rows of the valid telemetry in `frames`; whether any was taken."""
     got = False
     for f in frames:
@@ -322,36 +436,50 @@ def _take(frames: list, link: _Link, unwrap: P.Unwrapper, writer: _Writer,
         if s is None:
             continue
         t, c1, c2, v = s
-        if st.first_seq is None:
-            st.first_seq = f.seq
+        st.t_dev, st.tick, st.tick_wall, got = t, unwrap.tick, now, True
         if t > seconds:
-            st.t_dev = t
             break
+        if unwrap.lost and st.t_row is not None:
+            writer.rows.append(f"# sysid_jax gap: after_t={st.t_row:.6f} next_t={t:.6f} "
+                               f"lost={unwrap.lost}\n")
+            report.gaps += 1
         writer.rows.append(f"{t:.6f},{c1 * link.s1!r},{c2 * link.s2!r},{v:.3f}\n")
+        st.t_row = t
         report.frames += 1
         report.seconds = t
         report.device_limited += bool(f.flags & P.FLAG_LIMITED)
-        report.watchdog += bool(f.flags & P.FLAG_WATCHDOG)
-        want = (st.scheduled.pop(int(round(t / link.dt)), None) if st.first_seq is not None
-                else None)
-        report.late += want is not None and not f.flags and want != f.mv
-        st.t_dev, got = t, True
+        if f.flags & P.FLAG_WATCHDOG:
+            report.watchdog += 1
+            raise RecordError(
+                f"the device's watchdog tripped at t = {t:.3f} s: no command reached it for "
+                "its timeout, and it holds 0 V until the next START. Is the host or the USB "
+                "link stalling?")
+        report.late += f.mv != link.info.applied(plan.at(unwrap.tick))
     return got
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _schedule(link: _Link, drive: _Drive, st: _Stream, report: RecordReport) -> None:
-    """Send the commands for the ticks up to `lead` ahead of the latest sample."""
-    tick = int(round(st.t_dev / link.dt))
-    ticks = np.arange(max(st.planned, tick + 1), tick + 1 + drive.lead)
-    if ticks.size:
-        u = np.asarray(drive.excitation(ticks * link.dt), dtype=float).reshape(-1)
-        report.clipped += int(np.sum(np.abs(u) > drive.limit))
-        u = np.clip(u, -drive.limit, drive.limit)
-        link.ser.write(b"".join(P.schedule(x, st.first_seq + int(k))
-                                for x, k in zip(u, ticks, strict=True)))
-        st.planned = int(ticks[-1]) + 1
-        st.scheduled.update(zip(ticks.tolist(), (P._mv(x) for x in u), strict=False))
+def _commands(plan: _Plan, st: _Stream, upto: int) -> bytes:
+    """The SCHEDULE frames of ticks `st.planned` .. `upto` - 1 (seq = tick mod 2^16, START
+    having set seq 0); advances `st.planned`."""
+    out = b"".join(P.schedule(plan.at(k) / 1000, k) for k in range(st.planned, upto))
+    st.planned = max(st.planned, upto)
+    return out
+
+
+@no_type_check  # the real-time path: no per-call checks
+def _schedule(link: _Link, plan: _Plan, st: _Stream, now: float) -> None:
+    """Schedule up to `lead` ticks ahead of the device's estimated tick, never more than
+    `MAX_LEAD` beyond the last tick received; with nothing new, repeat the last command now
+    and then (the watchdog)."""
+    estimate = st.tick + int((now - st.tick_wall) / link.dt)
+    upto = min(estimate + plan.lead, st.tick + MAX_LEAD) + 1
+    data = _commands(plan, st, upto)
+    if not data and now - st.last_sent >= _KEEPALIVE and st.planned:
+        data = P.schedule(plan.at(st.planned - 1) / 1000, st.planned - 1)
+    if data:
+        link.ser.write(data)
+        st.last_sent = now
 
 
 @no_type_check  # the real-time path: no per-call checks

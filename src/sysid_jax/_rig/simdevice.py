@@ -1,9 +1,11 @@
 """A simulated rig that speaks the wire protocol on a pseudo-terminal (no hardware needed).
 
 `SimDevice` opens a pseudo-terminal pair (`os.openpty`), and a background thread plays the
-firmware's part on the master side: it answers `GET_INFO`, streams `TELEMETRY` at the loop rate
-after `START`, applies the `SET_VOLTAGE` and `SCHEDULE` commands it receives (clipped to its
-own limit, zeroed by a watchdog when commands stop), and integrates the pendulum. The host
+firmware's part on the master side (docs/protocol.md, version 2): it answers `GET_INFO`,
+streams `TELEMETRY` at the loop rate after `START` (which resets the sequence number and the
+schedule), applies the `SET_VOLTAGE` (which clears the schedule) and `SCHEDULE` commands it
+receives (clipped to its own limit, zeroed by a latched watchdog when commands stop), and
+integrates the pendulum. Its output applies every mV exactly (INFO's PWM top 0). The host
 opens `device.port` (the slave side) with pyserial, exactly as it would open `/dev/ttyACM0`.
 
 Physics: the equations of `sysid_jax._model.accelerations` (the same Lagrangian, written out
@@ -12,7 +14,8 @@ loop; a test checks both agree to rounding), integrated with fixed-step RK4, two
 tick, the voltage held over each tick (zero-order hold, as the firmware's PWM does), accurate
 far below one encoder count (a test compares it with diffrax). The encoders report
 round(angle / step) relative to the start (pendulum hanging = 0), as 16-bit wrapping counters;
-the clock and sequence counters start close to their wrap so that every recording crosses it.
+the clock starts close to its wrap so that every recording crosses it (the sequence number
+starts at 0, as START says).
 
 Time runs `speed` times faster than the wall clock (the device's own time stamps are the
 simulation time, so a scaled run records exactly what a real-time run would). Faults: a fraction
@@ -136,8 +139,8 @@ class SimDevice:
         queue = [(-1, 0)] * 256  # SCHEDULE slots by seq & 0xFF: (seq, mV)
         y = (0.0, math.pi, 0.0, 0.0)
         step = 2 * math.pi / self.cpr
-        seq0, clock0 = 0xFFFF - 1500, 0xFFFFFFFF - 2_000_000  # both wrap early in a recording
-        streaming, tick, wall0, cmd, last_cmd = False, 0, 0.0, 0.0, 0.0
+        clock0 = 0xFFFFFFFF - 2_000_000  # wraps early in a recording
+        streaming, tick, wall0, cmd, last_cmd, tripped = False, 0, 0.0, 0.0, 0.0, False
         h = 1.0 / self.rate
         fd = self._master
         while not self._stop.is_set():
@@ -152,21 +155,21 @@ class SimDevice:
             for kind, payload in parser.feed(data):
                 if kind == P.SET_VOLTAGE:
                     cmd = int.from_bytes(payload, "little", signed=True) / 1000
-                    last_cmd = time.perf_counter()
+                    queue = [(-1, 0)] * 256  # no scheduled slot overrides it
                 elif kind == P.SCHEDULE:
                     mv_s, seq_s = int.from_bytes(payload[:2], "little", signed=True), \
                         int.from_bytes(payload[2:], "little")
                     queue[seq_s & 0xFF] = (seq_s, mv_s)
-                    last_cmd = time.perf_counter()
                 elif kind == P.START:
-                    streaming, tick, wall0 = True, 0, time.perf_counter()
-                    last_cmd = wall0
+                    streaming, tick, wall0, cmd, tripped = True, 0, time.perf_counter(), 0.0, False
+                    queue = [(-1, 0)] * 256
                 elif kind == P.STOP:
-                    streaming, cmd = False, 0.0
+                    streaming, cmd, tripped = False, 0.0, False
                     queue = [(-1, 0)] * 256
                 elif kind == P.GET_INFO:
                     out += P.Info(P.PROTOCOL_VERSION, self.rate, self.cpr, self.cpr,
-                                  int(self.limit * 1000)).encode()
+                                  int(self.limit * 1000), 0, 0).encode()
+                last_cmd = time.perf_counter()  # every valid command restarts the watchdog
             self.command, self.streaming = cmd, streaming
             if streaming:
                 due = min(int((time.perf_counter() - wall0) * self.speed * self.rate) + 1,
@@ -182,11 +185,13 @@ class SimDevice:
                         self._master = -1
                         return
                     flags = 0
-                    seq = (seq0 + tick) & 0xFFFF
+                    seq = tick & 0xFFFF
                     if queue[seq & 0xFF][0] == seq:
                         cmd = queue[seq & 0xFF][1] / 1000
                     u = cmd
-                    if time.perf_counter() - last_cmd > self.watchdog:
+                    # The watchdog latches: 0 V from its first trip until START or STOP.
+                    tripped = tripped or time.perf_counter() - last_cmd > self.watchdog
+                    if tripped:
                         u, flags = 0.0, P.FLAG_WATCHDOG
                     if abs(u) > self.limit:
                         u, flags = math.copysign(self.limit, u), flags | P.FLAG_LIMITED

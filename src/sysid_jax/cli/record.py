@@ -1,4 +1,8 @@
-"""`sysid-jax record`: drive a rig over a serial port and record what it sends."""
+"""`sysid-jax record`: drive a rig over a serial port and record what it sends.
+
+Exit codes: 0 done; 1 the rig or the link failed (no INFO reply, the port, a stall longer than
+`--stall-timeout`, a device restart, a tripped watchdog), every sample received kept; 2 a usage
+error; 130 interrupted (Ctrl-C), samples kept. Every path ends with the final report."""
 
 from __future__ import annotations
 
@@ -13,13 +17,16 @@ def add(subparsers) -> None:
         "record", help="run an excitation on a rig over a serial port and record it",
         description="Drive the motor with an excitation (host-side voltage limit) and write "
         "every frame received to a CSV file as it arrives; the motor is commanded to 0 V on "
-        "every exit. Protocol: docs/protocol.md.")
+        "every exit. Exit status: 0 done, 1 rig or link failure (the samples received are "
+        "kept), 2 usage error, 130 interrupted. Protocol: docs/protocol.md.")
     p.add_argument("--port", help="serial port (see `sysid-jax ports`)")
     p.add_argument("--seconds", type=float, required=True, help="duration [s, device clock]")
     p.add_argument("--excitation", default="swing",
                    choices=("swing", "multisine", "chirp", "step"), help="input signal")
     p.add_argument("--out", required=True, help="CSV file to write")
     p.add_argument("--limit", type=float, default=5.0, help="host-side voltage limit [V]")
+    p.add_argument("--stall-timeout", type=float, default=5.0, metavar="SECONDS",
+                   help="give up after this many seconds without a valid frame (default 5)")
     p.add_argument("--simulated", action="store_true",
                    help="record from the simulated rig on a pseudo-terminal (no hardware)")
     p.add_argument("--speed", type=float, default=1.0,
@@ -59,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
               f"{rep.dropped} dropped  {rep.corrupted} corrupted", end="", file=sys.stderr,
               flush=True)
 
+    if not args.stall_timeout > 0:
+        raise CliError(f"`--stall-timeout {args.stall_timeout:g}`: give a positive number of "
+                       "seconds.")
     device = None
     if args.simulated:
         from .._rig.simdevice import SimDevice
@@ -67,17 +77,30 @@ def run(args: argparse.Namespace) -> int:
     port = device.port if device is not None else args.port
     try:
         rep = record(port, args.seconds, args.out, excitation=args.excitation,
-                     limit=args.limit, progress=progress)
-        print(f"\n{rep.summary()}")
+                     limit=args.limit, progress=progress, stall_timeout=args.stall_timeout)
+        print(file=sys.stderr)
+        print(rep.summary())
         return 0
     except RecordError as e:
-        print(f"\n{PROG}: error: {one_line(e)}; the samples received so far are in "
-              f"{args.out}", file=sys.stderr)
+        print(f"\n{PROG}: error: {one_line(e)}", file=sys.stderr)
+        _final(e.report)
         return 1
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: motor commanded to 0 V; the samples received so far are in "
-              f"{args.out}", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print("\ninterrupted: motor commanded to 0 V", file=sys.stderr)
+        _final(getattr(e, "report", None))
         return 130
     finally:
         if device is not None:
             device.close()
+
+
+def _final(rep) -> None:
+    """The report of a recording that ended early, and where its samples are."""
+    if rep is None:
+        print("no file was written", file=sys.stderr)
+        return
+    print(rep.summary(), file=sys.stderr)
+    if rep.file_written:
+        print(f"the {rep.frames} samples received so far are in {rep.path}", file=sys.stderr)
+    else:
+        print("no file was written", file=sys.stderr)
