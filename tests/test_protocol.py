@@ -32,7 +32,7 @@ def test_roundtrip_and_byte_by_byte():
     frames = [P.Telemetry(i, 1000 * i, i, 2 * i, -i, 0) for i in range(50)]
     data = b"".join(f.encode() for f in frames)
     assert _parse_in_chunks(data, list(range(len(data))))[0] == frames
-    info = P.Info(1, 1000, 2048, 2048, 10000)
+    info = P.Info(2, 1000, 2048, 2048, 10000, 12000, 255)
     assert P.FrameParser().feed(info.encode()) == [info]
     mv = (-1234).to_bytes(2, "little", signed=True)
     assert P.FrameParser().feed(P.set_voltage(-1.234)) == [(P.SET_VOLTAGE, mv)]
@@ -92,6 +92,16 @@ def test_unwrapper_refuses_a_restarted_device():
     u.push(P.Telemetry(10, 5_000_000, 0, 0, 0))
     with pytest.raises(P.ProtocolError, match="device restarted"):
         u.push(P.Telemetry(11, 5_000_000, 0, 0, 0))
+
+
+def test_unwrapper_refuses_a_sequence_number_that_starts_again():
+    # A reboot resets seq to 0; its clock may look like a jump forwards (from above 2^31 us to
+    # a small value), so the sequence number is what shows it. A few frames back is stale.
+    u = P.Unwrapper()
+    u.push(P.Telemetry(5000, 0x90000000, 0, 0, 0))
+    assert u.push(P.Telemetry(5000 - P.STALE, 0x90000000 + 1000, 0, 0, 0)) is None
+    with pytest.raises(P.ProtocolError, match="fell back from 5000 to 0"):
+        u.push(P.Telemetry(0, 1000, 0, 0, 0))
 
 
 def test_encode_checks_payload_length():

@@ -42,6 +42,10 @@ LENGTHS = {TELEMETRY: _TELEMETRY.size, INFO: _INFO.size, SET_VOLTAGE: 2, SCHEDUL
            STOP: 0, GET_INFO: 0}
 MAX_FRAME = 6 + max(LENGTHS.values())
 
+#: A frame whose sequence number is at most this far behind the last kept one is stale (a
+#: duplicate, or overtaken in a buffer) and skipped; further back, the device restarted.
+STALE = 256
+
 FLAG_LIMITED = 1  # the device clipped the command to its own limit
 FLAG_WATCHDOG = 2  # no command for the watchdog period: the output was forced to zero
 
@@ -208,8 +212,9 @@ class Unwrapper:
     """Turns wrapping telemetry counters into continuous time [s], counts and volts.
 
     Sequence gaps are counted as `dropped` (the samples are lost, never interpolated); a frame
-    whose sequence number is not ahead of the last one (a duplicate or stale frame) is skipped
-    and counted as `out_of_order`. The encoder delta between two kept frames must be below half
+    whose sequence number is not ahead of the last one but at most `STALE` behind (a duplicate
+    or stale frame) is skipped and counted as `out_of_order`; one further behind, or a clock
+    that stands still or goes back, means the device restarted (`ProtocolError`). The encoder delta between two kept frames must be below half
     the counter range (32768 counts: 16 revolutions at 2048 counts/rev) and the clock delta below
     half of 2^32 us, which a gap of under 35 min guarantees for any real rig.
     """
@@ -233,6 +238,11 @@ class Unwrapper:
             return 0.0, 0, 0, f.mv / 1000
         ds = (f.seq - self._last.seq) & 0xFFFF
         if ds == 0 or ds >= 0x8000:
+            if (self._last.seq - f.seq) & 0xFFFF > STALE:
+                # Not a duplicate or a frame overtaken in a buffer: the count started again.
+                raise ProtocolError(
+                    f"the sequence number fell back from {self._last.seq} to {f.seq}: the "
+                    "device restarted; start a new recording.")
             self.out_of_order += 1
             return None
         dt = (f.t_us - self._last.t_us) & 0xFFFFFFFF

@@ -24,6 +24,7 @@ that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`, pendulum hanging = 0, zero-
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -208,7 +209,10 @@ def record(
                 pass
         _count(report, unwrap, parser)
         if progress is not None:
-            progress(report)  # the final state: the rows the file now holds
+            # The final state: the rows the file now holds. A callback that raises here (a
+            # second Ctrl-C) must not replace what ended the recording.
+            with contextlib.suppress(Exception, KeyboardInterrupt):
+                progress(report)
 
 
 #: The most ticks a command may be scheduled ahead: the device's ring has 256 slots, and a
@@ -408,8 +412,8 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
                 st.last_frame = now
             elif now - st.last_frame > stall_timeout:
                 raise RecordError(f"no valid frame from {link.name} for {stall_timeout:g} s "
-                                  f"at t = {st.t_dev:.3f} s: link lost? (`stall_timeout`, "
-                                  "`--stall-timeout`)")
+                                  f"at t = {st.t_dev:.3f} s: link lost? (wait longer with "
+                                  "`stall_timeout`)")
             if now - st.last_sent >= _PACE:
                 _schedule(link, plan, st, now)
             _count(report, unwrap, parser)

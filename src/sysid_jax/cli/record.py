@@ -82,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
         print(rep.summary())
         return 0
     except RecordError as e:
-        print(f"\n{PROG}: error: {one_line(e)}", file=sys.stderr)
+        message = one_line(e).replace("`stall_timeout`", "`--stall-timeout`")
+        print(f"\n{PROG}: error: {message}", file=sys.stderr)
         _final(e.report)
         return 1
     except KeyboardInterrupt as e:
