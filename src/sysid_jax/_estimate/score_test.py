@@ -35,8 +35,16 @@ from .._model.model import Model
 from .._model.residual import ResidualTorque
 from .._model.trajectory import Trajectory
 from . import lm
-from .shooting import (_XSCALE, ShootingFit, _experiments, _final, _plan, _prepare, _segments,
-                       _Segments)
+from .shooting import (
+    _XSCALE,
+    ShootingFit,
+    _experiments,
+    _final,
+    _plan,
+    _prepare,
+    _Segments,
+    _segments,
+)
 from .unknowns import Unknowns, make_unknowns
 
 

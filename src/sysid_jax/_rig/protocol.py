@@ -214,9 +214,10 @@ class Unwrapper:
     Sequence gaps are counted as `dropped` (the samples are lost, never interpolated); a frame
     whose sequence number is not ahead of the last one but at most `STALE` behind (a duplicate
     or stale frame) is skipped and counted as `out_of_order`; one further behind, or a clock
-    that stands still or goes back, means the device restarted (`ProtocolError`). The encoder delta between two kept frames must be below half
-    the counter range (32768 counts: 16 revolutions at 2048 counts/rev) and the clock delta below
-    half of 2^32 us, which a gap of under 35 min guarantees for any real rig.
+    that stands still or goes back, means the device restarted (`ProtocolError`). The encoder
+    delta between two kept frames must be below half the counter range (32768 counts: 16
+    revolutions at 2048 counts/rev) and the clock delta below half of 2^32 us, which a gap of
+    under 35 min guarantees for any real rig.
     """
 
     dropped: int = 0
