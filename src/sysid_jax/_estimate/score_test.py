@@ -107,7 +107,7 @@ def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
     """
     at = _at(fit, data, fit.model if model is None else model, segment, max_delay,
              continuity_weight, velocity)
-    cost, *_, F, _, g = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    cost, *_, F, _, g, _ = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
     F, g = np.asarray(F), np.asarray(g)
     sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
     names = list(at.unk.names)
@@ -146,8 +146,11 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
     residual_at = next(i for i, e in enumerate(model.effects) if isinstance(e, ResidualTorque))
     slots = list(model.effects[residual_at].param_names)
     # Every slot's column, kept or not, so that one compiled program serves every pass.
-    cost, F, g = _slot_information(at.seg, at.unk, at.x, jnp.asarray(specs, dtype=float),
-                                   tuple(names.index(n) for n in slots), residual_at)
+    # The fit's own linearisation (the program every fit ends with), then the slots'.
+    cost, r, c, A, B, *_, continuity = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    F, g = _slot_information(at.seg, at.unk, at.x, (r, c, A, B, *continuity),
+                             jnp.asarray(specs, dtype=float),
+                             tuple(names.index(n) for n in slots), residual_at)
     F, g = np.asarray(F), np.asarray(g)
     sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
     base = [names.index(n) for n in fit.estimated]
@@ -163,13 +166,13 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
 
 
 @eqx.filter_jit
-def _slot_information(seg: _Segments, unk: Unknowns, x, specs, cols: tuple[int, ...],
+def _slot_information(seg: _Segments, unk: Unknowns, x, jac, specs, cols: tuple[int, ...],
                       residual_at: int):
-    """(cost, F, g) per spec: the marginal information and gradient of every unknown, then
-    of the residual's slots `cols` again with its spec set to each of `specs` in turn (the
-    unknowns' own columns are those of the first spec; they do not depend on the spec where
-    the slots' coefficients are zero)."""
-    r, c, A, B, Cz, Cx, cn = seg.jacobians(unk, jnp.zeros(unk.size), x)
+    """(F, g) per spec: the marginal information and gradient of every unknown (their
+    residuals and Jacobians `jac`, `lm.assemble`'s arguments), then of the residual's slots
+    `cols` again with its spec set to each of `specs` in turn (the unknowns' own columns do
+    not depend on the spec where the slots' coefficients are zero)."""
+    r, c, A, B, Cz, Cx, cn = jac
 
     def one(spec):
         u = eqx.tree_at(lambda u: u.start.effects[residual_at].spec, unk, spec)
@@ -180,8 +183,7 @@ def _slot_information(seg: _Segments, unk: Unknowns, x, specs, cols: tuple[int, 
         return F, blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
 
     # In batches: each choice's Jacobian rows are as large as the data.
-    F, g = jax.lax.map(one, specs, batch_size=8)
-    return 0.5 * (jnp.sum(r**2) + jnp.sum(c**2)), F, g
+    return jax.lax.map(one, specs, batch_size=8)
 
 
 __all__ = ["score_tests", "score_residual_slots"]

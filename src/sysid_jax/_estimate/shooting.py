@@ -287,11 +287,14 @@ def _solve(seg: _Segments, unk: Unknowns, x0, active, stage, crawl, prior, max_s
 @eqx.filter_jit
 def _final(seg: _Segments, unk: Unknowns, z, x):
     """The linearisation at (z, x): cost, residuals, Jacobians, and the marginal information
-    F, Hxx^-1 U^T and gradient of z with the segment states profiled out (Gauss-Newton)."""
-    cost, blocks, r, c, A, B = seg.linearise(unk, z, x)
+    F, Hxx^-1 U^T and gradient of z with the segment states profiled out (Gauss-Newton);
+    last, the continuity rows' Jacobians (Cz, Cx, cn: `lm.assemble`'s)."""
+    r, c, A, B, Cz, Cx, cn = seg.jacobians(unk, z, x)
+    blocks = lm.assemble(r, c, A, B, Cz, Cx, cn)
+    cost = 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
     F, Yz = lm.marginal_information(blocks)
     g = blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
-    return cost, r, c, A, B, F, Yz, g
+    return cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn)
 
 
 @eqx.filter_jit
@@ -775,7 +778,7 @@ def _result(plan: _Plan, cut: _Cut, stage: _Stage, steps: int, *, weak_threshold
     """The `ShootingFit` of the last solve: covariances, residual statistics, message."""
     seg, unk, out = stage.seg, stage.unk, stage.out
     status = stage.status
-    cost, r, c, A, B, F, Yz, _ = _final(seg, unk, out.z, out.x)
+    cost, r, c, A, B, F, Yz, *_ = _final(seg, unk, out.z, out.x)
     r_ang = np.asarray(r)
     defect = np.asarray(c)
     on_free = [k for k, o in enumerate(plan.on) if o]
