@@ -8,6 +8,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -18,16 +19,25 @@ from sysid_jax._data import excitation as excitation
 
 @pytest.fixture(scope="module")
 def smooth_rig():
+    # A smooth input fed continuously (`simulate_input`, as a Simulink plant is): the
+    # multisine of `excitation.multisine(t, amplitude=3.0)`, as a function of time.
     params = sj.qube_servo2()
     t = np.arange(10001) * 1e-3
-    v = excitation.multisine(t, amplitude=3.0)
-    return params, sj.simulate(params, t, v, hold="continuous")
+    freqs = np.array([0.3, 0.7, 1.3, 1.7, 2.9, 4.1])
+    phases = np.random.default_rng(0).uniform(0, 2 * np.pi, len(freqs))
+
+    def u(s):
+        return 3.0 * jnp.sum(jnp.sin(2 * jnp.pi * freqs * s + phases)) / len(freqs) * 2.0
+
+    np.testing.assert_allclose(np.vectorize(lambda s: float(u(s)))(t[:50]),
+                               excitation.multisine(t, amplitude=3.0)[:50], atol=1e-12)
+    return params, sj.simulate_input(params, t, u)
 
 
 @pytest.mark.statistical
 def test_noiseless_accuracy_beats_seed(smooth_rig):
     # Acceptance 1: exact velocities, smooth input, 10 s at 1 kHz. The interval rule's error is
-    # O(dt^4) per interval against the trapezoid's O(dt^2): measured ~6e-9 against ~9e-6 here.
+    # O(dt^4) against the trapezoid's O(dt^2): measured ~3e-8 against ~9e-6 here.
     params, traj = smooth_rig
     ours = np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector())))
     seed = np.max(np.abs(rel_err(sj.fit_energy_lab(traj), params.to_vector())))

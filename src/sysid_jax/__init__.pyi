@@ -20,6 +20,7 @@ from ._judge.bootstrap import EnergyBootstrap, energy_bootstrap
 from ._judge.conventions import ConventionError, ConventionReport, detect_convention
 from ._judge.demo import DemoResult, run_demo
 from ._judge.diagnose import Diagnosis, diagnose
+from ._judge.hold_choice import HoldReport, detect_hold, hold_share
 from ._judge.validate import Validation, fit_percent, validate
 from ._judge.velocity_choice import VelocityChoice, choose_velocity
 from ._model.effects import (
@@ -56,6 +57,7 @@ from ._rig.record import RecordError, RecordReport, list_ports, record
 from ._rig.simdevice import SimDevice
 from ._signals.quantise import quantise
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth, velocity
+from ._simulate.continuous import simulate_input
 from ._simulate.simulate import simulate
 from ._simulate.twin import qube_twin
 from ._simulate.withheld import REFERENCE_MAGNITUDE, withheld_data

@@ -9,14 +9,21 @@ give integrals from t0):
 - `"interval"`: uses only the interval's own two samples plus the angle change over it: the
   velocity is the quadratic that matches both end velocities and integrates to the measured
   angle change. It never reaches across a sample, so a zero-order-hold input's kinks in the
-  velocity do not spoil it, and integral(v qd) with v held or linear is integrated exactly for
-  that quadratic.
+  velocity do not spoil it. A held input's power integral(v qd) is then exact for that
+  quadratic. A continuous input is the cubic through four neighbouring samples (O(dt^4)),
+  chosen among the three stencils that hold the interval as the smoothest one (the smallest
+  third divided difference: the "essentially non-oscillatory" choice), so a kink of a saturated
+  input at or beside a sample is not interpolated across; the cubic times the quadratic
+  velocity is integrated exactly (three-point Gauss). A voltage linear between the samples
+  would be O(dt^2): 1.5e-5 worst relative error on a smooth 1 kHz input, where the cubic gives
+  well under 1e-7 (`tests/test_continuous.py`).
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
@@ -24,8 +31,10 @@ from jaxtyping import Array, Bool, Float
 Rule = Literal["trapezoid", "cubic", "interval"]
 
 _GAUSS = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
-
-
+# Three-point Gauss-Legendre on [0, 1]: exact for the degree-5 product of a cubic voltage and
+# a quadratic velocity.
+_GAUSS3 = np.array([0.5 - 0.5 * np.sqrt(0.6), 0.5, 0.5 + 0.5 * np.sqrt(0.6)])
+_GAUSS3_W = np.array([5.0, 8.0, 5.0]) / 18.0
 def cubic_weights(t: Float[Array, " time"], n_valid=None) -> tuple[Array, Array]:
     """Stencil indices (time-1, 4) and weights (time-1, 4) of the four-point rule.
 
@@ -51,11 +60,143 @@ def cubic_weights(t: Float[Array, " time"], n_valid=None) -> tuple[Array, Array]
     return idx, jnp.stack(w, axis=1)
 
 
-def _two_point(left, right, hold: str, rule: Rule):
+# The neighbours of an interval [k, k+1] are the samples k-3 .. k+4 (offsets 0 .. 7; the
+# interval's own are 3 and 4). Its candidate stencils, centred first so that a tie keeps it:
+_STENCILS = ((2, 3, 4, 5), (1, 2, 3, 4), (3, 4, 5, 6))
+# The stencils that end at the interval's left sample and start at its right one: the
+# unsaturated side of an interval that runs into (or out of) a saturation.
+_LEFT, _RIGHT = (0, 1, 2, 3), (4, 5, 6, 7)
+_OFFSETS = np.arange(-3, 5)
+
+
+def _row(c, like):
+    """The constant vector `c` shaped to broadcast against `like` (..., len(c))."""
+    return jnp.asarray(c, dtype=like.dtype).reshape((1,) * (like.ndim - 1) + (len(c),))
+
+
+def neighbours(t, v, first, n_valid):
+    """Times, voltages and validity (each (..., 8)) of the samples k-3 .. k+4 of the intervals
+    starting at the indices `first`, and the input's saturation levels (hi, lo): a level the
+    input sits at for at least three samples, else +-inf. Samples outside 0 .. n_valid - 1 are
+    invalid (their times made distinct, their values zero)."""
+    offsets = jnp.asarray(_OFFSETS).reshape((1,) * first.ndim + (len(_OFFSETS),))
+    idx = first[..., None] + offsets
+    ok = (idx >= 0) & (idx < n_valid)
+    safe = jnp.clip(idx, 0, t.shape[0] - 1)
+    ta, tb = t[jnp.clip(first, 0, t.shape[0] - 2)], t[jnp.clip(first + 1, 0, t.shape[0] - 1)]
+    filler = ta[..., None] + (tb - ta)[..., None] * offsets.astype(t.dtype)
+    real = jnp.arange(v.shape[0]) < n_valid
+    levels = []
+    for sign in (1.0, -1.0):
+        top = jnp.max(jnp.where(real, sign * v, -jnp.inf))
+        tol = 1e-9 * jnp.maximum(jnp.abs(top), 1.0)
+        held = jnp.sum(real & (sign * v >= top - tol)) >= 3
+        levels.append(jnp.where(held, sign * top - sign * tol, sign * jnp.inf))
+    return jnp.where(ok, t[safe], filler), jnp.where(ok, v[safe], 0.0), ok, tuple(levels)
+
+
+def _lagrange(Tn, Vn, x):
+    """The cubic through the nodes (Tn, Vn) (..., 4) at the times x (..., g)."""
+    value = 0.0
+    for j in range(4):
+        basis = 1.0
+        for m in range(4):
+            if m != j:
+                basis = basis * (x - Tn[..., m, None]) / (Tn[..., j, None] - Tn[..., m, None])
+        value = value + Vn[..., j, None] * basis
+    return value
+
+
+def _third_difference(Tn, Vn):
+    dd = 0.0
+    for j in range(4):
+        den = 1.0
+        for m in range(4):
+            if m != j:
+                den = den * (Tn[..., j] - Tn[..., m])
+        dd = dd + Vn[..., j] / den
+    return dd
+
+
+def _piece(f, ta, h, s0, s1, a, b, c):
+    """h * integral over s in [s0, s1] of f(t) (a (1 - s) + b s + c s (1 - s)), t = ta + h s,
+    by three-point Gauss (exact for a cubic f)."""
+    s = s0[..., None] + (s1 - s0)[..., None] * _row(_GAUSS3, s0[..., None])
+    w_vel = a[..., None] * (1 - s) + b[..., None] * s + c[..., None] * s * (1 - s)
+    fs = f(ta[..., None] + h[..., None] * s)
+    return h * (s1 - s0) * jnp.sum(_row(_GAUSS3_W, s) * fs * w_vel, axis=-1)
+
+
+def _crossing(Tn, Vn, ta, h, level, rising_into: bool):
+    """Where in [0, 1] the cubic (Tn, Vn) reaches `level` (bisection, 2^-40 of the interval):
+    from the interval's unsaturated end (s = 0 when `rising_into`, else s = 1) towards its
+    saturated one."""
+    def g(s):
+        return _lagrange(Tn, Vn, (ta + h * s)[..., None])[..., 0] - level
+
+    g0 = g(jnp.zeros_like(ta) if rising_into else jnp.ones_like(ta))
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        same = jnp.sign(g(mid)) == jnp.sign(g0)  # still on the unsaturated end's side
+        if rising_into:
+            return jnp.where(same, mid, lo), jnp.where(same, hi, mid)
+        return jnp.where(same, lo, mid), jnp.where(same, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, 40, halve, (jnp.zeros_like(ta), jnp.ones_like(ta)))
+    return 0.5 * (lo + hi)
+
+
+def _cubic_power(nb, ta, h, a, b, c, linear):
+    """integral over [ta, ta + h] of the voltage times the velocity a (1 - s) + b s +
+    c s (1 - s), s = (t - ta) / h (module doc): the ENO cubic where the input is not
+    saturated; v_k times the angle change where it stays saturated; and where it runs into or
+    out of a saturation, the cubic of its unsaturated side up to where it reaches the level,
+    the level after (the saturation's corner found, not interpolated across). `linear` where
+    no stencil fits (fewer than four samples)."""
+    T, V, ok, (top, bottom) = nb
+    sat = ok & ((V >= top) | (V <= bottom))
+    one, zero = jnp.ones_like(ta), jnp.zeros_like(ta)
+    best, score = linear, jnp.full(linear.shape, jnp.inf)
+    for st in _STENCILS:
+        Tn, Vn = T[..., st], V[..., st]
+        fits = jnp.all(ok[..., st] & ~sat[..., st], axis=-1)
+        dd3 = jnp.abs(_third_difference(Tn, Vn))
+        take = fits & (dd3 < score)
+        integral = _piece(lambda x, Tn=Tn, Vn=Vn: _lagrange(Tn, Vn, x), ta, h, zero, one, a, b, c)
+        best = jnp.where(take, integral, best)
+        score = jnp.where(take, dd3, score)
+    sa, sb = sat[..., 3], sat[..., 4]
+    # Saturated over the whole interval: held at the level, like a zero-order hold.
+    held = _piece(lambda x: V[..., 3, None] * jnp.ones_like(x), ta, h, zero, one, a, b, c)
+    best = jnp.where(sa & sb & (V[..., 3] == V[..., 4]), held, best)
+    for into, st, end in ((True, _LEFT, 4), (False, _RIGHT, 3)):
+        Tn, Vn = T[..., st], V[..., st]
+        fits = jnp.all(ok[..., st] & ~sat[..., st], axis=-1)
+        level = V[..., end]
+        s_star = _crossing(Tn, Vn, ta, h, level, into)
+        cubic = lambda x, Tn=Tn, Vn=Vn: _lagrange(Tn, Vn, x)  # noqa: E731
+        flat = lambda x, level=level: level[..., None] * jnp.ones_like(x)  # noqa: E731
+        if into:  # unsaturated at k, saturated at k + 1
+            part = (_piece(cubic, ta, h, zero, s_star, a, b, c)
+                    + _piece(flat, ta, h, s_star, one, a, b, c))
+            case = ~sa & sb
+        else:
+            part = (_piece(flat, ta, h, zero, s_star, a, b, c)
+                    + _piece(cubic, ta, h, s_star, one, a, b, c))
+            case = sa & ~sb
+        best = jnp.where(case & fits, part, best)
+    return best
+
+
+def _two_point(left, right, hold: str, rule: Rule, nb=None):
     """(v q1d, q1d^2, q2d^2) integrated over intervals from their end samples.
 
     `left` and `right` are (t, q, qd, v) at the intervals' first and last samples, arrays of
-    any matching shape (q and qd with a trailing axis of 2). Trapezoid or interval rule.
+    any matching shape (q and qd with a trailing axis of 2). Trapezoid or interval rule. `nb`
+    (`neighbours`): the voltage samples around each interval, for a continuous input under
+    the interval rule (without them, the voltage is linear between the two samples).
     """
     (ta, qa, wa, va), (tb, qb, wb, vb) = left, right
     h = tb - ta
@@ -87,6 +228,8 @@ def _two_point(left, right, hold: str, rule: Rule):
         c1 = 6.0 * ((qb[..., 0] - qa[..., 0]) * inv_h - 0.5 * (a1 + b1))
         power = h * (va * (a1 / 3.0 + b1 / 6.0 + c1 / 12.0)
                      + vb * (a1 / 6.0 + b1 / 3.0 + c1 / 12.0))
+        if nb is not None:
+            power = _cubic_power(nb, ta, h, a1, b1, c1, power)
     return power, sq1, sq2
 
 
@@ -103,8 +246,12 @@ def interval_integrals(
     the long axis stays contiguous, which keeps XLA's loops over it fast); `n_valid` as in
     `cubic_weights`."""
     if rule in ("trapezoid", "interval"):
+        nb = None
+        if rule == "interval" and hold != "zoh":
+            nb = neighbours(t, v, jnp.arange(t.shape[0] - 1),
+                            t.shape[0] if n_valid is None else n_valid)
         return jnp.stack(_two_point((t[:-1], q[:-1], qd[:-1], v[:-1]),
-                                    (t[1:], q[1:], qd[1:], v[1:]), hold, rule))
+                                    (t[1:], q[1:], qd[1:], v[1:]), hold, rule, nb))
     if rule == "cubic":
         idx, w = cubic_weights(t, n_valid)
         f = jnp.stack([v * qd[:, 0], qd[:, 0] ** 2, qd[:, 1] ** 2])
@@ -139,10 +286,13 @@ def block_integrals(
                                                             jnp.sum(valid)), 0.0)
         return inc[:, : m * stride].reshape(3, m, stride).sum(axis=-1)
     total = jnp.zeros((3, m), t.dtype)
+    continuous = rule == "interval" and hold != "zoh"
+    n_valid = jnp.sum(valid) if continuous else None
     for j in range(stride):
         left = slice(j, j + m * stride, stride)
         right = slice(j + 1, j + 1 + m * stride, stride)
+        nb = (neighbours(t, v, j + stride * jnp.arange(m), n_valid) if continuous else None)
         terms = _two_point((t[left], q[left], qd[left], v[left]),
-                           (t[right], q[right], qd[right], v[right]), hold, rule)
+                           (t[right], q[right], qd[right], v[right]), hold, rule, nb)
         total = total + jnp.where(valid[None, right], jnp.stack(terms), 0.0)
     return total

@@ -3,7 +3,9 @@
 Zero-order-hold inputs are handled exactly: the solver is told every sample time as a jump time
 (`diffrax.ClipStepSizeController(jump_ts=...)`), so it steps to just before each switch and
 restarts just after it, and never integrates across a discontinuity of the vector field.
-Continuous inputs are linear between samples; their kinks are passed the same way.
+Continuous inputs are linear between samples (a first-order hold); their kinks are passed the
+same way. A smooth input fed continuously, as a Simulink plant is, is `simulate_input`'s (the
+energy fit reads `hold="continuous"` data as smooth: a cubic between the samples).
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def simulate(
     - `v`: input voltage [V] at those times.
     - `q0`, `qd0`: initial angles [rad] and velocities [rad/s], lab convention (the default is
       the pendulum hanging at rest).
-    - `hold`: "zoh" or "continuous" (see `Trajectory`).
+    - `hold`: "zoh" or "continuous" (see `Trajectory`); "continuous" is linear between the
+      samples here (`simulate_input` feeds a smooth function of time).
     - `convention`: convention of the returned angles (the simulation itself runs in the lab's).
     - `rtol`, `atol`: tolerances of the adaptive 8th-order Dormand-Prince solver.
     - `max_steps`: solver step limit; default 20 per sample plus 10,000.

@@ -27,7 +27,8 @@ def add(subparsers) -> None:
                    help="write the result as JSON (only if the fit succeeds)")
     add_convention_options(p)
     p.add_argument("--hold", choices=("zoh", "continuous"), default=None,
-                   help="how the input was held between samples (default: the file's, else zoh)")
+                   help="how the input was held between samples (default: the file's, else "
+                   "read from the data: continuous when the energy balance says so, else zoh)")
     p.add_argument("--columns", type=columns, default=None, metavar="ROLE=COL,...",
                    help="column names, e.g. q1=theta_arm,q2=theta_pend,v=u_effort")
     p.add_argument("--degrees", action="store_true", help="angles in the files are degrees")

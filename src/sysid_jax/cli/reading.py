@@ -121,8 +121,29 @@ def read_all(args: argparse.Namespace) -> list:
         except (ValueError, OSError, KeyError) as e:
             msg = in_flags(one_line(e))
             raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
-        out.append(_in_convention(path, traj, flagged, meta, args))
+        traj = _in_convention(path, traj, flagged, meta, args)
+        out.append(_with_hold(path, traj, meta, args))
     return out
+
+
+def _with_hold(path, traj, meta: dict, args: argparse.Namespace):
+    """`traj` with its hold: `--hold`, else the file's line, else read from the data (a
+    continuous input, as Simulink logs, fits the energy balance as continuous; printed)."""
+    if getattr(args, "hold", None) is not None or "hold" in meta:
+        return traj
+    from .._judge.hold_choice import detect_hold
+    from .._model.trajectory import Trajectory
+
+    try:
+        report = detect_hold(traj)
+    except ValueError:  # too short or no input power: the fit says so itself
+        return traj
+    if report.hold == traj.hold:
+        return traj  # held, as files without a hold line are read by default: nothing to say
+    print(f"{path}: hold {report.hold} (the file does not state it; {report.evidence}); "
+          f"state it with --hold", file=sys.stderr)
+    return Trajectory(traj.t, traj.q, traj.v, traj.qd, traj.mask, hold=report.hold,
+                      convention=traj.convention)
 
 
 def _in_convention(path, traj, flagged: dict, meta: dict, args: argparse.Namespace):
