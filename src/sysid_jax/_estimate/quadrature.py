@@ -74,17 +74,9 @@ def _row(c, like):
     return jnp.asarray(c, dtype=like.dtype).reshape((1,) * (like.ndim - 1) + (len(c),))
 
 
-def neighbours(t, v, first, n_valid):
-    """Times, voltages and validity (each (..., 8)) of the samples k-3 .. k+4 of the intervals
-    starting at the indices `first`, and the input's saturation levels (hi, lo): a level the
-    input sits at for at least three samples, else +-inf. Samples outside 0 .. n_valid - 1 are
-    invalid (their times made distinct, their values zero)."""
-    offsets = jnp.asarray(_OFFSETS).reshape((1,) * first.ndim + (len(_OFFSETS),))
-    idx = first[..., None] + offsets
-    ok = (idx >= 0) & (idx < n_valid)
-    safe = jnp.clip(idx, 0, t.shape[0] - 1)
-    ta, tb = t[jnp.clip(first, 0, t.shape[0] - 2)], t[jnp.clip(first + 1, 0, t.shape[0] - 1)]
-    filler = ta[..., None] + (tb - ta)[..., None] * offsets.astype(t.dtype)
+def saturation_levels(v, n_valid) -> tuple[Array, Array]:
+    """The input's saturation levels (hi, lo): a level the input sits at for at least three of
+    its first `n_valid` samples (to 1e-9 relative), else +-inf."""
     real = jnp.arange(v.shape[0]) < n_valid
     levels = []
     for sign in (1.0, -1.0):
@@ -92,7 +84,21 @@ def neighbours(t, v, first, n_valid):
         tol = 1e-9 * jnp.maximum(jnp.abs(top), 1.0)
         held = jnp.sum(real & (sign * v >= top - tol)) >= 3
         levels.append(jnp.where(held, sign * top - sign * tol, sign * jnp.inf))
-    return jnp.where(ok, t[safe], filler), jnp.where(ok, v[safe], 0.0), ok, tuple(levels)
+    return levels[0], levels[1]
+
+
+def neighbours(t, v, first, n_valid, levels):
+    """Times, voltages and validity (each (..., 8)) of the samples k-3 .. k+4 of the intervals
+    starting at the indices `first`, with the input's saturation `levels`
+    (`saturation_levels`). Samples outside 0 .. n_valid - 1 are invalid (their times made
+    distinct, their values zero)."""
+    offsets = jnp.asarray(_OFFSETS).reshape((1,) * first.ndim + (len(_OFFSETS),))
+    idx = first[..., None] + offsets
+    ok = (idx >= 0) & (idx < n_valid)
+    safe = jnp.clip(idx, 0, t.shape[0] - 1)
+    ta, tb = t[jnp.clip(first, 0, t.shape[0] - 2)], t[jnp.clip(first + 1, 0, t.shape[0] - 1)]
+    filler = ta[..., None] + (tb - ta)[..., None] * offsets.astype(t.dtype)
+    return jnp.where(ok, t[safe], filler), jnp.where(ok, v[safe], 0.0), ok, levels
 
 
 def _lagrange(Tn, Vn, x):
@@ -248,8 +254,8 @@ def interval_integrals(
     if rule in ("trapezoid", "interval"):
         nb = None
         if rule == "interval" and hold != "zoh":
-            nb = neighbours(t, v, jnp.arange(t.shape[0] - 1),
-                            t.shape[0] if n_valid is None else n_valid)
+            n = t.shape[0] if n_valid is None else n_valid
+            nb = neighbours(t, v, jnp.arange(t.shape[0] - 1), n, saturation_levels(v, n))
         return jnp.stack(_two_point((t[:-1], q[:-1], qd[:-1], v[:-1]),
                                     (t[1:], q[1:], qd[1:], v[1:]), hold, rule, nb))
     if rule == "cubic":
@@ -288,10 +294,12 @@ def block_integrals(
     total = jnp.zeros((3, m), t.dtype)
     continuous = rule == "interval" and hold != "zoh"
     n_valid = jnp.sum(valid) if continuous else None
+    levels = saturation_levels(v, n_valid) if continuous else None  # once for every j
     for j in range(stride):
         left = slice(j, j + m * stride, stride)
         right = slice(j + 1, j + 1 + m * stride, stride)
-        nb = (neighbours(t, v, j + stride * jnp.arange(m), n_valid) if continuous else None)
+        nb = (neighbours(t, v, j + stride * jnp.arange(m), n_valid, levels) if continuous
+              else None)
         terms = _two_point((t[left], q[left], qd[left], v[left]),
                            (t[right], q[right], qd[right], v[right]), hold, rule, nb)
         total = total + jnp.where(valid[None, right], jnp.stack(terms), 0.0)
