@@ -137,6 +137,6 @@ def test_the_hold_is_read_from_the_data_and_a_held_file_is_never_taken_for_conti
             found[truth].append(report)
     assert sum(r.hold == "continuous" for r in found["continuous"]) >= 9
     assert all(r.hold == "zoh" for r in found["zoh"])
-    # The evidence is far from the threshold both ways (measured 0.95-0.98 and -0.01-0.02).
+    # The evidence is far from the threshold both ways (measured 0.95-0.98 and -0.02-0.02).
     assert min(r.beta for r in found["continuous"]) > 0.8
     assert max(abs(r.beta) for r in found["zoh"]) < 0.2

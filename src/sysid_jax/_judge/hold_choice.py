@@ -10,9 +10,9 @@ beta is one more column of the regressor (`hold_share`), estimated with the six 
 the same least squares. A held input gives beta near 0, a continuous one near 1.
 
 `detect_hold` takes "continuous" when beta is above `THRESHOLD` (on 1 kHz records with 2048
-counts/rev, beta is 0.0 +- 0.03 for held inputs and 1.0 +- 0.03 for continuous ones,
-`tests/test_continuous.py`). The residual alone cannot tell them: quantisation noise dominates
-it, and the two readings' residuals differ by a few per cent.
+counts/rev, beta is -0.02-0.02 for held inputs and 0.95-0.98 for continuous ones,
+`benchmarks/bench_continuous.py`). The residual alone cannot tell them: quantisation noise
+dominates it, and the two readings' residuals differ by a few per cent.
 """
 
 from __future__ import annotations
