@@ -4,6 +4,7 @@
     python benchmarks/table.py energy benchmarks/results/bench_energy.jsonl
     python benchmarks/table.py diagnose benchmarks/results/diagnose_quick.jsonl
     python benchmarks/table.py outside benchmarks/results/diagnose_outside.jsonl
+    python benchmarks/table.py design benchmarks/results/design.jsonl
 """
 
 from __future__ import annotations
@@ -123,7 +124,32 @@ def outside(path):
                                          f"{summary['machine']}." if summary else "."))
 
 
+def design(path):
+    """The designed input against the standard signals (`bench_design.py`): worst relative
+    std of the six parameters, predicted and measured, per fit; and the separation counts."""
+    rs = rows(path)
+    print("| input | arm max rad | pendulum max swing rad | energy fit: predicted | measured | "
+          "single shooting: predicted | measured | multiple shooting: measured |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rs:
+        if r.get("part") != "mc":
+            continue
+        mc = r["mc"]
+        print(f"| {r['input']} | {r['arm_max']:.2f} | {r['pendulum_max_swing']:.2f} | "
+              f"{max(r['predicted_energy']):.2g} | {mc['energy']['worst']:.2g} | "
+              f"{max(r['predicted_trajectory']):.2g} | {mc['single shooting']['worst']:.2g} | "
+              f"{mc['multiple shooting']['worst']:.2g} |")
+    sep = [r for r in rs if r.get("part") == "separate"]
+    if sep:
+        print()
+        print("| input | effect in the data | named alone (not grouped) | predicted distance |")
+        print("|---|---|---|---|")
+        for r in sep:
+            print(f"| {r['input']} | {r['effect']} | {r['named_alone']} / {r['seeds']} | "
+                  f"{r['predicted_distance']:.0f} |")
+
+
 if __name__ == "__main__":
     sys.path.insert(0, __file__.rsplit("/", 1)[0])
     {"fits": fits, "energy": energy, "diagnose": diagnose,
-     "outside": outside}[sys.argv[1]](sys.argv[2])
+     "outside": outside, "design": design}[sys.argv[1]](sys.argv[2])

@@ -2,8 +2,10 @@
 # (`lazy_loader.attach_stub`) to import each name on first use, and static checkers read it
 # as the package's interface. tests/test_package.py checks it both ways.
 from ._data.datasets import DataQualityWarning, load_macstepien, macstepien_logs
-from ._data.excitation import chirp, multisine, swing
+from ._data.excitation import chirp, multisine, prbs, read_excitation, swing, write_excitation
 from ._data.files import check_arrays, read_trajectory, write_trajectory
+from ._design.design import Design, DesignError, Limits, design_excitation
+from ._design.identifiability import Identifiability, identifiability
 from ._estimate.energy import (
     EnergyFit,
     auto_stride,
@@ -49,6 +51,7 @@ from ._model.model import (
 )
 from ._model.plausibility import Plausibility, check_physical
 from ._model.trajectory import LAB, Convention, Trajectory, stack
+from ._report.design_figure import design_figure
 from ._report.diagnosis_figure import diagnosis_figure
 from ._report.fit_json import read_fit, write_fit
 from ._report.validation_figure import validation_figure

@@ -1,10 +1,11 @@
-"""The command line: `sysid-jax demo | simulate | fit | ports | record | validate | diagnose`
-(console script `sysid-jax`, `sysid_jax.cli:main`).
+"""The command line: `sysid-jax demo | simulate | fit | ports | record | validate | diagnose |
+design | identifiability` (console script `sysid-jax`, `sysid_jax.cli:main`).
 
 One module per command (`demo`, `simulate`, `fit` with its `estimators`, `ports`, `record`,
-`validate`, `diagnose`); each parses its flags, calls the library and prints. What they share
-is in `common`. Only the standard library is imported at module level, so that
-`sysid-jax --help` does not wait for JAX; every command imports what it needs when it runs.
+`validate`, `diagnose`, `design`, `identifiability`); each parses its flags, calls the
+library and prints. What they share is in `common`. Only the standard library is imported at
+module level, so that `sysid-jax --help` does not wait for JAX; every command imports what it
+needs when it runs.
 
 To add a subcommand `X`, write a module `X` with `add(subparsers)` (which creates the
 subparser and calls `set_defaults(func=run)`) and `run(args) -> int`, and add it to
@@ -22,12 +23,12 @@ import signal
 import sys
 import warnings
 
-from . import demo, diagnose, fit, ports, record, simulate, validate
+from . import demo, design, diagnose, fit, identifiability, ports, record, simulate, validate
 from .common import PROG, WRITTEN, CliError, one_line, out_of_memory
 from .reading import in_flags
 
 #: One module per subcommand, in the order `--help` lists them.
-COMMANDS = (demo, simulate, fit, ports, record, validate, diagnose)
+COMMANDS = (demo, simulate, fit, ports, record, validate, diagnose, design, identifiability)
 
 __all__ = ["CliError", "build_parser", "main"]
 

@@ -20,9 +20,14 @@ def add(subparsers) -> None:
         "every exit. Exit status: 0 done, 1 rig or link failure (the samples received are "
         "kept), 2 usage error, 130 interrupted. Protocol: docs/protocol.md.")
     p.add_argument("--port", help="serial port (see `sysid-jax ports`)")
-    p.add_argument("--seconds", type=float, required=True, help="duration [s, device clock]")
-    p.add_argument("--excitation", default="swing",
-                   choices=("swing", "multisine", "chirp", "step"), help="input signal")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="duration [s, device clock] (default: the excitation file's)")
+    p.add_argument("--excitation", default=None,
+                   choices=("swing", "multisine", "chirp", "step", "prbs"),
+                   help="input signal (default swing)")
+    p.add_argument("--excitation-file", default=None, metavar="CSV",
+                   help="play this input instead (columns t,v, e.g. from `sysid-jax design`), "
+                   "held at its sample times; 0 V after its end")
     p.add_argument("--out", required=True, help="CSV file to write")
     p.add_argument("--limit", type=float, default=5.0, help="host-side voltage limit [V]")
     p.add_argument("--stall-timeout", type=float, default=5.0, metavar="SECONDS",
@@ -58,6 +63,27 @@ def run(args: argparse.Namespace) -> int:
                            "disconnect=7.") from None
     if faults and not args.simulated:
         raise CliError("`--fault` needs `--simulated`.")
+    excitation = args.excitation or "swing"
+    if args.excitation_file is not None:
+        if args.excitation is not None:
+            raise CliError("give --excitation-file or --excitation, not both.")
+        from .._data.excitation import held, read_excitation
+
+        try:
+            t_file, v_file = read_excitation(args.excitation_file)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        peak = float(max(abs(x) for x in v_file))
+        if peak > args.limit:
+            raise CliError(f"{args.excitation_file} reaches {peak:.3g} V, beyond "
+                           f"--limit {args.limit:g}; raise --limit or design within it.")
+        excitation = held(t_file - t_file[0], v_file)
+        if args.seconds is None:
+            args.seconds = float(t_file[-1] - t_file[0])
+    if args.seconds is None:
+        raise CliError("give --seconds (or --excitation-file, whose duration is the default).")
+    if not args.seconds > 0:
+        raise CliError(f"--seconds must be positive, got {args.seconds:g}.")
     if (args.port is None) == (not args.simulated):
         raise CliError("give `--port PORT` or `--simulated` (exactly one).")
 
@@ -76,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         device = SimDevice(speed=args.speed, **faults).start()
     port = device.port if device is not None else args.port
     try:
-        rep = record(port, args.seconds, args.out, excitation=args.excitation,
+        rep = record(port, args.seconds, args.out, excitation=excitation,
                      limit=args.limit, progress=progress, stall_timeout=args.stall_timeout)
         print(file=sys.stderr)
         print(rep.summary())

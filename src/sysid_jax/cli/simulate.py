@@ -19,8 +19,11 @@ def add(subparsers) -> None:
     p.add_argument("--out", required=True, type=Path, help="file to write")
     p.add_argument("--seconds", type=float, default=10.0, help="duration [s] (default 10)")
     p.add_argument("--rate", type=float, default=1000.0, help="sample rate [Hz] (default 1000)")
-    p.add_argument("--excitation", choices=("swing", "multisine", "chirp", "step"),
-                   default="swing", help="input signal (default swing)")
+    p.add_argument("--excitation", choices=("swing", "multisine", "chirp", "step", "prbs"),
+                   default=None, help="input signal (default swing)")
+    p.add_argument("--excitation-file", type=Path, default=None, metavar="CSV",
+                   help="play this input instead (columns t,v, e.g. from `sysid-jax design`): "
+                   "its samples and times, held; --seconds and --rate are then the file's")
     p.add_argument("--amplitude", type=float, default=None,
                    help="input amplitude [V] (default: the excitation's own)")
     p.add_argument("--counts-per-rev", type=int, default=None, metavar="N",
@@ -44,6 +47,18 @@ def run(args: argparse.Namespace) -> int:
     from .._model.trajectory import Convention, Trajectory
     from .._simulate.simulate import simulate
 
+    if args.excitation_file is not None:
+        if args.excitation is not None or args.amplitude is not None:
+            raise CliError("give --excitation-file or --excitation/--amplitude, not both.")
+        from .._data.excitation import read_excitation
+
+        try:
+            t_file, v_file = read_excitation(args.excitation_file)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        args.seconds = float(t_file[-1] - t_file[0])
+        args.rate = (t_file.size - 1) / args.seconds
+    args.excitation = args.excitation or "swing"
     if not (args.seconds > 0 and args.rate > 0):
         raise CliError(f"--seconds and --rate must be positive, got {args.seconds} and "
                        f"{args.rate}.")
@@ -54,9 +69,13 @@ def run(args: argparse.Namespace) -> int:
     if args.counts_per_rev is not None and args.counts_per_rev <= 0:
         raise CliError(f"--counts-per-rev must be positive, got {args.counts_per_rev}.")
     params = load_params(args.params)
-    t = np.arange(n + 1) / args.rate
-    opts = {} if args.amplitude is None else {"amplitude": args.amplitude}
-    v = excitation.make(args.excitation, t, **opts)
+    if args.excitation_file is not None:
+        t, v = t_file, v_file
+        n = t.size - 1
+    else:
+        t = np.arange(n + 1) / args.rate
+        opts = {} if args.amplitude is None else {"amplitude": args.amplitude}
+        v = excitation.make(args.excitation, t, **opts)
     conv = Convention(pendulum_zero=args.pendulum_zero)
     traj = simulate(params, t, v, q0=(0.0, math.pi), convention=conv,
                     progress=getattr(args, "show_progress", False))
@@ -69,8 +88,10 @@ def run(args: argparse.Namespace) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     written(write_trajectory(args.out, traj))
     what = "angles" + ("" if args.no_velocities else " and exact velocities")
+    source = (args.excitation if args.excitation_file is None
+              else f"the input of {args.excitation_file}")
     quant = ("" if args.counts_per_rev is None
              else f", quantised to {args.counts_per_rev} counts/rev")
     print(f"wrote {args.out}: {n + 1} samples over {t[-1]:.6g} s at {args.rate:g} Hz, "
-          f"{args.excitation} input, {what}{quant}, pendulum zero {args.pendulum_zero}")
+          f"{source} input, {what}{quant}, pendulum zero {args.pendulum_zero}")
     return 0

@@ -1,0 +1,248 @@
+"""Designed excitation against the standard signals, at equal duration, voltage limit and arm
+range: the worst-parameter relative std predicted and measured by Monte Carlo refits, the
+design time, and the Coulomb-friction / deadzone separation by the diagnosis.
+
+Parts (`--part`, default all):
+
+- `design`: `sj.design_excitation` for the QUBE-Servo 2 preset, 10 s at 1 kHz, 5 V, arm range
+  1.5 rad: the default ("designed": criterion "worst" for both fits) and the D-optimal design for
+  the shooting fit alone; wall time of each (the first in a fresh process: compilation
+  included).
+- `mc`: each input (the designs; the swing, multisine, chirp and PRBS, each scaled to the
+  largest gain that keeps the arm within range in simulation, clipped at the voltage limit)
+  is simulated from rest perturbed by up to 10 mrad, rounded to 2048 counts with random grid
+  offsets (`--seeds` of them), and refitted by the energy fit (defaults) and by shooting
+  (single shooting, `segment=None`, and the default multiple shooting). Reported: the sample
+  std of each parameter over the refits, relative to its true value, and the prediction
+  (`design.predict`: the trajectory fit under rounding, and the energy fit's linearisation).
+- `separate`: the D-optimal design for the six parameters with coulomb_arm and deadzone in its
+  criterion (the shooting fit's information: the diagnosis fits by shooting);
+  data with one of the two at its reference size (`REFERENCE_MAGNITUDE`), `--separate-seeds`
+  rounding seeds each, diagnosed with all built-in candidates; counted: verdicts naming the
+  right one alone (not in a group with the other). Baseline: the best standard signal's data.
+
+Run: `python benchmarks/bench_design.py [--part P] [--seeds 20] [--out FILE]` (about 40 min
+for everything on 2 cores); one JSON line per case and a summary line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import time
+import warnings
+
+import numpy as np
+
+SECONDS, RATE, VOLTS, ARM = 10.0, 1000.0, 5.0, 1.5
+STEP = 2 * np.pi / 2048
+
+
+def standard_inputs(sj, t):
+    """The standard signals' shapes (unit gain)."""
+    return {
+        "swing": sj.swing(t, amplitude=1.0, limit=np.inf),
+        "multisine": sj.multisine(t, amplitude=1.0),
+        "chirp": sj.chirp(t, amplitude=1.0),
+        "prbs": sj.prbs(t, amplitude=1.0),
+    }
+
+
+def scaled(sj, t, base, limits, iters=14):
+    """`base` times the largest gain whose simulation keeps the arm within range, clipped at
+    the voltage limit (bisection)."""
+    lo, hi = 0.0, 4 * limits.voltage / np.max(np.abs(base))
+    for _ in range(iters):
+        g = 0.5 * (lo + hi)
+        v = np.clip(g * base, -limits.voltage, limits.voltage)
+        q = np.asarray(sj.simulate(sj.qube_servo2(), t, v).q)
+        ok = not limits.violations(t, q, v)
+        lo, hi = (g, hi) if ok else (lo, g)
+    return np.clip(lo * base, -limits.voltage, limits.voltage), lo
+
+
+def monte_carlo(sj, t, v, seeds, truth):
+    """Relative std over `seeds` rounding seeds of the energy fit, single and multiple
+    shooting; and how many refits converged."""
+    est = {"energy": [], "single shooting": [], "multiple shooting": []}
+    failed = {k: 0 for k in est}
+    for seed in range(seeds):
+        rng = np.random.default_rng(1000 + seed)
+        q0 = (rng.uniform(-0.01, 0.01), np.pi + rng.uniform(-0.01, 0.01))
+        tr = sj.simulate(sj.qube_servo2(), t, v, q0=q0)
+        q = sj.quantise(tr.q, STEP, offset=rng.uniform(0, STEP, 2))
+        data = sj.Trajectory(tr.t, q, tr.v)
+        est["energy"].append(np.asarray(sj.fit_energy(data, allow_unphysical=True).theta))
+        for name, seg in (("single shooting", None), ("multiple shooting", "auto")):
+            fit = sj.fit_shooting(data, segment=seg, throw=False)
+            if fit.converged:
+                est[name].append(np.asarray(fit.theta))
+            else:
+                failed[name] += 1
+    out = {}
+    for k, e in est.items():
+        rel = (np.std(e, axis=0, ddof=1) / truth if len(e) > 2 else np.full(6, np.nan))
+        out[k] = {"relative_std": rel.tolist(), "worst": float(np.max(rel)),
+                  "refits": len(e), "failed": failed[k]}
+    return out
+
+
+def part_design(sj, limits, say):
+    rows, designs = [], {}
+    for label, fits, crit in (("designed", ("shooting", "energy"), "worst"),
+                              ("designed, D-optimal for shooting", ("shooting",), "D")):
+        began = time.perf_counter()
+        d = sj.design_excitation(sj.qube_servo2(), SECONDS, RATE, limits, fits=fits,
+                                 criterion=crit, progress=say)
+        took = time.perf_counter() - began
+        designs[label] = d
+        rows.append({"part": "design", "input": label, "fits": list(fits), "criterion": crit,
+                     "design_seconds": took, "steps": d.steps, "rounds": d.rounds,
+                     "arm_max": float(np.max(np.abs(d.q[:, 0]))),
+                     "pendulum_max_swing": float(np.max(np.abs(d.q[:, 1] - np.pi))),
+                     "v_rms": float(np.sqrt(np.mean(d.v**2)))})
+        say(json.dumps(rows[-1]))
+    return rows, designs
+
+
+def part_mc(sj, limits, designs, seeds, say):
+    from sysid_jax._design.design import predict
+    from sysid_jax._model.model import Model
+
+    truth = np.asarray(sj.qube_servo2().to_vector())
+    t = np.arange(int(SECONDS * RATE) + 1) / RATE
+    inputs = {k: (d.v, None) for k, d in designs.items()}
+    for name, base in standard_inputs(sj, t).items():
+        inputs[name] = scaled(sj, t, base, limits)
+    rows = []
+    for name, (v, gain) in inputs.items():
+        q = np.asarray(sj.simulate(sj.qube_servo2(), t, v).q)
+        pred = predict(Model(sj.qube_servo2()), t, v, list(sj.PARAM_NAMES))
+        began = time.perf_counter()
+        mc = monte_carlo(sj, t, v, seeds, truth)
+        row = {"part": "mc", "input": name, "gain": gain, "seeds": seeds,
+               "v_max": float(np.max(np.abs(v))), "arm_max": float(np.max(np.abs(q[:, 0]))),
+               "pendulum_max_swing": float(np.max(np.abs(q[:, 1] - np.pi))),
+               "predicted_trajectory": (pred["std"] / truth).tolist(),
+               "predicted_white_bound": (pred["std_white"] / truth).tolist(),
+               "predicted_energy": (pred["energy_std"] / truth).tolist(),
+               "mc": mc, "seconds": time.perf_counter() - began}
+        rows.append(row)
+        say(f"{name}: worst relative std energy {mc['energy']['worst']:.3g}, single "
+            f"shooting {mc['single shooting']['worst']:.3g}, multiple shooting "
+            f"{mc['multiple shooting']['worst']:.3g} (predicted "
+            f"{max(row['predicted_trajectory']):.3g} trajectory, "
+            f"{max(row['predicted_energy']):.3g} energy)")
+    return rows
+
+
+def part_separate(sj, limits, seeds, baseline, say):
+    from sysid_jax._simulate.withheld import REFERENCE_MAGNITUDE
+
+    t = np.arange(int(SECONDS * RATE) + 1) / RATE
+    began = time.perf_counter()
+    d = sj.design_excitation(sj.qube_servo2(), SECONDS, RATE, limits,
+                             effects=("coulomb_arm", "deadzone"), fits=("shooting",),
+                             criterion="D", progress=say)
+    took = time.perf_counter() - began
+    inputs = {"designed to separate": d.v}
+    if baseline is not None:
+        inputs[baseline[0]] = baseline[1]
+    rows = []
+    pair = ("coulomb_arm", "deadzone")
+    for name, v in inputs.items():
+        rep = sj.identifiability((t, v))
+        dist = next(p.distance for p in rep.pairs if {p.first, p.second} == set(pair))
+        for effect in pair:
+            other = pair[1 - pair.index(effect)]
+            right = 0
+            verdicts = []
+            n = seeds if name == "designed to separate" else max(seeds // 2, 1)
+            for seed in range(n):
+                rng = np.random.default_rng(2000 + seed)
+                tr = sj.simulate(sj.qube_servo2(), t, v,
+                                 effects=[(effect, REFERENCE_MAGNITUDE[effect])],
+                                 q0=(rng.uniform(-0.01, 0.01), np.pi + rng.uniform(-0.01, 0.01)))
+                q = sj.quantise(tr.q, STEP, offset=rng.uniform(0, STEP, 2))
+                diag = sj.diagnose(sj.Trajectory(tr.t, q, tr.v))
+                grouped = any(effect in g and other in g for g in diag.groups)
+                ok = effect in diag.verdict and other not in diag.verdict and not grouped
+                right += ok
+                verdicts.append({"verdict": diag.verdict, "groups": diag.groups,
+                                 "seconds": diag.seconds})
+            rows.append({"part": "separate", "input": name, "effect": effect, "seeds": n,
+                         "named_alone": right, "verdicts": verdicts,
+                         "predicted_distance": dist,
+                         "design_seconds": took if name == "designed to separate" else None})
+            say(f"separate, {name}, {effect}: named alone in {right}/{n}")
+    return rows
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--part", choices=("design", "mc", "separate", "all"), default="all")
+    ap.add_argument("--seeds", type=int, default=20, help="rounding seeds of the Monte Carlo")
+    ap.add_argument("--separate-seeds", type=int, default=10)
+    ap.add_argument("--out", help="also append the JSON lines here")
+    ap.add_argument("--plot", help="with the mc part: the README's figure (the designed input, "
+                    "and the measured relative stds of it and the best standard signal)")
+    args = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import sysid_jax as sj
+
+    warnings.simplefilter("ignore")
+
+    def say(line):
+        print(line, flush=True)
+
+    limits = sj.Limits(VOLTS, ARM)
+    rows, designs = [], {}
+    if args.part in ("design", "mc", "all"):
+        r, designs = part_design(sj, limits, say)
+        rows += r
+    if args.part in ("mc", "all"):
+        rows += part_mc(sj, limits, designs, args.seeds, say)
+    if args.part in ("separate", "all"):
+        t = np.arange(int(SECONDS * RATE) + 1) / RATE
+        base = scaled(sj, t, sj.chirp(t, amplitude=1.0), limits)[0]
+        rows += part_separate(sj, limits, args.separate_seeds, ("chirp", base), say)
+    summary = {"summary": True, "date": datetime.date.today().isoformat(),
+               "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+               "seconds": SECONDS, "rate": RATE, "limit": VOLTS, "arm_range": ARM}
+    mc = [r for r in rows if r["part"] == "mc"]
+    if mc:
+        standard = [r for r in mc if not r["input"].startswith("designed")]
+        for fit in ("energy", "single shooting", "multiple shooting"):
+            best = min(standard, key=lambda r: r["mc"][fit]["worst"])
+            summary[f"best standard, {fit}"] = [best["input"], best["mc"][fit]["worst"]]
+            for r in mc:
+                if r["input"].startswith("designed"):
+                    summary[f"{r['input']} / best standard, {fit}"] = (
+                        r["mc"][fit]["worst"] / best["mc"][fit]["worst"])
+    for r in rows:
+        if r["part"] == "design":
+            summary[f"design seconds, {r['input']}"] = r["design_seconds"]
+    if mc and args.plot:
+        best = min(standard, key=lambda r: r["mc"]["single shooting"]["worst"])
+        ours = next(r for r in mc if r["input"] == "designed")
+        others = {f"designed, measured ({fit})": ours["mc"][fit]["relative_std"]
+                  for fit in ("single shooting", "energy")}
+        others.update({f"{best['input']}, measured ({fit})": best["mc"][fit]["relative_std"]
+                       for fit in ("single shooting", "energy")})
+        sj.design_figure(designs["designed"], args.plot, others=others)
+    rows.append(summary)
+    for r in rows:
+        print(json.dumps(r))
+    if args.out:
+        with open(args.out, "a") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

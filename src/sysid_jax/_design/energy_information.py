@@ -1,0 +1,81 @@
+"""The energy fit's sensitivity to the encoders' rounding, by autodiff through the fit itself.
+
+The energy fit is not the efficient estimator: its velocities come from a Savitzky-Golay
+filter of the rounded angles, and its regressor is quadratic in them, so its scatter is not
+the Cramer-Rao bound of `information`. It is, however, a differentiable function of the
+measured angles: the filter is linear (here a JAX convolution with SciPy's coefficients, and
+the polynomial fits at the edges of `scipy.signal.savgol_filter(mode="interp")`), and the
+regressor and its closed-form solve are `fit_energy`'s own (`energy_rows`, `solve_lstsq`).
+So the map G = d theta / d q (6, samples, 2) at the noise-free angles is `jax.jacrev` of the
+fit, and its covariance under rounding follows as for the shooting fit
+(`information.offset_covariance`). To first order in the rounding; the fit's quadratic terms
+add a little (measured: the prediction is 10-25 % below 20 refits on rounded data).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._estimate.energy import energy_rows
+from .._estimate.lstsq import solve_lstsq
+from .._model.trajectory import Trajectory
+
+
+def savgol_operator(dt: float, window_s: float = 0.02, order: int = 3
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(centre weights (win,), edge rows (half, win)) of the first-derivative filter that
+    `sysid_jax._signals.velocity.savgol_derivative` applies to uniform samples."""
+    from scipy.signal import savgol_coeffs
+
+    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
+    win = 2 * half + 1
+    centre = savgol_coeffs(win, order, deriv=1, delta=dt, use="dot")
+    powers = np.arange(order + 1)
+    pinv = np.linalg.pinv(np.arange(win, dtype=float)[:, None] ** powers)  # (order+1, win)
+    i = np.arange(half, dtype=float)[:, None]
+    dvander = powers * np.where(powers > 0, i ** np.maximum(powers - 1, 0), 0.0)
+    return centre, dvander @ pinv / dt
+
+
+def savgol_velocity(x: Float[Array, "n 2"], centre, edge) -> Float[Array, "n 2"]:
+    """The filter of `savgol_operator` applied to `x` (the JAX twin of SciPy's)."""
+    win = centre.shape[0]
+    mid = jnp.stack([jnp.convolve(x[:, j], centre[::-1], mode="valid")
+                     for j in range(x.shape[1])], axis=1)
+    left = edge @ x[:win]
+    right = -(edge @ x[::-1][:win])[::-1]
+    return jnp.concatenate([left, mid, right], axis=0)
+
+
+def energy_estimate(t: np.ndarray, v, *, window_s: float = 0.02, order: int = 3):
+    """theta(q): `fit_energy`'s estimate (default settings: Savitzky-Golay velocities,
+    cumulative rows, the cubic rule, a row every sample) as a JAX function of the measured
+    lab angles `q` (samples, 2), for the input `v` at the uniform times `t`."""
+    dt = float(np.mean(np.diff(t)))
+    if win_too_long(t.size, dt, window_s, order):
+        raise ValueError(f"the record ({t.size} samples) is shorter than the velocity filter.")
+    centre, edge = (jnp.asarray(a) for a in savgol_operator(dt, window_s, order))
+    tj = jnp.asarray(t)
+
+    def theta(q):
+        qd = savgol_velocity(q, centre, edge)
+        A, d, w = energy_rows(Trajectory(tj, q, v, qd), "cumulative", 200, "cubic", 1)
+        return solve_lstsq(A, d, w).theta
+
+    return theta
+
+
+def win_too_long(n: int, dt: float, window_s: float, order: int) -> bool:
+    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
+    return 2 * half + 1 > n
+
+
+def energy_map(t: np.ndarray, q, v) -> Float[Array, "6 n 2"]:
+    """d theta / d q of the energy fit at the angles `q` (samples, 2), lab convention."""
+    return jax.jacrev(energy_estimate(t, jnp.asarray(v)))(jnp.asarray(q))
+
+
+__all__ = ["savgol_operator", "savgol_velocity", "energy_estimate", "energy_map"]

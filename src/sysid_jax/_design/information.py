@@ -1,0 +1,189 @@
+"""The Fisher information of an experiment: what its input lets the encoders tell about the
+model's quantities, by autodiff through the segment simulator.
+
+The experiment is one record from a known initial state, simulated on the sample grid by
+`simulate_segment` (the diffrax Tsit5 steps of the shooting fit: a held input is exact there,
+and a fractional delay is a switch between samples). The angles' Jacobian J (samples, 2,
+quantities + 4 initial states) is `jax.jacfwd` of that simulation, in the fit's own units of
+z (`make_unknowns`: log units for the six parameters, samples for the delay, an effect's
+`param_scales` for its parameters). Under white measurement noise of standard deviation
+`sigma` per angle, the information is
+
+    F = J^T J / sigma^2,
+
+and the information of the quantities with the initial state profiled out (the fit estimates
+it) is the Schur complement F_zz - F_zx F_xx^-1 F_xz. An encoder of `counts` per turn rounds
+to a grid of step 2 pi / counts, which, for a moving angle, is noise uniform over one step:
+sigma = step / sqrt(12).
+
+**Quantisation is not white noise.** The rounding error of one record is a sawtooth of the
+angle, e_k = step * saw(q_k / step - o), fixed once the grid's offset o is: samples at nearly
+the same angle (a swing revisiting it) share their error, and an angle moving a fraction of
+a step per sample gives errors that alternate. Over a uniformly random offset (one per
+encoder) the errors' covariance is exact in closed form: with the sawtooth's Fourier series,
+
+    Cov(e_j, e_k) = step^2 sum_m cos(2 pi m (q_j - q_k) / step) / (2 pi^2 m^2),
+
+which is 1/12 step^2 on the diagonal. The least-squares estimate's covariance is then the
+sandwich (J^T J)^-1 J^T Cov(e) J (J^T J)^-1, computed harmonic by harmonic in O(samples x
+harmonics) (`quantised_covariance`). On a designed 10 s record at 1 kHz it matched 20 refits
+by single shooting within 15 %, where the white-noise bound was up to 1.9 times too large
+(docs/notes.md); tests/test_design.py checks a 4 s design against 30 refits. The design's
+criterion stays the white-noise information, smooth in the input.
+
+Everything here is differentiable in the input, which is what `design_excitation` optimises.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._estimate.unknowns import Unknowns, make_unknowns
+from .._model.model import PARAM_NAMES, Model
+from .._simulate.segments import Segment, simulate_segment, substeps_for
+
+#: The encoder of a QUBE-Servo 2 (counts per turn, both joints; shared/REFERENCE.md).
+COUNTS_PER_REV = 2048
+
+
+def quantisation_sigma(counts: int = COUNTS_PER_REV) -> float:
+    """Standard deviation [rad] of the rounding of a moving angle to `counts` per turn."""
+    if not counts > 0:
+        raise ValueError(f"`counts` must be a positive number of encoder counts per turn, "
+                         f"got {counts!r}.")
+    return 2 * np.pi / counts / np.sqrt(12.0)
+
+
+def margin_for(delay: float, dt: float) -> int:
+    """Input samples kept before the record for a delay of up to `delay` [s]."""
+    return int(np.ceil(max(float(delay), 0.0) / dt)) + 2
+
+
+def unknowns_for(model: Model, free: Sequence[str], dt: float) -> Unknowns:
+    """The fit's unknowns (`make_unknowns`) for the named quantities of `model`."""
+    return make_unknowns(model, list(free), dt)
+
+
+def angle_jacobian(unk: Unknowns, t: Float[Array, " n1"], v: Float[Array, " n1"],
+                   x0: Float[Array, " 4"], *, margin: int, substeps: int, delayed: bool,
+                   solver=None) -> tuple[Float[Array, "n1 4"], Float[Array, "n1 2 k"]]:
+    """States of the record from `x0`, and the angles' Jacobian in (z, x0): k = P + 4.
+
+    `v` is the held input at the times `t`; the `margin` samples before the record hold
+    `v[0]` (the rig at rest before it starts)."""
+    dt = (t[-1] - t[0]) / (t.shape[0] - 1)
+    vext = jnp.concatenate([jnp.full((margin,), v[0]), v])
+    seg = Segment(t=t, vext=vext, dt=dt)
+
+    def run(z, x):
+        return simulate_segment(unk.to_model(z), x, seg, margin=margin, zoh=True,
+                                delayed=delayed, substeps=substeps, solver=solver)
+
+    def angles(zx):
+        return run(zx[:unk.size], zx[unk.size:])[:, :2]
+
+    zx = jnp.concatenate([jnp.zeros(unk.size), x0])
+    states = run(zx[:unk.size], x0)
+    J = jax.jacfwd(angles)(zx)
+    return states, J
+
+
+def information(J: Float[Array, "n1 2 k"], sigma: float, size: int) -> Float[Array, "P P"]:
+    """The information of the first `size` columns of `J` with the others (the initial
+    state) profiled out, for noise `sigma` [rad] per angle sample."""
+    Jf = J.reshape(-1, J.shape[-1]) / sigma
+    F = Jf.T @ Jf
+    Fzz, Fzx, Fxx = F[:size, :size], F[:size, size:], F[size:, size:]
+    Fp = Fzz - Fzx @ jnp.linalg.solve(Fxx, Fzx.T)
+    return 0.5 * (Fp + Fp.T)
+
+
+def offset_covariance(G, q, step: float, harmonics: int = 200) -> np.ndarray:
+    """(p, p) covariance of G e, for a linear map `G` (p, samples, 2) of the rounding errors
+    e of the noise-free angles `q` (samples, 2) [rad] to a grid of `step` [rad] with a
+    uniformly random offset per joint (module doc)."""
+    G, q = np.asarray(G, dtype=float), np.asarray(q, dtype=float)
+    m = np.arange(1, harmonics + 1)
+    w = 1.0 / (2 * np.pi**2 * m**2)
+    cov = np.zeros((G.shape[0], G.shape[0]))
+    for j in range(2):
+        phase = 2 * np.pi * np.outer(q[:, j] / step, m)
+        Gj = G[:, :, j]
+        a, b = Gj @ np.cos(phase), Gj @ np.sin(phase)  # (p, harmonics)
+        cov += (a * w) @ a.T + (b * w) @ b.T
+        cov += (1.0 / 12.0 - w.sum()) * Gj @ Gj.T  # the series' tail, as white noise
+    return step**2 * cov
+
+
+def quantised_covariance(J, q, step: float, size: int, harmonics: int = 200) -> np.ndarray:
+    """(size, size) covariance [z units] of the least-squares estimate of the first `size`
+    columns of `J` (samples, 2, k) (the others, the initial state, estimated too) under the
+    rounding of `offset_covariance`. Directions `J` does not determine get inf on the
+    diagonal."""
+    J = np.asarray(J, dtype=float)
+    Jf = J.reshape(-1, J.shape[-1])
+    norm = np.sqrt(np.clip(np.sum(Jf**2, axis=0), 1e-300, None))
+    lam, V = np.linalg.eigh((Jf / norm).T @ (Jf / norm))
+    ok = lam > lam.max() * 1e-14
+    Ainv = (V[:, ok] / lam[ok]) @ V[:, ok].T / np.outer(norm, norm)
+    G = np.einsum("kl,nil->kni", Ainv[:size], J)  # the estimate's map of the errors
+    cov = offset_covariance(G, q, step, harmonics)
+    if (~ok).any():
+        bad = np.any(np.abs(V[:size, ~ok]) >= 0.1, axis=1)
+        cov[bad, bad] = np.inf
+    return cov
+
+
+def steps_of(unk: Unknowns) -> np.ndarray:
+    """Physical units per unit of z of each unknown (at z = 0)."""
+    return np.abs(np.asarray(unk.physical_step(jnp.zeros(unk.size))))
+
+
+def std_from_covariance(cov, steps) -> np.ndarray:
+    """Standard deviations [physical units] from a covariance in z units and `steps_of`."""
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None)) * np.asarray(steps)
+
+
+def std_from(F, steps) -> np.ndarray:
+    """Standard deviation [physical units] of each quantity, from the information `F` (z
+    units) and `steps_of`; inf where F is singular."""
+    F = np.asarray(F, dtype=float)
+    d = np.sqrt(np.clip(np.diag(F), 1e-300, None))
+    lam, V = np.linalg.eigh(F / np.outer(d, d))
+    ok = lam > lam.max() * 1e-14
+    cov = (V[:, ok] / lam[ok]) @ V[:, ok].T / np.outer(d, d)
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * np.asarray(steps)
+    bad = np.any(np.abs(V[:, ~ok]) >= 0.1, axis=1) if (~ok).any() else np.zeros(len(std), bool)
+    std[bad] = np.inf
+    return std
+
+
+def setting(model: Model, rate: float, free: Sequence[str], delayed: bool | None = None
+            ) -> tuple[Unknowns, int, int, bool]:
+    """(unknowns, margin, substeps, delayed) of a record at `rate` [Hz] for `free`."""
+    dt = 1.0 / rate
+    estimate_delay = "input_delay" in free
+    delayed = (estimate_delay or float(model.delay) > 0) if delayed is None else delayed
+    unk = unknowns_for(model, free, dt)
+    margin = margin_for(float(model.delay) + (0.05 if estimate_delay else 0.0), dt)
+    return unk, margin, substeps_for(dt, delayed), delayed
+
+
+def default_free(model: Model, effects: Sequence[str] = (), delay: bool = False) -> list[str]:
+    """The six parameters, then "input_delay" when asked, then the named effects'
+    parameters."""
+    names = list(PARAM_NAMES) + (["input_delay"] if delay else [])
+    for e in model.effects:
+        if e.name in effects:
+            names += list(e.param_names)
+    return names
+
+
+__all__ = ["COUNTS_PER_REV", "quantisation_sigma", "angle_jacobian", "information", "std_from",
+           "quantised_covariance", "offset_covariance", "std_from_covariance", "steps_of",
+           "setting", "default_free", "margin_for", "unknowns_for"]
