@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def test_energy_estimate_is_fit_energy():
     tr = sj.withheld_data(seed=3, seconds=2.0)
     theirs = np.asarray(sj.fit_energy(tr, allow_unphysical=True).theta)
     lab = tr.to_lab()
-    ours = np.asarray(energy_estimate(np.asarray(lab.t), lab.v)(lab.q))
+    ours = np.asarray(jax.jit(energy_estimate(np.asarray(lab.t), lab.v))(lab.q))
     assert np.allclose(ours, theirs, rtol=1e-9)
 
 
@@ -163,7 +164,7 @@ def test_identifiability_names_the_structurally_equal_pair():
     # An input offset and the spring's rest-angle torque are the same constant torque: any
     # experiment leaves them inseparable (distance ~0), while Coulomb friction and the
     # deadzone differ on this swing.
-    t = np.arange(2001) / 200.0
+    t = np.arange(1001) / 100.0
     v = sj.swing(t)
     rep = sj.identifiability((t, v))
     pair = {(p.first, p.second): p.distance for p in rep.pairs}

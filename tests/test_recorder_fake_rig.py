@@ -118,6 +118,31 @@ def test_5_an_interrupt_prints_the_final_report_and_the_last_line_is_the_file(tm
     assert f"the {n} samples received so far are in {out}" in err
 
 
+def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, monkeypatch):
+    # A KeyboardInterrupt raised inside a garbage-collection callback (JAX installs one) is
+    # printed and dropped by Python; the full suite once lost the one above that way. Here
+    # the handler only notes the Ctrl-C, as if its exception were dropped: the stream loop
+    # must still stop, and the exit be the interrupt's.
+    from sysid_jax._rig import record as rec
+
+    monkeypatch.setattr(rec._CtrlC, "_handle", lambda self, signum, frame: setattr(  # noqa: SLF001
+        self, "hit", True))
+    out = tmp_path / "lost.csv"
+    with FakeRig(speed=2.0) as rig:
+        timer = threading.Timer(1.2, lambda: os.kill(os.getpid(), signal.SIGINT))
+        timer.start()
+        try:
+            code = main(["record", "--port", rig.port, "--seconds", "20", "--out", str(out)])
+        finally:
+            timer.cancel()
+    err = capsys.readouterr().err
+    n = len(rows(out))
+    assert code == 130 and 500 < n < 5000
+    assert f"the {n} samples received so far are in {out}" in err
+    # ... and Python's own handler is back afterwards.
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_5_an_error_prints_the_final_report(tmp_path, capsys):
     out = tmp_path / "dis.csv"
     with FakeRig(speed=5.0, disconnect=1.5) as rig:

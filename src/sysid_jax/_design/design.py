@@ -63,6 +63,7 @@ from .energy_information import energy_estimate, energy_map
 from .information import (
     COUNTS_PER_REV,
     angle_jacobian,
+    angle_jacobian_jit,
     default_free,
     information,
     offset_covariance,
@@ -397,9 +398,8 @@ def predict(model: Model, t: np.ndarray, v: np.ndarray, free: Sequence[str],
     without `energy`), `information`, `names`, `q` (the simulated lab angles)."""
     rate = 1.0 / float(np.mean(np.diff(t)))
     unk, margin, substeps, delayed = setting(model, rate, free)
-    states, J = jax.jit(angle_jacobian, static_argnames=("margin", "substeps", "delayed"))(
-        unk, jnp.asarray(t), jnp.asarray(v), jnp.asarray(x0), margin=margin,
-        substeps=substeps, delayed=delayed)
+    states, J = angle_jacobian_jit(unk, jnp.asarray(t), jnp.asarray(v), jnp.asarray(x0),
+                                   margin=margin, substeps=substeps, delayed=delayed)
     q = np.asarray(states)[:, :2]
     step = 2 * np.pi / counts
     F = np.asarray(information(J, quantisation_sigma(counts), unk.size))

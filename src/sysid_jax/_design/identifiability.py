@@ -36,7 +36,7 @@ from .._model.trajectory import Trajectory
 from .._simulate.withheld import REFERENCE_MAGNITUDE
 from .information import (
     COUNTS_PER_REV,
-    angle_jacobian,
+    angle_jacobian_jit,
     information,
     quantisation_sigma,
     quantised_covariance,
@@ -176,8 +176,8 @@ def identifiability(
     full = as_model(base, effects=[e for e in EFFECTS if e != DELAY])
     free = [*PARAM_NAMES, DELAY] + [n for e in full.effects for n in e.param_names]
     unk, margin, substeps, _ = setting(full, 1.0 / dt, free, delayed=True)
-    states, J = angle_jacobian(unk, jnp.asarray(t), jnp.asarray(v), jnp.asarray(x0),
-                               margin=margin, substeps=substeps, delayed=True)
+    states, J = angle_jacobian_jit(unk, jnp.asarray(t), jnp.asarray(v), jnp.asarray(x0),
+                                   margin=margin, substeps=substeps, delayed=True)
     J, q_sim = np.asarray(J), np.asarray(states)[:, :2]
     sigma = quantisation_sigma(counts)
     cols = {n: i for i, n in enumerate(unk.names)}

@@ -93,6 +93,10 @@ def angle_jacobian(unk: Unknowns, t: Float[Array, " n1"], v: Float[Array, " n1"]
     return states, J
 
 
+#: `angle_jacobian`, compiled once per record shape and setting.
+angle_jacobian_jit = jax.jit(angle_jacobian, static_argnames=("margin", "substeps", "delayed"))
+
+
 def information(J: Float[Array, "n1 2 k"], sigma: float, size: int) -> Float[Array, "P P"]:
     """The information of the first `size` columns of `J` with the others (the initial
     state) profiled out, for noise `sigma` [rad] per angle sample."""
@@ -186,4 +190,4 @@ def default_free(model: Model, effects: Sequence[str] = (), delay: bool = False)
 
 __all__ = ["COUNTS_PER_REV", "quantisation_sigma", "angle_jacobian", "information", "std_from",
            "quantised_covariance", "offset_covariance", "std_from_covariance", "steps_of",
-           "setting", "default_free", "margin_for", "unknowns_for"]
+           "setting", "default_free", "margin_for", "unknowns_for", "angle_jacobian_jit"]

@@ -27,6 +27,8 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -184,12 +186,15 @@ def record(
     parser = P.FrameParser(accept=frozenset({P.TELEMETRY, P.INFO}))
     unwrap = P.Unwrapper()
     writer = None
+    ctrl_c = _CtrlC()
     try:
+        ctrl_c.__enter__()
         link = _handshake(ser, port, parser, info_timeout, limit)
         writer = _Writer.create(path, flush_every, fsync_every)
         report.file_written = True
         plan = drive.plan(seconds, link.dt)
-        _stream(link, plan, parser, unwrap, writer, report, seconds, stall_timeout, progress)
+        _stream(link, plan, parser, unwrap, writer, report, seconds, stall_timeout, progress,
+                ctrl_c)
         report.completed = True
         return report
     except RecordError as e:
@@ -198,6 +203,7 @@ def record(
     except KeyboardInterrupt:
         raise RecordInterrupted(report) from None
     finally:
+        ctrl_c.__exit__()
         # Motor to zero first, on every exit path; never let a failure here hide the cause.
         _zero_motor(ser)
         if writer is not None:
@@ -213,6 +219,35 @@ def record(
             # second Ctrl-C) must not replace what ended the recording.
             with contextlib.suppress(Exception, KeyboardInterrupt):
                 progress(report)
+
+
+class _CtrlC:
+    """Ctrl-C while recording, noted as well as raised. Python runs a signal's handler between
+    bytecodes, and a KeyboardInterrupt raised inside a garbage-collection callback (JAX
+    installs one) is printed and dropped, so the stream loop also checks `hit`. Only in the
+    main thread (elsewhere signals cannot be handled); the previous handler is restored."""
+
+    def __init__(self):
+        self.hit = False
+        self.installed = False
+        self.previous = None
+
+    def _handle(self, signum, frame):
+        self.hit = True
+        raise KeyboardInterrupt
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+            self.installed = True
+        return self
+
+    def __exit__(self, *exc):
+        if self.installed:
+            # None: the previous handler was not Python's; Python's default is the nearest.
+            signal.signal(signal.SIGINT, self.previous if self.previous is not None
+                          else signal.default_int_handler)
+            self.installed = False
 
 
 #: The most ticks a command may be scheduled ahead: the device's ring has 256 slots, and a
@@ -389,9 +424,9 @@ def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -
 @no_type_check  # the real-time path: no per-call checks
 def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper,
             writer: _Writer, report: RecordReport, seconds: float, stall_timeout: float,
-            progress: Callable[[RecordReport], None] | None) -> None:
+            progress: Callable[[RecordReport], None] | None, ctrl_c: _CtrlC) -> None:
     """Start the stream and read samples until device time `seconds`, scheduling commands
-    by the host's timer."""
+    by the host's timer (until `ctrl_c.hit`)."""
     report.clipped = plan.clipped
     now = time.monotonic()
     st = _Stream(tick_wall=now, last_frame=now, last_sent=now, last_progress=now)
@@ -401,6 +436,8 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
         link.ser.write(P.set_voltage(0.0) + P.encode(P.START)
                        + _commands(plan, st, min(plan.lead, MAX_LEAD)))
         while st.t_dev < seconds:
+            if ctrl_c.hit:  # a Ctrl-C whose KeyboardInterrupt was lost (`_CtrlC`)
+                raise KeyboardInterrupt
             data = link.ser.read(max(1, link.ser.in_waiting))
             now = time.monotonic()
             try:
