@@ -96,8 +96,17 @@ def _last_progress(err: str) -> int:
     return int(re.findall(r"(\d+) samples  ", err)[-1])
 
 
+@pytest.fixture
+def ctrl_c():
+    """SIGINT as a terminal delivers it: Python's handler (a background job, a CI runner's
+    say, starts with SIGINT ignored, and the recorder keeps that choice)."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def test_5_an_interrupt_prints_the_final_report_and_the_last_line_is_the_file(tmp_path,
-                                                                                capsys):
+                                                                                capsys, ctrl_c):
     out = tmp_path / "int.csv"
     with FakeRig(speed=2.0) as rig:
         timer = threading.Timer(1.2, lambda: os.kill(os.getpid(), signal.SIGINT))
@@ -118,11 +127,12 @@ def test_5_an_interrupt_prints_the_final_report_and_the_last_line_is_the_file(tm
     assert f"the {n} samples received so far are in {out}" in err
 
 
-def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, monkeypatch):
+def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, monkeypatch,
+                                                            ctrl_c):
     # A KeyboardInterrupt raised inside a garbage-collection callback (JAX installs one) is
-    # printed and dropped by Python; the full suite once lost the one above that way. Here
-    # the handler only notes the Ctrl-C, as if its exception were dropped: the stream loop
-    # must still stop, and the exit be the interrupt's.
+    # printed and dropped by Python. Here the handler only notes the Ctrl-C, as if its
+    # exception were dropped: the stream loop must still stop, and the exit be the
+    # interrupt's.
     from sysid_jax._rig import record as rec
 
     monkeypatch.setattr(rec._CtrlC, "_handle", lambda self, signum, frame: setattr(  # noqa: SLF001
@@ -139,8 +149,24 @@ def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, mo
     n = len(rows(out))
     assert code == 130 and 500 < n < 5000
     assert f"the {n} samples received so far are in {out}" in err
-    # ... and Python's own handler is back afterwards.
+    # ... and the handler before the recording is back afterwards.
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_5_a_background_job_keeps_sigint_ignored(tmp_path):
+    # Started with SIGINT ignored (`nohup ... &`), the recorder does not take it over.
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with FakeRig(speed=10.0) as rig:
+            timer = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
+            timer.start()
+            try:
+                rep = record(rig.port, 1.0, tmp_path / "bg.csv")
+            finally:
+                timer.cancel()
+        assert rep.completed and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def test_5_an_error_prints_the_final_report(tmp_path, capsys):

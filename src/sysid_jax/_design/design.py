@@ -213,7 +213,7 @@ def _log_precision(var, kind: str):
 
 def _energy_term(model: Model, seconds, rate, limits, freqs, kind: str):
     """(The energy fit's criterion, the limits' penalty) as functions of the coefficients on
-    a grid at `rate`: the criterion (`kind` "D" or "A", module doc) from the fit's covariance
+    a grid at `rate`: the criterion (`kind`, module doc) from the fit's covariance
     relative to the parameters under white rounding noise (whose scale only shifts it)."""
     t = np.arange(int(round(seconds * rate)) + 1) / rate
     Phi = jnp.asarray(_basis(t, freqs))

@@ -225,7 +225,8 @@ class _CtrlC:
     """Ctrl-C while recording, noted as well as raised. Python runs a signal's handler between
     bytecodes, and a KeyboardInterrupt raised inside a garbage-collection callback (JAX
     installs one) is printed and dropped, so the stream loop also checks `hit`. Only in the
-    main thread (elsewhere signals cannot be handled); the previous handler is restored."""
+    main thread (elsewhere signals cannot be handled) and where SIGINT is not ignored (a
+    background job's is: that choice is kept); the previous handler is restored."""
 
     def __init__(self):
         self.hit = False
@@ -237,7 +238,8 @@ class _CtrlC:
         raise KeyboardInterrupt
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN):
             self.previous = signal.signal(signal.SIGINT, self._handle)
             self.installed = True
         return self
