@@ -105,16 +105,21 @@ def ctrl_c():
     signal.signal(signal.SIGINT, before)
 
 
+def _record_interrupted(rig, out, after: float = 1.2) -> int:
+    """`sysid-jax record` of 20 s on `rig`, with a Ctrl-C `after` seconds in; its status."""
+    timer = threading.Timer(after, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        return main(["record", "--port", rig.port, "--seconds", "20", "--out", str(out)])
+    finally:
+        timer.cancel()
+
+
 def test_5_an_interrupt_prints_the_final_report_and_the_last_line_is_the_file(tmp_path,
                                                                                 capsys, ctrl_c):
     out = tmp_path / "int.csv"
     with FakeRig(speed=2.0) as rig:
-        timer = threading.Timer(1.2, lambda: os.kill(os.getpid(), signal.SIGINT))
-        timer.start()
-        try:
-            code = main(["record", "--port", rig.port, "--seconds", "20", "--out", str(out)])
-        finally:
-            timer.cancel()
+        code = _record_interrupted(rig, out)
         deadline = time.monotonic() + 3
         while rig.streaming and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -139,12 +144,7 @@ def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, mo
         self, "hit", True))
     out = tmp_path / "lost.csv"
     with FakeRig(speed=2.0) as rig:
-        timer = threading.Timer(1.2, lambda: os.kill(os.getpid(), signal.SIGINT))
-        timer.start()
-        try:
-            code = main(["record", "--port", rig.port, "--seconds", "20", "--out", str(out)])
-        finally:
-            timer.cancel()
+        code = _record_interrupted(rig, out)
     err = capsys.readouterr().err
     n = len(rows(out))
     assert code == 130 and 500 < n < 5000
