@@ -57,7 +57,7 @@ from jaxtyping import Array
 
 from .._model.effects import get_effect
 from .._model.model import FurutaParams, Model, as_model
-from .._simulate.segments import Segment, simulate_segment
+from .._simulate.segments import simulate_segment
 from .._simulate.simulate import simulate
 from .energy_information import energy_estimate, energy_map
 from .information import (
@@ -69,6 +69,7 @@ from .information import (
     offset_covariance,
     quantisation_sigma,
     quantised_covariance,
+    record_segment,
     setting,
     std_from,
     std_from_covariance,
@@ -218,16 +219,14 @@ def _energy_term(model: Model, seconds, rate, limits, freqs, kind: str):
     t = np.arange(int(round(seconds * rate)) + 1) / rate
     Phi = jnp.asarray(_basis(t, freqs))
     tj = jnp.asarray(t)
-    unk, margin, substeps, delayed = setting(model, rate, [])
+    _, margin, substeps, delayed = setting(model, rate, [])
     theta0 = model.params.to_vector()
     x0 = jnp.asarray(REST)
 
     def value(w):
         v = limits.voltage * jnp.tanh(Phi @ w)
-        seg = Segment(t=tj, vext=jnp.concatenate([jnp.full((margin,), v[0]), v]),
-                      dt=jnp.asarray(1.0 / rate))
-        q = simulate_segment(model, x0, seg, margin=margin, delayed=delayed,
-                             substeps=substeps, solver=_SOLVER)[:, :2]
+        q = simulate_segment(model, x0, record_segment(tj, v, margin), margin=margin,
+                             delayed=delayed, substeps=substeps, solver=_SOLVER)[:, :2]
         G = jax.jacrev(lambda qm: energy_estimate(t, v)(qm) / theta0)(q).reshape(6, -1)
         pen = _penalty(q, v, rate, limits)
         if kind == "D":

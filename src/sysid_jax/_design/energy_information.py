@@ -22,6 +22,7 @@ from jaxtyping import Array, Float
 from .._estimate.energy import energy_rows
 from .._estimate.lstsq import solve_lstsq
 from .._model.trajectory import Trajectory
+from .._signals.velocity import savgol_half
 
 
 def savgol_operator(dt: float, window_s: float = 0.02, order: int = 3
@@ -30,7 +31,7 @@ def savgol_operator(dt: float, window_s: float = 0.02, order: int = 3
     `sysid_jax._signals.velocity.savgol_derivative` applies to uniform samples."""
     from scipy.signal import savgol_coeffs
 
-    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
+    half = savgol_half(dt, window_s, order)
     win = 2 * half + 1
     centre = savgol_coeffs(win, order, deriv=1, delta=dt, use="dot")
     powers = np.arange(order + 1)
@@ -55,7 +56,7 @@ def energy_estimate(t: np.ndarray, v, *, window_s: float = 0.02, order: int = 3)
     cumulative rows, the cubic rule, a row every sample) as a JAX function of the measured
     lab angles `q` (samples, 2), for the input `v` at the uniform times `t`."""
     dt = float(np.mean(np.diff(t)))
-    if win_too_long(t.size, dt, window_s, order):
+    if 2 * savgol_half(dt, window_s, order) + 1 > t.size:
         raise ValueError(f"the record ({t.size} samples) is shorter than the velocity filter.")
     centre, edge = (jnp.asarray(a) for a in savgol_operator(dt, window_s, order))
     tj = jnp.asarray(t)
@@ -66,11 +67,6 @@ def energy_estimate(t: np.ndarray, v, *, window_s: float = 0.02, order: int = 3)
         return solve_lstsq(A, d, w).theta
 
     return theta
-
-
-def win_too_long(n: int, dt: float, window_s: float, order: int) -> bool:
-    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
-    return 2 * half + 1 > n
 
 
 def energy_map(t: np.ndarray, q, v) -> Float[Array, "6 n 2"]:

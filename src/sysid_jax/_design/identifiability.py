@@ -43,6 +43,7 @@ from .information import (
     setting,
     std_from,
     std_from_covariance,
+    value_of,
 )
 
 DELAY = "input_delay"
@@ -192,12 +193,12 @@ def identifiability(
     Jq = J[..., idx + x_cols]
     F = np.asarray(information(jnp.asarray(Jq), sigma, len(idx)))
     values = np.concatenate([np.asarray(model.params.to_vector()),
-                             [_value_of(model, n) for n in own[6:]]])
+                             [value_of(model, n) for n in own[6:]]])
     std_white = std_from(F, scale[idx])
     cov = quantised_covariance(Jq, q_sim, 2 * np.pi / counts, len(idx))
     std = std_from_covariance(cov, scale[idx])
     relative = np.where(np.abs(values) > 0, std / np.maximum(np.abs(values), 1e-300), np.inf)
-    weak = _weakest(F, own, values, weakest)
+    weak = _weakest(F, own, weakest)
 
     # Effect predictions and their distances.
     Jf = J.reshape(-1, J.shape[-1]) / sigma
@@ -221,22 +222,13 @@ def identifiability(
         counts=counts, samples=int(t.size), seconds=float(t[-1] - t[0]), information=F)
 
 
-def _value_of(model: Model, name: str) -> float:
-    if name == DELAY:
-        return float(model.delay)
-    for e in model.effects:
-        if name in e.param_names:
-            return float(getattr(e, name))
-    return 0.0
-
-
 def _residual(y: np.ndarray, X: np.ndarray) -> float:
     """|y - X X^+ y|: what is left of `y` after the best combination of the columns of X."""
     coef, *_ = np.linalg.lstsq(X, y, rcond=None)
     return float(np.linalg.norm(y - X @ coef))
 
 
-def _weakest(F, names, values, k):
+def _weakest(F, names, k):
     """The k least determined directions of the information `F` (z units: log units for
     the six parameters), as (std along the unit direction, {name: weight}), the largest
     weight positive."""

@@ -43,12 +43,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._estimate.covariance import pinv_scaled
 from .._estimate.unknowns import Unknowns, make_unknowns
 from .._model.model import PARAM_NAMES, Model
+from .._signals.quantise import COUNTS_PER_REV
 from .._simulate.segments import Segment, simulate_segment, substeps_for
 
-#: The encoder of a QUBE-Servo 2 (counts per turn, both joints; shared/REFERENCE.md).
-COUNTS_PER_REV = 2048
+#: Relative singular value below which a direction of the information counts as singular.
+_SINGULAR = 1e7
 
 
 def quantisation_sigma(counts: int = COUNTS_PER_REV) -> float:
@@ -64,9 +66,22 @@ def margin_for(delay: float, dt: float) -> int:
     return int(np.ceil(max(float(delay), 0.0) / dt)) + 2
 
 
-def unknowns_for(model: Model, free: Sequence[str], dt: float) -> Unknowns:
-    """The fit's unknowns (`make_unknowns`) for the named quantities of `model`."""
-    return make_unknowns(model, list(free), dt)
+def record_segment(t, v, margin: int) -> Segment:
+    """One whole record as a `Segment` from rest: the `margin` samples before it hold
+    `v[0]`."""
+    vext = jnp.concatenate([jnp.full((margin,), v[0]), v])
+    return Segment(t=t, vext=vext, dt=(t[-1] - t[0]) / (t.shape[0] - 1))
+
+
+def value_of(model: Model, name: str) -> float:
+    """The value of a named quantity of `model`: a parameter, "input_delay", or an effect's
+    parameter (0 for an effect the model lacks)."""
+    if name in PARAM_NAMES:
+        return float(model.params.as_dict()[name])
+    if name == "input_delay":
+        return float(model.delay)
+    return next((float(getattr(e, name)) for e in model.effects if name in e.param_names),
+                0.0)
 
 
 def angle_jacobian(unk: Unknowns, t: Float[Array, " n1"], v: Float[Array, " n1"],
@@ -76,9 +91,7 @@ def angle_jacobian(unk: Unknowns, t: Float[Array, " n1"], v: Float[Array, " n1"]
 
     `v` is the held input at the times `t`; the `margin` samples before the record hold
     `v[0]` (the rig at rest before it starts)."""
-    dt = (t[-1] - t[0]) / (t.shape[0] - 1)
-    vext = jnp.concatenate([jnp.full((margin,), v[0]), v])
-    seg = Segment(t=t, vext=vext, dt=dt)
+    seg = record_segment(t, v, margin)
 
     def run(z, x):
         return simulate_segment(unk.to_model(z), x, seg, margin=margin, zoh=True,
@@ -131,16 +144,17 @@ def quantised_covariance(J, q, step: float, size: int, harmonics: int = 200) -> 
     diagonal."""
     J = np.asarray(J, dtype=float)
     Jf = J.reshape(-1, J.shape[-1])
-    norm = np.sqrt(np.clip(np.sum(Jf**2, axis=0), 1e-300, None))
-    lam, V = np.linalg.eigh((Jf / norm).T @ (Jf / norm))
-    ok = lam > lam.max() * 1e-14
-    Ainv = (V[:, ok] / lam[ok]) @ V[:, ok].T / np.outer(norm, norm)
+    Ainv, _, V, ok = pinv_scaled(Jf.T @ Jf, _SINGULAR)
     G = np.einsum("kl,nil->kni", Ainv[:size], J)  # the estimate's map of the errors
     cov = offset_covariance(G, q, step, harmonics)
-    if (~ok).any():
-        bad = np.any(np.abs(V[:size, ~ok]) >= 0.1, axis=1)
-        cov[bad, bad] = np.inf
+    bad = _undetermined(V, ok)[:size]
+    cov[bad, bad] = np.inf
     return cov
+
+
+def _undetermined(V, ok) -> np.ndarray:
+    """Per quantity: whether a singular direction (rows of `V` not `ok`) involves it."""
+    return np.any(np.abs(V[~ok]) >= 0.1, axis=0) if (~ok).any() else np.zeros(len(ok), bool)
 
 
 def steps_of(unk: Unknowns) -> np.ndarray:
@@ -156,14 +170,9 @@ def std_from_covariance(cov, steps) -> np.ndarray:
 def std_from(F, steps) -> np.ndarray:
     """Standard deviation [physical units] of each quantity, from the information `F` (z
     units) and `steps_of`; inf where F is singular."""
-    F = np.asarray(F, dtype=float)
-    d = np.sqrt(np.clip(np.diag(F), 1e-300, None))
-    lam, V = np.linalg.eigh(F / np.outer(d, d))
-    ok = lam > lam.max() * 1e-14
-    cov = (V[:, ok] / lam[ok]) @ V[:, ok].T / np.outer(d, d)
-    std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * np.asarray(steps)
-    bad = np.any(np.abs(V[:, ~ok]) >= 0.1, axis=1) if (~ok).any() else np.zeros(len(std), bool)
-    std[bad] = np.inf
+    cov, _, V, ok = pinv_scaled(np.asarray(F, dtype=float), _SINGULAR)
+    std = std_from_covariance(cov, steps)
+    std[_undetermined(V, ok)] = np.inf
     return std
 
 
@@ -173,7 +182,7 @@ def setting(model: Model, rate: float, free: Sequence[str], delayed: bool | None
     dt = 1.0 / rate
     estimate_delay = "input_delay" in free
     delayed = (estimate_delay or float(model.delay) > 0) if delayed is None else delayed
-    unk = unknowns_for(model, free, dt)
+    unk = make_unknowns(model, list(free), dt)
     margin = margin_for(float(model.delay) + (0.05 if estimate_delay else 0.0), dt)
     return unk, margin, substeps_for(dt, delayed), delayed
 
@@ -190,4 +199,5 @@ def default_free(model: Model, effects: Sequence[str] = (), delay: bool = False)
 
 __all__ = ["COUNTS_PER_REV", "quantisation_sigma", "angle_jacobian", "information", "std_from",
            "quantised_covariance", "offset_covariance", "std_from_covariance", "steps_of",
-           "setting", "default_free", "margin_for", "unknowns_for", "angle_jacobian_jit"]
+           "setting", "default_free", "margin_for", "record_segment", "value_of",
+           "angle_jacobian_jit"]

@@ -43,7 +43,7 @@ def newey_west(c: np.ndarray, lags: int) -> np.ndarray:
     return omega
 
 
-def _pinv_scaled(F: np.ndarray, threshold: float):
+def pinv_scaled(F: np.ndarray, threshold: float):
     """Pseudo-inverse of a symmetric PSD matrix after scaling to unit diagonal.
 
     Returns (inverse, singular values of sqrt(F_scaled) descending, right vectors as rows,
@@ -91,7 +91,7 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     K = np.transpose(Yz[:, :, act], (0, 2, 1))  # (S, nf, 4): H_zx H_xx^-1, per segment
     At = A[..., act]
 
-    Finv, sv, V, ok = _pinv_scaled(F, threshold)
+    Finv, sv, V, ok = pinv_scaled(F, threshold)
     weak = weak_directions(sv, V, names, threshold=threshold)
     dof = max(n_ang - nf - 4 * n_exp, 1)
     s2 = float(np.sum(r**2)) / dof

@@ -13,6 +13,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+#: Counts per turn of the QUBE-Servo 2's encoders (both joints; shared/REFERENCE.md).
+COUNTS_PER_REV = 2048
+
 
 def quantise(angles: ArrayLike, step: float | None = None, *, counts_per_rev: int | None = None,
              offset: ArrayLike = 0.0) -> np.ndarray:

@@ -90,12 +90,18 @@ def _uniform(t: np.ndarray, rtol: float = 1e-6) -> bool:
     return bool(np.all(np.abs(dt - dt.mean()) <= rtol * dt.mean()))
 
 
+def savgol_half(dt: float, window_s: float, order: int = 3) -> int:
+    """Half width [samples] of the Savitzky-Golay window of about `window_s` [s] at sample
+    interval `dt` (the window is 2 half + 1 samples, at least enough for `order`)."""
+    return max(int(round(window_s / dt / 2)), (order + 2) // 2)
+
+
 def savgol_derivative(t: np.ndarray, x: np.ndarray, window_s: float, order: int = 3,
                       deriv: int = 1) -> np.ndarray:
     """`deriv`-th derivative of `x` (time,) or (time, k) by a local polynomial fit of `order`."""
     n = t.shape[0]
     dt = float(np.mean(np.diff(t)))
-    half = max(int(round(window_s / dt / 2)), (order + 2) // 2)
+    half = savgol_half(dt, window_s, order)
     win = 2 * half + 1
     if win > n:
         raise ValueError(

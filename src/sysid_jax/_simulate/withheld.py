@@ -14,10 +14,9 @@ from .._data import excitation
 from .._model.effects import EFFECTS
 from .._model.model import qube_servo2
 from .._model.trajectory import Trajectory
-from .._signals.quantise import quantise
+from .._signals.quantise import COUNTS_PER_REV, quantise
 from .simulate import simulate
 
-COUNTS_PER_REV = 2048
 #: Magnitudes at which each effect makes the nominal model's held-out 0.2 s prediction error
 #: about 2.3-3x larger than the true model's, on the reference rig and input (measured by
 #: tests/test_diagnose.py::test_reference_magnitudes_double_the_gap).

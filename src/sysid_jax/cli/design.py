@@ -57,6 +57,7 @@ def add(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from .._data.excitation import write_excitation
     from .._design.design import DesignError, Limits, design_excitation
+    from .._design.information import value_of
     from .._model.effects import EFFECTS
     from .._model.model import Model, qube_servo2
 
@@ -103,10 +104,9 @@ def run(args: argparse.Namespace) -> int:
                + f"\nplay it held (zero-order hold) at {args.rate:g} Hz from rest")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     written(write_excitation(args.out, d.t, d.v, comment))
-    values = dict(zip(d.names, _values(d.model, d.names), strict=True))
     rows = []
     for i, n in enumerate(d.names):
-        v = values[n]
+        v = value_of(d.model, n)
         rel = f"{100 * d.std[i] / abs(v):.3g} %" if v else "-"
         e = ("" if d.energy_std is None or i >= 6
              else f"{d.energy_std[i]:.3g} ({100 * d.energy_std[i] / abs(v):.3g} %)")
@@ -123,12 +123,3 @@ def run(args: argparse.Namespace) -> int:
         wrote(design_figure(d, args.plot))
     return 0
 
-
-def _values(model, names):
-    out = list(map(float, model.params.to_vector()))
-    for n in names[6:]:
-        if n == "input_delay":
-            out.append(float(model.delay))
-        else:
-            out.append(next(float(getattr(e, n)) for e in model.effects if n in e.param_names))
-    return out
