@@ -20,6 +20,12 @@ single library effect at its reference magnitude; there `discovered` must be emp
 the library effect, the verdict exactly that effect). A run whose report cannot be read is an
 error in its own line, never a crash of the benchmark.
 
+Run time: each line's `"seconds"` is one diagnosis in this process (JAX's compilation cache
+and the traced programs kept by `sysid_jax._jit.persistent` on, as the command line has them).
+What a user's new process pays comes last, `--outside` only: the first case again, each in a
+new process, with the kept programs (`"programs": "on"`) and without them
+(`SYSID_JAX_PROGRAMS=off`, the process traces every program: the baseline).
+
     python benchmarks/bench_diagnose.py [--quick] [--out FILE]
     python benchmarks/bench_diagnose.py --outside [--quick] [--effects a,b] [--out FILE]
     python benchmarks/bench_diagnose.py --table FILE   # Markdown table of --outside lines
@@ -31,6 +37,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -47,6 +54,9 @@ from sysid_jax.cli import use_compilation_cache  # noqa: E402
 # run compiles (its first diagnosis then takes a minute or two longer; the summary says
 # whether the cache was on).
 CACHE = use_compilation_cache()
+from sysid_jax._jit.persistent import directory  # noqa: E402
+
+PROGRAMS = directory() is not None  # traced programs kept between processes (`_jit/persistent`)
 
 sys.path.insert(0, str(Path(__file__).parent))
 import outside  # noqa: E402
@@ -146,7 +156,7 @@ def main_outside(args, emit):
         emit(r)
     summary = {"summary": True, "mode": "outside", "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-               "compilation_cache": CACHE,
+               "compilation_cache": CACHE, "kept_programs": PROGRAMS,
                "seeds_per_effect": len(seeds), "null_seeds": len(null_seeds),
                "errors": sum("error" in r for r in results)}
     per = {}
@@ -163,7 +173,30 @@ def main_outside(args, emit):
                                            f"/{len(rs)}"}
     secs = [r["seconds"] for r in results]
     summary["median_seconds"], summary["max_seconds"] = float(np.median(secs)), max(secs)
+    summary["first_run_seconds"] = {}
+    for programs in ("on", "off"):
+        r = new_process(cases[0], programs)
+        emit(r)
+        summary["first_run_seconds"][programs] = r.get("seconds")
     emit(summary)
+
+
+def new_process(case, programs: str) -> dict:
+    """One `run_outside` case in a new process, the kept programs `programs` ("on"/"off")."""
+    effect, seed, kind, library = case
+    env = dict(os.environ, SYSID_JAX_PROGRAMS=programs)
+    spec = json.dumps([effect, seed, kind, library])
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, __file__, "--case", spec], capture_output=True,
+                       text=True, env=env, timeout=1800)
+    wall = round(time.perf_counter() - t0, 1)
+    lines = [line for line in r.stdout.splitlines() if line.startswith("{")]
+    if r.returncode != 0 or not lines:
+        out = {"error": f"exit {r.returncode}: {r.stderr.strip()[-500:]}"}
+    else:
+        out = json.loads(lines[-1])
+    out.update({"mode": "first_run", "programs": programs, "process_seconds": wall})
+    return out
 
 
 def main(argv=None):
@@ -181,7 +214,11 @@ def main(argv=None):
                     "coulomb_arm)")
     ap.add_argument("--table", type=Path, default=None,
                     help="print the Markdown table of an --outside results file and stop")
+    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # for `new_process`
     args = ap.parse_args(argv)
+    if args.case:
+        print(json.dumps(run_outside(*json.loads(args.case))), flush=True)
+        return
     if args.table:
         import table
 
@@ -220,7 +257,7 @@ def main(argv=None):
                 emit(r)
     summary = {"summary": True, "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
-               "compilation_cache": CACHE,
+               "compilation_cache": CACHE, "kept_programs": PROGRAMS,
                "seeds_per_case": len(seeds)}
     fp = [r for r in results if r["effect"] is None]
     summary["false_positive_rate"] = float(np.mean([not r["correct"] for r in fp]))

@@ -122,6 +122,11 @@ def outside(path):
         print(f"\nRun time per diagnosis (10 s, 1 kHz): median {secs[len(secs) // 2]:.0f} s, "
               f"max {secs[-1]:.0f} s" + (f"; measured {summary['date']} on "
                                          f"{summary['machine']}." if summary else "."))
+    for r in (r for r in data if r.get("mode") == "first_run"):
+        how = ("its programs kept from earlier runs" if r["programs"] == "on"
+               else "tracing every program (`SYSID_JAX_PROGRAMS=off`)")
+        took = f"{r['seconds']:.0f} s" if "seconds" in r and "error" not in r else r.get("error")
+        print(f"The first case in a new process, {how}: {took}.")
 
 
 def design(path):

@@ -16,8 +16,8 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src" / "sysid_jax"
 
 # Lowest first. A module may import from its own folder and from any folder before it.
-LAYERS = ("_model", "_data", "_rig", "_signals", "_simulate", "_estimate", "_judge", "_design",
-          "_report", "cli")
+LAYERS = ("_jit", "_model", "_data", "_rig", "_signals", "_simulate", "_estimate", "_judge",
+          "_design", "_report", "cli")
 TOP = "sysid_jax"  # the public surface: only the command line may use it
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
+from .._jit.persistent import persistent_jit
 from .._model.model import Model
 from .._model.residual import ResidualTorque
 from .._model.trajectory import Trajectory
@@ -165,7 +166,7 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
     return out
 
 
-@eqx.filter_jit
+@persistent_jit
 def _slot_information(seg: _Segments, unk: Unknowns, x, jac, specs, cols: tuple[int, ...],
                       residual_at: int):
     """(F, g) per spec: the marginal information and gradient of every unknown (their

@@ -49,6 +49,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from .._jit.persistent import persistent_jit
 from .._model.effects import Effect, get_effect
 from .._model.model import PARAM_NAMES, FurutaParams, G, Model, as_model
 from .._model.trajectory import Trajectory
@@ -257,7 +258,7 @@ def _report(stage, step, cost, lam, ok):
         sink(int(stage), int(step), float(cost), float(lam), bool(ok))
 
 
-@eqx.filter_jit
+@persistent_jit
 def _solve(seg: _Segments, unk: Unknowns, x0, active, stage, crawl, prior, max_steps, ftol,
            xtol, report: bool):
     # In restarts, a prior on z (centred on the restart's point, weight `prior` of the largest
@@ -284,7 +285,7 @@ def _solve(seg: _Segments, unk: Unknowns, x0, active, stage, crawl, prior, max_s
     return out
 
 
-@eqx.filter_jit
+@persistent_jit
 def _final(seg: _Segments, unk: Unknowns, z, x):
     """The linearisation at (z, x): cost, residuals, Jacobians, and the marginal information
     F, Hxx^-1 U^T and gradient of z with the segment states profiled out (Gauss-Newton);
@@ -297,7 +298,7 @@ def _final(seg: _Segments, unk: Unknowns, z, x):
     return cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _refine_states(seg: _Segments, unk: Unknowns, z, observe: int, max_steps: int = 8):
     """Each segment's initial state fitted to its first `observe` + 1 angles, parameters held:
     one small least-squares problem per segment (4 unknowns), solved by optimistix's

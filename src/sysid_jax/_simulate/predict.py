@@ -18,11 +18,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._jit.persistent import persistent_jit
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
@@ -89,7 +89,7 @@ def _as_model(model) -> Model:
     raise TypeError(f"`model` must be a Model or FurutaParams, got {type(model).__name__}.")
 
 
-@eqx.filter_jit
+@persistent_jit
 def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps, delayed):
     kw = dict(margin=margin, zoh=zoh, substeps=substeps, delayed=delayed)
 
