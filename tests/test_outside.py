@@ -2,6 +2,7 @@
 discovery benchmark (benchmarks/bench_diagnose.py --outside)."""
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -233,9 +234,24 @@ def test_outside_mode_runs_every_case_and_summarises(monkeypatch, capsys):
     monkeypatch.setattr(outside, "outside_data", lambda *a, **k: None)
     monkeypatch.setattr(bench_diagnose, "withheld", lambda *a, **k: None)
     monkeypatch.setattr(bench_diagnose, "diagnose", lambda data: _FakeDiagnosis({}))
+    calls = []
+
+    def fake_run(cmd, env, **kw):  # the new-process runs: one works, one fails
+        calls.append((json.loads(cmd[cmd.index("--case") + 1]), env["SYSID_JAX_PROGRAMS"]))
+        if env["SYSID_JAX_PROGRAMS"] == "on":
+            return subprocess.CompletedProcess(cmd, 0, 'noise\n{"seconds": 12.5}\n', "")
+        return subprocess.CompletedProcess(cmd, 1, "", "Traceback ...\nMemoryError")
+
+    monkeypatch.setattr(bench_diagnose.subprocess, "run", fake_run)
     bench_diagnose.main(["--outside", "--quick", "--effects", "cable_torque,cogging"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    runs, summary = lines[:-1], lines[-1]
+    runs, first, summary = lines[:-3], lines[-3:-1], lines[-1]
+    # the first case again, in a new process with and without the kept programs
+    assert calls == [(["cable_torque", 200, "multisine", None], "on"),
+                     (["cable_torque", 200, "multisine", None], "off")]
+    assert [r["mode"] for r in first] == ["first_run"] * 2
+    assert first[0]["seconds"] == 12.5 and "MemoryError" in first[1]["error"]
+    assert summary["first_run_seconds"] == {"on": 12.5, "off": None}
     assert len(runs) == 2 * 2 + 4 + 4 and all("error" in r for r in runs)
     assert [r["input"] for r in runs if r["effect"] == "cable_torque"] == ["multisine"] * 2
     assert [r["input"] for r in runs if r["effect"] == "cogging"] == ["swing", "multisine"]
