@@ -204,3 +204,30 @@ def test_cli_record_simulated_and_disconnect(tmp_path, capsys):
     assert sj.read_trajectory(out).n_samples == 1500
     assert main(["record", "--seconds", "1", "--out", str(out)]) == 2  # neither port nor sim
     assert main(["ports"]) == 0
+
+
+def test_a_slow_disk_or_a_collection_does_not_stall_the_stream(tmp_path, monkeypatch):
+    # The periodic fsync runs beside the stream loop, and the cyclic GC waits for the stream's
+    # end: a busy disk (here an fsync of 0.6 s, over the simulated rig's 0.25 s watchdog)
+    # tripped the watchdog in a clean-clone CI run. The final fsync still happens, in order.
+    import gc
+    import os
+    import time
+
+    real_fsync, syncs, collecting = os.fsync, [], []
+
+    def slow_fsync(fd):
+        time.sleep(0.6)
+        syncs.append(time.monotonic())
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", slow_fsync)
+    path = tmp_path / "slow.csv"
+    with SimDevice(speed=1.0) as dev:
+        rep = record(dev.port, 2.5, path, progress=lambda r: collecting.append(gc.isenabled()))
+    assert rep.completed and rep.watchdog == 0
+    assert len(syncs) >= 2  # at least one in the stream, and the last one at close
+    # every report during the stream saw the collector off; the last one, after it, on
+    assert len(collecting) > 3 and not any(collecting[:-1]) and collecting[-1]
+    assert gc.isenabled()
+    assert sj.read_trajectory(path).n_samples == rep.frames

@@ -25,6 +25,7 @@ that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`, pendulum hanging = 0, zero-
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import signal
@@ -356,7 +357,9 @@ class _Stream:
 @no_type_check  # the real-time path: no per-call checks
 class _Writer:
     """The CSV file, written incrementally: rows reach the OS every `flush_every` and the disk
-    every `fsync_every` seconds (wall clock)."""
+    every `fsync_every` seconds (wall clock). The periodic fsync runs in a thread of its own
+    (one at a time): on a busy disk it can take longer than the device's watchdog (0.25 s on
+    the simulated rig), and the stream loop must keep sending commands meanwhile."""
 
     fh: TextIO
     flush_every: float
@@ -364,6 +367,7 @@ class _Writer:
     rows: list[str] = field(default_factory=list)
     last_flush: float = 0.0
     last_sync: float = 0.0
+    syncing: threading.Thread | None = None
 
     @classmethod
     def create(cls, path: Path, flush_every: float, fsync_every: float) -> _Writer:
@@ -379,8 +383,11 @@ class _Writer:
             self.rows.clear()
             self.fh.flush()
             self.last_flush = now
-            if now - self.last_sync >= self.fsync_every:
-                os.fsync(self.fh.fileno())
+            if now - self.last_sync >= self.fsync_every and not (
+                    self.syncing is not None and self.syncing.is_alive()):
+                self.syncing = threading.Thread(target=os.fsync, args=(self.fh.fileno(),),
+                                                name="sysid_jax fsync", daemon=True)
+                self.syncing.start()
                 self.last_sync = now
 
     def close(self) -> None:
@@ -388,6 +395,8 @@ class _Writer:
         if self.rows:
             self.fh.write("".join(self.rows))
         self.fh.flush()
+        if self.syncing is not None:
+            self.syncing.join()
         os.fsync(self.fh.fileno())
         self.fh.close()
 
@@ -433,7 +442,12 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
     now = time.monotonic()
     st = _Stream(tick_wall=now, last_frame=now, last_sent=now, last_progress=now)
     writer.last_flush = writer.last_sync = now
-    # START (seq 0, schedule cleared) with the first commands behind it: tick 0 on.
+    # START (seq 0, schedule cleared) with the first commands behind it: tick 0 on. Python's
+    # cyclic garbage collector waits until the stream ends: a full collection in a process
+    # that holds JAX's caches can pause every thread longer than the device's watchdog (the
+    # loop's own objects are freed by reference counting).
+    collecting = gc.isenabled()
+    gc.disable()
     try:
         link.ser.write(P.set_voltage(0.0) + P.encode(P.START)
                        + _commands(plan, st, min(plan.lead, MAX_LEAD)))
@@ -465,6 +479,9 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
             raise
         raise RecordError(f"lost the serial link to {link.name} at t = {st.t_dev:.3f} s "
                           f"({e})") from e
+    finally:
+        if collecting:
+            gc.enable()
 
 
 @no_type_check  # the real-time path: no per-call checks
