@@ -22,7 +22,8 @@ fingerprint removes the folders of the others (an edited or upgraded package). T
 
 Anything that cannot be keyed or exported goes through `eqx.filter_jit` as before: a static
 value whose `repr` names a memory address (a function, say), a call under an outer trace,
-host callbacks (the fit's progress lines), a cache that is off or unwritable. The failure is
+arguments placed on another device than the default one or sharded, host callbacks (the
+fit's progress lines), a cache that is off or unwritable. The failure is
 remembered per key, on disk too, so it is tried once. Results are identical to
 `eqx.filter_jit`'s: the same program, compiled by the same XLA.
 """
