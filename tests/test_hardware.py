@@ -231,3 +231,47 @@ def test_a_slow_disk_or_a_collection_does_not_stall_the_stream(tmp_path, monkeyp
     assert len(collecting) > 3 and not any(collecting[:-1]) and collecting[-1]
     assert gc.isenabled()
     assert sj.read_trajectory(path).n_samples == rep.frames
+
+
+@pytest.mark.statistical
+def test_a_busy_host_process_makes_no_tick_late(tmp_path):
+    # The simulated rig runs in a process of its own, as a rig's microcontroller does: a
+    # CPU-bound Python thread in the host's process (here one spinning loop) competes for the
+    # host's interpreter lock only. With the device as a thread of the host, this recording
+    # had hundreds of late ticks, and a clean-clone CI run had 318 of 10 001 with no spinner.
+    import threading
+
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        with SimDevice(speed=5.0) as dev:
+            rep = record(dev.port, 3.0, tmp_path / "busy.csv")
+    finally:
+        stop.set()
+        spinner.join()
+    assert rep.completed and rep.frames == 3001
+    assert rep.late == rep.watchdog == rep.dropped == 0, rep.summary()
+    # The device's process ended when closed, and what it did stays readable.
+    assert dev._proc.returncode == 0 and len(dev.applied) >= 3001
+    assert [f.seq for f in dev.sent[:3]] == [0, 1, 2]
+
+
+def test_the_simulated_rig_ignores_a_ctrl_c_meant_for_the_host():
+    # A Ctrl-C at the terminal goes to the host's process group; the device's process is in a
+    # session of its own and keeps running until the host stops it (the host then still sends
+    # 0 V and STOP over a live link).
+    import os
+    import signal
+
+    with SimDevice() as dev:
+        assert os.getpgid(dev._proc.pid) != os.getpgid(0)
+        os.kill(dev._proc.pid, signal.SIGINT)
+        time.sleep(0.2)
+        assert dev._proc.poll() is None and dev.command == 0.0 and not dev.streaming
+    assert dev._proc.returncode == 0

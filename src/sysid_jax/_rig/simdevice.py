@@ -1,7 +1,7 @@
 """A simulated rig that speaks the wire protocol on a pseudo-terminal (no hardware needed).
 
-`SimDevice` opens a pseudo-terminal pair (`os.openpty`), and a background thread plays the
-firmware's part on the master side (docs/protocol.md, version 2): it answers `GET_INFO`,
+`SimDevice` starts a child process that opens a pseudo-terminal pair (`os.openpty`) and plays
+the firmware's part on the master side (docs/protocol.md, version 2): it answers `GET_INFO`,
 streams `TELEMETRY` at the loop rate after `START` (which resets the sequence number and the
 schedule), applies the `SET_VOLTAGE` (which clears the schedule) and `SCHEDULE` commands it
 receives (clipped to its own limit, zeroed by a latched watchdog when commands stop), and
@@ -25,11 +25,14 @@ simulation time, so a scaled run records exactly what a real-time run would). Fa
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import random
 import select
-import threading
+import signal
+import subprocess
+import sys
 import time
 import tty
 from typing import no_type_check
@@ -66,9 +69,9 @@ def rk4_step(theta, y: tuple, v: float, h: float) -> tuple:
                  for yi, p, q, r, s in zip(y, k1, k2, k3, k4, strict=True))
 
 
-@no_type_check  # the real-time path: no per-call checks
 class SimDevice:
-    """The simulated rig. Use as a context manager; `port` is the path to open with pyserial.
+    """The simulated rig, run in a process of its own. Use as a context manager; `port` (set
+    by `start`) is the path to open with pyserial.
 
     **Arguments:**
 
@@ -79,6 +82,17 @@ class SimDevice:
     - `corrupt`, `drop`, `disconnect`, `seed`: faults (see the module docstring).
     - `watchdog`: wall-clock seconds without a command after which the output is forced to 0
       (wall clock, not device time: it guards the link, whose stalls are wall-clock stalls).
+
+    **What the device did** (read while it runs or after `close`): `sent`, every telemetry
+    frame written intact (what the host may record); `applied`, every (tick, volts) applied;
+    `command` and `streaming`, the last command and whether it streams.
+
+    The firmware loop runs in a child Python process (`python -m sysid_jax._rig.simdevice
+    --serve`), as a rig's microcontroller runs beside the host: a thread of the host's
+    process would share its interpreter lock, and at a few times real time the two loops
+    then starved each other (late ticks and a tripped watchdog on a loaded 2-core machine).
+    The child is in a session of its own, so a Ctrl-C at the terminal reaches the host only,
+    and it exits when the host's end of its control pipe closes.
     """
 
     def __init__(self, params=None, *, rate: int = 1000, counts_per_rev: int = 2048,
@@ -90,41 +104,52 @@ class SimDevice:
 
             params = qube_servo2()
         vec = params.to_vector() if hasattr(params, "to_vector") else params
-        self.theta = tuple(float(x) for x in vec)
-        if len(self.theta) != 6:
-            raise ValueError(f"`params` must hold 6 parameters, got {len(self.theta)}.")
+        theta = [float(x) for x in vec]
+        if len(theta) != 6:
+            raise ValueError(f"`params` must hold 6 parameters, got {len(theta)}.")
         if not (speed > 0 and rate > 0):
             raise ValueError(f"`speed` and `rate` must be positive, got {speed} and {rate}.")
-        self.rate, self.cpr, self.speed, self.limit = int(rate), int(counts_per_rev), speed, limit
-        self.corrupt, self.drop, self.disconnect = corrupt, drop, disconnect
-        self.watchdog = watchdog
-        self.batch = 4  # ticks per write at most (a real firmware sends one frame per tick)
-        self._rng = random.Random(seed)
-        self._master, slave = os.openpty()
-        tty.setraw(slave)  # no line discipline: binary frames pass untouched
-        self.port = os.ttyname(slave)
-        self._slave = slave  # kept open so the pty survives the host closing and reopening
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="SimDevice", daemon=True)
-        self.sent = []  # every telemetry frame written intact: what the host may record
-        self.applied = []  # (tick, volts) actually applied, for tests
-        self.command, self.streaming = 0.0, False  # the last command, and whether streaming
+        self._config = {"theta": theta, "rate": int(rate), "cpr": int(counts_per_rev),
+                        "speed": float(speed), "limit": float(limit),
+                        "corrupt": float(corrupt),
+                        "drop": None if drop is None else [float(d) for d in drop],
+                        "disconnect": None if disconnect is None else float(disconnect),
+                        "seed": int(seed), "watchdog": float(watchdog)}
+        self.port: str | None = None
+        self._proc: subprocess.Popen | None = None
+        self._final: dict | None = None  # the device's last state, kept by `close`
 
     # -- lifecycle
     def start(self) -> SimDevice:
-        self._thread.start()
+        if self._proc is not None:
+            raise RuntimeError("this SimDevice has been started already; make a new one.")
+        src = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sysid_jax._rig.simdevice", "--serve",
+             json.dumps(self._config)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+            start_new_session=True)
+        reply = self._read_reply(_START_TIMEOUT)
+        self.port = reply["port"]
         return self
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self._master = self._slave = -1
+        proc = self._proc
+        if proc is None or self._final is not None:
+            return
+        try:
+            self._final = self._ask("stop")
+        except RuntimeError:
+            self._final = {"sent": [], "applied": [], "command": 0.0, "streaming": False}
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for f in (proc.stdin, proc.stdout, proc.stderr):
+            f.close()
 
     def __enter__(self) -> SimDevice:
         return self.start()
@@ -132,8 +157,126 @@ class SimDevice:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- the firmware loop
-    def _run(self) -> None:
+    def __del__(self):
+        proc = getattr(self, "_proc", None)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+
+    # -- what the device did
+    @property
+    def sent(self) -> list[P.Telemetry]:
+        return [P.Telemetry(*f) for f in self._state()["sent"]]
+
+    @property
+    def applied(self) -> list[tuple[int, float]]:
+        return [(int(k), u) for k, u in self._state()["applied"]]
+
+    @property
+    def command(self) -> float:
+        return self._state("state")["command"]
+
+    @property
+    def streaming(self) -> bool:
+        return self._state("state")["streaming"]
+
+    def _state(self, what: str = "all") -> dict:
+        if self._final is not None:
+            return self._final
+        if self._proc is None:
+            raise RuntimeError("the SimDevice has not been started: use `with SimDevice() as "
+                               "dev:` or call `start()`.")
+        return self._ask(what)
+
+    # -- the control pipe: one request line, one JSON reply line
+    def _ask(self, what: str) -> dict:
+        try:
+            self._proc.stdin.write(what.encode() + b"\n")
+            self._proc.stdin.flush()
+        except OSError as e:
+            why = f"the simulated rig's process has ended ({e}){self._stderr()}"
+            raise RuntimeError(why) from e
+        return self._read_reply(_REPLY_TIMEOUT)
+
+    def _read_reply(self, timeout: float) -> dict:
+        out, deadline, fd = bytearray(), time.monotonic() + timeout, self._proc.stdout.fileno()
+        while not out.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            ready = select.select([fd], [], [], max(left, 0.0))[0] if left > 0 else []
+            chunk = os.read(fd, 1 << 20) if ready else b""
+            if not chunk:
+                why = "no reply in time" if not ready else "its process ended"
+                raise RuntimeError(f"the simulated rig failed: {why}{self._stderr()}")
+            out += chunk
+        return json.loads(out)
+
+    def _stderr(self) -> str:
+        if self._proc.poll() is None:
+            return ""
+        err = self._proc.stderr.read().decode(errors="replace").strip()
+        return f":\n{err}" if err else ""
+
+
+_START_TIMEOUT = 30.0  # a fresh interpreter on a loaded machine
+_REPLY_TIMEOUT = 10.0
+
+
+@no_type_check  # the real-time path: no per-call checks
+class _Firmware:
+    """The firmware's loop on the master side of a pseudo-terminal (in the child process)."""
+
+    def __init__(self, theta, rate, cpr, speed, limit, corrupt, drop, disconnect, seed,
+                 watchdog):
+        self.theta, self.rate, self.cpr, self.speed = tuple(theta), rate, cpr, speed
+        self.limit, self.corrupt, self.disconnect = limit, corrupt, disconnect
+        self.drop = None if drop is None else tuple(drop)
+        self.watchdog = watchdog
+        self.batch = 4  # ticks per write at most (a real firmware sends one frame per tick)
+        self._rng = random.Random(seed)
+        self._master, slave = os.openpty()
+        tty.setraw(slave)  # no line discipline: binary frames pass untouched
+        self.port = os.ttyname(slave)
+        self._slave = slave  # kept open so the pty survives the host closing and reopening
+        self.sent = []  # every telemetry frame written intact: what the host may record
+        self.applied = []  # (tick, volts) actually applied, for tests
+        self.command, self.streaming = 0.0, False  # the last command, and whether streaming
+        self._requests = b""
+
+    def state(self, what: str = "all") -> dict:
+        out = {"command": self.command, "streaming": self.streaming}
+        if what != "state":
+            out["sent"] = [[f.seq, f.t_us, f.enc1, f.enc2, f.mv, f.flags] for f in self.sent]
+            out["applied"] = self.applied
+        return out
+
+    def serve(self, control: int) -> None:
+        """Run the loop, answering the host's requests on `control`, until "stop" or the
+        end of the pipe (after a `disconnect` fault, only the requests)."""
+        if self.run(control):
+            return
+        while True:
+            ready = select.select([control], [], [])[0]
+            if ready and self._answer(control):
+                return
+
+    def _answer(self, control: int) -> bool:
+        """Answer the complete request lines waiting on `control`; whether to stop."""
+        chunk = os.read(control, 4096)
+        if not chunk:  # the host is gone
+            return True
+        self._requests += chunk
+        while b"\n" in self._requests:
+            line, self._requests = self._requests.split(b"\n", 1)
+            what = line.decode().strip()
+            reply = (json.dumps(self.state(what)) + "\n").encode()
+            while reply:
+                reply = reply[os.write(1, reply):]
+            if what == "stop":
+                return True
+        return False
+
+    def run(self, control: int | None = None) -> bool:
+        """The firmware loop; True when the host asked it to stop (or went away), False
+        after a `disconnect` fault."""
         parser = P.FrameParser(accept=frozenset({P.SET_VOLTAGE, P.SCHEDULE, P.START, P.STOP,
                                                  P.GET_INFO}))
         queue = [(-1, 0)] * 256  # SCHEDULE slots by seq & 0xFF: (seq, mV)
@@ -143,11 +286,14 @@ class SimDevice:
         streaming, tick, wall0, cmd, last_cmd, tripped = False, 0, 0.0, 0.0, 0.0, False
         h = 1.0 / self.rate
         fd = self._master
-        while not self._stop.is_set():
+        watch = [fd] if control is None else [fd, control]
+        while True:
             try:
                 behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
-                ready, _, _ = select.select([fd], [], [], 0.0 if behind else 0.0005)
-                data = os.read(fd, 4096) if ready else b""
+                ready, _, _ = select.select(watch, [], [], 0.0 if behind else 0.0005)
+                if control in ready and self._answer(control):
+                    return True
+                data = os.read(fd, 4096) if fd in ready else b""
             except OSError:  # the host closed its side
                 data = b""
                 time.sleep(0.01)
@@ -183,7 +329,7 @@ class SimDevice:
                         time.sleep(0.3)
                         os.close(fd)
                         self._master = -1
-                        return
+                        return False
                     flags = 0
                     seq = tick & 0xFFFF
                     if queue[seq & 0xFF][0] == seq:
@@ -223,13 +369,22 @@ class SimDevice:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m sysid_jax._simdevice [--speed S]`: print the port and run until Ctrl-C."""
+    """`python -m sysid_jax._rig.simdevice [--speed S] [--corrupt C]`: print the port and run
+    until Ctrl-C. (`--serve CONFIG` is the child process of `SimDevice`: it prints the port as
+    JSON and answers requests on its standard input.)"""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m sysid_jax._simdevice")
+    ap = argparse.ArgumentParser(prog="python -m sysid_jax._rig.simdevice")
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--corrupt", type=float, default=0.0)
+    ap.add_argument("--serve", metavar="CONFIG", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.serve is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the host handles Ctrl-C, then stops us
+        firmware = _Firmware(**json.loads(args.serve))
+        os.write(1, (json.dumps({"port": firmware.port}) + "\n").encode())
+        firmware.serve(0)
+        return 0
     with SimDevice(speed=args.speed, corrupt=args.corrupt) as dev:
         print(dev.port, flush=True)
         try:
