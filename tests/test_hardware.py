@@ -275,3 +275,14 @@ def test_the_simulated_rig_ignores_a_ctrl_c_meant_for_the_host():
         time.sleep(0.2)
         assert dev._proc.poll() is None and dev.command == 0.0 and not dev.streaming
     assert dev._proc.returncode == 0
+
+
+def test_a_device_process_that_died_is_an_error_never_an_empty_record():
+    dev = SimDevice().start()
+    dev._proc.kill()
+    dev._proc.wait()
+    with pytest.raises(RuntimeError, match="simulated rig"):
+        _ = dev.sent
+    dev.close()  # never hangs, and what the device did stays an error, not an empty list
+    with pytest.raises(RuntimeError, match="simulated rig"):
+        _ = dev.applied

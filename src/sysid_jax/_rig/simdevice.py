@@ -25,6 +25,7 @@ simulation time, so a scaled run records exactly what a real-time run would). Fa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -131,8 +132,12 @@ class SimDevice:
              json.dumps(self._config)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
             start_new_session=True)
-        reply = self._read_reply(_START_TIMEOUT)
-        self.port = reply["port"]
+        try:
+            self.port = self._read_reply(_START_TIMEOUT)["port"]
+        except RuntimeError:
+            self._proc.kill()
+            self._proc.wait()
+            raise
         return self
 
     def close(self) -> None:
@@ -141,15 +146,16 @@ class SimDevice:
             return
         try:
             self._final = self._ask("stop")
-        except RuntimeError:
-            self._final = {"sent": [], "applied": [], "command": 0.0, "streaming": False}
+        except RuntimeError as e:  # what it did is lost with it: say so when asked
+            self._final = {"error": str(e)}
         try:
             proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
         for f in (proc.stdin, proc.stdout, proc.stderr):
-            f.close()
+            with contextlib.suppress(OSError):  # a request left in a dead pipe's buffer
+                f.close()
 
     def __enter__(self) -> SimDevice:
         return self.start()
@@ -181,6 +187,8 @@ class SimDevice:
 
     def _state(self, what: str = "all") -> dict:
         if self._final is not None:
+            if "error" in self._final:
+                raise RuntimeError(self._final["error"])
             return self._final
         if self._proc is None:
             raise RuntimeError("the SimDevice has not been started: use `with SimDevice() as "
