@@ -298,7 +298,9 @@ class _Firmware:
         while True:
             try:
                 behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
-                ready, _, _ = select.select(watch, [], [], 0.0 if behind else 0.0005)
+                # Idle (not streaming), nothing is due until a command arrives.
+                wait = 0.0 if behind else 0.0005 if streaming else 0.05
+                ready, _, _ = select.select(watch, [], [], wait)
                 if control in ready and self._answer(control):
                     return True
                 data = os.read(fd, 4096) if fd in ready else b""
