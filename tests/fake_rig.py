@@ -676,3 +676,95 @@ class FakeRig:
             q1 += h * w1
             q2 += h * w2
         self._q1, self._w1, self._q2, self._w2 = q1, w1, q2, w2
+
+
+# --- the rig in a process of its own --------------------------------------------------------------
+
+_PUBLIC = ("frames", "commands", "watchdog_tripped_at", "late_ticks", "started", "streaming",
+           "reboots", "disconnected", "bad_frames", "discarded", "overflow_bytes", "port")
+
+
+class RigProcess:
+    """`FakeRig(**options)` run in a child process, as a rig's microcontroller runs beside the
+    host: in the host's process its thread shares the interpreter lock with the recorder's
+    stream loop, and any other busy Python thread there then makes ticks late (a recording at
+    5x with one spinning thread: 174 late ticks in 4 s). Same use (`with RigProcess(...) as rig:`),
+    the same recorded attributes, read over a pipe while it runs and kept after `close()`."""
+
+    def __init__(self, **options: object):
+        import multiprocessing
+
+        # spawn: a fresh interpreter (forking a process that holds JAX's threads is unsafe)
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, options), name="FakeRig",
+                                 daemon=True)
+        self._final: dict | None = None
+
+    def start(self) -> RigProcess:
+        self._proc.start()
+        status, value = self._conn.recv()
+        if status == "error":
+            self._proc.join(timeout=5)
+            raise value
+        self.port = value
+        return self
+
+    def close(self) -> None:
+        if self._final is not None:
+            return
+        self._conn.send(("close", None))
+        error, self._final = self._conn.recv()
+        self._proc.join(timeout=5)
+        if error is not None:
+            raise RuntimeError("the fake rig's device thread failed") from error
+
+    def __enter__(self) -> RigProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __getattr__(self, name: str) -> object:
+        if name not in _PUBLIC:
+            raise AttributeError(name)
+        if self._final is not None:
+            return self._final[name]
+        self._conn.send(("get", name))
+        return self._conn.recv()
+
+
+def _snapshot(rig: FakeRig, name: str) -> object:
+    value = getattr(rig, name)
+    return type(value)(value) if isinstance(value, list | dict | set) else value
+
+
+def _serve(conn, options: dict) -> None:
+    """The child of `RigProcess`: run the rig and answer the parent until it closes us."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the host's to handle
+    try:
+        rig = FakeRig(**options).start()
+    except Exception as e:  # noqa: BLE001 -- bad options: the parent raises it
+        conn.send(("error", e))
+        return
+    conn.send(("port", rig.port))
+    while True:
+        try:
+            kind, name = conn.recv()
+        except EOFError:  # the parent is gone
+            kind = "close"
+        if kind == "get":
+            conn.send(_snapshot(rig, name))
+            continue
+        error = None
+        try:
+            rig.close()
+        except RuntimeError as e:
+            error = e.__cause__
+        try:
+            conn.send((error, {n: _snapshot(rig, n) for n in _PUBLIC}))
+        except (BrokenPipeError, EOFError):
+            pass
+        return

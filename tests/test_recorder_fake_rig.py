@@ -3,8 +3,10 @@ test per point of the issue "Recorder: what it reports must be true, on every ex
 per mismatch between the document and the firmware (the firmware's own side is tested through
 its Python port, `test_firmware_port.py`).
 
-Each run is a few seconds of device time at 2-10x the wall clock; the fake rig records what it
-really did (`rig.frames`), so every count the host reports is compared with the truth."""
+Each run is a few seconds of device time at 2-10x the wall clock; the fake rig runs in a
+process of its own (`RigProcess`, as a rig's microcontroller runs beside the host) and records
+what it really did (`rig.frames`), so every count the host reports is compared with the
+truth."""
 
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import pytest
 from scipy.signal import chirp
 
 import sysid_jax as sj
-from fake_rig import FakeRig, quantise
+from fake_rig import RigProcess, quantise
 from sysid_jax._rig.record import RecordError, RecordInterrupted, record
 from sysid_jax.cli import main
 
@@ -44,7 +46,7 @@ def applied(rig):
 
 def test_1_a_chirp_is_recorded_as_one_sweep(tmp_path):
     out = tmp_path / "chirp.csv"
-    with FakeRig(speed=5.0, pwm_top=0) as rig:
+    with RigProcess(speed=5.0, pwm_top=0) as rig:
         rep = record(rig.port, 4.0, out, excitation="chirp")
     assert rep.completed and rep.late == 0
     tr = sj.read_trajectory(out)
@@ -53,12 +55,33 @@ def test_1_a_chirp_is_recorded_as_one_sweep(tmp_path):
     np.testing.assert_allclose(np.asarray(tr.v), want, atol=5e-4 + 1e-9)
 
 
+def test_1_a_busy_host_process_makes_no_tick_late(tmp_path):
+    # A spinning Python thread in the host's process competes for the host's interpreter lock
+    # only: with the rig as a thread of the host, this run had 35 late ticks (174 over 4 s).
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        with RigProcess(speed=5.0, pwm_top=0) as rig:
+            rep = record(rig.port, 2.0, tmp_path / "busy.csv", excitation="chirp")
+    finally:
+        stop.set()
+        spinner.join()
+    assert rep.completed and rep.late == 0 and rig.late_ticks == []
+    assert len(rig.frames) >= rep.frames == 2001
+
+
 # ------------------------------------------------- 2. lateness, with the PWM's resolution
 
 
 def test_2_pwm_rounding_is_not_lateness_and_real_misses_are_counted(tmp_path):
     miss = [300, 777, 1200, 1800, 2222, 2900]
-    with FakeRig(speed=3.0, miss=miss) as rig:  # 12 V / 255: 47 mV steps
+    with RigProcess(speed=3.0, miss=miss) as rig:  # 12 V / 255: 47 mV steps
         rep = record(rig.port, 3.0, tmp_path / "q.csv", excitation=alternating)
     v = np.asarray(sj.read_trajectory(tmp_path / "q.csv").v)
     assert np.all(np.abs(np.abs(v) - 1.976) < 1e-9)  # 2 V is applied as 42 steps: 1.976 V
@@ -69,7 +92,7 @@ def test_2_pwm_rounding_is_not_lateness_and_real_misses_are_counted(tmp_path):
 
 
 def test_3_a_repeated_sequence_number_is_one_skipped_frame_not_a_late_run(tmp_path):
-    with FakeRig(speed=3.0, repeat_seq_at=1000, miss=[500, 2000]) as rig:
+    with RigProcess(speed=3.0, repeat_seq_at=1000, miss=[500, 2000]) as rig:
         rep = record(rig.port, 3.0, tmp_path / "r.csv", excitation=alternating)
     assert rep.out_of_order == 1
     assert rep.late == 2
@@ -80,7 +103,7 @@ def test_3_a_repeated_sequence_number_is_one_skipped_frame_not_a_late_run(tmp_pa
 
 def test_4_a_device_restart_exits_1_and_says_the_samples_are_kept(tmp_path, capsys):
     out = tmp_path / "restart.csv"
-    with FakeRig(speed=5.0, restart_at=2.5) as rig:
+    with RigProcess(speed=5.0, restart_at=2.5) as rig:
         code = main(["record", "--port", rig.port, "--seconds", "5", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1
@@ -118,7 +141,7 @@ def _record_interrupted(rig, out, after: float = 1.2) -> int:
 def test_5_an_interrupt_prints_the_final_report_and_the_last_line_is_the_file(tmp_path,
                                                                                 capsys, ctrl_c):
     out = tmp_path / "int.csv"
-    with FakeRig(speed=2.0) as rig:
+    with RigProcess(speed=2.0) as rig:
         code = _record_interrupted(rig, out)
         deadline = time.monotonic() + 3
         while rig.streaming and time.monotonic() < deadline:
@@ -143,7 +166,7 @@ def test_5_an_interrupt_whose_exception_is_lost_still_stops(tmp_path, capsys, mo
     monkeypatch.setattr(rec._CtrlC, "_handle", lambda self, signum, frame: setattr(  # noqa: SLF001
         self, "hit", True))
     out = tmp_path / "lost.csv"
-    with FakeRig(speed=2.0) as rig:
+    with RigProcess(speed=2.0) as rig:
         code = _record_interrupted(rig, out)
     err = capsys.readouterr().err
     n = len(rows(out))
@@ -157,7 +180,7 @@ def test_5_a_background_job_keeps_sigint_ignored(tmp_path):
     # Started with SIGINT ignored (`nohup ... &`), the recorder does not take it over.
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with FakeRig(speed=10.0) as rig:
+        with RigProcess(speed=10.0) as rig:
             timer = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
             timer.start()
             try:
@@ -171,7 +194,7 @@ def test_5_a_background_job_keeps_sigint_ignored(tmp_path):
 
 def test_5_an_error_prints_the_final_report(tmp_path, capsys):
     out = tmp_path / "dis.csv"
-    with FakeRig(speed=5.0, disconnect=1.5) as rig:
+    with RigProcess(speed=5.0, disconnect=1.5) as rig:
         code = main(["record", "--port", rig.port, "--seconds", "5", "--out", str(out)])
     err = capsys.readouterr().err
     n = len(rows(out))
@@ -184,10 +207,10 @@ def test_5_the_library_raises_with_the_report(tmp_path):
         if rep.seconds > 0.5:
             raise KeyboardInterrupt
 
-    with FakeRig(speed=3.0) as rig, pytest.raises(RecordInterrupted) as info:
+    with RigProcess(speed=3.0) as rig, pytest.raises(RecordInterrupted) as info:
         record(rig.port, 10.0, tmp_path / "i.csv", progress=stop)
     assert info.value.report.frames == len(rows(tmp_path / "i.csv"))
-    with FakeRig(speed=3.0, disconnect=1.0) as rig, pytest.raises(RecordError) as info:
+    with RigProcess(speed=3.0, disconnect=1.0) as rig, pytest.raises(RecordError) as info:
         record(rig.port, 10.0, tmp_path / "e.csv")
     assert info.value.report.frames == len(rows(tmp_path / "e.csv"))
 
@@ -197,7 +220,7 @@ def test_5_the_library_raises_with_the_report(tmp_path):
 
 def test_6_no_info_reply_writes_no_file_and_says_so(tmp_path, capsys):
     out = tmp_path / "none.csv"
-    with FakeRig(no_info=True) as rig:
+    with RigProcess(no_info=True) as rig:
         assert main(["record", "--port", rig.port, "--seconds", "1", "--out", str(out)]) == 1
     err = capsys.readouterr().err
     assert "no INFO reply" in err and "no file was written" in err
@@ -218,7 +241,7 @@ def test_6_a_bad_port_writes_no_file_and_says_so(tmp_path, capsys):
 
 def test_7_frames_limited_by_the_device_are_in_the_summary(tmp_path, capsys):
     out = tmp_path / "lim.csv"
-    with FakeRig(speed=5.0, limit_mv=1000, pwm_top=0) as rig:
+    with RigProcess(speed=5.0, limit_mv=1000, pwm_top=0) as rig:
         assert main(["record", "--port", rig.port, "--seconds", "2", "--out", str(out)]) == 0
     flagged = sum(1 for f in applied(rig) if f["flags"] & 1 and f["tick"] <= 2000)
     assert flagged > 100
@@ -229,7 +252,7 @@ def test_7_frames_limited_by_the_device_are_in_the_summary(tmp_path, capsys):
 
 
 def test_8_a_usb_stall_of_300_ms_does_not_trip_the_watchdog(tmp_path):
-    with FakeRig(speed=1.0, stall=(0.8, 0.3)) as rig:
+    with RigProcess(speed=1.0, stall=(0.8, 0.3)) as rig:
         rep = record(rig.port, 1.6, tmp_path / "s.csv")
     assert rep.completed and rep.watchdog == 0 and rig.watchdog_tripped_at is None
     # The schedule reaches at most 255 ticks past the last frame received, so the last ~45 ms
@@ -243,12 +266,12 @@ def test_8_a_usb_stall_of_300_ms_does_not_trip_the_watchdog(tmp_path):
 
 def test_9_stall_timeout_is_a_flag(tmp_path, capsys):
     out = tmp_path / "st.csv"
-    with FakeRig(speed=2.0, stall=(0.5, 2.0)) as rig:
+    with RigProcess(speed=2.0, stall=(0.5, 2.0)) as rig:
         code = main(["record", "--port", rig.port, "--seconds", "1.5", "--out", str(out),
                      "--stall-timeout", "1"])
     err = capsys.readouterr().err
     assert code == 1 and "for 1 s" in err and "--stall-timeout" in err
-    with FakeRig(speed=2.0, stall=(0.5, 2.0)) as rig:
+    with RigProcess(speed=2.0, stall=(0.5, 2.0)) as rig:
         code = main(["record", "--port", rig.port, "--seconds", "1.5", "--out", str(out),
                      "--stall-timeout", "4"])
     assert code == 0 and len(rows(out)) == 1501
@@ -259,7 +282,7 @@ def test_9_stall_timeout_is_a_flag(tmp_path, capsys):
 
 def test_10_a_gap_is_marked_and_read_trajectory_warns_or_splits(tmp_path):
     out = tmp_path / "gap.csv"
-    with FakeRig(speed=5.0, lose=(1.0, 1.5)) as rig:
+    with RigProcess(speed=5.0, lose=(1.0, 1.5)) as rig:
         rep = record(rig.port, 4.0, out)
     lost = sum(1 for f in rig.frames if f["lost"] and f["tick"] <= 4000)
     assert rep.gaps == 1 and rep.dropped == lost
@@ -278,7 +301,7 @@ def test_start_resets_seq_so_the_first_tick_is_scheduled(tmp_path):
     # START sets seq 0 and clears the schedule (doc); the host schedules tick 0 on before the
     # first frame arrives, so even the first row carries the excitation.
     out = tmp_path / "st.csv"
-    with FakeRig(speed=3.0, pwm_top=0) as rig:
+    with RigProcess(speed=3.0, pwm_top=0) as rig:
         rig_run = record(rig.port, 1.0, out, excitation=alternating)
     assert rig_run.late == 0
     assert [f["seq"] for f in applied(rig)[:3]] == [0, 1, 2]
@@ -289,7 +312,7 @@ def test_start_resets_seq_so_the_first_tick_is_scheduled(tmp_path):
 def test_the_last_words_zero_a_streaming_motor(tmp_path):
     # SET_VOLTAGE clears the schedule (doc): the final SET 0 alone zeroes the motor, though
     # commands were scheduled 250 ticks ahead; STOP then ends the stream.
-    with FakeRig(speed=2.0) as rig:
+    with RigProcess(speed=2.0) as rig:
         record(rig.port, 1.0, tmp_path / "z.csv", excitation=lambda t: np.full_like(t, 3.0))
         deadline = time.monotonic() + 3
         while rig.streaming and time.monotonic() < deadline:
@@ -307,7 +330,7 @@ def test_a_stalled_host_trips_the_latched_watchdog_and_the_recording_stops(tmp_p
 
     stall.done = False
     out = tmp_path / "wd.csv"
-    with FakeRig(speed=1.0) as rig, pytest.raises(RecordError, match="watchdog tripped"):
+    with RigProcess(speed=1.0) as rig, pytest.raises(RecordError, match="watchdog tripped"):
         record(rig.port, 3.0, out, progress=stall)
     tripped = rig.watchdog_tripped_at
     assert tripped is not None
