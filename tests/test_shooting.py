@@ -18,7 +18,7 @@ def short_rig():
     return params, quantised(traj)
 
 
-@pytest.mark.slow  # ~15-22 s; moved out of the default run to keep it near 10 min
+@pytest.mark.statistical  # ~15-22 s (in the default run again since it runs on two workers)
 def test_recovers_quantised_rig_from_50_percent_off():
     # Acceptance 1: 10 s at 1 kHz, 2048 counts/rev, angles only, every parameter 50 % off.
     # The quantisation noise (step/sqrt(12) = 0.9 mrad on 20,000 angles) gives standard
@@ -61,7 +61,7 @@ def test_fixed_parameters_stay_at_start(short_rig):
     assert np.max(np.abs(rel_err(fit.theta, true))) < 1e-2
 
 
-@pytest.mark.slow  # ~15-22 s; moved out of the default run to keep it near 10 min
+@pytest.mark.statistical  # ~15-22 s (in the default run again since it runs on two workers)
 def test_input_delay_estimated(short_rig):
     params, _ = short_rig
     t = np.arange(3001) * 1e-3

@@ -195,7 +195,7 @@ def test_choose_velocity_scores_as_the_fit_on_estimated_velocities():
     assert scores[3] != scores[0] and scores[4] != scores[0]
 
 
-@pytest.mark.slow  # ~15-22 s; moved out of the default run to keep it near 10 min
+@pytest.mark.statistical  # ~15-22 s (in the default run again since it runs on two workers)
 def test_acceptance_4_auto_within_10_percent_of_best_fixed():
     # Acceptance 4 on 2048 counts/rev at 1 kHz, over 10 random encoder offsets: the automatic
     # choice's mean worst parameter error is within 10 % of the best fixed setting's mean.
