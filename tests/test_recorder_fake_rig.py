@@ -55,6 +55,7 @@ def test_1_a_chirp_is_recorded_as_one_sweep(tmp_path):
     np.testing.assert_allclose(np.asarray(tr.v), want, atol=5e-4 + 1e-9)
 
 
+@pytest.mark.slow  # a stress check under load (see test_hardware.py's twin)
 def test_1_a_busy_host_process_makes_no_tick_late(tmp_path):
     # A spinning Python thread in the host's process competes for the host's interpreter lock
     # only: with the rig as a thread of the host, this run had 35 late ticks (174 over 4 s).
