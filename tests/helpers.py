@@ -26,6 +26,27 @@ def tree_allclose(a, b, rtol=0.0, atol=0.0) -> bool:
 
 
 @contextlib.contextmanager
+def spinning_thread():
+    """A CPU-bound Python thread in this process while the block runs (it competes for the
+    interpreter lock, as a busy notebook kernel's threads would)."""
+    import threading
+
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        spinner.join()
+
+
+@contextlib.contextmanager
 def unchecked():
     """Run without the test run's jaxtyping/beartype checks (`--jaxtyping-packages` in
     pyproject.toml), as a user runs the library: for the tests of the library's own argument

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import QSTEP, rel_err
+from helpers import QSTEP, rel_err, spinning_thread
 from sysid_jax._rig import protocol as P
 from sysid_jax._rig.record import RecordError, record
 from sysid_jax._rig.simdevice import SimDevice, accelerations, rk4_step
@@ -242,22 +242,8 @@ def test_a_busy_host_process_makes_no_tick_late(tmp_path):
     # CPU-bound Python thread in the host's process (here one spinning loop) competes for the
     # host's interpreter lock only. With the device as a thread of the host, this recording
     # had hundreds of late ticks, and a clean-clone CI run had 318 of 10 001 with no spinner.
-    import threading
-
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            pass
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    try:
-        with SimDevice(speed=5.0) as dev:
-            rep = record(dev.port, 3.0, tmp_path / "busy.csv")
-    finally:
-        stop.set()
-        spinner.join()
+    with spinning_thread(), SimDevice(speed=5.0) as dev:
+        rep = record(dev.port, 3.0, tmp_path / "busy.csv")
     assert rep.completed and rep.frames == 3001
     assert rep.late == rep.watchdog == rep.dropped == 0, rep.summary()
     # The device's process ended when closed, and what it did stays readable.

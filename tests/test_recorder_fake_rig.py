@@ -22,6 +22,7 @@ from scipy.signal import chirp
 
 import sysid_jax as sj
 from fake_rig import RigProcess, quantise
+from helpers import spinning_thread
 from sysid_jax._rig.record import RecordError, RecordInterrupted, record
 from sysid_jax.cli import main
 
@@ -59,20 +60,8 @@ def test_1_a_chirp_is_recorded_as_one_sweep(tmp_path):
 def test_1_a_busy_host_process_makes_no_tick_late(tmp_path):
     # A spinning Python thread in the host's process competes for the host's interpreter lock
     # only: with the rig as a thread of the host, this run had 35 late ticks (174 over 4 s).
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            pass
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    try:
-        with RigProcess(speed=5.0, pwm_top=0) as rig:
-            rep = record(rig.port, 2.0, tmp_path / "busy.csv", excitation="chirp")
-    finally:
-        stop.set()
-        spinner.join()
+    with spinning_thread(), RigProcess(speed=5.0, pwm_top=0) as rig:
+        rep = record(rig.port, 2.0, tmp_path / "busy.csv", excitation="chirp")
     assert rep.completed and rep.late == 0 and rig.late_ticks == []
     assert len(rig.frames) >= rep.frames == 2001
 
