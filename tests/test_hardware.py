@@ -275,3 +275,15 @@ def test_a_device_process_that_died_is_an_error_never_an_empty_record():
     dev.close()  # never hangs, and what the device did stays an error, not an empty list
     with pytest.raises(RuntimeError, match="simulated rig"):
         _ = dev.applied
+
+
+def test_a_device_that_keeps_no_record_says_so(tmp_path):
+    # The command line's simulated rig keeps no record (about 420 bytes a tick): it streams as
+    # any other, and asking for what it sent is an error naming the argument.
+    with SimDevice(speed=5.0, keep=False) as dev:
+        rep = record(dev.port, 0.5, tmp_path / "k.csv")
+        with pytest.raises(RuntimeError, match="keep=True"):
+            _ = dev.sent
+    assert rep.completed and rep.frames == 501
+    with pytest.raises(RuntimeError, match="keep=True"):
+        _ = dev.applied

@@ -83,6 +83,9 @@ class SimDevice:
     - `corrupt`, `drop`, `disconnect`, `seed`: faults (see the module docstring).
     - `watchdog`: wall-clock seconds without a command after which the output is forced to 0
       (wall clock, not device time: it guards the link, whose stalls are wall-clock stalls).
+    - `keep`: keep `sent` and `applied` (below); False for long runs, whose record grows by
+      about 420 bytes per tick, 1.5 GB an hour at 1 kHz (the command line's `record
+      --simulated` keeps none).
 
     **What the device did** (read while it runs or after `close`): `sent`, every telemetry
     frame written intact (what the host may record); `applied`, every (tick, volts) applied;
@@ -99,7 +102,7 @@ class SimDevice:
     def __init__(self, params=None, *, rate: int = 1000, counts_per_rev: int = 2048,
                  speed: float = 1.0, limit: float = 10.0, corrupt: float = 0.0,
                  drop: tuple[float, float] | None = None, disconnect: float | None = None,
-                 seed: int = 0, watchdog: float = 0.25):
+                 seed: int = 0, watchdog: float = 0.25, keep: bool = True):
         if params is None:
             from .._model.model import qube_servo2
 
@@ -115,7 +118,7 @@ class SimDevice:
                         "corrupt": float(corrupt),
                         "drop": None if drop is None else [float(d) for d in drop],
                         "disconnect": None if disconnect is None else float(disconnect),
-                        "seed": int(seed), "watchdog": float(watchdog)}
+                        "seed": int(seed), "watchdog": float(watchdog), "keep": bool(keep)}
         self.port: str | None = None
         self._proc: subprocess.Popen | None = None
         self._final: dict | None = None  # the device's last state, kept by `close`
@@ -171,11 +174,11 @@ class SimDevice:
     # -- what the device did
     @property
     def sent(self) -> list[P.Telemetry]:
-        return [P.Telemetry(*f) for f in self._state()["sent"]]
+        return [P.Telemetry(*f) for f in self._kept("sent")]
 
     @property
     def applied(self) -> list[tuple[int, float]]:
-        return [(int(k), u) for k, u in self._state()["applied"]]
+        return [(int(k), u) for k, u in self._kept("applied")]
 
     @property
     def command(self) -> float:
@@ -184,6 +187,11 @@ class SimDevice:
     @property
     def streaming(self) -> bool:
         return self._state("state")["streaming"]
+
+    def _kept(self, name: str) -> list:
+        if not self._config["keep"]:
+            raise RuntimeError(f"this SimDevice keeps no record: `{name}` needs `keep=True`.")
+        return self._state()[name]
 
     def _state(self, what: str = "all") -> dict:
         if self._final is not None:
@@ -233,11 +241,11 @@ class _Firmware:
     """The firmware's loop on the master side of a pseudo-terminal (in the child process)."""
 
     def __init__(self, theta, rate, cpr, speed, limit, corrupt, drop, disconnect, seed,
-                 watchdog):
+                 watchdog, keep):
         self.theta, self.rate, self.cpr, self.speed = tuple(theta), rate, cpr, speed
         self.limit, self.corrupt, self.disconnect = limit, corrupt, disconnect
         self.drop = None if drop is None else tuple(drop)
-        self.watchdog = watchdog
+        self.watchdog, self.keep = watchdog, keep
         self.batch = 4  # ticks per write at most (a real firmware sends one frame per tick)
         self._rng = random.Random(seed)
         self._master, slave = os.openpty()
@@ -251,7 +259,7 @@ class _Firmware:
 
     def state(self, what: str = "all") -> dict:
         out = {"command": self.command, "streaming": self.streaming}
-        if what != "state":
+        if what != "state" and self.keep:
             out["sent"] = [[f.seq, f.t_us, f.enc1, f.enc2, f.mv, f.flags] for f in self.sent]
             out["applied"] = self.applied
         return out
@@ -364,10 +372,11 @@ class _Firmware:
                             i = self._rng.randrange(2, len(raw))
                             raw = raw[:i] + bytes([raw[i] ^ self._rng.randrange(1, 256)]) \
                                 + raw[i + 1:]
-                        else:
+                        elif self.keep:
                             self.sent.append(frame)
                         out += raw
-                    self.applied.append((tick, u))
+                    if self.keep:
+                        self.applied.append((tick, u))
                     y = rk4_step(self.theta, y, u, h / 2)
                     y = rk4_step(self.theta, y, u, h / 2)
                     tick += 1
@@ -395,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         os.write(1, (json.dumps({"port": firmware.port}) + "\n").encode())
         firmware.serve(0)
         return 0
-    with SimDevice(speed=args.speed, corrupt=args.corrupt) as dev:
+    with SimDevice(speed=args.speed, corrupt=args.corrupt, keep=False) as dev:
         print(dev.port, flush=True)
         try:
             while True:

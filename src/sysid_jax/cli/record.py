@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if args.simulated:
         from .._rig.simdevice import SimDevice
 
-        device = SimDevice(speed=args.speed, **faults).start()
+        device = SimDevice(speed=args.speed, keep=False, **faults).start()
     port = device.port if device is not None else args.port
     try:
         rep = record(port, args.seconds, args.out, excitation=excitation,
