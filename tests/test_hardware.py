@@ -209,7 +209,8 @@ def test_cli_record_simulated_and_disconnect(tmp_path, capsys):
 def test_a_slow_disk_or_a_collection_does_not_stall_the_stream(tmp_path, monkeypatch):
     # The periodic fsync runs beside the stream loop, and the cyclic GC waits for the stream's
     # end: a busy disk (here an fsync of 0.6 s, over the simulated rig's 0.25 s watchdog)
-    # tripped the watchdog in a clean-clone CI run. The final fsync still happens, in order.
+    # trips the watchdog otherwise (a clean-clone CI run tripped it once, from this or from the
+    # rig then sharing the host's interpreter lock). The final fsync still happens, in order.
     import gc
     import os
     import time
@@ -241,7 +242,7 @@ def test_a_busy_host_process_makes_no_tick_late(tmp_path):
     # The simulated rig runs in a process of its own, as a rig's microcontroller does: a
     # CPU-bound Python thread in the host's process (here one spinning loop) competes for the
     # host's interpreter lock only. With the device as a thread of the host, this recording
-    # had hundreds of late ticks, and a clean-clone CI run had 318 of 10 001 with no spinner.
+    # had 62 late ticks, and a clean-clone CI run had 318 of 10 001 with no spinner.
     with spinning_thread(), SimDevice(speed=5.0) as dev:
         rep = record(dev.port, 3.0, tmp_path / "busy.csv")
     assert rep.completed and rep.frames == 3001
