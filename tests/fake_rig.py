@@ -264,6 +264,7 @@ _W0_SQ = (2 * math.pi * 1.2) ** 2  # pendulum: small-swing natural frequency squ
 _DAMP = 0.3  # pendulum damping [1/s]
 _COUPLE = 0.01  # pendulum drive per arm acceleration [-]
 _SUBSTEPS = 4
+_PAUSE = 0.02  # [s wall] a pass of the device loop longer than this was a pause of the process
 
 
 def _tick_at(seconds: float, rate: int) -> int:
@@ -296,6 +297,8 @@ class FakeRig:
     - `late_ticks`: ticks that held an older command than their scheduled one (see there);
     - `started`: a START has been received; `streaming`: streaming now;
     - `reboots`: ticks of `restart_at` reboots; `disconnected`: the `disconnect` fault fired;
+    - `paused`: wall seconds of each pause of the device's process while streaming (over 20 ms;
+      the device's clocks stood still, see `_resume`);
     - `bad_frames`, `discarded`: the device parser's counters; `overflow_bytes`: output dropped
       because the host did not read (beyond 8 MiB pending); `error`: an exception that stopped
       the device thread (`close()` raises it again).
@@ -354,6 +357,7 @@ class FakeRig:
         self.reboots: list[int] = []
         self.disconnected = False
         self.overflow_bytes = 0
+        self.paused: list[float] = []
         self.error: Exception | None = None
 
         # Device state.
@@ -462,10 +466,13 @@ class FakeRig:
 
     def _main(self) -> None:
         try:
+            self._pass = time.monotonic()
             while not self._stop.is_set():
                 self._read(0.001)
+                now = time.monotonic()
                 with self._lock:
-                    self._step(time.monotonic())
+                    self._resume(now)
+                    self._step(now)
                 self._flush()
                 if self._disconnect_now:
                     self.disconnected = True
@@ -515,6 +522,22 @@ class FakeRig:
         self._stall_until = None
         self._out += self._held
         self._held.clear()
+
+    def _resume(self, now: float) -> None:
+        """A pass of the loop that took over `_PAUSE` means this process was paused (a
+        microcontroller never is): the device's wall-clock references move on by the pause,
+        so its ticks, clock, watchdog and faults stand still over it instead of all falling
+        due at once afterwards."""
+        gap, self._pass = now - self._pass, now
+        if not self.streaming or gap <= _PAUSE:
+            return
+        self.paused.append(gap)
+        self._start_wall += gap
+        self._wd_last += gap
+        if self._clock_ref is not None:
+            self._clock_ref = (self._clock_ref[0] + gap, self._clock_ref[1])
+        if self._stall_until is not None:
+            self._stall_until += gap
 
     def _tick_wall(self, k: int) -> float:
         return self._start_wall + k / (self.rate * self.speed)
@@ -681,7 +704,8 @@ class FakeRig:
 # --- the rig in a process of its own --------------------------------------------------------------
 
 _PUBLIC = ("frames", "commands", "watchdog_tripped_at", "late_ticks", "started", "streaming",
-           "reboots", "disconnected", "bad_frames", "discarded", "overflow_bytes", "port")
+           "reboots", "disconnected", "bad_frames", "discarded", "overflow_bytes", "paused",
+           "port")
 
 
 class RigProcess:

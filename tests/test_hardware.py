@@ -252,6 +252,73 @@ def test_a_busy_host_process_makes_no_tick_late(tmp_path):
     assert [f.seq for f in dev.sent[:3]] == [0, 1, 2]
 
 
+def _pause(pid: int, seconds: float) -> None:
+    """Stop process `pid` for `seconds` of wall time, as a loaded machine's scheduler may."""
+    import os
+    import signal
+
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+@pytest.mark.statistical
+@pytest.mark.parametrize("who", ["device", "machine"])
+def test_a_paused_device_process_makes_no_tick_late(tmp_path, who):
+    # A loaded or virtual machine pauses processes now and then; a microcontroller never
+    # pauses. The simulated rig's clocks stand still over a pause of its process, so the
+    # recording stays the one a real rig gives. Here its process is stopped for 0.2 s (twice
+    # the host's schedule of 250 ticks at 5x, 50 ms): alone ("device", the host running on),
+    # and with the host ("machine": the host waits in its progress call meanwhile). When the
+    # device raced through the missed ticks afterwards instead, both gave late ticks (a
+    # clean-clone CI run: 92 of 10 001, with no pause made on purpose).
+    import threading
+
+    done = []
+
+    with SimDevice(speed=5.0) as dev:
+        def progress(rep):
+            if rep.seconds > 1.0 and not done:
+                done.append(rep.seconds)
+                if who == "machine":
+                    _pause(dev._proc.pid, 0.2)
+                else:
+                    threading.Thread(target=_pause, args=(dev._proc.pid, 0.2)).start()
+
+        rep = record(dev.port, 3.0, tmp_path / "paused.csv", progress=progress)
+        n, seconds = dev.paused
+    assert rep.completed and rep.frames == 3001, rep.summary()
+    assert rep.late == rep.watchdog == rep.dropped == 0, rep.summary()
+    assert n >= 1 and seconds >= 0.19, dev.paused
+
+
+@pytest.mark.statistical
+def test_a_paused_host_makes_late_ticks_and_says_how_long_it_paused(tmp_path):
+    # The other side: a host that pauses longer than its schedule's lead (250 ticks, 50 ms of
+    # wall time at 5x) while the rig runs on makes ticks late, as on a real rig, and the
+    # summary says how long the host's loop paused.
+    done = []
+
+    def progress(rep):
+        if rep.seconds > 1.0 and not done:
+            done.append(rep.seconds)
+            time.sleep(0.2)
+
+    with SimDevice(speed=5.0) as dev:
+        rep = record(dev.port, 3.0, tmp_path / "host.csv", excitation="chirp",
+                     progress=progress)
+    # 0.2 s at 5x is 1000 ticks, of which the host had scheduled at most 255 ahead of the
+    # last frame it read, plus those before it catches up afterwards (it reads and sends every
+    # 10 ms, 50 ticks at 5x; measured: 837-862 in three runs). A chirp changes every tick, so
+    # each late tick shows.
+    assert rep.completed and 1000 - 255 - 50 <= rep.late <= 1000 + 100, rep.summary()
+    assert rep.longest_pause >= 0.2
+    assert re.search(r"late ticks \(the host's loop paused for up to 2\d\d ms\)",
+                     rep.summary()), rep.summary()
+
+
 def test_the_simulated_rig_ignores_a_ctrl_c_meant_for_the_host():
     # A Ctrl-C at the terminal goes to the host's process group; the device's process is in a
     # session of its own and keeps running until the host stops it (the host then still sends

@@ -42,12 +42,14 @@ def test_a_bad_excitation_function_is_refused_with_what_it_returned():
 def test_cli_records_one_continuous_chirp_and_the_energy_fit_recovers_the_parameters(
         tmp_path, capsys):
     # Issue "Recorder", acceptance 2: `record --excitation chirp --simulated --seconds 10`
-    # (here at 5x the wall clock: the device's time stamps are simulation time, so the file is
-    # the one a real-time run writes).
+    # (here at 2x the wall clock: the device's time stamps are simulation time, so the file is
+    # the one a real-time run writes). At 2x the host may pause for 125 ms before a tick is
+    # late; at 5x, 50 ms, and two clean-clone CI runs had 318 and 92 late ticks (pauses of the
+    # simulated rig's process, whose clocks now stand still over them: test_hardware.py).
     from sysid_jax.cli import main
 
     out = tmp_path / "run.csv"
-    assert main(["record", "--excitation", "chirp", "--simulated", "--speed", "5",
+    assert main(["record", "--excitation", "chirp", "--simulated", "--speed", "2",
                  "--seconds", "10", "--out", str(out)]) == 0
     summary = capsys.readouterr().out
     assert "0 late ticks" in summary and "0 dropped" in summary

@@ -77,7 +77,9 @@ class RecordReport:
     frames skipped; `skipped_bytes`: bytes discarded between frames; `gaps`: runs of lost
     frames (each marked in the file); `clipped`: commands the host limit clipped;
     `device_limited`, `watchdog`: frames flagged by the device; `late`: ticks that applied an
-    older value because their scheduled command came too late; `completed`: the requested
+    older value because their scheduled command came too late; `longest_pause`: the longest
+    wall time [s] between two passes of the host's stream loop (a host that pauses for longer
+    than the schedule's lead makes ticks late); `completed`: the requested
     duration was recorded; `file_written`: the file exists (with its header and every row
     kept).
     """
@@ -93,6 +95,7 @@ class RecordReport:
     device_limited: int = 0
     watchdog: int = 0
     late: int = 0
+    longest_pause: float = 0.0
     gaps: int = 0
     completed: bool = False
     file_written: bool = False
@@ -104,7 +107,8 @@ class RecordReport:
                 f"{self.out_of_order} out of order frames, {self.skipped_bytes} stray bytes; "
                 f"{self.clipped} commands clipped by the host limit, {self.device_limited} "
                 f"frames limited by the device, {self.watchdog} watchdog frames, {self.late} "
-                "late ticks")
+                "late ticks" + (f" (the host's loop paused for up to "
+                                f"{1e3 * self.longest_pause:.0f} ms)" if self.late else ""))
 
 
 def list_ports() -> list[tuple[str, str]]:
@@ -455,7 +459,8 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
             if ctrl_c.hit:  # a Ctrl-C whose KeyboardInterrupt was lost (`_CtrlC`)
                 raise KeyboardInterrupt
             data = link.ser.read(max(1, link.ser.in_waiting))
-            now = time.monotonic()
+            now, top = time.monotonic(), now
+            report.longest_pause = max(report.longest_pause, now - top)
             try:
                 got = _take(parser.feed(data), link, plan, unwrap, writer, report, st, seconds,
                             now)

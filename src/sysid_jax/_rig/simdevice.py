@@ -89,14 +89,19 @@ class SimDevice:
 
     **What the device did** (read while it runs or after `close`): `sent`, every telemetry
     frame written intact (what the host may record); `applied`, every (tick, volts) applied;
-    `command` and `streaming`, the last command and whether it streams.
+    `command` and `streaming`, the last command and whether it streams; `paused`, the
+    pauses of its process (below).
 
     The firmware loop runs in a child Python process (`python -m sysid_jax._rig.simdevice
     --serve`), as a rig's microcontroller runs beside the host: a thread of the host's
     process would share its interpreter lock, and at a few times real time the two loops
     then starved each other (late ticks and a tripped watchdog on a loaded 2-core machine).
     The child is in a session of its own, so a Ctrl-C at the terminal reaches the host only,
-    and it exits when the host's end of its control pipe closes.
+    and it exits when the host's end of its control pipe closes. When the operating system
+    pauses the child for more than 20 ms (a loaded or virtual machine), its clocks stand
+    still over the pause, as if the rig had been paused with it: a microcontroller never
+    pauses, and racing through the missed ticks afterwards would outrun the host's schedule.
+    A pause of the host alone still makes ticks late, as on a real rig.
     """
 
     def __init__(self, params=None, *, rate: int = 1000, counts_per_rev: int = 2048,
@@ -188,6 +193,13 @@ class SimDevice:
     def streaming(self) -> bool:
         return self._state("state")["streaming"]
 
+    @property
+    def paused(self) -> tuple[int, float]:
+        """(how many times, wall seconds in all) the device's process was paused while
+        streaming, and its clocks stood still (a rig's microcontroller never pauses)."""
+        n, s = self._state("state")["paused"]
+        return int(n), float(s)
+
     def _kept(self, name: str) -> list:
         if not self._config["keep"]:
             raise RuntimeError(f"this SimDevice keeps no record: `{name}` needs `keep=True`.")
@@ -233,6 +245,7 @@ class SimDevice:
 
 
 _START_TIMEOUT = 30.0  # a fresh interpreter on a loaded machine
+_PAUSE = 0.02  # [s wall] a pass of the firmware loop longer than this was a pause of the process
 _REPLY_TIMEOUT = 10.0
 
 
@@ -255,10 +268,12 @@ class _Firmware:
         self.sent = []  # every telemetry frame written intact: what the host may record
         self.applied = []  # (tick, volts) actually applied, for tests
         self.command, self.streaming = 0.0, False  # the last command, and whether streaming
+        self.paused, self.pauses = 0.0, 0  # wall seconds (and times) the clocks stood still
         self._requests = b""
 
     def state(self, what: str = "all") -> dict:
-        out = {"command": self.command, "streaming": self.streaming}
+        out = {"command": self.command, "streaming": self.streaming,
+               "paused": [self.pauses, self.paused]}
         if what != "state" and self.keep:
             out["sent"] = [[f.seq, f.t_us, f.enc1, f.enc2, f.mv, f.flags] for f in self.sent]
             out["applied"] = self.applied
@@ -303,7 +318,19 @@ class _Firmware:
         h = 1.0 / self.rate
         fd = self._master
         watch = [fd] if control is None else [fd, control]
+        top, writing = time.perf_counter(), 0.0  # the last pass's start; its time in write
         while True:
+            now = time.perf_counter()
+            # A microcontroller is never descheduled; this process is, on a loaded machine.
+            # When it was (a pass took longer than `_PAUSE`, time blocked in writing to the
+            # host not counted), the device's clocks -- its tick and its watchdog -- stand
+            # still over the pause, instead of racing through the missed ticks afterwards
+            # faster than any host schedules them (late ticks no rig would have).
+            if streaming and now - top - writing > _PAUSE:
+                shift = now - top - writing
+                wall0, last_cmd = wall0 + shift, last_cmd + shift
+                self.paused, self.pauses = self.paused + shift, self.pauses + 1
+            top, writing = now, 0.0
             try:
                 behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
                 # Idle (not streaming), nothing is due until a command arrives.
@@ -381,10 +408,12 @@ class _Firmware:
                     y = rk4_step(self.theta, y, u, h / 2)
                     tick += 1
             if out:
+                w0 = time.perf_counter()
                 try:
                     os.write(fd, bytes(out))
                 except OSError:
                     time.sleep(0.01)
+                writing = time.perf_counter() - w0
 
 
 def main(argv: list[str] | None = None) -> int:
