@@ -264,7 +264,7 @@ _W0_SQ = (2 * math.pi * 1.2) ** 2  # pendulum: small-swing natural frequency squ
 _DAMP = 0.3  # pendulum damping [1/s]
 _COUPLE = 0.01  # pendulum drive per arm acceleration [-]
 _SUBSTEPS = 4
-_PAUSE = 0.02  # [s wall] a pass of the device loop longer than this was a pause of the process
+_PAUSE = 0.02  # [s wall] how far the device loop may fall behind the wall clock
 
 
 def _tick_at(seconds: float, rate: int) -> int:
@@ -297,8 +297,8 @@ class FakeRig:
     - `late_ticks`: ticks that held an older command than their scheduled one (see there);
     - `started`: a START has been received; `streaming`: streaming now;
     - `reboots`: ticks of `restart_at` reboots; `disconnected`: the `disconnect` fault fired;
-    - `paused`: wall seconds of each pause of the device's process while streaming (over 20 ms;
-      the device's clocks stood still, see `_resume`);
+    - `paused`: wall seconds the device's clocks stood still, each time its process fell over
+      20 ms behind the wall clock while streaming (see `_resume`);
     - `bad_frames`, `discarded`: the device parser's counters; `overflow_bytes`: output dropped
       because the host did not read (beyond 8 MiB pending); `error`: an exception that stopped
       the device thread (`close()` raises it again).
@@ -466,7 +466,6 @@ class FakeRig:
 
     def _main(self) -> None:
         try:
-            self._pass = time.monotonic()
             while not self._stop.is_set():
                 self._read(0.001)
                 now = time.monotonic()
@@ -524,12 +523,14 @@ class FakeRig:
         self._held.clear()
 
     def _resume(self, now: float) -> None:
-        """A pass of the loop that took over `_PAUSE` means this process was paused (a
-        microcontroller never is): the device's wall-clock references move on by the pause,
-        so its ticks, clock, watchdog and faults stand still over it instead of all falling
-        due at once afterwards."""
-        gap, self._pass = now - self._pass, now
-        if not self.streaming or gap <= _PAUSE:
+        """A microcontroller never falls behind; this process does when the operating system
+        pauses it. More than `_PAUSE` behind the wall clock, the device's wall-clock
+        references move on by the rest, so its ticks, clock, watchdog and faults stand still
+        instead of all falling due at once afterwards."""
+        if not self.streaming:
+            return
+        gap = now - self._tick_wall(self._tick) - _PAUSE
+        if gap <= 0:
             return
         self.paused.append(gap)
         self._start_wall += gap

@@ -291,7 +291,7 @@ def test_a_paused_device_process_makes_no_tick_late(tmp_path, who):
         n, seconds = dev.paused
     assert rep.completed and rep.frames == 3001, rep.summary()
     assert rep.late == rep.watchdog == rep.dropped == 0, rep.summary()
-    assert n >= 1 and seconds >= 0.19, dev.paused
+    assert n >= 1 and seconds >= 0.15, dev.paused  # the pause less the 20 ms allowed
 
 
 @pytest.mark.statistical

@@ -94,7 +94,7 @@ def test_1_a_paused_rig_process_makes_no_tick_late(tmp_path, who):
         rep = record(rig.port, 3.0, tmp_path / "paused.csv", excitation="chirp",
                      progress=progress)
     assert rep.completed and rep.late == 0 and rig.late_ticks == [], rep.summary()
-    assert rig.watchdog_tripped_at is None and max(rig.paused) >= 0.19, rig.paused
+    assert rig.watchdog_tripped_at is None and max(rig.paused) >= 0.15, rig.paused
 
 
 # ------------------------------------------------- 2. lateness, with the PWM's resolution

@@ -98,10 +98,11 @@ class SimDevice:
     then starved each other (late ticks and a tripped watchdog on a loaded 2-core machine).
     The child is in a session of its own, so a Ctrl-C at the terminal reaches the host only,
     and it exits when the host's end of its control pipe closes. When the operating system
-    pauses the child for more than 20 ms (a loaded or virtual machine), its clocks stand
-    still over the pause, as if the rig had been paused with it: a microcontroller never
-    pauses, and racing through the missed ticks afterwards would outrun the host's schedule.
-    A pause of the host alone still makes ticks late, as on a real rig.
+    pauses the child (a loaded or virtual machine) and it falls more than 20 ms behind the
+    wall clock, its clocks stand still for the rest, as if the rig had been paused with it: a
+    microcontroller never pauses, and racing through the missed ticks afterwards would
+    outrun the host's schedule. A pause of the host alone still makes ticks late, as on a
+    real rig.
     """
 
     def __init__(self, params=None, *, rate: int = 1000, counts_per_rev: int = 2048,
@@ -195,8 +196,9 @@ class SimDevice:
 
     @property
     def paused(self) -> tuple[int, float]:
-        """(how many times, wall seconds in all) the device's process was paused while
-        streaming, and its clocks stood still (a rig's microcontroller never pauses)."""
+        """(how many times, wall seconds in all) the device's clocks stood still while
+        streaming, its process having fallen over 20 ms behind the wall clock (a rig's
+        microcontroller never does)."""
         n, s = self._state("state")["paused"]
         return int(n), float(s)
 
@@ -245,7 +247,7 @@ class SimDevice:
 
 
 _START_TIMEOUT = 30.0  # a fresh interpreter on a loaded machine
-_PAUSE = 0.02  # [s wall] a pass of the firmware loop longer than this was a pause of the process
+_PAUSE = 0.02  # [s wall] how far the firmware loop may fall behind the wall clock
 _REPLY_TIMEOUT = 10.0
 
 
@@ -263,6 +265,7 @@ class _Firmware:
         self._rng = random.Random(seed)
         self._master, slave = os.openpty()
         tty.setraw(slave)  # no line discipline: binary frames pass untouched
+        os.set_blocking(self._master, False)  # the loop never waits on a host that is not reading
         self.port = os.ttyname(slave)
         self._slave = slave  # kept open so the pty survives the host closing and reopening
         self.sent = []  # every telemetry frame written intact: what the host may record
@@ -318,24 +321,23 @@ class _Firmware:
         h = 1.0 / self.rate
         fd = self._master
         watch = [fd] if control is None else [fd, control]
-        top, writing = time.perf_counter(), 0.0  # the last pass's start; its time in write
+        pending = bytearray()  # frames the host has not taken yet (writes never block)
         while True:
-            now = time.perf_counter()
-            # A microcontroller is never descheduled; this process is, on a loaded machine.
-            # When it was (a pass took longer than `_PAUSE`, time blocked in writing to the
-            # host not counted), the device's clocks -- its tick and its watchdog -- stand
-            # still over the pause, instead of racing through the missed ticks afterwards
-            # faster than any host schedules them (late ticks no rig would have).
-            if streaming and now - top - writing > _PAUSE:
-                shift = now - top - writing
-                wall0, last_cmd = wall0 + shift, last_cmd + shift
-                self.paused, self.pauses = self.paused + shift, self.pauses + 1
-            top, writing = now, 0.0
+            # A microcontroller is never descheduled; this process is, on a loaded machine,
+            # and then falls behind the wall clock. Behind by more than `_PAUSE`, the
+            # device's clocks -- its tick and its watchdog -- stand still for the rest,
+            # instead of racing through the missed ticks afterwards faster than any host
+            # schedules them (late ticks no rig would have).
+            if streaming:
+                lag = time.perf_counter() - wall0 - tick / (self.speed * self.rate)
+                if lag > _PAUSE:
+                    wall0, last_cmd = wall0 + lag - _PAUSE, last_cmd + lag - _PAUSE
+                    self.paused, self.pauses = self.paused + lag - _PAUSE, self.pauses + 1
             try:
                 behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
                 # Idle (not streaming), nothing is due until a command arrives.
                 wait = 0.0 if behind else 0.0005 if streaming else 0.05
-                ready, _, _ = select.select(watch, [], [], wait)
+                ready, _, _ = select.select(watch, [fd] if pending else [], [], wait)
                 if control in ready and self._answer(control):
                     return True
                 data = os.read(fd, 4096) if fd in ready else b""
@@ -368,7 +370,8 @@ class _Firmware:
                 while tick < due:
                     t = tick * h
                     if self.disconnect is not None and t >= self.disconnect:
-                        os.write(fd, bytes(out))
+                        with contextlib.suppress(OSError):
+                            os.write(fd, bytes(pending + out))
                         # Let the host read what is already on the wire: a pulled cable loses
                         # the bytes in flight, but the test asks about frames that arrived.
                         time.sleep(0.3)
@@ -407,13 +410,15 @@ class _Firmware:
                     y = rk4_step(self.theta, y, u, h / 2)
                     y = rk4_step(self.theta, y, u, h / 2)
                     tick += 1
-            if out:
-                w0 = time.perf_counter()
+            pending += out
+            if pending:
                 try:
-                    os.write(fd, bytes(out))
+                    del pending[:os.write(fd, pending)]
+                except BlockingIOError:  # the host is not reading: keep them
+                    pass
                 except OSError:
+                    pending.clear()
                     time.sleep(0.01)
-                writing = time.perf_counter() - w0
 
 
 def main(argv: list[str] | None = None) -> int:
