@@ -46,6 +46,36 @@ def spinning_thread():
         spinner.join()
 
 
+def pausing_progress(pid: int, who: str, seconds: float = 0.2, after: float = 1.0):
+    """A `record` progress callback that, once past `after` s of device time, stops process
+    `pid` for `seconds` of wall time, as a loaded machine's scheduler may: alone (`who` =
+    "device": from a thread, the host running on) or with the host ("machine": the callback
+    waits meanwhile, as on a paused virtual machine)."""
+    import os
+    import signal
+    import threading
+    import time
+
+    def pause():
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(seconds)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+
+    done = []
+
+    def progress(rep):
+        if rep.seconds > after and not done:
+            done.append(rep.seconds)
+            if who == "machine":
+                pause()
+            else:
+                threading.Thread(target=pause).start()
+
+    return progress
+
+
 @contextlib.contextmanager
 def unchecked():
     """Run without the test run's jaxtyping/beartype checks (`--jaxtyping-packages` in

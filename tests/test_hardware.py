@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from helpers import QSTEP, rel_err, spinning_thread
+from helpers import QSTEP, pausing_progress, rel_err, spinning_thread
 from sysid_jax._rig import protocol as P
 from sysid_jax._rig.record import RecordError, record
 from sysid_jax._rig.simdevice import SimDevice, accelerations, rk4_step
@@ -252,18 +252,6 @@ def test_a_busy_host_process_makes_no_tick_late(tmp_path):
     assert [f.seq for f in dev.sent[:3]] == [0, 1, 2]
 
 
-def _pause(pid: int, seconds: float) -> None:
-    """Stop process `pid` for `seconds` of wall time, as a loaded machine's scheduler may."""
-    import os
-    import signal
-
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(seconds)
-    finally:
-        os.kill(pid, signal.SIGCONT)
-
-
 @pytest.mark.statistical
 @pytest.mark.parametrize("who", ["device", "machine"])
 def test_a_paused_device_process_makes_no_tick_late(tmp_path, who):
@@ -274,20 +262,9 @@ def test_a_paused_device_process_makes_no_tick_late(tmp_path, who):
     # and with the host ("machine": the host waits in its progress call meanwhile). When the
     # device raced through the missed ticks afterwards instead, both gave late ticks (a
     # clean-clone CI run: 92 of 10 001, with no pause made on purpose).
-    import threading
-
-    done = []
-
     with SimDevice(speed=5.0) as dev:
-        def progress(rep):
-            if rep.seconds > 1.0 and not done:
-                done.append(rep.seconds)
-                if who == "machine":
-                    _pause(dev._proc.pid, 0.2)
-                else:
-                    threading.Thread(target=_pause, args=(dev._proc.pid, 0.2)).start()
-
-        rep = record(dev.port, 3.0, tmp_path / "paused.csv", progress=progress)
+        rep = record(dev.port, 3.0, tmp_path / "paused.csv",
+                     progress=pausing_progress(dev._proc.pid, who))
         n, seconds = dev.paused
     assert rep.completed and rep.frames == 3001, rep.summary()
     assert rep.late == rep.watchdog == rep.dropped == 0, rep.summary()

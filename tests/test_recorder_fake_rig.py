@@ -22,7 +22,7 @@ from scipy.signal import chirp
 
 import sysid_jax as sj
 from fake_rig import RigProcess, quantise
-from helpers import spinning_thread
+from helpers import pausing_progress, spinning_thread
 from sysid_jax._rig.record import RecordError, RecordInterrupted, record
 from sysid_jax.cli import main
 
@@ -66,33 +66,15 @@ def test_1_a_busy_host_process_makes_no_tick_late(tmp_path):
     assert len(rig.frames) >= rep.frames == 2001
 
 
-def _pause(pid: int, seconds: float) -> None:
-    os.kill(pid, signal.SIGSTOP)
-    try:
-        time.sleep(seconds)
-    finally:
-        os.kill(pid, signal.SIGCONT)
-
-
 @pytest.mark.parametrize("who", ["device", "machine"])
 def test_1_a_paused_rig_process_makes_no_tick_late(tmp_path, who):
     # The operating system pauses processes on a loaded machine; a microcontroller never
     # pauses. Over a pause of the fake rig's process (0.2 s, four times the schedule's 50 ms
     # of wall time at 5x), alone or with the host's, its clocks stand still, so no tick is late;
     # when its ticks all fell due after the pause instead, they were.
-    done = []
-
     with RigProcess(speed=5.0, pwm_top=0) as rig:
-        def progress(rep):
-            if rep.seconds > 1.0 and not done:
-                done.append(rep.seconds)
-                if who == "machine":
-                    _pause(rig._proc.pid, 0.2)
-                else:
-                    threading.Thread(target=_pause, args=(rig._proc.pid, 0.2)).start()
-
         rep = record(rig.port, 3.0, tmp_path / "paused.csv", excitation="chirp",
-                     progress=progress)
+                     progress=pausing_progress(rig._proc.pid, who))
     assert rep.completed and rep.late == 0 and rig.late_ticks == [], rep.summary()
     assert rig.watchdog_tripped_at is None and max(rig.paused) >= 0.15, rig.paused
 

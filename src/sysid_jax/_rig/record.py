@@ -459,8 +459,8 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
             if ctrl_c.hit:  # a Ctrl-C whose KeyboardInterrupt was lost (`_CtrlC`)
                 raise KeyboardInterrupt
             data = link.ser.read(max(1, link.ser.in_waiting))
-            now, top = time.monotonic(), now
-            report.longest_pause = max(report.longest_pause, now - top)
+            last, now = now, time.monotonic()
+            report.longest_pause = max(report.longest_pause, now - last)
             try:
                 got = _take(parser.feed(data), link, plan, unwrap, writer, report, st, seconds,
                             now)

@@ -249,6 +249,7 @@ class SimDevice:
 _START_TIMEOUT = 30.0  # a fresh interpreter on a loaded machine
 _PAUSE = 0.02  # [s wall] how far the firmware loop may fall behind the wall clock
 _REPLY_TIMEOUT = 10.0
+_BACKLOG = 1 << 20  # [bytes] frames kept for a host that does not read (55 s at 1 kHz)
 
 
 @no_type_check  # the real-time path: no per-call checks
@@ -410,7 +411,8 @@ class _Firmware:
                     y = rk4_step(self.theta, y, u, h / 2)
                     y = rk4_step(self.theta, y, u, h / 2)
                     tick += 1
-            pending += out
+            if len(pending) < _BACKLOG:  # else lost, as when a USB buffer overflows
+                pending += out
             if pending:
                 try:
                     del pending[:os.write(fd, pending)]
