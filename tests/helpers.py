@@ -47,10 +47,11 @@ def spinning_thread():
 
 
 def pausing_progress(pid: int, who: str, seconds: float = 0.2, after: float = 1.0):
-    """A `record` progress callback that, once past `after` s of device time, stops process
-    `pid` for `seconds` of wall time, as a loaded machine's scheduler may: alone (`who` =
-    "device": from a thread, the host running on) or with the host ("machine": the callback
-    waits meanwhile, as on a paused virtual machine)."""
+    """A `record` progress callback that, once past `after` s of device time, pauses for
+    `seconds` of wall time, as a loaded machine's scheduler may: the device's process `pid`
+    alone (`who` = "device": stopped from a thread, the host running on), with the host
+    ("machine": the callback waits meanwhile, as on a paused virtual machine), or the host
+    alone ("host": the callback waits, `pid` runs on)."""
     import os
     import signal
     import threading
@@ -68,7 +69,9 @@ def pausing_progress(pid: int, who: str, seconds: float = 0.2, after: float = 1.
     def progress(rep):
         if rep.seconds > after and not done:
             done.append(rep.seconds)
-            if who == "machine":
+            if who == "host":
+                time.sleep(seconds)
+            elif who == "machine":
                 pause()
             else:
                 threading.Thread(target=pause).start()

@@ -257,11 +257,12 @@ def test_a_busy_host_process_makes_no_tick_late(tmp_path):
 def test_a_paused_device_process_makes_no_tick_late(tmp_path, who):
     # A loaded or virtual machine pauses processes now and then; a microcontroller never
     # pauses. The simulated rig's clocks stand still over a pause of its process, so the
-    # recording stays the one a real rig gives. Here its process is stopped for 0.2 s (twice
-    # the host's schedule of 250 ticks at 5x, 50 ms): alone ("device", the host running on),
-    # and with the host ("machine": the host waits in its progress call meanwhile). When the
-    # device raced through the missed ticks afterwards instead, both gave late ticks (a
-    # clean-clone CI run: 92 of 10 001, with no pause made on purpose).
+    # recording stays the one a real rig gives. Here its process is stopped for 0.2 s (four
+    # times the host's schedule of 250 ticks at 5x, 50 ms): alone ("device", the host running
+    # on), and with the host ("machine": the host waits in its progress call meanwhile). When
+    # the device raced through the missed ticks afterwards instead, these gave 295 and 128
+    # late ticks. A clean-clone CI run had 92 of 10 001 at 5x with no pause made on purpose,
+    # most likely from the same cause (not reproduced here).
     with SimDevice(speed=5.0) as dev:
         rep = record(dev.port, 3.0, tmp_path / "paused.csv",
                      progress=pausing_progress(dev._proc.pid, who))
@@ -276,16 +277,9 @@ def test_a_paused_host_makes_late_ticks_and_says_how_long_it_paused(tmp_path):
     # The other side: a host that pauses longer than its schedule's lead (250 ticks, 50 ms of
     # wall time at 5x) while the rig runs on makes ticks late, as on a real rig, and the
     # summary says how long the host's loop paused.
-    done = []
-
-    def progress(rep):
-        if rep.seconds > 1.0 and not done:
-            done.append(rep.seconds)
-            time.sleep(0.2)
-
     with SimDevice(speed=5.0) as dev:
         rep = record(dev.port, 3.0, tmp_path / "host.csv", excitation="chirp",
-                     progress=progress)
+                     progress=pausing_progress(dev._proc.pid, "host"))
     # 0.2 s at 5x is 1000 ticks, of which the host had scheduled at most 255 ahead of the
     # last frame it read, plus those before it catches up afterwards (it reads and sends every
     # 10 ms, 50 ticks at 5x; measured: 837-862 in three runs). A chirp changes every tick, so

@@ -44,8 +44,9 @@ def test_cli_records_one_continuous_chirp_and_the_energy_fit_recovers_the_parame
     # Issue "Recorder", acceptance 2: `record --excitation chirp --simulated --seconds 10`
     # (here at 2x the wall clock: the device's time stamps are simulation time, so the file is
     # the one a real-time run writes). At 2x the host may pause for 125 ms before a tick is
-    # late; at 5x, 50 ms, and two clean-clone CI runs had 318 and 92 late ticks (pauses of the
-    # simulated rig's process, whose clocks now stand still over them: test_hardware.py).
+    # late; at 5x, 50 ms, and two clean-clone CI runs had 318 and 92 late ticks (most likely
+    # pauses of the simulated rig's process, whose clocks now stand still over them:
+    # test_hardware.py; not reproduced here).
     from sysid_jax.cli import main
 
     out = tmp_path / "run.csv"

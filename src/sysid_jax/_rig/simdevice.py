@@ -329,13 +329,13 @@ class _Firmware:
             # device's clocks -- its tick and its watchdog -- stand still for the rest,
             # instead of racing through the missed ticks afterwards faster than any host
             # schedules them (late ticks no rig would have).
-            if streaming:
-                lag = time.perf_counter() - wall0 - tick / (self.speed * self.rate)
-                if lag > _PAUSE:
-                    wall0, last_cmd = wall0 + lag - _PAUSE, last_cmd + lag - _PAUSE
-                    self.paused, self.pauses = self.paused + lag - _PAUSE, self.pauses + 1
+            lag = time.perf_counter() - wall0 - tick / (self.speed * self.rate)
+            if streaming and lag > _PAUSE:
+                wall0, last_cmd = wall0 + lag - _PAUSE, last_cmd + lag - _PAUSE
+                self.paused, self.pauses = self.paused + lag - _PAUSE, self.pauses + 1
+                lag = _PAUSE
             try:
-                behind = streaming and tick < (time.perf_counter() - wall0) * self.speed * self.rate
+                behind = streaming and lag > 0  # the tick is due
                 # Idle (not streaming), nothing is due until a command arrives.
                 wait = 0.0 if behind else 0.0005 if streaming else 0.05
                 ready, _, _ = select.select(watch, [fd] if pending else [], [], wait)
