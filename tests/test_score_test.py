@@ -52,10 +52,10 @@ def test_slot_scores_equal_a_full_linearisation_per_choice():
     # Slot 1 kept (estimated in the fit), slot 2 tried with each feature.
     specs = [np.asarray(with_features(ResidualTorque(), [COG, f]).spec) for f in FEATURES]
     fast = score_residual_slots(fit, data, fit.model, np.stack(specs), [[["c2"]]] * 3,
-                                segment=SEGMENT, max_delay=MAX_DELAY)
+                                max_delay=MAX_DELAY)
     for f, (got,) in zip(FEATURES, fast, strict=True):
         model = with_residual(fit.model, [COG, f], keep=1)
-        want = score_tests(fit, data, {"f": ["c2"]}, model=model, segment=SEGMENT,
+        want = score_tests(fit, data, {"f": ["c2"]}, model=model,
                            max_delay=MAX_DELAY)["f"]
         # The same arithmetic on the same columns, assembled in another order: agreement to
         # rounding of a statistic that is a ratio of sums over ~6000 residuals.
@@ -74,11 +74,11 @@ def test_the_screen_ranks_the_missing_feature_first_and_pads_without_effect():
                  (COG, Feature("harmonic", "q1", "arm", a=3, b=np.pi / 2, norm=1.0)),
                  "3 per turn")
     others = [Family(f.name, f.joint, (f,)) for f in FEATURES]
-    ranked = screen(nominal, [data], [*others, cog], segment=SEGMENT, max_delay=MAX_DELAY)
+    ranked = screen(nominal, [data], [*others, cog], max_delay=MAX_DELAY)
     assert ranked[0][0] is cog
     assert len(ranked) == 4
     labels = {f.label: s for f, s in ranked}
     direct = score_tests(nominal, data, {"cog": slot_names(list(cog.features))},
                          model=with_residual(nominal.model, list(cog.features)),
-                         segment=SEGMENT, max_delay=MAX_DELAY)["cog"]
+                         max_delay=MAX_DELAY)["cog"]
     assert labels[cog.label] == pytest.approx(direct, rel=1e-8)

@@ -88,7 +88,12 @@ def test_joint_fit_of_two_experiments(short_rig):
     fit = fit_shooting([data, quantised(other)], warmup=None)
     assert fit.converged
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
-    assert fit.segment_states.shape == (12 + 8, 4)  # 3 s and 2 s in 0.25 s segments
+    # One state per segment of both experiments, none longer than 0.25 s, some windows of
+    # each kept out to check the result.
+    layout = fit.layout
+    assert fit.segment_states.shape == (layout.n_segments, 4)
+    assert set(layout.exp) == {0, 1} and max(layout.length) <= 250
+    assert {e for e, _, _ in layout.held} == {0, 1}
 
 
 @pytest.mark.statistical
@@ -109,7 +114,8 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
 def test_non_convergence_is_reported(short_rig):
     params, data = short_rig
     start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
-    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False, restarts=0)
+    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False, restarts=0,
+                       objective="linked")
     assert not fit.converged and fit.result != 0
     assert "maximum number of steps" in fit.message
     # It says why: where the fit is worst, and which quantity moved furthest.
@@ -117,7 +123,8 @@ def test_non_convergence_is_reported(short_rig):
     assert "furthest from its start is" in fit.message
     assert fit.to_json()["converged"] is False
     with pytest.raises(ConvergenceError, match="did not converge.*after 2 steps"):
-        fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0)
+        fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0,
+                     objective="linked")
 
 
 @pytest.mark.statistical
@@ -233,7 +240,7 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
     original = shooting.fit_shooting
     monkeypatch.setattr(shooting, "fit_shooting",
                         lambda *a, **k: original(*a, **{**k, "max_steps": 2, "warmup": None,
-                                                         "restarts": 0}))
+                                                         "restarts": 0, "objective": "linked"}))
     out = tmp_path / "fit.json"
     rc = cli.main(["fit", str(path), "--method", "shooting", "--json", str(out)])
     assert rc != 0
@@ -278,7 +285,7 @@ def test_twin_twenty_seeds():
 
 
 def test_unphysical_starts(short_rig):
-    from sysid_jax._estimate.shooting import _simulable
+    from sysid_jax._estimate.shooting.start import simulable as _simulable
 
     params, data = short_rig
     p = np.asarray(params.to_vector(), dtype=float)

@@ -17,7 +17,8 @@ from ._estimate.energy import (
 )
 from ._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
 from ._estimate.result import Fit, UnphysicalFitError
-from ._estimate.shooting import SHOOTING_NAMES, ConvergenceError, ShootingFit, fit_shooting
+from ._estimate.shooting import fit_shooting
+from ._estimate.shooting.result import SHOOTING_NAMES, ConvergenceError, ShootingFit
 from ._judge.bootstrap import EnergyBootstrap, energy_bootstrap
 from ._judge.conventions import ConventionError, ConventionReport, detect_convention
 from ._judge.demo import DemoResult, run_demo
@@ -60,6 +61,7 @@ from ._rig.record import RecordError, RecordReport, list_ports, record
 from ._rig.simdevice import SimDevice
 from ._signals.quantise import quantise
 from ._signals.velocity import VelocitySetting, estimate_velocities, kalman_smooth, velocity
+from ._simulate.closed_loop import TwinRun, balance_twin, swingup_twin
 from ._simulate.continuous import simulate_input
 from ._simulate.simulate import simulate
 from ._simulate.twin import qube_twin

@@ -43,6 +43,15 @@ def newey_west(c: np.ndarray, lags: int) -> np.ndarray:
     return omega
 
 
+def newey_west_series(series: list[np.ndarray], lags: int) -> np.ndarray:
+    """`newey_west` over series of different lengths, each (time, ..., f)."""
+    f = series[0].shape[-1]
+    omega = np.zeros((f, f))
+    for x in series:
+        omega += newey_west(x[None], lags)
+    return omega
+
+
 def pinv_scaled(F: np.ndarray, threshold: float):
     """Pseudo-inverse of a symmetric PSD matrix after scaling to unit diagonal.
 
@@ -59,8 +68,14 @@ def pinv_scaled(F: np.ndarray, threshold: float):
     return inv / np.outer(d, d), sv, V.T, ok
 
 
+#: A relative (log) quantity whose whole effect on the angles, per residual, is below this
+#: share of the residuals' RMS is barely determined (`marginal_covariance`).
+BARELY = 0.3
+
+
 def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names, n_ang,
-                        n_exp, threshold=1e6, hac_lags=20):
+                        n_exp, threshold=1e6, hac_lags=20, series=None, relative=None,
+                        prior=None):
     """Covariance (physical units, rows `all_names`) of the estimated quantities.
 
     **Arguments:**
@@ -72,22 +87,37 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     - `dtheta`: (P,) d value / d z; `free_names`: (P,) their names; `all_names`: every row.
     - `n_ang`: number of angle residuals; `n_exp`: number of experiments (their initial states
       are the independent nuisances).
+    - `series`: per experiment, the (segment, sample) index pairs of its angle residuals in
+      time order, so that the Newey-West sums run across segment boundaries (default: each
+      segment its own series).
+    - `relative`: (P,) True where z is a log (relative) quantity, the six parameters; such a
+      quantity whose linearised effect on the angles (RMS per residual, for a change of its
+      own size) is below `BARELY` of the residuals' RMS is *barely determined*: its value
+      then rests on faint features of the data that small systematic errors (a feedback
+      controller that sees the encoder noise, an unmodelled effect) shift by its own size.
+      Its variance is widened to one unit of z (a factor e), and the others' by the part of
+      them that leans on it (their regression on it).
+    - `prior`: (P,) prior information added to F (z units), or None.
 
-    **Returns:** (covariance, Newey-West covariance, list of undetermined combinations).
+    **Returns:** (covariance, Newey-West covariance, list of undetermined combinations, names
+    of the barely determined quantities).
     """
     act = np.asarray(active, dtype=int)
     nf = act.size
     names = [free_names[i] for i in act]
     size = len(all_names)
     if nf == 0:
-        return np.zeros((size, size)), np.zeros((size, size)), []
+        return np.zeros((size, size)), np.zeros((size, size)), [], []
+    effect = np.diag(F)[act].copy()
+    if prior is not None:
+        F = F + np.diag(prior)
     F = F[np.ix_(act, act)]
     if not (np.all(np.isfinite(F)) and np.all(np.isfinite(A)) and np.all(np.isfinite(r))):
         cov = np.zeros((size, size))
         rows = [list(all_names).index(nm) for nm in names]
         cov[rows, rows] = np.inf
         return cov, cov.copy(), ["all estimated quantities (the Jacobian is not finite at the "
-                                 "result)"]
+                                 "result)"], []
     K = np.transpose(Yz[:, :, act], (0, 2, 1))  # (S, nf, 4): H_zx H_xx^-1, per segment
     At = A[..., act]
 
@@ -101,7 +131,10 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     # sums along each segment's residual series (one per angle channel).
     g = At * r[..., None] - np.einsum("spx,snkx,snk->snkp", K, B, r)
     c = g @ Finv.T  # (S, n, 2, nf)
-    cov_hac_z = newey_west(c, hac_lags)
+    if series is None:
+        cov_hac_z = newey_west(c, hac_lags)
+    else:
+        cov_hac_z = newey_west_series([c[s, k] for s, k in series], hac_lags)
 
     # Second, absolute test: directions whose standard deviation exceeds one unit of z (a
     # factor e in the parameters, or one sample of delay) are not determined either, however
@@ -118,6 +151,13 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     if loose.any():
         bad |= np.any(np.abs(Vc[:, loose].T) >= 0.1, axis=0)
 
+    barely = []
+    if relative is not None:
+        ratio = np.sqrt(np.maximum(effect, 0.0) / max(n_ang * s2, 1e-300))
+        for k in np.flatnonzero(np.asarray(relative)[act] & (ratio < BARELY) & ~bad):
+            barely.append(names[k])
+            cov_z, cov_hac_z = (_widened(c, k) for c in (cov_z, cov_hac_z))
+
     rows = [list(all_names).index(nm) for nm in names]
     step = np.asarray(dtheta)[act]
     out = []
@@ -127,4 +167,15 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
         for k in np.nonzero(bad)[0]:
             cov[rows[k], rows[k]] = np.inf
         out.append(cov)
-    return out[0], out[1], weak
+    return out[0], out[1], weak, barely
+
+
+def _widened(cov: np.ndarray, k: int, variance: float = 1.0) -> np.ndarray:
+    """`cov` with quantity `k`'s variance raised to at least `variance`, the others moved with
+    it along their regression on it (the extra uncertainty is k's, and the others' estimates
+    lean on k's by that regression)."""
+    v = cov[k, k]
+    if not v < variance:
+        return cov
+    c = cov[:, k] / v if v > 0 else np.eye(cov.shape[0])[k]
+    return cov + (variance - v) * np.outer(c, c)

@@ -27,15 +27,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-# Outcome codes of `levenberg_marquardt`.
+# Outcome codes of `levenberg_marquardt` (`shooting.result.MESSAGES` says them in words).
 CONVERGED, MAX_STEPS, STAGNATED, NONFINITE = 0, 1, 2, 3
-MESSAGES = {
-    CONVERGED: "converged",
-    MAX_STEPS: "the maximum number of steps was reached before convergence",
-    STAGNATED: "the solver stagnated (the trust region collapsed, or the cost fell by under "
-               "0.3 % over 15 steps)",
-    NONFINITE: "the cost is not finite at the start (NaN or inf in the simulation)",
-}
 
 
 class Blocks(NamedTuple):
@@ -141,28 +134,61 @@ class LMResult(NamedTuple):
     lam: Array
 
 
+def pressed(z, gz, lower, upper):
+    """(P,) 1.0 where an unknown sits on its bound with the descent direction pointing out of
+    the box (the gradient `gz` pushes it further): such an unknown is held for the step."""
+    tiny = 1e-9 * (1.0 + jnp.abs(z))
+    return (((z <= lower + tiny) & (gz > 0)) | ((z >= upper - tiny) & (gz < 0))).astype(z.dtype)
+
+
+def decrement(b: Blocks, active) -> Float[Array, ""]:
+    """The cost reduction a full Gauss-Newton step would promise from the linearisation `b`
+    (the Newton decrement, 1/2 g^T H^-1 g, with a damping of 1e-9 of the diagonal so that
+    undetermined directions do not blow it up): zero at a stationary point."""
+    dzd = jnp.maximum(jnp.diag(b.Hzz), 1e-300) * active + (1.0 - active)
+    dxd = jnp.maximum(jnp.diagonal(b.D, axis1=1, axis2=2), 1e-300)
+    return schur_solve(b, 1e-9, dzd, dxd, active)[2]
+
+
 def levenberg_marquardt(
     linearise: Callable, cost_of: Callable, z0, x0, *, active, max_steps: int,
-    ftol: float, xtol: float, progress: Callable | None = None, progress_args=(),
-    lam0: float = 1e-3, window: int = 15, plateau: float = 1e-6,
-    crawl: float | Float[Array, ""] = 3e-3,
+    ftol: float, xtol: float, gtol: float | Float[Array, ""] = 0.0,
+    floor: float | Float[Array, ""] = 0.0,
+    progress: Callable | None = None, progress_args=(), lam0: float = 1e-3, window: int = 15,
+    crawl: float | Float[Array, ""] = 3e-3, lower=None, upper=None, cap=None,
 ) -> LMResult:
-    """Minimise 1/2 |residuals|^2 over (z, x).
+    """Minimise 1/2 |residuals|^2 over (z, x), z within [`lower`, `upper`].
 
     - `linearise(z, x) -> (cost, Blocks)`; `cost_of(z, x) -> cost` (no Jacobian).
     - `active`: (P,) 0/1 weights; inactive unknowns do not move.
-    - Stops when an accepted step lowers the cost by less than `ftol` relative and either
-      moves no shared unknown by more than `xtol` (z units: relative for parameters, samples
-      for the delay) or was taken with damping below 1e-3 (nearly a Gauss-Newton step).
-    - Also converged when a nearly Gauss-Newton step (damping <= 1e-6) promising under 1e-4
-      of the cost is rejected: the cost is at its rounding floor.
-    - Every `window` steps the cost must have fallen by more than `crawl` (relative), else
-      the loop ends: converged if it fell by at most `plateau`, else stagnated.
+    - `lower`, `upper`: (P,) bounds of z (default none). The step is projected: an unknown on
+      its bound whose gradient pushes outwards is held for that step (`pressed`), and the
+      step is clipped to the box.
+    - `cap`: (P,) the largest change of each unknown in one step (default none); a longer
+      step is rejected and the damping raised, so that a poorly modelled first step cannot
+      throw a parameter far into a region it never returns from.
+    - Converged at a stationary point: the Newton decrement (`decrement`, over the unknowns
+      not pressed against a bound) is at most `gtol` times the cost; or at a cost below
+      `floor` (residuals far below any sensor's resolution). Also converged when a
+      nearly Gauss-Newton step (damping <= 1e-6) promising under 1e-4 of the cost is
+      rejected: the cost is at its rounding floor.
+    - Stagnated, away from a stationary point: an accepted step lowers the cost by less than
+      `ftol` relative and moves no shared unknown by more than `xtol` (z units: relative for
+      parameters, samples for the delay); or over `window` steps the cost fell by less than
+      `crawl` (relative); or the damping exceeds 1e16.
     - `progress(*progress_args, step, cost, lam, accepted)` is called from inside the
       compiled loop.
     """
-    cost0, b0 = linearise(z0, x0)
+    lower = jnp.full_like(z0, -jnp.inf) if lower is None else jnp.asarray(lower, z0.dtype)
+    upper = jnp.full_like(z0, jnp.inf) if upper is None else jnp.asarray(upper, z0.dtype)
+    cap = jnp.full_like(z0, jnp.inf) if cap is None else jnp.asarray(cap, z0.dtype)
     inactive = 1.0 - active
+
+    def stationary(cost, b, z):
+        free = active * (1.0 - pressed(z, b.gz, lower, upper))
+        return (decrement(b, free) <= gtol * cost) | (cost <= floor)
+
+    cost0, b0 = linearise(z0, x0)
 
     def diags(b):
         dz = jnp.diag(b.Hzz)
@@ -175,14 +201,17 @@ def levenberg_marquardt(
 
     def body(s):
         b = s["blocks"]
+        free = active * (1.0 - pressed(s["z"], b.gz, lower, upper))
         dzd, dxd = diags(b)
-        dz, dx, pred = schur_solve(b, s["lam"], dzd, dxd, active)
-        dz = dz * active
-        z1, x1 = s["z"] + dz, s["x"] + dx
+        dz, dx, pred = schur_solve(b, s["lam"], dzd, dxd, free)
+        dz = dz * free
+        z1 = jnp.clip(s["z"] + dz, lower, upper)
+        dz = z1 - s["z"]
+        x1 = s["x"] + dx
         c1 = cost_of(z1, x1)
         rho = (s["cost"] - c1) / jnp.where(pred > 0, pred, jnp.inf)
         ok = jnp.isfinite(c1) & (rho > 1e-4) & jnp.all(jnp.isfinite(dz)) & jnp.all(
-            jnp.isfinite(dx))
+            jnp.isfinite(dx)) & jnp.all(jnp.abs(dz) <= cap)
         lam_ok = s["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         lam = jnp.where(ok, jnp.maximum(lam_ok, 1e-12), s["lam"] * s["nu"])
         nu = jnp.where(ok, 2.0, s["nu"] * 2.0)
@@ -202,25 +231,24 @@ def levenberg_marquardt(
         ok = ok & finite
         cost_new = jnp.where(ok, cost_new, s["cost"])
         b_new = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), b_new, b)
-        # Converged: the cost no longer falls, and either the shared unknowns no longer move or
-        # the step is (nearly) Gauss-Newton's; the second case ends a fit whose undetermined
-        # directions drift without changing the cost (they are reported as undetermined).
-        small = ((s["cost"] - c1) <= ftol * s["cost"]) & (
-            (jnp.max(jnp.abs(dz), initial=0.0) <= xtol) | (s["lam"] <= 1e-3))
+        z_new = jnp.where(ok, z1, s["z"])
         step = s["step"] + 1
-        status = jnp.where(ok & small, CONVERGED, -1)
+        status = jnp.where(ok & stationary(cost_new, b_new, z_new), CONVERGED, -1)
         # At the numerical floor (a near-zero residual, say exact data with only integrator
         # error left) a nearly Gauss-Newton step (damping <= 1e-6) that promises under 1e-4 of
         # the cost is rejected on rounding alone: converged too.
         flat = (~ok) & (s["lam"] <= 1e-6) & (pred <= 1e-4 * s["cost"]) & jnp.isfinite(pred)
         status = jnp.where((status < 0) & flat, CONVERGED, status)
-        # Every `window` steps: a cost that fell by less than `plateau` over the window has
-        # converged (a quantised-data optimum is approached that slowly); one that fell by less
-        # than `crawl` is crawling along a valley it will not leave within the budget: stop,
-        # so that the caller can restart from better segment states.
+        # Steps that no longer change the cost nor move the unknowns, away from a stationary
+        # point: the solver has stalled.
+        small = ok & ((s["cost"] - c1) <= ftol * s["cost"]) & (
+            jnp.max(jnp.abs(dz), initial=0.0) <= xtol)
+        status = jnp.where((status < 0) & small, STAGNATED, status)
+        # Every `window` steps the cost must have fallen by more than `crawl`: else it crawls
+        # along a valley it will not leave within the budget; stop, so that the caller can
+        # restart from better segment states.
         check = (step % window) == 0
         fell = (s["c_ref"] - cost_new) / jnp.maximum(s["c_ref"], 1e-300)
-        status = jnp.where((status < 0) & check & (fell <= plateau), CONVERGED, status)
         status = jnp.where((status < 0) & check & (fell <= crawl), STAGNATED, status)
         c_ref = jnp.where(check, cost_new, s["c_ref"])
         status = jnp.where((status < 0) & (lam > 1e16), STAGNATED, status)
@@ -228,13 +256,15 @@ def levenberg_marquardt(
         if progress is not None:
             jax.debug.callback(progress, *progress_args, step, cost_new, lam, ok, ordered=True)
         return {
-            "z": jnp.where(ok, z1, s["z"]), "x": jnp.where(ok, x1, s["x"]), "cost": cost_new,
+            "z": z_new, "x": jnp.where(ok, x1, s["x"]), "cost": cost_new,
             "blocks": b_new, "lam": lam, "nu": nu, "step": step, "status": status,
             "c_ref": c_ref,
         }
 
+    start = jnp.where(jnp.isfinite(cost0), jnp.where(stationary(cost0, b0, z0), CONVERGED, -1),
+                      NONFINITE)
     init = {"z": z0, "x": x0, "cost": cost0, "blocks": b0, "lam": jnp.asarray(lam0, z0.dtype),
-            "nu": jnp.asarray(2.0, z0.dtype), "step": jnp.asarray(0),
-            "status": jnp.where(jnp.isfinite(cost0), -1, NONFINITE), "c_ref": cost0}
+            "nu": jnp.asarray(2.0, z0.dtype), "step": jnp.asarray(0), "status": start,
+            "c_ref": cost0}
     out = jax.lax.while_loop(cond, body, init)
     return LMResult(out["z"], out["x"], out["cost"], out["step"], out["status"], out["lam"])

@@ -11,7 +11,7 @@ feature's coefficient) says how much freeing c would lower the cost. To second o
 where F is the marginal information of the estimated quantities and c together. In units of the
 residual variance (sigma^2 = 2 cost / residuals) this is about chi-square with dim(c) degrees
 of freedom when c does nothing. It is computed by the same compiled linearisation the fit
-ended with (`shooting._final`), on the same segments and angles: no velocities or
+ended with (`shooting.problem.final`), on the same segments and angles: no velocities or
 accelerations from differentiated data, no refit, and a change of a `ResidualTorque`'s
 features is a change of data, not of structure, so nothing recompiles.
 
@@ -35,46 +35,42 @@ from .._jit.persistent import persistent_jit
 from .._model.model import Model
 from .._model.residual import ResidualTorque
 from .._model.trajectory import Trajectory
+from .._simulate.segments import substeps_for
 from . import lm
-from .shooting import (
-    _XSCALE,
-    ShootingFit,
-    _experiments,
-    _final,
-    _plan,
-    _prepare,
-    _Segments,
-    _segments,
-)
-from .unknowns import Unknowns, make_unknowns
+from .shooting import ShootingFit, experiments
+from .shooting.layout import cut
+from .shooting.problem import XSCALE, Segments, final, segments
+from .unknowns import Unknowns, leaf_names, make_unknowns
 
 
 @dataclass(frozen=True)
 class _At:
     """The fit's segments and unknowns, ready to linearise at its optimum."""
 
-    seg: _Segments
+    seg: Segments
     unk: Unknowns
     x: jnp.ndarray
     n_ang: int
 
 
-def _at(fit: ShootingFit, data, model: Model, segment, max_delay, continuity_weight,
-        velocity) -> _At:
-    trajs = _experiments(data)
-    plan = _plan(trajs, model, fixed=(), estimate_delay=True, active=None, segment=segment,
-                 max_delay=max_delay, substeps=None, continuity_weight=continuity_weight,
-                 velocity=velocity, velocity_options=None, rtol=1e-8, atol=1e-6,
-                 max_steps=1, progress=None)
-    cut = _prepare(plan.trajs, plan.seg_len, plan.margin, plan.velocity, None)
+def _at(fit: ShootingFit, data, model: Model, max_delay, continuity_weight, velocity) -> _At:
+    """The fit's own segments (`fit.layout`) of `data`, with every quantity of `model` free
+    and the delay's margin of `max_delay`."""
+    trajs = experiments(data)
+    if fit.layout is None:
+        raise ValueError("`fit` carries no segment layout; pass a fit made by `fit_shooting`.")
+    dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
+    margin = int(np.ceil(max_delay / dt)) + 2
+    c = cut(trajs, fit.layout, margin, velocity, None)
     states = np.asarray(fit.segment_states)
-    if states.shape != cut.X0.shape:
-        raise ValueError(f"`fit` has {states.shape[0]} segments, these data and settings give "
-                         f"{cut.X0.shape[0]}: pass the data and `segment` the fit was run with.")
-    seg = _segments(cut, margin=plan.margin, zoh=plan.zoh, delayed=plan.delayed,
-                    substeps=plan.substeps, continuity_weight=plan.continuity_weight)
-    unk = make_unknowns(model, plan.free, plan.dt)
-    return _At(seg, unk, jnp.asarray((states - cut.X0) / _XSCALE[None, :]), cut.n_ang)
+    if states.shape != c.X0.shape:
+        raise ValueError(f"`fit` has {states.shape[0]} segments, these data give "
+                         f"{c.X0.shape[0]}: pass the data the fit was run with.")
+    seg = segments(c, np.asarray(fit.layout.linked, dtype=float), margin=margin,
+                   zoh=trajs[0].hold == "zoh", delayed=True, substeps=substeps_for(dt, True),
+                   continuity_weight=continuity_weight)
+    unk = make_unknowns(model, leaf_names(model), dt)
+    return _At(seg, unk, jnp.asarray((states - c.X0) / XSCALE[None, :]), c.n_ang)
 
 
 def _statistic(F: np.ndarray, g: np.ndarray, k: int, sigma2: float) -> float:
@@ -90,7 +86,7 @@ def _statistic(F: np.ndarray, g: np.ndarray, k: int, sigma2: float) -> float:
 
 def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
                 candidates: Mapping[str, Sequence[str]], *, model: Model | None = None,
-                segment: float, max_delay: float, continuity_weight: float = 10.0,
+                max_delay: float, continuity_weight: float = 10.0,
                 velocity: str = "savgol") -> dict[str, float]:
     """The score statistic of each candidate at `fit`'s optimum (module doc).
 
@@ -101,14 +97,15 @@ def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
     - `candidates`: `{label: names}`, the quantities (`fit.names`) each candidate frees.
     - `model`: the model to linearise at, default `fit.model`; it must have the same
       structure (a `ResidualTorque` with other features, say).
-    - `segment`, `max_delay`, `continuity_weight`, `velocity`: as the fit was run.
+    - `max_delay`, `continuity_weight`, `velocity`: as the fit was run (its segments are
+      the fit's own, `fit.layout`).
 
     **Returns:** `{label: statistic}` (about chi-square with len(names) degrees of freedom
     under no effect, were the residuals independent).
     """
-    at = _at(fit, data, fit.model if model is None else model, segment, max_delay,
+    at = _at(fit, data, fit.model if model is None else model, max_delay,
              continuity_weight, velocity)
-    cost, *_, F, _, g, _ = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    cost, *_, F, _, g, _ = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
     F, g = np.asarray(F), np.asarray(g)
     sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
     names = list(at.unk.names)
@@ -122,7 +119,7 @@ def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
 
 def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
                          model: Model, specs: Float[np.ndarray, "batches slots 6"],
-                         groups: Sequence[Sequence[Sequence[str]]], *, segment: float,
+                         groups: Sequence[Sequence[Sequence[str]]], *,
                          max_delay: float, continuity_weight: float = 10.0,
                          velocity: str = "savgol") -> list[list[float]]:
     """The score statistics of many feature choices of `model`'s `ResidualTorque`, at
@@ -135,20 +132,20 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
 
     **Arguments:**
 
-    - `fit`, `data`, `segment`, ...: as `score_tests`; `model`: `fit.model` with a
+    - `fit`, `data`, `max_delay`, ...: as `score_tests`; `model`: `fit.model` with a
       `ResidualTorque` whose kept slots (estimated in `fit`) are filled.
     - `specs`: one residual `spec` per choice; the kept slots' rows equal `model`'s.
     - `groups`: per choice, the coefficient names (`c1`, ...) each candidate frees.
 
     **Returns:** per choice, the statistic of each of its groups.
     """
-    at = _at(fit, data, model, segment, max_delay, continuity_weight, velocity)
+    at = _at(fit, data, model, max_delay, continuity_weight, velocity)
     names = list(at.unk.names)
     residual_at = next(i for i, e in enumerate(model.effects) if isinstance(e, ResidualTorque))
     slots = list(model.effects[residual_at].param_names)
     # Every slot's column, kept or not, so that one compiled program serves every pass.
     # The fit's own linearisation (the program every fit ends with), then the slots'.
-    cost, r, c, A, B, *_, continuity = _final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    cost, r, c, A, B, *_, continuity = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
     F, g = _slot_information(at.seg, at.unk, at.x, (r, c, A, B, *continuity),
                              jnp.asarray(specs, dtype=float),
                              tuple(names.index(n) for n in slots), residual_at)
@@ -167,7 +164,7 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
 
 
 @persistent_jit
-def _slot_information(seg: _Segments, unk: Unknowns, x, jac, specs, cols: tuple[int, ...],
+def _slot_information(seg: Segments, unk: Unknowns, x, jac, specs, cols: tuple[int, ...],
                       residual_at: int):
     """(F, g) per spec: the marginal information and gradient of every unknown (their
     residuals and Jacobians `jac`, `lm.assemble`'s arguments), then of the residual's slots

@@ -33,6 +33,14 @@ from .._model.trajectory import Convention, Trajectory
 from .._signals.velocity import savgol_derivative
 
 PARTS = ("arm_sign", "pendulum_zero", "pendulum_sign")
+#: |t| at which a regression's coefficient is evidence.
+T_EVIDENCE = 5.0
+#: Savitzky-Golay windows [s] of the pendulum-equation regression.
+WINDOWS = (0.02, 0.05, 0.12, 0.25)
+#: The energy fit's signs are read only where it determines the inertias, coupling and
+#: gravity moment to this relative standard deviation (a balanced pendulum's energy barely
+#: changes: 30-50 % on the balance twin, 0.1 % on the swing-up twin).
+ENERGY_SPREAD = 0.1
 
 
 class ConventionError(ValueError):
@@ -54,8 +62,14 @@ class ConventionReport:
     - `rest`: "down" or "up", where the data's zero is, or None (no clear rest angle).
     - `flips`: the flips the energy fit's signs showed, relative to `convention`'s reading
       before the pendulum's sign was read (see `convention_flips`).
-    - `physical`: whether the energy fit in `convention` passes the plausibility gate.
+    - `physical`: whether the energy fit in `convention` passes the plausibility gate (or,
+      where it barely determines the rig, whether every part has direct evidence).
     - `evidence`: one line per piece of evidence, for people.
+    - `determined`: whether the drive, the pendulum's dynamics and its coupling each show
+      their part directly (then an energy fit that is not physical is the model's problem,
+      an effect it lacks, not the convention's).
+    - `shown`: per part, whether these data show it (`shows`); a file of a rig that does not
+      show a part takes it from the rig's other files (`sysid_jax.cli.reading`).
     """
 
     convention: Convention
@@ -64,6 +78,13 @@ class ConventionReport:
     flips: Mapping[str, bool]
     physical: bool
     evidence: tuple[str, ...]
+    determined: bool = False
+    shown: Mapping[str, bool] | None = None
+
+    def shows(self, part: str) -> bool:
+        """Whether the data show `part` of the convention themselves (direct evidence, or
+        the energy fit's signs where it determines the rig)."""
+        return bool(self.shown and self.shown.get(part))
 
     def flags(self) -> str:
         c = self.convention
@@ -92,6 +113,54 @@ def _drive_sign(t: np.ndarray, q1: np.ndarray, v: np.ndarray) -> tuple[int | Non
     return sign, f"drive: a positive input turns the data's q1 {way} (t {tstat:+.0f})"
 
 
+def _pendulum_equation(t: np.ndarray, q: np.ndarray) -> tuple[float, float, float, float]:
+    """The data's pendulum equation by least squares, in the data's own angles:
+    q2dd - s c q1d^2 = b_g g s + b_c c q1dd + d q2d + f sign(q2d) + e (s, c of the data's q2).
+    In the lab convention b_g = a4 / a2 > 0 (unstable at q2 = 0); read in a convention whose
+    zero is hanging its sign flips, whatever the signs of the angles, and b_c = -(a3 / a2) times
+    the arm's and pendulum's signs and the zero's. Returns (b_g, t of b_g, b_c, t of b_c) at
+    the Savitzky-Golay window (of `WINDOWS`) that determines b_g best: short windows for a
+    pendulum that swings, long ones for one held still, whose accelerations are small."""
+    best = (0.0, 0.0, 0.0, 0.0)
+    s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
+    for window in WINDOWS:
+        if 2 * window > t[-1] - t[0]:
+            continue
+        w = savgol_derivative(t, q, window, order=3, deriv=1)
+        a = savgol_derivative(t, q, window, order=3, deriv=2)
+        X = np.column_stack([9.81 * s, c * a[:, 0], w[:, 1], np.sign(w[:, 1]), np.ones_like(t)])
+        y = a[:, 1] - s * c * w[:, 0] ** 2
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        dof = max(len(y) - X.shape[1], 1)
+        s2 = float(np.sum((y - X @ coef) ** 2)) / dof
+        cov = s2 * np.linalg.pinv(X.T @ X)
+        se = np.sqrt(np.maximum(np.diag(cov)[:2], 1e-300))
+        tg, tc = coef[0] / se[0], coef[1] / se[1]
+        if abs(tg) > abs(best[1]):
+            best = (float(coef[0]), float(tg), float(coef[1]), float(tc))
+    return best
+
+
+def _zero(t: np.ndarray, q: np.ndarray, v: np.ndarray) -> tuple[str | None, str, float, float]:
+    """Where the data's pendulum zero is: from the pendulum's own equation (stable or unstable
+    about the zero) when it is clear, else from where the pendulum rests. A pendulum that
+    stays near its zero while the input works and that is unstable there is held upright.
+    Returns (zero or None, evidence, b_c, t of b_c)."""
+    bg, tg, bc, tc = _pendulum_equation(t, q)
+    rest, rest_text = _rest(q[:, 1])
+    if abs(tg) >= T_EVIDENCE:
+        zero = "up" if bg > 0 else "down"
+        how = "unstable" if bg > 0 else "stable"
+        held = (zero == "up" and rest == "down" and np.ptp(v) > 0)
+        text = (f"dynamics: the pendulum's own equation is {how} about the data's zero "
+                f"(q2dd follows {bg:+.3g} g sin q2, t {tg:+.0f}): the zero is "
+                f"{'upright' if zero == 'up' else 'hanging'}")
+        if held:
+            text += "; the pendulum stays near it while the input works: held upright"
+        return zero, text, bc, tc
+    return rest, rest_text + f" (its own equation is not clear about it: t {tg:+.1f})", bc, tc
+
+
 def _rest(q2: np.ndarray) -> tuple[str | None, str]:
     z = np.exp(1j * q2)
     mean = complex(np.mean(z))
@@ -105,13 +174,18 @@ def _rest(q2: np.ndarray) -> tuple[str | None, str]:
                   f"zero is {'hanging' if zero == 'down' else 'upright'}")
 
 
-def _energy_theta(traj: Trajectory) -> np.ndarray | None:
+def _energy_theta(traj: Trajectory) -> tuple[np.ndarray | None, float]:
+    """The energy fit's six parameters and the largest relative std of the first four (None
+    and inf when it cannot identify the rig)."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", IllConditionedWarning)
-            return np.asarray(fit_energy(traj, allow_unphysical=True).theta, dtype=float)
+            fit = fit_energy(traj, allow_unphysical=True)
     except IdentifiabilityError:
-        return None
+        return None, np.inf
+    theta = np.asarray(fit.theta, dtype=float)
+    std = np.asarray(fit.std, dtype=float)[:4]
+    return theta, float(np.max(std / np.maximum(np.abs(theta[:4]), 1e-300)))
 
 
 def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = None
@@ -140,7 +214,8 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
                 f"the data contradict {_FLAG[part]} {given[part]}: {report.evidence[-1]}, "
                 f"which means {_FLAG[part]} {now}. Pass {_FLAG[part]} {now} (or leave it out "
                 f"to detect it).", report)
-    if conflict or (not report.physical and report.drive_sign is not None):
+    if conflict or (not report.physical and not report.determined
+                    and report.drive_sign is not None):
         # Is the other column order a Furuta pendulum?
         swapped = Trajectory(traj.t, traj.q[:, ::-1], traj.v,
                              None if traj.qd is None else traj.qd[:, ::-1], hold=traj.hold)
@@ -162,19 +237,35 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
 
 
 def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionReport, bool]:
-    """The convention one column order implies, and whether its evidence conflicts."""
+    """The convention one column order implies, and whether its evidence conflicts.
+
+    The arm's sign comes from the drive, the zero from the pendulum's dynamics (or its rest),
+    the pendulum's sign from the coupling in the pendulum's own equation when that is clear;
+    an energy fit in that reading then checks the signs (and decides what is still open),
+    where it determines the rig (`ENERGY_SPREAD`)."""
     t, q, v = (np.asarray(a, dtype=float) for a in (traj.t, traj.q, traj.v))
     drive, drive_text = _drive_sign(t, q[:, 0], v)
-    rest, rest_text = _rest(q[:, 1])
+    rest, rest_text, bc, tc = _zero(t, q, v)
     evidence = [drive_text, rest_text]
-    arm = given.get("arm_sign", drive or 1)
+    arm = int(given.get("arm_sign", drive or 1))
     zero = given.get("pendulum_zero", rest or "down")
-    first = Convention(pendulum_zero=zero, arm_sign=int(arm), pendulum_sign=1)
+    # b_c = -(a3 / a2) arm_sign pendulum_sign (1 if up else -1): the pendulum's sign.
+    coupling = None
+    if abs(tc) >= T_EVIDENCE:
+        coupling = -int(np.sign(bc)) * arm * (1 if zero == "up" else -1)
+        evidence.append(f"coupling: the arm's acceleration drives the pendulum with "
+                        f"{bc:+.3g} cos q2 (t {tc:+.0f}): pendulum sign {coupling:+d}")
+    pend = int(given.get("pendulum_sign", coupling or 1))
+    first = Convention(pendulum_zero=zero, arm_sign=arm, pendulum_sign=pend)
     data = Trajectory(traj.t, traj.q, traj.v, traj.qd, hold=traj.hold, convention=first)
-    theta = _energy_theta(data.to_lab())
+    theta, spread = _energy_theta(data.to_lab())
+    flips = dict.fromkeys(PARTS, False)
     if theta is None:
         evidence.append("signs: the energy fit cannot identify the rig from these data")
-        flips = dict.fromkeys(PARTS, False)
+    elif spread > ENERGY_SPREAD:
+        evidence.append(f"signs: the energy fit barely determines the rig here (relative "
+                        f"std {spread:.0%}): not read")
+        theta = None
     else:
         flips = convention_flips(theta)
         evidence.append("signs: the energy fit in that reading gives " + ", ".join(
@@ -184,12 +275,22 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
         pendulum_zero=first.pendulum_zero if not flips["pendulum_zero"]
         else ("up" if first.pendulum_zero == "down" else "down"),
         arm_sign=-first.arm_sign if flips["arm_sign"] else first.arm_sign,
-        pendulum_sign=-1 if flips["pendulum_sign"] else 1)
-    physical = theta is not None and check_physical(undo_flips(theta, flips)).physical
-    report = ConventionReport(convention, drive, rest, flips, physical, tuple(evidence))
-    # The fit's own reading of the arm or the zero must agree with the direct evidence.
+        pendulum_sign=-first.pendulum_sign if flips["pendulum_sign"] else first.pendulum_sign)
+    found = {"arm_sign": drive, "pendulum_zero": rest, "pendulum_sign": coupling}
+    determined = all(found[p] is not None or p in given for p in PARTS)
+    if theta is not None:
+        physical = check_physical(undo_flips(theta, flips)).physical
+    else:  # the dynamics alone: each part must have its evidence (or be given)
+        physical = determined
+    energy_read = theta is not None and physical
+    shown = {p: found[p] is not None or (energy_read and p == "pendulum_sign") for p in PARTS}
+    report = ConventionReport(convention, drive, rest, flips, physical, tuple(evidence),
+                              determined, shown)
+    # The fit's own reading of the arm, the zero or the pendulum's sign must agree with the
+    # direct evidence.
     conflict = (flips["arm_sign"] and drive is not None) or (
-        flips["pendulum_zero"] and rest is not None)
+        flips["pendulum_zero"] and rest is not None) or (
+        flips["pendulum_sign"] and coupling is not None)
     return report, bool(conflict)
 
 

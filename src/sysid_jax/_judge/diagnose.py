@@ -247,9 +247,20 @@ def _noise_floor(model: Model, held, windows: Windows, zoh, horizon, observe, ma
         if step > 0:
             off = rng.uniform(0, step, 2)
             qs = quantise(qs, step, offset=off)
+        else:  # not on an encoder's grid: the data's own white noise, from second differences
+            qs = qs + rng.standard_normal(qs.shape) * white_noise(q)
         synthetic.append(Trajectory(t, qs, v, hold=tr.hold))
     w = cut_windows(synthetic, horizon=horizon, observe=observe, margin=margin)
     return float(np.mean(kstep_errors(model, w, zoh=zoh) ** 2))
+
+
+def white_noise(q: np.ndarray) -> np.ndarray:
+    """Per angle, the standard deviation of white measurement noise in `q` (time, 2): the
+    robust (median absolute) spread of second differences, which a smooth motion sampled
+    fast leaves to the noise, over sqrt(6)."""
+    d2 = np.diff(np.asarray(q, dtype=float), n=2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return 1.4826 * mad / np.sqrt(6.0)
 
 
 def _union(params: FurutaParams, cands: Sequence[Effect]) -> Model:
@@ -271,7 +282,7 @@ def diagnose(
     max_effects: int = 3,
     screen_top: int = 3,
     discover_top: int = 3,
-    segment: float = 0.25,
+    segment: float | str = "auto",
     start: Model | FurutaParams | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Diagnosis:
@@ -292,7 +303,8 @@ def diagnose(
     - `screen_top`: how many candidates, by score, are refitted in the first round (one fewer
       in later rounds, at least one).
     - `discover_top`: how many feature families, by score, are refitted per discovery pass.
-    - `segment`: the shooting fits' segment length [s].
+    - `segment`: the shooting fits' segment length [s], or "auto" (`fit_shooting`'s: the
+      nominal fit is the command line's `fit --method shooting`).
     - `start`: starting parameters of the nominal fit (a `Model`, e.g. a fit's, or
       `FurutaParams`); default the energy fit's. Only the six parameters are taken: the
       nominal model has no delay and no effects, whatever `start` carries.
@@ -375,7 +387,10 @@ def _diagnosis(inputs: _Inputs, split: _Split, bench: Bench, criteria: Criteria,
     final_out["reduction"] = criteria.reduction(m_nom, float(np.mean(final.err**2)))
     final_out["mse_reduction"] = float(1 - np.mean(final.err**2) / m_nom)
     nominal_out["noise_floor_kstep_rms_rad"] = float(np.sqrt(criteria.floor))
-    conclusion = (_conclude(verdict, groups, rounds[0], final_out)
+    final_out["over_noise_floor"] = float(np.mean(final.err**2)) / max(criteria.floor,
+                                                                        1e-300)
+    nominal_out["over_noise_floor"] = m_nom / max(criteria.floor, 1e-300)
+    conclusion = (_conclude(verdict, groups, rounds[0], final_out, nominal_out)
                   + _repairs_note(selection, criteria) + _hold_note(effects, bench.dt, bench.zoh))
     return Diagnosis(
         verdict=verdict, effects=effects, rounds=rounds, groups=groups, where=where.report,
@@ -420,9 +435,25 @@ def _test_json(test: CandidateTest, rnd: Round, criteria: Criteria) -> dict:
     return row
 
 
+#: A free run that the model amplifies by more than this many e-folds along the data says
+#: nothing about the model (a pendulum held upright by feedback): reported as None.
+FREE_RUN_GROWTH = 5.0
+
+
 def _free_run_fit(model: Model, held: list[Trajectory], bench: Bench) -> dict:
     """MATLAB-compare fit % of a free run over each held-out experiment, from the state
-    fitted to its first `observe` seconds (pooled over experiments, per joint)."""
+    fitted to its first `observe` seconds (pooled over experiments, per joint); None for
+    both joints where the model amplifies errors by more than `FREE_RUN_GROWTH` e-folds
+    along the data (an unstable system run open loop diverges whatever the model)."""
+    from .._estimate.shooting.layout import growth_rates
+
+    growth = max(float(np.sum(g[:-1] * np.diff(np.asarray(tr.t))))
+                 for g, tr in zip(growth_rates([tr.to_lab() for tr in held], model, "savgol",
+                                               None), held, strict=True))
+    if growth > FREE_RUN_GROWTH:
+        return {j: None for j in JOINTS} | {"not_meaningful": (
+            f"the model amplifies an error by e^{growth:.0f} over the held-out data (it is held "
+            "near an unstable point): a free run diverges whatever the model")}
     ys, yh = [], []
     n_obs, dt = bench.windows.observe, bench.dt
     for tr in held:
@@ -494,13 +525,26 @@ def _repairs_note(selection: Selection, criteria: Criteria) -> str:
     return "".join(notes)
 
 
-def _conclude(selected, groups, first_round, final) -> str:
+#: A held-out k-step error within this factor of the noise floor is within noise.
+WITHIN_NOISE = 1.25
+
+
+def _conclude(selected, groups, first_round, final, nominal) -> str:
     if not selected:
         best = first_round[0]
-        return (f"No candidate effect explains the held-out data better than chance: the best, "
-                f"{best['name']}, reduces the gap by {100 * best['reduction']:.0f} % "
-                f"(z = {best['evidence']['z']:.3f}, needs {best['evidence']['z_critical']:.3f}). "
-                "The nominal model explains the data within noise, as far as these candidates go.")
+        z = best["evidence"]["z"]
+        head = ("No candidate effect explains the held-out data better than chance: the best, "
+                f"{best['name']}, reduces the gap by {100 * (best['reduction'] or 0):.0f} % "
+                + (f"(z = {z:.3f}, needs {best['evidence']['z_critical']:.3f}). " if z is not None
+                   else "(not refitted). "))
+        over = nominal["over_noise_floor"]
+        if over <= WITHIN_NOISE:
+            return head + ("The nominal model explains the data within noise (its held-out "
+                           f"k-step error is {over:.2f} times the noise floor), as far as these "
+                           "candidates go.")
+        return head + (f"The nominal model leaves a held-out k-step error {over:.3g} times the "
+                       "noise floor: something these candidates do not model separates it from "
+                       "the data (see `unexplained`).")
     parts = []
     for name in selected:
         g = next((g for g in groups if name in g), None)
@@ -510,6 +554,9 @@ def _conclude(selected, groups, first_round, final) -> str:
     red = final["reduction"]
     tail = ("" if red >= 0.5 else
             " Most of the gap remains: it has a cause these candidates do not model.")
+    if red >= 0.5 and final["over_noise_floor"] > WITHIN_NOISE:
+        tail = (f" What remains is {final['over_noise_floor']:.3g} times the noise floor "
+                "(see `unexplained`).")
     return (f"Best supported: {' + '.join(parts)}. Adding it shrinks the held-out k-step error "
             f"by {100 * red:.0f} % (NRMSE arm {gap['arm']:.2e}, pendulum {gap['pendulum']:.2e} "
             f"after).{tail}")

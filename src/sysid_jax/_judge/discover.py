@@ -93,7 +93,7 @@ _FIRST_PASS_BATCHES = -(-sum(len(f.features) for f in dictionary(1.0)) // SLOTS)
 
 
 def screen(fit: ShootingFit, trajs: Sequence[Trajectory], families: Sequence[Family], *,
-           kept: Sequence = (), segment: float, max_delay: float) -> list[tuple[Family, float]]:
+           kept: Sequence = (), max_delay: float) -> list[tuple[Family, float]]:
     """Every family's score statistic on top of `fit` (whose residual torque holds `kept`),
     best first, by its excess over its degrees of freedom in their own units. The families
     are packed into the free slots, a choice of features per batch, and scored from one
@@ -125,7 +125,7 @@ def screen(fit: ShootingFit, trajs: Sequence[Trajectory], families: Sequence[Fam
     groups += [[]] * pad
     model = with_residual(fit.model, list(kept), keep=len(kept))
     scores = score_residual_slots(fit, trajs, model, np.stack(specs), groups,
-                                  segment=segment, max_delay=max_delay)
+                                  max_delay=max_delay)
     scored = [(fam, s) for batch, row in zip(batches, scores[:len(batches)], strict=True)
               for fam, s in zip(batch, row, strict=True)]
     k = lambda fam: len(fam.features)  # noqa: E731
@@ -252,7 +252,7 @@ def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, benc
     feats = kept + list(fam.features)
     start = with_residual(base.fit.model, feats, keep=len(kept))
     active = base.active + slot_names(feats)[len(kept):]
-    fit, retried = refit.retried(active, start)
+    fit, retried = refit.retried(active, start, base.fit)
     verdict = compare(fit.model, base, bench, criteria)
     terms = terms_of(fit, fam, len(kept))
     pz = max(((abs(t["coefficient"]) / t["std"]) if t["std"] else 0.0) for t in terms)
@@ -291,8 +291,7 @@ def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: C
                 and (f.joint, f.kind) not in {(x.family.joint, x.family.kind) for x in found}]
         if not pool:
             break
-        ranked = screen(base.fit, refit.data, pool, kept=kept, segment=refit.segment,
-                        max_delay=MAX_DELAY)
+        ranked = screen(base.fit, refit.data, pool, kept=kept, max_delay=MAX_DELAY)
         n_top = top if k == 0 else max(top - 1, 1)
         say("discovery: screened " + f"{len(pool)} feature families; best "
             + ", ".join(f"{f.label} {s:.0f}" for f, s in ranked[:n_top]))

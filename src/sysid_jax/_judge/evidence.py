@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import equinox as eqx
 import numpy as np
 
 from .._estimate.covariance import newey_west
@@ -93,24 +94,28 @@ class Criteria:
 
 @dataclass(frozen=True)
 class Refit:
-    """Shooting fits of the union model on the fitting part (one compiled solver for all)."""
+    """Shooting fits of the union model on the fitting part (one compiled solver for all),
+    with `fit_shooting`'s own settings: the diagnosis's nominal fit is `fit`'s."""
 
     data: list[Trajectory]
     effects: tuple[Effect, ...]
-    segment: float
+    segment: float | str
 
-    def __call__(self, active: list[str], start: Model | None, **options) -> ShootingFit:
+    def __call__(self, active: list[str], start: Model | ShootingFit | None, **options
+                 ) -> ShootingFit:
         return fit_shooting(self.data, active=active, start=start, effects=self.effects,
                             segment=self.segment, max_delay=MAX_DELAY, throw=False, **options)
 
-    def retried(self, active: list[str], start: Model) -> tuple[ShootingFit, bool]:
+    def retried(self, active: list[str], start: Model, base: ShootingFit
+                ) -> tuple[ShootingFit, bool]:
         """A refit from `start` without warm-up; one that does not converge is tried once
-        more, with a warm-up (another path to the optimum) and twice the steps. Returns the
-        fit and whether it was retried."""
+        more from the segment states of the fit `base` (the model it extends), with twice
+        the steps. Returns the fit and whether it was retried."""
         fit = self(active, start, warmup=None)
         if fit.converged:
             return fit, False
-        again = self(active, start, max_steps=200)
+        continued = eqx.tree_at(lambda f: f.model, base, start)  # start, on base's states
+        again = self(active, continued, max_steps=200)
         return (again if again.converged or again.cost <= fit.cost else fit), True
 
 

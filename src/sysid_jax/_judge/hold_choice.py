@@ -1,4 +1,4 @@
-"""Whether a file's input was held between samples or continuous, read from the data.
+"""Whether a rig's input was held between samples or continuous, read from its data.
 
 A held input (a DAC or PWM updated once per sample, what a rig records) is constant between the
 samples, so the power the motor puts in over an interval is v_k times the arm's angle change. A
@@ -9,14 +9,25 @@ under a hold mixing the two readings, d_zoh + beta (d_continuous - d_zoh), is li
 beta is one more column of the regressor (`hold_share`), estimated with the six parameters by
 the same least squares. A held input gives beta near 0, a continuous one near 1.
 
-`detect_hold` takes "continuous" when beta is above `THRESHOLD` (on 1 kHz records with 2048
-counts/rev, beta is -0.02-0.02 for held inputs and 0.95-0.98 for continuous ones,
-`benchmarks/bench_continuous.py`). The residual alone cannot tell them: quantisation noise
-dominates it, and the two readings' residuals differ by a few per cent.
+`detect_hold` reads one hold for all the files of a rig (their rows in one regression):
+
+- time stamps that jitter (intervals varying by more than `JITTER`) are a rig host's receive
+  times; such a rig's input is held, and the share is not needed;
+- otherwise "continuous" when beta is above `THRESHOLD` (on 1 kHz records with 2048
+  counts/rev, beta is -0.02-0.02 for held inputs and 0.95-0.98 for continuous ones,
+  `benchmarks/bench_continuous.py`);
+- a beta outside `RANGE` is neither reading: an input delay (below: the motor answers later
+  than the held reading assumes), a deadband, friction or feedback on the encoders (the next
+  sample's input then depends on the angle it follows) shifts it there. The input is then
+  read as held, and the report says so.
+
+The residual alone cannot tell held from continuous: quantisation noise dominates it, and the
+two readings' residuals differ by a few per cent.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -28,21 +39,26 @@ from .._signals.velocity import estimate_velocities
 
 #: beta above this reads the input as continuous.
 THRESHOLD = 0.5
+#: beta outside this range is neither a held nor a continuous input.
+RANGE = (-0.25, 1.25)
+#: Sample intervals whose spread (max / min - 1, of the middle 98 %) exceeds this jitter.
+JITTER = 0.05
 
 
 @dataclass(frozen=True)
 class HoldReport:
     """`detect_hold`'s answer: `hold` ("zoh" or "continuous"), `beta` (the share of the
-    continuous reading in the input power that fits best) and `evidence` (one line)."""
+    continuous reading in the input power that fits best; None where not computed),
+    `reading` ("held", "continuous", "neither" or "jitter") and `evidence` (one line)."""
 
     hold: str
-    beta: float
+    beta: float | None
     evidence: str
+    reading: str = "held"
 
 
-def hold_share(traj: Trajectory) -> float:
-    """beta (module doc): the least-squares share of the continuous reading of the input
-    power. Velocities are estimated from the angles when `traj` has none."""
+def _rows(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """One experiment's regressor with the hold column, and its left side (weighted)."""
     estimated = traj.qd is None
     tr = estimate_velocities(traj) if estimated else traj
     quad = default_quadrature(estimated)
@@ -54,20 +70,52 @@ def hold_share(traj: Trajectory) -> float:
         rows[hold] = energy_rows(held, quadrature=quad, stride=1)
     A, d0, w = (np.asarray(x, dtype=float) for x in rows["zoh"])
     d1 = np.asarray(rows["continuous"][1], dtype=float)
-    M = np.column_stack([A, d0 - d1]) * w[:, None]
+    return np.column_stack([A, d0 - d1]) * w[:, None], d0 * w
+
+
+def hold_share(traj: Trajectory | Sequence[Trajectory]) -> float:
+    """beta (module doc): the least-squares share of the continuous reading of the input
+    power, over one experiment or several of one rig (one regression). Velocities are
+    estimated from the angles where there are none."""
+    trajs = [traj] if isinstance(traj, Trajectory) else list(traj)
+    parts = [_rows(tr) for tr in trajs]
+    M = np.concatenate([m for m, _ in parts])
+    y = np.concatenate([d for _, d in parts])
     scale = np.maximum(np.linalg.norm(M, axis=0), 1e-300)
-    sol, *_ = np.linalg.lstsq(M / scale, d0 * w, rcond=None)
+    sol, *_ = np.linalg.lstsq(M / scale, y, rcond=None)
     return float(sol[-1] / scale[-1])
 
 
-def detect_hold(traj: Trajectory) -> HoldReport:
-    """The hold of `traj`'s input ("zoh" or "continuous"), from `hold_share` (module doc);
-    `traj.hold` is ignored."""
-    beta = hold_share(traj)
+def jitter(traj: Trajectory) -> float:
+    """The spread of the sample intervals: max / min - 1 over their middle 98 %."""
+    h = np.diff(np.asarray(traj.t, dtype=float))
+    lo, hi = np.quantile(h, [0.01, 0.99])
+    return float(hi / lo - 1.0) if lo > 0 else np.inf
+
+
+def detect_hold(traj: Trajectory | Sequence[Trajectory]) -> HoldReport:
+    """The hold of a rig's input ("zoh" or "continuous") from one experiment or all of them
+    (module doc); the experiments' own `hold` is ignored."""
+    trajs = [traj] if isinstance(traj, Trajectory) else list(traj)
+    spread = max(jitter(tr) for tr in trajs)
+    if spread > JITTER:
+        return HoldReport("zoh", None, (
+            f"the time stamps jitter (intervals spread by {spread:.0%}): a rig host's log, "
+            "whose input is held"), "jitter")
+    beta = hold_share(trajs)
+    lo, hi = RANGE
+    if not lo <= beta <= hi:
+        cause = ("an input delay (the motor answers later than the held reading assumes)"
+                 if beta < lo else "feedback on the encoders, a deadband or friction")
+        return HoldReport("zoh", beta, (
+            f"the energy balance fits best with {beta:.2f} of the continuous reading of the "
+            f"input, outside [{lo:g}, {hi:g}]: neither held (0) nor continuous (1) explains it; "
+            f"most likely {cause}. Read as held"), "neither")
     hold = "continuous" if beta > THRESHOLD else "zoh"
-    evidence = (f"the energy balance fits best with {beta:.2f} of the continuous reading of "
-                f"the input (0: held, 1: continuous; continuous above {THRESHOLD})")
-    return HoldReport(hold, beta, evidence)
+    return HoldReport(hold, beta, (
+        f"the energy balance fits best with {beta:.2f} of the continuous reading of the input "
+        f"(0: held, 1: continuous; continuous above {THRESHOLD})"),
+        "continuous" if hold == "continuous" else "held")
 
 
-__all__ = ["detect_hold", "hold_share", "HoldReport", "THRESHOLD"]
+__all__ = ["detect_hold", "hold_share", "jitter", "HoldReport", "THRESHOLD", "RANGE"]

@@ -156,7 +156,7 @@ def _test(effect: Effect, score: float, base: Base, refit: Refit, bench: Bench,
     """`effect` added to `base`, refitted (retried once when it does not converge) and judged
     on the held-out windows."""
     # From the model so far: its delay and effect values (the candidate's at zero).
-    fit, retried = refit.retried(base.active + active_names(effect), base.fit.model)
+    fit, retried = refit.retried(base.active + active_names(effect), base.fit.model, base.fit)
     verdict = compare(fit.model, base, bench, criteria)
     params = effect_params(fit, effect)
     pz = param_z(params)
@@ -177,7 +177,7 @@ def test_candidates(base: Base, pool: Sequence[Effect], refit: Refit, bench: Ben
     """Every effect of `pool` screened on top of `base`; the `top` best by score (at least
     the best one) refitted and judged; best first."""
     scores = score_tests(base.fit, refit.data, {e.name: active_names(e) for e in pool},
-                         segment=refit.segment, max_delay=MAX_DELAY)
+                         max_delay=MAX_DELAY)
     ranked = sorted(pool, key=lambda e: -scores[e.name])
     # A score below its degrees of freedom is what a candidate that does nothing gets.
     chosen = [e for i, e in enumerate(ranked)
@@ -246,7 +246,7 @@ def backward(base: Base, selected: list[Effect], refit: Refit, bench: Bench,
         names = active_names(effect)
         active = [n for n in base.active if n not in names]
         say(f"  backward: is {effect.name} still needed?")
-        fit, _ = refit.retried(active, _without(base.fit.model, effect))
+        fit, _ = refit.retried(active, _without(base.fit.model, effect), base.fit)
         err = bench.errors(fit.model)
         smaller = Base(fit, err, active)
         verdict = compare(base.fit.model, smaller, bench, criteria)
@@ -278,7 +278,7 @@ def simplify(base: Base, inside: list[Effect], cands: Sequence[Effect], refit: R
         names = active_names(effect)
         active = [n for n in base.active if n not in names] + active_names(simpler)
         say(f"  simpler: {simpler.name} instead of {effect.name}?")
-        fit, _ = refit.retried(active, _without(base.fit.model, effect))
+        fit, _ = refit.retried(active, _without(base.fit.model, effect), base.fit)
         err = bench.errors(fit.model)
         other = Base(fit, err, active)
         verdict = compare(base.fit.model, other, bench, criteria)

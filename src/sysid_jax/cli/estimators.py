@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 
-from .common import CliError, one_line, out_of_memory
+from .common import CliError, load_model, one_line, out_of_memory, positive
 from .reading import in_flags
 
 
@@ -31,6 +31,58 @@ def effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
     # input_delay is no effect of the model (its parameter is Model.delay): the flag says it.
     return (args.estimate_delay or "input_delay" in names,
             tuple(n for n in names if n != "input_delay"))
+
+
+_SHOOTING_FLAGS = ("start", "fix", "max_steps", "segment", "prior")
+
+
+def shooting_options(args: argparse.Namespace) -> dict:
+    """The shooting fit's keyword arguments from its flags (checked before any file is
+    read); an error for a shooting flag given with another method."""
+    given = [f"--{k.replace('_', '-')}" for k in _SHOOTING_FLAGS
+             if getattr(args, k, None) is not None]
+    if given and args.method != "shooting":
+        raise CliError(f"{', '.join(given)} need{'s' if len(given) == 1 else ''} --method "
+                       f"shooting (the {args.method} fit has no such setting).")
+    out = {}
+    if args.start is not None:
+        out["start"] = model_spec("--start", args.start)
+    if args.prior is not None:
+        positive("--prior-spread", args.prior_spread)
+        out["prior"] = model_spec("--prior", args.prior)
+        out["prior_spread"] = args.prior_spread
+    if args.fix is not None:
+        names = [n.strip() for n in args.fix.split(",") if n.strip()]
+        if not names:
+            raise CliError("--fix: give the names of the quantities to hold, comma separated "
+                           "(e.g. --fix pendulum_damping).")
+        out["fixed"] = tuple(names)
+    if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise CliError(f"--max-steps must be at least 1, got {args.max_steps}.")
+        out["max_steps"] = args.max_steps
+    if args.segment is not None:
+        if args.segment != "auto":
+            try:
+                seconds = float(args.segment)
+            except ValueError:
+                raise CliError(f"--segment: expected a length in seconds or auto, got "
+                               f"{args.segment!r}.") from None
+            positive("--segment", seconds)
+            out["segment"] = seconds
+    return out
+
+
+def model_spec(flag: str, spec: str):
+    """A `Model` from `preset` (Quanser's QUBE-Servo 2) or a fit's JSON / inline JSON."""
+    if spec == "preset":
+        from .._model.model import Model, qube_servo2
+
+        return Model(qube_servo2())
+    try:
+        return load_model(spec)
+    except CliError as e:
+        raise CliError(str(e).replace("--params", flag, 1)) from e
 
 
 def _energy_velocity(trajectories: list, args: argparse.Namespace):
@@ -62,6 +114,7 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
         if args.independent:
             raise CliError("--independent is not supported with --method shooting; run one "
                            "fit per file instead.")
+        options = shooting_options(args)
         try:
             # Its velocities only start the segment states: "auto" means the default.
             velocity = "savgol" if args.velocity in (None, "auto") else args.velocity
@@ -70,15 +123,26 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
             # trust-region step size), for the warm-up and for the main solve.
             return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
                                 effects=effects, progress=getattr(args, "show_progress", False),
-                                allow_unphysical=getattr(args, "allow_unphysical", False))
+                                allow_unphysical=getattr(args, "allow_unphysical", False),
+                                **options)
         except ConvergenceError as e:
-            hints = [h for h, on in (("fewer --effects", args.effects),
-                                     ("no --estimate-delay", args.estimate_delay)) if on]
-            hints.append("check the files' convention and units (--pendulum-zero, --arm-sign, "
-                         "--pendulum-sign, --degrees, --counts-per-rev)")
-            raise CliError(f"the shooting fit did not converge: {one_line(e)}; try "
-                           f"{'; '.join(hints)}.") from e
+            raise CliError(not_converged(e, args)) from e
     raise CliError(f"unknown method {method!r}.")
+
+
+def not_converged(error, args: argparse.Namespace) -> str:
+    """The shooting fit's failure in one line, with what to try in this command's flags."""
+    fit = getattr(error, "fit", None)
+    why = " ".join(fit.message.split()) if fit is not None else one_line(error)
+    hints = ["--start preset or --start FIT.json", "a shorter --segment (0.1)",
+             f"more --max-steps than {args.max_steps or 100}", "--prior preset"]
+    hints += [h for h, on in (("fewer --effects", args.effects),
+                              ("no --estimate-delay", args.estimate_delay)) if on]
+    if not args.effects:
+        hints.append("the --effects `diagnose` finds")
+    return (f"the shooting fit did not converge: {why.rstrip('.')}. Try "
+            + ", ".join(hints) + "; check the files' convention (--pendulum-zero, --arm-sign, "
+            "--pendulum-sign) and units (--degrees, --counts-per-rev).")
 
 
 def not_finite(fit) -> list[str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from .._model.names import EFFECT_NAMES, VELOCITY_METHODS
 from .common import CliError, table, warnings_held, wrote
-from .estimators import effects_option, fit_failures, not_finite, run_fit
+from .estimators import effects_option, fit_failures, not_finite, run_fit, shooting_options
 from .reading import add_convention_options, columns, read_all
 
 
@@ -53,6 +53,26 @@ def add(subparsers) -> None:
                    help="shooting: extend the model with these effects and fit their "
                    f"parameters too ({', '.join(EFFECT_NAMES)}; input_delay is "
                    "--estimate-delay); `sysid-jax diagnose` tells which the data need")
+    shooting = p.add_argument_group(
+        "shooting fit", "settings of --method shooting (the ways out when it does not converge)")
+    shooting.add_argument("--start", default=None, metavar="FIT.json|preset",
+                          help="start from this model (a fit's JSON, or preset: Quanser's "
+                          "QUBE-Servo 2 values; default: the better of the energy fit and a "
+                          "regression of the equations of motion)")
+    shooting.add_argument("--fix", default=None, metavar="NAME[,NAME...]",
+                          help="hold these quantities at their start values (parameter "
+                          "names as in the table, e.g. pendulum_damping)")
+    shooting.add_argument("--max-steps", type=int, default=None, metavar="N",
+                          help="Levenberg-Marquardt steps per stage (default 100)")
+    shooting.add_argument("--segment", default=None, metavar="SECONDS",
+                          help="longest segment [s] (default auto: 0.25 s, shorter where the "
+                          "model amplifies errors, as near upright)")
+    shooting.add_argument("--prior", default=None, metavar="preset|FIT.json",
+                          help="a log-normal prior on the six parameters centred on this "
+                          "model, which keeps what the data barely determine near it")
+    shooting.add_argument("--prior-spread", type=float, default=0.5, metavar="S",
+                          help="the prior's standard deviation in log units (default 0.5, "
+                          "about a factor 1.6)")
     p.add_argument("--bootstrap", type=int, default=None, metavar="N",
                    help="energy fit of one file: an honest std (and the velocity filter's "
                    "bias) from N re-simulated, re-quantised replicates (sysid_jax."
@@ -121,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     _check_bootstrap(args)
     effects_option(args)  # the flags are checked before any file is read
+    shooting_options(args)
     trajectories = read_all(args)
     names = [str(p) for p in args.files]
     start = time.perf_counter()
@@ -164,6 +185,14 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "shooting":
         summary.append(f"input delay {1e3 * delay:.3g} ms")
         summary.append("effects " + (", ".join(effects) or "none"))
+        summary.append(f"objective {details['objective']}; start {details['start']}")
+        held = details.get("held_out") or {}
+        if held.get("result", {}).get("score") is not None:
+            r, s0 = held["result"], held["start"]
+            summary.append(
+                f"held-out 0.2 s ahead ({held['windows']} windows): NRMSE arm "
+                f"{r['arm']:.3g}, pendulum {r['pendulum']:.3g} (start {s0['arm']:.3g}, "
+                f"{s0['pendulum']:.3g})")
     summary.append(f"wall time {wall:.2f} s")
     print("\n" + "; ".join(summary))
     if not fit.physical:

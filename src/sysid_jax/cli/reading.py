@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 
 from .._model.names import VELOCITY_METHODS
 from .common import CliError, one_line
@@ -56,6 +55,46 @@ def add_convention_options(p) -> None:
     p.add_argument("--no-unit-check", action="store_true",
                    help="keep angles that look like degrees and times that do not look like "
                    "seconds (they are checked by default)")
+    p.add_argument("--crop", type=crop, default=None, metavar="T0:T1",
+                   help="keep only the samples from T0 to T1 seconds of each file (either may "
+                   "be left out: 2:, :8)")
+
+
+def crop(text: str) -> tuple[float | None, float | None]:
+    """`--crop T0:T1` as (T0, T1), either None (an argparse type)."""
+    start, sep, end = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        out = tuple(float(x) if x.strip() else None for x in (start, end))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected T0:T1 in seconds (e.g. 2:8, 2: or :8), got {text!r}") from None
+    if out[0] is not None and out[1] is not None and not out[1] > out[0]:
+        raise argparse.ArgumentTypeError(f"T1 must be after T0, got {text!r}")
+    return out
+
+
+def _cropped(path, traj, window):
+    """`traj`'s samples within `window` (`--crop`), its times kept."""
+    import numpy as np
+
+    from .._data.files import MIN_SAMPLES
+    from .._model.trajectory import Trajectory
+
+    if window is None:
+        return traj
+    t = np.asarray(traj.t)
+    lo = -np.inf if window[0] is None else window[0]
+    hi = np.inf if window[1] is None else window[1]
+    keep = (t >= lo) & (t <= hi)
+    if keep.sum() < MIN_SAMPLES:
+        raise CliError(f"{path}: --crop {lo:g}:{hi:g} keeps {int(keep.sum())} samples (the "
+                       f"file's times run from {t[0]:g} to {t[-1]:g} s); the fit needs at "
+                       f"least {MIN_SAMPLES}.")
+    take = lambda x: None if x is None else x[keep]  # noqa: E731
+    return Trajectory(take(traj.t), take(traj.q), take(traj.v), take(traj.qd), None,
+                      traj.hold, traj.convention)
 
 
 def add_reading_options(p, velocity: bool) -> None:
@@ -87,6 +126,10 @@ _FLAG_WORDS = (
     ("`counts_per_rev`", "--counts-per-rev"), ("`columns`", "--columns"),
     ("`allow_unphysical=True`", "--allow-unphysical"), ("`pendulum_zero`", "--pendulum-zero"),
     ("`arm_sign`", "--arm-sign"), ("`pendulum_sign`", "--pendulum-sign"), ("`hold`", "--hold"),
+    ("`fixed` names", "--fix names"), ("`fixed`", "--fix"), ("`start`", "--start"),
+    ("`segment`", "--segment"), ("`max_steps`", "--max-steps"),
+    ("`prior_spread`", "--prior-spread"), ("`prior`", "--prior"),
+    ("hold='continuous'", "--hold continuous"),
 )
 
 
@@ -100,17 +143,17 @@ def in_flags(message: str) -> str:
 
 
 def read_all(args: argparse.Namespace) -> list:
-    """The trajectories of `args.files`, read with the reading flags, each in its convention
-    (stated by a flag, by the file, or detected from the data); errors name the file.
+    """The trajectories of `args.files`, read with the reading flags, in one convention and
+    one hold per rig (stated by a flag, by each file, or detected from the data of all the
+    files); errors name the file.
 
     Sets `args.conventions`: per file, the convention's flags and where each part came from.
     """
     from .._data.files import read_with_metadata
 
-    out = []
-    args.conventions = {}
+    read, metas = [], []
+    flagged = {k: getattr(args, k, None) for k in CONVENTION_FLAGS}
     for path in args.files:
-        flagged = {k: getattr(args, k, None) for k in CONVENTION_FLAGS}
         try:
             traj, meta = read_with_metadata(
                 path, columns=args.columns, degrees=args.degrees,
@@ -121,55 +164,9 @@ def read_all(args: argparse.Namespace) -> list:
         except (ValueError, OSError, KeyError) as e:
             msg = in_flags(one_line(e))
             raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
-        traj = _in_convention(path, traj, flagged, meta, args)
-        out.append(_with_hold(path, traj, meta, args))
-    return out
+        read.append(_cropped(path, traj, getattr(args, "crop", None)))
+        metas.append(meta)
+    from .rig import in_conventions, with_hold
 
-
-def _with_hold(path, traj, meta: dict, args: argparse.Namespace):
-    """`traj` with its hold: `--hold`, else the file's line, else read from the data (a
-    continuous input, as Simulink logs, fits the energy balance as continuous; printed)."""
-    if getattr(args, "hold", None) is not None or "hold" in meta:
-        return traj
-    from .._judge.hold_choice import detect_hold
-    from .._model.trajectory import Trajectory
-
-    try:
-        report = detect_hold(traj)
-    except ValueError:  # too short or no input power: the fit says so itself
-        return traj
-    if report.hold == traj.hold:
-        return traj  # held, as files without a hold line are read by default: nothing to say
-    print(f"{path}: hold {report.hold} (the file does not state it; {report.evidence}); "
-          f"state it with --hold", file=sys.stderr)
-    return Trajectory(traj.t, traj.q, traj.v, traj.qd, traj.mask, hold=report.hold,
-                      convention=traj.convention)
-
-
-def _in_convention(path, traj, flagged: dict, meta: dict, args: argparse.Namespace):
-    """`traj` in its convention: flags first, then the file's line, then the data's evidence."""
-    source = {k: "flag" if x not in (None, "auto") else "file" if k in meta and x is None
-              else "detected" for k, x in flagged.items()}
-    conv = traj.convention
-    record = {k: getattr(conv, k) for k in CONVENTION_FLAGS}
-    if "detected" in source.values():
-        from .._judge.conventions import ConventionError, detect_convention
-        from .._model.trajectory import Trajectory
-
-        given = {k: record[k] for k, s in source.items() if s != "detected"}
-        try:
-            report = detect_convention(traj, given=given)
-        except ConventionError as e:
-            raise CliError(f"{path}: {in_flags(one_line(e))}") from e
-        conv = report.convention
-        record = {k: getattr(conv, k) for k in CONVENTION_FLAGS}
-        traj = Trajectory(traj.t, traj.q, traj.v, traj.qd, traj.mask, hold=traj.hold,
-                          convention=conv)
-        flags = " ".join(f"{CONVENTION_FLAGS[k]} {record[k]}" for k in CONVENTION_FLAGS)
-        note = "" if report.physical else " (uncertain: the energy fit is not physical here)"
-        print(f"{path}: convention {flags}{note}; " + "; ".join(report.evidence),
-              file=sys.stderr)
-    args.conventions[str(path)] = {**record, "source": source}
-    return traj
-
-
+    read = in_conventions(args.files, read, flagged, metas, args)
+    return with_hold(args.files, read, metas, args)

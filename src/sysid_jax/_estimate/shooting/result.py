@@ -1,0 +1,178 @@
+"""The shooting fit's result: `ShootingFit`, its outcome codes and the sentence that says why a
+fit failed."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..._model.effects import Effect
+from ..._model.model import PARAM_NAMES, FurutaParams, Model
+from ..result import Fit
+from ..unknowns import DELAY
+from .layout import Layout
+
+#: Names of the quantities the shooting fit can estimate besides effects (the six parameters
+#: and the delay).
+SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, DELAY)
+
+# Outcome codes (`ShootingFit.result`).
+CONVERGED, MAX_STEPS, STAGNATED, NONFINITE, WORSE = 0, 1, 2, 3, 4
+MESSAGES = {
+    CONVERGED: "converged to a stationary point of the cost",
+    MAX_STEPS: "the maximum number of steps was reached while the cost still falls",
+    STAGNATED: "the solver stagnated away from a stationary point (the trust region "
+               "collapsed, or the cost fell by under 0.3 % over 15 steps)",
+    NONFINITE: "the cost is not finite at the start (NaN or inf in the simulation)",
+    WORSE: "the result predicts the held-out windows worse than its start does",
+}
+
+
+class ConvergenceError(RuntimeError):
+    """The shooting fit's solver did not converge. `fit` is the result it reached."""
+
+    def __init__(self, message: str, fit=None):
+        super().__init__(message)
+        self.fit = fit
+
+
+class ShootingFit(Fit):
+    """Result of `fit_shooting` (the `Fit` protocol). Final.
+
+    **Fields:**
+
+    - `model`: the identified `Model` (parameters, delay, effects with their parameters).
+    - `covariance`: `Float[np.ndarray, "names names"]`, covariance of the quantities in
+      `names` (the six parameters, the delay, the effects' parameters), marginalised over the
+      segment initial states (with the prior's information, when there is one); zero rows for
+      held quantities, infinite diagonal for combinations the data cannot determine.
+    - `covariance_hac`: the same with a Newey-West (Bartlett) correction for serially
+      correlated angle residuals (quantisation error is correlated when the rig moves slowly).
+    - `segment_states`: (segments, 4) fitted initial states, all experiments concatenated.
+    - `cost`, `residual_rms` (angles [rad]), `continuity_rms` (largest defect, scaled units).
+    - `n_steps`, `result` (`CONVERGED` = 0, else the code of `MESSAGES`), `message`.
+    - `estimated`: names of the estimated quantities; `weak`: descriptions of the combinations
+      that the data cannot determine (empty when all are determined).
+    - `names`: names of every covariance row.
+    - `barely`: names of the parameters the data barely determine (their whole effect on the
+      angles is under a third of the residuals; `covariance.BARELY`): their standard
+      deviations are widened to a factor e.
+    - `objective`: "linked" (multiple shooting, continuity enforced) or "prediction error"
+      (unlinked segments, each from its own fitted state).
+    - `stationarity`: the cost reduction a Gauss-Newton step would still promise, in units of
+      one angle residual's variance (a stationary point has next to none).
+    - `held_out`: the 0.2 s-ahead prediction of the windows the fit kept out, from its start
+      and from its result (`{"windows", "start": {...}, "result": {...}}`, NRMSE per joint
+      and their sum of squares `score`); empty when the data are too short to keep any out.
+    - `start`: where the start came from ("given", "energy fit", "equations of motion").
+    - `prior`: the prior on the parameters (`{"center": {...}, "spread": ...}`), or None.
+    - `notes`: sentences about the result (a bound pressed, the objective changed).
+    - `layout`: the segments and held-out windows (`Layout`).
+    """
+
+    model: Model
+    covariance: Float[np.ndarray, "names names"] = eqx.field(converter=np.asarray)
+    covariance_hac: Float[np.ndarray, "names names"] = eqx.field(converter=np.asarray)
+    segment_states: Float[Array, "segments 4"]
+    cost: Float[Array, ""]
+    residual_rms: Float[Array, ""]
+    continuity_rms: Float[Array, ""]
+    n_steps: int = eqx.field(static=True)
+    result: int = eqx.field(static=True)
+    message: str = eqx.field(static=True)
+    estimated: tuple[str, ...] = eqx.field(static=True)
+    weak: tuple[str, ...] = eqx.field(static=True)
+    segment_samples: int = eqx.field(static=True)
+    names: tuple[str, ...] = eqx.field(static=True, default=SHOOTING_NAMES)
+    barely: tuple[str, ...] = eqx.field(static=True, default=())
+    objective: str = eqx.field(static=True, default="linked")
+    stationarity: float = eqx.field(static=True, default=0.0)
+    held_out: dict = eqx.field(static=True, default_factory=dict)
+    start: str = eqx.field(static=True, default="given")
+    prior: dict | None = eqx.field(static=True, default=None)
+    notes: tuple[str, ...] = eqx.field(static=True, default=())
+    layout: Layout | None = eqx.field(static=True, default=None)
+    method: ClassVar[str] = "shooting"
+
+    @property
+    def params(self) -> FurutaParams:
+        return self.model.params
+
+    @property
+    def delay(self) -> Float[Array, ""]:
+        return self.model.delay
+
+    @property
+    def effects(self) -> tuple[Effect, ...]:
+        return self.model.effects
+
+    @property
+    def effect_params(self) -> Float[Array, " k"]:
+        """The effects' parameters, in the order of `names[7:]`."""
+        leaves = [getattr(e, n) for e in self.model.effects for n in e.param_names]
+        return jnp.stack(leaves) if leaves else jnp.zeros(0)
+
+    @property
+    def converged(self) -> bool:
+        return self.result == CONVERGED
+
+    @property
+    def theta(self) -> Float[Array, " 6"]:
+        return self.params.to_vector()
+
+    @property
+    def std_hac(self) -> Float[np.ndarray, " names"]:
+        return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance_hac, dtype=float)), 0.0,
+                               None))
+
+    def details(self) -> dict:
+        """The solver's outcome, residuals, the HAC std by name, what was estimated."""
+        fin = lambda x: [float(v) if np.isfinite(v) else None for v in np.asarray(x)]  # noqa: E731
+        out = {
+            "result": self.result,
+            "message": self.message,
+            "n_steps": self.n_steps,
+            "cost": float(self.cost),
+            "residual_rms": float(self.residual_rms),
+            "continuity_rms": float(self.continuity_rms),
+            "estimated": list(self.estimated),
+            "std_hac": dict(zip(self.names, fin(self.std_hac), strict=True)),
+            "undetermined": list(self.weak),
+            "barely_determined": list(self.barely),
+            "segment_samples": self.segment_samples,
+            "objective": self.objective,
+            "stationarity": self.stationarity,
+            "held_out": self.held_out,
+            "start": self.start,
+            "notes": list(self.notes),
+        }
+        if self.prior is not None:
+            out["prior"] = self.prior
+        return out
+
+
+def why(reason: str, r_ang, w, where, names, log, z, steps, cli: bool = False) -> str:
+    """Which segments fit worst, which quantity is least settled, what to try: one
+    paragraph (`cli`: the advice in the command line's flags)."""
+    per = np.sqrt(np.sum(r_ang**2, axis=(1, 2)) / np.maximum(2 * w.sum(axis=1), 1))
+    worst = np.argsort(-per)[:3]
+    med = float(np.median(per))
+    segs = ", ".join(f"experiment {where[i][0]} at {where[i][1]:.2f} s ({per[i]:.2g} rad)"
+                     for i in worst)
+    z = np.asarray(z)
+    moved = ""
+    if z.size:
+        k = int(np.argmax(np.abs(z)))
+        how = (f"x{float(np.exp(z[k])):.3g}" if log[k]
+               else f"{float(z[k]):.3g} units of its scale")
+        moved = f"; the quantity furthest from its start is {names[k]} ({how})"
+    return (f"{reason} after {steps} steps. Worst-fitting segments: {segs} (median {med:.2g} "
+            f"rad){moved}.")
+
+
+__all__ = ["ShootingFit", "ConvergenceError", "SHOOTING_NAMES", "MESSAGES", "CONVERGED",
+           "MAX_STEPS", "STAGNATED", "NONFINITE", "WORSE", "why"]

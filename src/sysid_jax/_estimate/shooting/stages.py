@@ -1,0 +1,346 @@
+"""The stages of one shooting fit: warm-up, linked solve, restarts, the prediction-error
+fallback, and the held-out check.
+
+1. *Warm-up*: short, unlinked segments spread over the data. Over a short horizon the
+   predicted angles are nearly linear in the parameters, so the fit reaches the basin of the
+   long-segment problem from a poor start.
+2. *Linked segments* (`layout.segment_layout`: lengths follow the instability), states first
+   fitted to their first 50 ms of angles (`problem.refine_states`). If the solve stops away
+   from a stationary point it is restarted from freshly fitted states, with a pull towards
+   its start that grows each time.
+3. *Prediction error*: where linking fails (the solve never reaches a stationary point), the
+   same segments unlinked, each from its own fitted state: a multi-step prediction-error
+   objective, which stays well posed where the model amplifies errors fast.
+4. *Held-out check*: the result predicts the windows kept out of the fit 0.2 s ahead; one
+   that predicts them worse than its start is not a success.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..._model.model import FurutaParams, Model
+from ..._model.trajectory import Trajectory
+from ..._signals.quantise import encoder_step
+from .. import lm as lm
+from ..unknowns import DELAY, Unknowns, make_unknowns
+from . import problem
+from .layout import Layout, cut, growth_rates, segment_layout
+from .start import simulable
+
+#: A result is stationary when a Gauss-Newton step would still lower the cost by at most this
+#: share of one angle residual's variance (the parameters are then within about a tenth of a
+#: standard deviation of the stationary point).
+STATIONARY = 0.01
+#: Angle residuals [rad] below which the data are fitted beyond any sensor's resolution (a
+#: simulation's exact angles, left with the integrator's error): converged.
+FLOOR = 1e-9
+#: The restarts' pull towards their start, relative to the largest diagonal entry of the
+#: information there; each further restart multiplies it by `PULL_GROWTH`.
+PULL, PULL_GROWTH = 1e-6, 1e3
+#: A base parameter stays within exp(+-LOG_BOX) of its start (inside the unknowns' own
+#: clip, so that its gradient never vanishes) and changes by at most a factor
+#: exp(LOG_STEP) in one step.
+LOG_BOX, LOG_STEP = 20.0, 1.0
+#: Horizon and state window [s] of the held-out check (the diagnosis's).
+HORIZON, OBSERVE = 0.2, 0.05
+#: A result whose held-out score exceeds its start's by this factor, with a per-window z
+#: above `WORSE_Z`, is worse than its start.
+WORSE_FACTOR, WORSE_Z = 1.05, 2.0
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What every stage of one fit shares: the data, the unknowns, the simulation and the
+    solver settings (`fit_shooting`'s arguments, checked)."""
+
+    trajs: list[Trajectory]
+    names: tuple[str, ...]
+    free: list[str]
+    on: np.ndarray
+    dt: float
+    seg_s: float | None
+    adaptive: bool
+    margin: int
+    zoh: bool
+    delayed: bool
+    substeps: int
+    max_delay: float
+    continuity_weight: float
+    velocity: str
+    velocity_options: dict | None
+    rtol: float
+    atol: float
+    max_steps: int
+    held: tuple
+    prior: tuple[np.ndarray, float] | None
+    sink: Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One Levenberg-Marquardt solve: its segments, unknowns, layout and outcome."""
+
+    seg: problem.Segments
+    unk: Unknowns
+    layout: Layout
+    out: lm.LMResult
+    decrement: float
+    gz: np.ndarray
+    n_res: int
+    where: list
+    w: np.ndarray
+
+    @property
+    def status(self) -> int:
+        return int(self.out.status)
+
+    @property
+    def steps(self) -> int:
+        return int(self.out.steps)
+
+    @property
+    def model(self) -> Model:
+        return self.unk.to_model(self.out.z)
+
+    @property
+    def sigma2(self) -> float:
+        """The residual variance at the result (data and prior)."""
+        return 2.0 * float(self.out.cost) / max(self.n_res, 1)
+
+    @property
+    def stationarity(self) -> float:
+        """The Newton decrement in units of one residual's variance."""
+        return float(self.decrement) / max(self.sigma2, 1e-300)
+
+    @property
+    def stationary(self) -> bool:
+        return (self.status == lm.CONVERGED or self.stationarity <= STATIONARY
+                or self.sigma2 <= FLOOR**2)
+
+
+_STAGE_NAMES = {0: "warm-up", 1: "linked", 2: "restart", 3: "prediction error"}
+
+
+def progress_sink(progress) -> Callable[[str], None] | None:
+    if progress is True:
+        return lambda line: print(line, file=sys.stderr, flush=True)
+    return progress or None
+
+
+def noise_variance(plan: Plan) -> float:
+    """The angles' noise variance the prior is weighed against: the encoder's quantisation
+    (step^2 / 12), else 1 mrad^2."""
+    steps = [encoder_step(np.asarray(tr.q)) for tr in plan.trajs]
+    step = max(steps) if steps else 0.0
+    return step**2 / 12.0 if step > 0 else 1e-6
+
+
+def _bounds(plan: Plan, unk: Unknowns) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """z's box and step cap: the delay within [0, max_delay]; a base parameter within
+    exp(+-`LOG_BOX`) of its start, by at most a factor exp(`LOG_STEP`) per step."""
+    log = np.asarray(unk.log, dtype=bool)
+    lower = np.where(log, -LOG_BOX, -np.inf)
+    upper = np.where(log, LOG_BOX, np.inf)
+    cap = np.where(log, LOG_STEP, np.inf)
+    if DELAY in unk.names:
+        k = unk.names.index(DELAY)
+        d0 = float(unk.start.delay)
+        lower[k] = (0.0 - d0) / plan.dt
+        upper[k] = (plan.max_delay - d0) / plan.dt
+    return lower, upper, cap
+
+
+def _prior(plan: Plan, unk: Unknowns, sigma2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's (mean, weight) in z: for each free base parameter, log(center / start)
+    and sigma2 / spread^2 (the data's cost is in rad^2, not in units of its noise)."""
+    mean = np.zeros(unk.size)
+    weight = np.zeros(unk.size)
+    if plan.prior is None:
+        return mean, weight
+    center, spread = plan.prior
+    theta = np.asarray(unk.start.params.to_vector(), dtype=float)
+    for k, name in enumerate(unk.names):
+        if k < 6 and name in plan.names[:6]:
+            i = plan.names.index(name)
+            mean[k] = np.log(center[i] / theta[i])
+            weight[k] = sigma2 / spread**2
+    return mean, weight
+
+
+def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float, xtol: float,
+              sigma2: float, crawl: float = 3e-3, pull: float = 0.0,
+              states: np.ndarray | None = None) -> Stage:
+    """One solve of `layout`'s segments from `model`, states first fitted to the data (or
+    from `states`, (segments, 4), those of an earlier fit on the same layout)."""
+    c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
+    seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
+                           zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
+                           continuity_weight=plan.continuity_weight)
+    unk = make_unknowns(model, plan.free, plan.dt)
+    if states is not None:
+        x0 = jnp.asarray((np.asarray(states) - c.X0) / problem.XSCALE[None, :])
+    else:
+        observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
+        x0 = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
+    lower, upper, cap = _bounds(plan, unk)
+    mean, weight = _prior(plan, unk, sigma2)
+    n_res = 2 * c.n_ang
+    sink = plan.sink
+    if sink is not None:
+        def emit(st, step, cost, lam, ok):
+            sink(f"shooting [{_STAGE_NAMES[st]}] step {step:3d}  cost {cost:.6e}  "
+                 f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
+        problem._SINK[0] = emit
+    try:
+        out, dec, gz = problem.solve(
+            seg, unk, x0, jnp.asarray(plan.on), jnp.asarray(stage), jnp.asarray(crawl),
+            jnp.asarray(mean), jnp.asarray(weight), jnp.asarray(pull), jnp.asarray(lower),
+            jnp.asarray(upper), jnp.asarray(cap), jnp.asarray(STATIONARY * 2.0 / max(n_res, 1)),
+            jnp.asarray(0.5 * n_res * FLOOR**2), plan.max_steps,
+            ftol, xtol, sink is not None)
+        out, dec, gz = jax.block_until_ready((out, dec, gz))
+    finally:
+        problem._SINK[0] = None
+    return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w)
+
+
+def choose_start(plan: Plan, found: dict[str, Model]) -> tuple[Model, str]:
+    """The candidate start with the lowest data cost on linked segments of
+    `start.SCORE_SEGMENT`, each segment's state first fitted to its angles (the cost the fit
+    then lowers); one candidate is returned as it is."""
+    from .start import SCORE_SEGMENT
+
+    if len(found) == 1:
+        (name, model), = found.items()
+        return model, name
+    layout = segment_layout(plan.trajs, plan.dt, max_seconds=SCORE_SEGMENT, growth=None,
+                            held=plan.held)
+    c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
+    seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
+                           zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
+                           continuity_weight=plan.continuity_weight)
+    observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
+    costs = {}
+    for name, model in found.items():
+        unk = make_unknowns(model, plan.free, plan.dt)
+        x = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
+        cost = float(problem.cost_at(seg, unk, x))
+        costs[name] = cost if np.isfinite(cost) else np.inf
+    name = min(costs, key=costs.get)
+    return found[name], name
+
+
+def linked_layout(plan: Plan, model: Model, *, max_seconds: float | None = None,
+                  linked: bool = True, sparse: int | None = None) -> Layout:
+    """The segments of `plan`'s data; with adaptive lengths (`segment="auto"`), the growth
+    rates are `model`'s."""
+    growth = (growth_rates(plan.trajs, model, plan.velocity, plan.velocity_options)
+              if plan.adaptive else None)
+    seconds = plan.seg_s if max_seconds is None else max_seconds
+    return segment_layout(plan.trajs, plan.dt, max_seconds=seconds, growth=growth,
+                          held=plan.held, linked=linked, sparse=sparse)
+
+
+def warm_up(plan: Plan, model: Model, warmup: tuple[float, int] | None,
+            sigma2: float) -> tuple[Model, Stage | None]:
+    """The parameters after a fit on short, unlinked segments spread over the data (at most
+    ~500 in all, at least 2 per experiment); `model` itself when there is none or it fails."""
+    if warmup is None or plan.seg_s is None or not warmup[0] * 1.5 < plan.seg_s:
+        return model, None
+    per = max(2, min(int(warmup[1]), -(-500 // len(plan.trajs))))
+    layout = linked_layout(plan, model, max_seconds=warmup[0], linked=False, sparse=per)
+    stage = run_stage(plan, model, layout, 0, 1e-4, 1e-3, sigma2)
+    # Levenberg-Marquardt accepts only steps that lower the cost: any finite end is better
+    # than the start on these segments.
+    if stage.status != lm.NONFINITE and np.all(np.isfinite(np.asarray(stage.out.z))):
+        return stage.model, stage
+    return model, stage
+
+
+def restarted(plan: Plan, layout: Layout, stage: Stage, first: Model, restarts: int,
+              sigma2: float, kind: int = 2) -> tuple[Stage, int]:
+    """Up to `restarts` new solves while `stage` is not stationary; the last solve and the
+    steps taken by all from `stage` on."""
+    steps = stage.steps
+    for k in range(restarts):
+        if stage.stationary:
+            break
+        if stage.status != lm.NONFINITE:
+            # From where the solve stopped, inertias raised where its time constants fell
+            # below what the fixed-step simulator resolves (10 samples; a real log whose
+            # model lacks an effect can drive the arm inertia towards zero).
+            m = stage.model
+            theta = simulable(np.asarray(m.params.to_vector(), dtype=float), plan.dt)
+            model = Model(FurutaParams.from_vector(theta), m.delay, m.effects)
+        else:
+            model = first
+        # Each restart holds the directions the data barely determine near its start (a pull,
+        # 1000 times stronger each time: such a crawl is an ill-posed valley). The last try
+        # may crawl to the end of its budget; earlier ones stop crawling early.
+        stage = run_stage(plan, model, layout, kind, plan.rtol, plan.atol, sigma2,
+                          crawl=0.0 if k == restarts - 1 else 3e-3,
+                          pull=PULL * PULL_GROWTH**k)
+        steps += stage.steps
+    return stage, steps
+
+
+def held_out_scores(plan: Plan, models: dict[str, Model]) -> dict:
+    """The 0.2 s-ahead prediction of the held-out windows by each of `models`: per joint the
+    NRMSE (RMS error over the spread of the angle), and `score`, their sum of squares."""
+    from ..._simulate.predict import cut_windows, kstep_errors, nrmse
+
+    if not plan.held:
+        return {}
+    pieces = []
+    for e, s0, m in plan.held:
+        tr = plan.trajs[e]
+        sl = slice(s0, s0 + m)
+        pieces.append(Trajectory(tr.t[sl], tr.q[sl], tr.v[sl], None, None, tr.hold,
+                                 tr.convention))
+    try:
+        windows = cut_windows(pieces, horizon=HORIZON, observe=OBSERVE, step=HORIZON * 10,
+                              margin=plan.margin)
+    except ValueError:
+        return {}
+    out = {"windows": int(windows.t.shape[0])}
+    y = windows.q[:, windows.observe + 1:, :]
+    spread = np.maximum(np.var(y.reshape(-1, 2), axis=0), 1e-300)
+    per = {}
+    for name, model in models.items():
+        err = kstep_errors(model, windows, zoh=plan.zoh)
+        joint = nrmse(err, windows)
+        ok = bool(np.all(np.isfinite(joint)))
+        out[name] = {"arm": float(joint[0]) if ok else None,
+                     "pendulum": float(joint[1]) if ok else None,
+                     "score": float(np.sum(joint**2)) if ok else None}
+        per[name] = np.sum(np.mean(err**2, axis=1) / spread, axis=1)  # per window
+    if "start" in per and "result" in per and out["result"]["score"] is not None:
+        d = np.log(np.maximum(per["result"], 1e-300) / np.maximum(per["start"], 1e-300))
+        se = np.std(d, ddof=1) / np.sqrt(d.size) if d.size > 1 else np.inf
+        out["z_worse"] = float(np.mean(d) / se) if se > 0 else 0.0
+    return out
+
+
+def worse_than_start(held: dict) -> bool:
+    """Whether the result predicts the held-out windows worse than its start does: a score
+    over `WORSE_FACTOR` times the start's, and per window worse beyond chance (the mean log
+    ratio of the windows' errors over `WORSE_Z` standard errors); or not finite."""
+    if not held:
+        return False
+    if held["result"]["score"] is None:
+        return True
+    start = held["start"]["score"]
+    return (start is not None and held["result"]["score"] > WORSE_FACTOR * start
+            and held.get("z_worse", 0.0) > WORSE_Z)
+
+
+__all__ = ["Plan", "Stage", "run_stage", "choose_start", "linked_layout", "warm_up", "restarted",
+           "held_out_scores", "worse_than_start", "noise_variance", "progress_sink",
+           "STATIONARY"]

@@ -1,0 +1,200 @@
+"""Where the shooting fit starts: the user's point, or the better of two regressions of the
+data, judged by how well each predicts the data a tenth of a second ahead.
+
+- *The energy fit* (`fit_energy`, Savitzky-Golay velocities): excellent where the rig swings,
+  poor where it barely moves (a pendulum balanced upright changes its energy by little: it is
+  no candidate where its own standard deviations say so, `ENERGY_SPREAD`), and
+  refused or unphysical when an effect the model lacks dominates the energy balance. Where it
+  is unphysical, the same regression is solved with the inertias, coupling and gravity
+  moment bounded below by 1e-3 of the largest of them and the damping by zero.
+- *The equations of motion* (inverse dynamics): both Lagrange equations are linear in the six
+  parameters given angles, velocities and accelerations (Savitzky-Golay derivatives); the arm
+  equation carries the scale (the voltage), the pendulum's own equation the gain-free ratios
+  (g a4 / a2, a3 / a2, a6 / a2). Biased by the derivatives' noise, but it does not need the
+  rig to change its energy, so it places a balanced pendulum where the energy fit cannot.
+
+Each candidate is made simulable (`simulable`); the fit starts from the one whose cost on
+linked segments of `SCORE_SEGMENT` (states fitted to the data, `stages.choose_start`) is
+lowest. (Not by a k-step prediction error: held near upright, the right model amplifies the
+state estimate's error, and a sluggish wrong one predicts a pendulum that barely moves
+better.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..._model.model import PARAM_NAMES, FurutaParams, G, Model, as_model
+from ..._model.trajectory import Trajectory
+from ..._signals.velocity import estimate_velocities, savgol_derivative
+from ..energy import energy_rows, fit_energy
+
+#: The derivative windows [s] of the equations-of-motion candidates: short ones for a rig
+#: that swings, long ones for a pendulum held still, whose accelerations are small.
+WINDOWS = (0.02, 0.05, 0.12, 0.25)
+#: The energy fit is a candidate only where its inertias, coupling and gravity moment are
+#: determined to this relative standard deviation (a pendulum balanced upright changes its
+#: energy too little: 30-50 % on the balance twin, 0.1 % on the swing-up twin).
+ENERGY_SPREAD = 0.1
+#: The segments [s] on which the candidates' costs are compared.
+SCORE_SEGMENT = 0.1
+
+
+def energy_start(trajs: list[Trajectory]) -> tuple[np.ndarray, float]:
+    """The energy fit's six parameters, bounded where unphysical (module doc), and the
+    largest relative standard deviation of its inertias, coupling and gravity moment."""
+    fit = fit_energy(trajs, velocity="savgol", allow_unphysical=True)  # a start, bounded below
+    theta = np.asarray(fit.theta, dtype=float)
+    spread = float(np.max(np.asarray(fit.std, dtype=float)[:4] / np.abs(theta[:4])))
+    if np.all(theta[:4] > 0):
+        return theta, spread
+    A, d = [], []
+    for tr in trajs:
+        a, dd, w = energy_rows(estimate_velocities(tr, "savgol"), quadrature="cubic")
+        keep = np.asarray(w) > 0
+        A.append(np.asarray(a)[keep])
+        d.append(np.asarray(dd)[keep])
+    A, d = np.concatenate(A), np.concatenate(d)
+    return _bounded(A, d, max(float(np.max(np.abs(theta[:4]))), 1e-12)), spread
+
+
+def _bounded(A: np.ndarray, d: np.ndarray, big: float) -> np.ndarray:
+    """Least squares A theta = d with theta[:4] >= 1e-3 `big` and the damping >= 0."""
+    from scipy.optimize import lsq_linear
+
+    col = np.linalg.norm(A, axis=0)
+    col = np.where(col > 0, col, 1.0)
+    lb = np.array([1e-3 * big] * 4 + [0.0, 0.0])
+    sol = lsq_linear(A / col, d, bounds=(lb * col, np.full(6, np.inf)))
+    return np.maximum(sol.x / col, lb)
+
+
+def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray | None:
+    """The six parameters from the two equations of motion (module doc), with Savitzky-Golay
+    derivatives over `window` [s]; None when the data cannot place them (no input, too
+    short, or a regression that gives no positive inertia).
+
+    The pendulum's own equation, divided by a2, gives the gain-free ratios:
+    q2dd - s c q1d^2 = (a4 / a2) g s - (a3 / a2) c q1dd - (a6 / a2) q2d. With them the arm's
+    equation, v = a1 q1dd + a2 (s^2 q1dd + 2 s c q1d q2d + (a3 / a2) (c q2dd - s q2d^2))
+    + a5 q1d, is linear in a1, a2 and a5 (the voltage smoothed like the angles). Columns for
+    the common effects (a Coulomb friction sign(q1d), a deadband sign(v), a spring q1 and an
+    offset) absorb what they would otherwise bias; they are not returned."""
+    pend, pend_y, arm, volts = [], [], [], []
+    for tr in trajs:
+        t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
+        if t.size < 50 or np.ptp(v) == 0:
+            continue
+        w = savgol_derivative(t, q, window, order=3, deriv=1)
+        acc = savgol_derivative(t, q, window, order=3, deriv=2)
+        s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
+        w1, w2, a1, a2 = w[:, 0], w[:, 1], acc[:, 0], acc[:, 1]
+        pend.append(np.stack([G * s, -c * a1, -w2, np.sign(w2)], axis=1))
+        pend_y.append(a2 - s * c * w1**2)
+        # The voltage through the same filter as the angles (its value, not a derivative):
+        # both sides of the arm's equation then see the same band.
+        smooth_sign, smooth_v = savgol_derivative(t, np.stack([np.sign(v), v], axis=1), window,
+                                                  order=3, deriv=0).T
+        arm.append((a1, s * s * a1 + 2 * s * c * w1 * w2, c * a2 - s * w2**2, w1,
+                    np.stack([np.sign(w1), smooth_sign, q[:, 0], np.ones_like(t)], axis=1)))
+        volts.append(smooth_v)
+    if not arm:
+        return None
+    beta = np.linalg.lstsq(np.concatenate(pend), np.concatenate(pend_y), rcond=None)[0]
+    g_ratio, c_ratio, d_ratio = beta[:3]
+    if not (g_ratio > 0 and c_ratio > 0 and np.isfinite(beta).all()):
+        return None
+    cols = [np.column_stack([a1, x + c_ratio * y, w1, extra]) for a1, x, y, w1, extra in arm]
+    coef = np.linalg.lstsq(np.concatenate(cols), np.concatenate(volts), rcond=None)[0]
+    a1, a2, a5 = coef[:3]
+    if not (a1 > 0 and a2 > 0 and np.isfinite(coef).all()):
+        return None
+    return np.array([a1, a2, c_ratio * a2, g_ratio * a2, max(a5, 0.0),
+                     max(d_ratio, 0.0) * a2])
+
+
+def simulable(theta: np.ndarray, dt: float, samples: float = 10.0) -> np.ndarray:
+    """A start the fixed-step simulator can follow: the arm's and the pendulum's damping time
+    constants (a1 / a5, a2 / a6) and the hanging pendulum's period 2 pi sqrt(a2 / (g a4))
+    at least `samples` sample intervals, by raising the inertias, and coupling^2 at most
+    0.9 a1 a2 (a mass matrix clearly positive definite). A start that already satisfies this
+    is returned unchanged. (A bounded fit of a log in which the pendulum barely moves can put
+    an inertia at its bound: time constants of a fraction of a sample, and the first
+    simulation diverges.)"""
+    a = theta.copy()
+    T = samples * dt
+    a[0] = max(a[0], T * a[4])
+    a[1] = max(a[1], T * a[5], G * a[3] * (T / (2 * np.pi)) ** 2)
+    if a[2] ** 2 > 0.9 * a[0] * a[1]:
+        a[2] = np.sqrt(0.9 * a[0] * a[1])
+    return a
+
+
+def _lifted(theta: np.ndarray, dt: float) -> np.ndarray:
+    """A regression's parameters as a start: damping lifted to a small positive value (the
+    log parameterisation keeps it positive), a positive definite mass matrix, simulable."""
+    theta = np.array(theta, dtype=float)
+    theta[4:] = np.maximum(theta[4:], 1e-3 * theta[0])
+    if theta[2] ** 2 >= theta[0] * theta[1]:
+        theta[2] = 0.5 * np.sqrt(theta[0] * theta[1])
+    return simulable(theta, dt)
+
+
+def check_start(theta: np.ndarray) -> None:
+    """A user's start must be positive and simulable (lab convention)."""
+    if theta.shape != (6,):
+        raise ValueError(f"`start` must be the parameters of one rig, got shape {theta.shape}.")
+    for i in range(4):
+        if not theta[i] > 0:
+            raise ValueError(
+                f"`start` has {PARAM_NAMES[i]} = {theta[i]:.4g}, but it must be positive in the "
+                "lab convention; check the data's `Convention` (pendulum_zero, signs).")
+    if theta[2] ** 2 >= theta[0] * theta[1]:
+        # The mass matrix [[a1 + a2 s^2, a3 c], [a3 c, a2]] is singular at c = +-1 unless
+        # a3^2 < a1 a2: the simulation of such a start fails at once.
+        raise ValueError(
+            f"`start` has coupling^2 = {theta[2]**2:.3g} >= arm_inertia * pendulum_inertia "
+            f"= {theta[0] * theta[1]:.3g}: its mass matrix is not positive definite, so no "
+            "motion can be simulated from it. Give a physical start.")
+
+
+def as_start(start) -> Model:
+    """A `Model` from what `fit_shooting` takes as `start` (a `Model`, `FurutaParams`, a fit
+    result, or six numbers)."""
+    if isinstance(getattr(start, "model", None), Model):
+        return start.model
+    if isinstance(start, Model):
+        return start
+    if not isinstance(start, FurutaParams):
+        start = getattr(start, "params", start)
+    if not isinstance(start, FurutaParams):
+        start = FurutaParams.from_vector(start)
+    return Model(start)
+
+
+def candidates(start, trajs: list[Trajectory], effects, delay, dt: float
+               ) -> dict[str, Model]:
+    """The start `Model`s to choose from (with the effects and delay given), by where they
+    came from: the user's `start` alone, else the energy fit and the equations of motion over
+    each of `WINDOWS` (module doc)."""
+    if start is not None:
+        base = as_start(start)
+        theta = np.array(base.params.to_vector(), dtype=float)
+        check_start(theta)
+        theta[4:] = np.maximum(theta[4:], 1e-3 * theta[0])
+        model = Model(FurutaParams.from_vector(theta), base.delay, base.effects)
+        return {"given": as_model(model, delay=delay, effects=effects)}
+    energy, spread = energy_start(trajs)
+    found = {}
+    for window in WINDOWS:
+        dynamic = dynamics_start(trajs, window)
+        if dynamic is not None:
+            found[f"equations of motion ({1e3 * window:.0f} ms)"] = dynamic
+    if spread <= ENERGY_SPREAD or not found:
+        found = {"energy fit": energy, **found}
+    return {k: as_model(Model(FurutaParams.from_vector(_lifted(th, dt))), delay=delay,
+                        effects=effects) for k, th in found.items()}
+
+
+__all__ = ["candidates", "energy_start", "dynamics_start", "simulable", "as_start",
+           "check_start", "WINDOWS"]
