@@ -59,6 +59,10 @@ def assemble(r, c, A, B, Cz, Cx, cn) -> Blocks:
     D = jnp.einsum("snkx,snky->sxy", B, B)
     D = D.at[:-1].add(jnp.einsum("jkx,jky->jxy", Cx, Cx))
     D = D.at[1:].add(jax.vmap(jnp.diag)(cn**2))
+    # A segment with no residuals at all (a row that pads the batch to a compiled size) has a
+    # zero block: an identity there holds its state and keeps every solve regular.
+    empty = jnp.trace(D, axis1=1, axis2=2) == 0
+    D = D + empty[:, None, None] * jnp.eye(4, dtype=D.dtype)
     E = jnp.zeros((S, 4, 4), A.dtype).at[:-1].set(Cx.transpose(0, 2, 1) * cn[:, None, :])
     gx = jnp.einsum("snkx,snk->sx", B, r)
     gx = gx.at[:-1].add(jnp.einsum("jkx,jk->jx", Cx, c))

@@ -63,9 +63,10 @@ def _at(fit: ShootingFit, data, model: Model, max_delay, continuity_weight, velo
     margin = int(np.ceil(max_delay / dt)) + 2
     c = cut(trajs, fit.layout, margin, velocity, None)
     states = np.asarray(fit.segment_states)
-    if states.shape != c.X0.shape:
+    if states.shape[0] != c.n_real:
         raise ValueError(f"`fit` has {states.shape[0]} segments, these data give "
-                         f"{c.X0.shape[0]}: pass the data the fit was run with.")
+                         f"{c.n_real}: pass the data the fit was run with.")
+    states = np.concatenate([states, c.X0[c.n_real:]])  # the rows that pad to a bucket
     seg = segments(c, np.asarray(fit.layout.linked, dtype=float), margin=margin,
                    zoh=trajs[0].hold == "zoh", delayed=True, substeps=substeps_for(dt, True),
                    continuity_weight=continuity_weight)

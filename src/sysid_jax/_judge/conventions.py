@@ -35,6 +35,10 @@ from .._signals.velocity import savgol_derivative
 PARTS = ("arm_sign", "pendulum_zero", "pendulum_sign")
 #: |t| at which a regression's coefficient is evidence.
 T_EVIDENCE = 5.0
+#: A pendulum equation whose gravity term is less clear than this (|t|) leaves room for the
+#: other column order, which is then read too; it is taken for the right one when its
+#: pendulum's gravity term is `SWAPPED` times clearer.
+T_CLEAR, SWAPPED = 200.0, 3.0
 #: Savitzky-Golay windows [s] of the pendulum-equation regression.
 WINDOWS = (0.02, 0.05, 0.12, 0.25)
 #: The energy fit's signs are read only where it determines the inertias, coupling and
@@ -69,7 +73,9 @@ class ConventionReport:
       their part directly (then an energy fit that is not physical is the model's problem,
       an effect it lacks, not the convention's).
     - `shown`: per part, whether these data show it (`shows`); a file of a rig that does not
-      show a part takes it from the rig's other files (`sysid_jax.cli.reading`).
+      show a part takes it from the rig's other files (`sysid_jax.cli.rig`).
+    - `t_gravity`: the t-statistic of the gravity term in the pendulum's own equation (how
+      clearly the column read as the pendulum behaves as one).
     """
 
     convention: Convention
@@ -80,6 +86,7 @@ class ConventionReport:
     evidence: tuple[str, ...]
     determined: bool = False
     shown: Mapping[str, bool] | None = None
+    t_gravity: float = 0.0
 
     def shows(self, part: str) -> bool:
         """Whether the data show `part` of the convention themselves (direct evidence, or
@@ -141,11 +148,12 @@ def _pendulum_equation(t: np.ndarray, q: np.ndarray) -> tuple[float, float, floa
     return best
 
 
-def _zero(t: np.ndarray, q: np.ndarray, v: np.ndarray) -> tuple[str | None, str, float, float]:
+def _zero(t: np.ndarray, q: np.ndarray, v: np.ndarray
+          ) -> tuple[str | None, str, float, float, float]:
     """Where the data's pendulum zero is: from the pendulum's own equation (stable or unstable
     about the zero) when it is clear, else from where the pendulum rests. A pendulum that
     stays near its zero while the input works and that is unstable there is held upright.
-    Returns (zero or None, evidence, b_c, t of b_c)."""
+    Returns (zero or None, evidence, b_c, t of b_c, t of b_g)."""
     bg, tg, bc, tc = _pendulum_equation(t, q)
     rest, rest_text = _rest(q[:, 1])
     if abs(tg) >= T_EVIDENCE:
@@ -157,8 +165,9 @@ def _zero(t: np.ndarray, q: np.ndarray, v: np.ndarray) -> tuple[str | None, str,
                 f"{'upright' if zero == 'up' else 'hanging'}")
         if held:
             text += "; the pendulum stays near it while the input works: held upright"
-        return zero, text, bc, tc
-    return rest, rest_text + f" (its own equation is not clear about it: t {tg:+.1f})", bc, tc
+        return zero, text, bc, tc, tg
+    return (rest, rest_text + f" (its own equation is not clear about it: t {tg:+.1f})", bc, tc,
+            tg)
 
 
 def _rest(q2: np.ndarray) -> tuple[str | None, str]:
@@ -214,13 +223,15 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
                 f"the data contradict {_FLAG[part]} {given[part]}: {report.evidence[-1]}, "
                 f"which means {_FLAG[part]} {now}. Pass {_FLAG[part]} {now} (or leave it out "
                 f"to detect it).", report)
-    if conflict or (not report.physical and not report.determined
-                    and report.drive_sign is not None):
-        # Is the other column order a Furuta pendulum?
+    weak = abs(report.t_gravity) < T_CLEAR
+    if conflict or weak or (not report.physical and report.drive_sign is not None):
+        # Is the other column order a Furuta pendulum (physical, and its pendulum behaving
+        # more clearly as one)?
         swapped = Trajectory(traj.t, traj.q[:, ::-1], traj.v,
                              None if traj.qd is None else traj.qd[:, ::-1], hold=traj.hold)
         other, other_conflict = _read(swapped, {})
-        if not other_conflict and other.physical:
+        if not other_conflict and other.physical and (
+                abs(other.t_gravity) > SWAPPED * abs(report.t_gravity)):
             raise ConventionError(
                 "the angle columns look swapped: the joint read as the pendulum is the one the "
                 "input drives (" + "; ".join(other.evidence) + "). Map q1 to the arm and q2 to "
@@ -245,7 +256,7 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
     where it determines the rig (`ENERGY_SPREAD`)."""
     t, q, v = (np.asarray(a, dtype=float) for a in (traj.t, traj.q, traj.v))
     drive, drive_text = _drive_sign(t, q[:, 0], v)
-    rest, rest_text, bc, tc = _zero(t, q, v)
+    rest, rest_text, bc, tc, tg = _zero(t, q, v)
     evidence = [drive_text, rest_text]
     arm = int(given.get("arm_sign", drive or 1))
     zero = given.get("pendulum_zero", rest or "down")
@@ -285,7 +296,7 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
     energy_read = theta is not None and physical
     shown = {p: found[p] is not None or (energy_read and p == "pendulum_sign") for p in PARTS}
     report = ConventionReport(convention, drive, rest, flips, physical, tuple(evidence),
-                              determined, shown)
+                              determined, shown, tg)
     # The fit's own reading of the arm, the zero or the pendulum's sign must agree with the
     # direct evidence.
     conflict = (flips["arm_sign"] and drive is not None) or (

@@ -365,7 +365,7 @@ def _localise(trajs: list[Trajectory], bench: Bench, model: Model) -> _Where:
 
 def _diagnosis(inputs: _Inputs, split: _Split, bench: Bench, criteria: Criteria,
                nominal: Base, selection: Selection, unexplained: Unexplained, where: _Where,
-               *, segment: float, start_given: bool, t_start: float, screen_top: int,
+               *, segment: float | str, start_given: bool, t_start: float, screen_top: int,
                discover_top: int) -> Diagnosis:
     """The `Diagnosis`: every record of the steps shaped into its JSON-ready fields
     (`t_start`: `time.perf_counter()` when `diagnose` began)."""

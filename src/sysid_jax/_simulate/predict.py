@@ -26,7 +26,7 @@ from .._jit.persistent import persistent_jit
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
-from .segments import Segment, simulate_segment, substeps_for
+from .segments import Segment, fit_state, simulate_segment, substeps_for
 
 
 @dataclass(frozen=True)
@@ -95,22 +95,9 @@ def _predict(model, t, q, vext, x0, dt, n_obs, margin, zoh, iterations, substeps
 
     def one(t, q, vext, x0):
         obs = Segment(t[: n_obs + 1], vext[: margin + n_obs + 1], dt)
-        full = Segment(t, vext, dt)
-
-        def angles(x):
-            return simulate_segment(model, x, obs, **kw)[:, :2]
-
-        def gn(x, _):
-            r = (angles(x) - q[: n_obs + 1]).reshape(-1)
-            J = jax.jacfwd(angles)(x).reshape(-1, 4)
-            H = J.T @ J
-            # A little Levenberg damping keeps the step sane when the velocity guess is poor.
-            step = jnp.linalg.solve(H + 1e-6 * jnp.diag(jnp.diag(H)) + 1e-12 * jnp.eye(4),
-                                    J.T @ r)
-            return x - step, None
-
-        x, _ = jax.lax.scan(gn, x0, None, length=iterations)
-        return simulate_segment(model, x, full, **kw)[:, :2]
+        x = fit_state(model, x0, obs, q[: n_obs + 1], jnp.ones(n_obs + 1),
+                      iterations=iterations, **kw)
+        return simulate_segment(model, x, Segment(t, vext, dt), **kw)[:, :2]
 
     return jax.vmap(one)(t, q, vext, x0)
 

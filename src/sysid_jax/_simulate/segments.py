@@ -129,6 +129,30 @@ def simulate_segment(model: Model, x0: Float[Array, " 4"], data: Segment, *, mar
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
+def fit_state(model: Model, x0: Float[Array, " 4"], data: Segment, q: Float[Array, "n1 2"],
+              w: Float[Array, " n1"], *, iterations: int, **options) -> Float[Array, " 4"]:
+    """The initial state whose simulation over `data` best matches the angles `q` (weights
+    `w`), by `iterations` Gauss-Newton steps from `x0` with a little Levenberg damping (it
+    keeps a step sane from a poor velocity guess); `x0` itself where that fails. `options`
+    are `simulate_segment`'s."""
+
+    def angles(x):
+        return simulate_segment(model, x, data, **options)[:, :2] * w[:, None]
+
+    target = q * w[:, None]
+
+    def gn(x, _):
+        r = (angles(x) - target).reshape(-1)
+        J = jax.jacfwd(angles)(x).reshape(-1, 4)
+        H = J.T @ J
+        step = jnp.linalg.solve(H + 1e-6 * jnp.diag(jnp.diag(H)) + 1e-12 * jnp.eye(4), J.T @ r)
+        return x - step, None
+
+    x, _ = jax.lax.scan(gn, x0, None, length=iterations)
+    good = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(angles(x)))
+    return jnp.where(good, x, x0)
+
+
 def substeps_for(dt: float, delayed: bool = False, max_step: float = 0.004) -> int:
     """Solver steps per part of a sample interval, so that a step spans at most about
     `max_step` seconds (an interval split at a delay's switch has two parts). Tsit5 steps of

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._model.effects import CoulombArm
-from .._model.model import G, Model, qube_servo2
+from .._model.model import FurutaParams, G, Model, qube_servo2
 from .._model.trajectory import Trajectory
 from .._signals.quantise import quantise
 
@@ -68,10 +68,13 @@ HAZARD_AGREE = 0.01  # ... when the command fully agrees with the sign
 AGREE_SHAPE = 0.25  # exponent of the agreement in the hazard (< 1: long holds sooner)
 
 
-def true_model(delay: float = 0.004, friction: float = 0.02) -> Model:
+def true_model(delay: float = 0.004, friction: float = 0.02, gain: float = 1.0) -> Model:
     """The twin's plant: the QUBE-Servo 2 preset (`qube_servo2()`, lab convention, the
-    twin's true base parameters), input `delay` [s], Coulomb arm `friction` [V]."""
-    return Model(qube_servo2(), delay, (CoulombArm(friction),))
+    twin's true base parameters) with a motor `gain` times the preset's (every parameter is
+    divided by the gain, as the friction in volts is), input `delay` [s], Coulomb arm
+    `friction` [V at the preset's gain]."""
+    theta = np.asarray(qube_servo2().to_vector()) / gain
+    return Model(FurutaParams.from_vector(theta), delay, (CoulombArm(friction / gain),))
 
 
 def _rk4(f, x, h, n):
@@ -168,7 +171,7 @@ def _target_energy(rng: np.random.Generator, n: int, rate: float) -> np.ndarray:
 
 
 def _records(n_records: int, *, seed: int, seconds: float, rate: float, delay: float,
-             friction: float, voltage: float):
+             friction: float, voltage: float, gain: float = 1.0):
     """Integrate `n_records` records; returns the record plans, the per-record RNGs (for the
     encoder offsets) and the states (records, samples, 4) and inputs (records, samples)."""
     dt = 1.0 / rate
@@ -191,7 +194,7 @@ def _records(n_records: int, *, seed: int, seconds: float, rate: float, delay: f
         target[r] = _target_energy(rng, n, rate)
         x0[r] = (rng.uniform(-0.1, 0.1), math.pi + rng.uniform(-0.01, 0.01), 0.0, 0.0)
         sign0[r] = rng.choice([-1.0, 1.0])
-    model = true_model(delay, friction)
+    model = true_model(delay, friction, gain)
     run = jax.vmap(lambda a, b, c, d: _closed_loop(
         model, a, b, c, d, dt=dt, frac=frac, lag=lag, substeps=SUBSTEPS, voltage=voltage))
     # Pad the batch to a multiple of CHUNK records: XLA's CPU code for a batch that is not a
@@ -207,7 +210,7 @@ def _records(n_records: int, *, seed: int, seconds: float, rate: float, delay: f
 
 def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float = 125.0,
               delay: float = 0.004, friction: float = 0.02, voltage: float = 7.0,
-              counts_per_rev: int = 2048) -> list[Trajectory]:
+              counts_per_rev: int = 2048, gain: float = 1.0) -> list[Trajectory]:
     """`n_runs` angles-only runs of the twin rig (see the module docstring).
 
     Needs `jax.config.update("jax_enable_x64", True)`: the RK4 accuracy quoted above and the
@@ -222,6 +225,8 @@ def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float =
     - `delay`: input delay [s] (the motor sees v(t - delay)); `friction`: Coulomb friction on
       the arm [V-equivalent], smoothed as tanh(q1d / 0.05) like the library's `CoulombArm`.
     - `voltage`: the bang-bang input's level [V].
+    - `gain`: the motor's gain relative to the preset's (`true_model`): 1/6 is a rig whose arm
+      responds to the logged voltage six times more weakly than the preset predicts.
     - `counts_per_rev`: encoder resolution (both encoders).
 
     **Returns:** a list of `Trajectory` (lab convention, `qd=None`), each with time
@@ -233,7 +238,7 @@ def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float =
         raise ValueError(f"`delay` must be non-negative, got {delay}.")
     n_records = -(-n_runs // RUNS_PER_RECORD)
     plans, rngs, xs, vs = _records(n_records, seed=seed, seconds=seconds, rate=rate,
-                                   delay=delay, friction=friction, voltage=voltage)
+                                   delay=delay, friction=friction, voltage=voltage, gain=gain)
     step = 2 * math.pi / counts_per_rev
     runs = []
     for r, ((starts, length), rng) in enumerate(zip(plans, rngs)):

@@ -25,7 +25,7 @@ import warnings
 
 from . import demo, design, diagnose, fit, identifiability, ports, record, simulate, validate
 from .common import PROG, WRITTEN, CliError, one_line, out_of_memory
-from .reading import in_flags
+from .flags import in_flags
 
 #: One module per subcommand, in the order `--help` lists them.
 COMMANDS = (demo, simulate, fit, ports, record, validate, diagnose, design, identifiability)

@@ -7,7 +7,7 @@ import argparse
 import contextlib
 
 from .common import CliError, load_model, one_line, out_of_memory, positive
-from .reading import in_flags
+from .flags import in_flags
 
 
 def effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:

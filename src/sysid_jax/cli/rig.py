@@ -10,7 +10,7 @@ import argparse
 import sys
 
 from .common import CliError, one_line
-from .reading import CONVENTION_FLAGS, in_flags
+from .flags import CONVENTION_FLAGS, in_flags
 
 
 def with_hold(paths, trajs: list, metas: list[dict], args: argparse.Namespace) -> list:

@@ -245,7 +245,9 @@ def fit_shooting(
                  continuity_weight=continuity_weight, velocity=velocity,
                  velocity_options=velocity_options, rtol=rtol, atol=atol, max_steps=max_steps,
                  progress=progress, holdout=holdout, prior=prior, prior_spread=prior_spread)
-    first, source = choose_start(plan, found)
+    # One layout for the fit: segments as short as the most unstable candidate needs.
+    layout = linked_layout(plan, list(found.values()))
+    first, source = choose_start(plan, found, layout)
     sigma2 = noise_variance(plan)
     earlier = _continued(start, trajs)
     if earlier is not None:  # on the earlier fit's segments, from its states: no warm-up
@@ -256,7 +258,7 @@ def fit_shooting(
         if warm is not None and np.isfinite(warm.sigma2):
             sigma2 = max(sigma2, warm.sigma2)  # the prior weighed against what the data leave
     stage, steps, used, notes = _solve(plan, model, first, objective, restarts, sigma2,
-                                       earlier)
+                                       layout, earlier)
     fit = _result(plan, stage, steps, used, notes, source, first,
                   weak_threshold=weak_threshold, hac_lags=hac_lags)
     _warn_far(fit, plan, start if prior is None else prior, "prior" if prior is not None
@@ -282,12 +284,12 @@ def _continued(start, trajs) -> ShootingFit | None:
 
 
 def _solve(plan: Plan, model: Model, first: Model, objective: str, restarts: int,
-           sigma2: float, earlier: ShootingFit | None = None
+           sigma2: float, layout, earlier: ShootingFit | None = None
            ) -> tuple[Stage, int, str, list[str]]:
-    """The linked solve with its restarts, or the prediction-error one (module doc); the
-    stage kept, the steps taken, the objective used and notes on the way there. With an
-    `earlier` fit, on its segments and from its states."""
-    layout = linked_layout(plan, model) if earlier is None else earlier.layout
+    """The linked solve on `layout` with its restarts, or the prediction-error one (module
+    doc); the stage kept, the steps taken, the objective used and notes on the way there.
+    With an `earlier` fit, on its segments and from its states."""
+    layout = layout if earlier is None else earlier.layout
     states = None if earlier is None else np.asarray(earlier.segment_states)
     if objective == "prediction":
         layout = layout.unlinked()
@@ -379,7 +381,9 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
         warnings.warn(note[0].upper() + note[1:] + ".", stacklevel=3)
     message = MESSAGES[status]
     if status not in (CONVERGED, WORSE):
-        message = why(message, r_ang, stage.w, stage.where, unk.names, unk.log, out.z, steps)
+        n = stage.n_real
+        message = why(message, r_ang[:n], stage.w[:n], stage.where, unk.names, unk.log, out.z,
+                      steps)
     elif status == WORSE:
         message = (f"{message}: 0.2 s ahead, the result scores {held['result']['score']:.3g} "
                    f"and its start {held['start']['score']:.3g} (sum of squared NRMSE over the "
@@ -389,8 +393,8 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
         model=model,
         covariance=jnp.asarray(cov),
         covariance_hac=jnp.asarray(cov_hac),
-        segment_states=jnp.asarray(np.asarray(seg.X0) + np.asarray(out.x)
-                                   * problem.XSCALE[None, :]),
+        segment_states=jnp.asarray((np.asarray(seg.X0) + np.asarray(out.x)
+                                    * problem.XSCALE[None, :])[:stage.n_real]),
         cost=jnp.asarray(cost),
         residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * n_ang, 1))),
         continuity_rms=jnp.asarray(np.sqrt(np.mean(defect**2)) if defect.size else 0.0),

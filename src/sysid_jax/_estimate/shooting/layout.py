@@ -174,6 +174,14 @@ def _cut(a: int, b: int, longest: int, rate: np.ndarray | None, dt: float
     return out
 
 
+def bucket(n: int, fine: int = 3, least: int = 8) -> int:
+    """`n` rounded up to a few sizes, so that data of a similar size reuse one compiled
+    program: a multiple of 2^(floor(log2 n) - `fine`) (at most 1 / 2^`fine` more), and at
+    least `least`."""
+    step = max(2 ** max(int(np.floor(np.log2(max(n, 1)))) - fine, 0), 1)
+    return max(int(-(-n // step) * step), least)
+
+
 @dataclass(frozen=True)
 class Cut:
     """The data of a `Layout`, one row per segment, padded to the longest (NumPy).
@@ -183,7 +191,9 @@ class Cut:
     segment; `dt` (S,) the mean sample interval; `q` (S, n1, 2) angles; `w` (S, n1) angle
     weights (0 for padding and for a boundary sample the next segment owns); `X0` (S, 4)
     initial states from the data (angles, filtered velocities); `duration` (S,) [s];
-    `where` per segment (experiment, start time [s]); `n_ang` the weighted angle samples.
+    `where` per segment (experiment, start time [s]); `n_ang` the weighted angle samples;
+    `n_real` the segments of the layout (the rows after them, up to `bucket`, are empty:
+    no angles, no links, their states held).
     """
 
     t: np.ndarray
@@ -195,13 +205,15 @@ class Cut:
     duration: np.ndarray
     where: list[tuple[int, float]]
     n_ang: int
+    n_real: int
 
 
 def cut(trajs: list[Trajectory], layout: Layout, margin: int, velocity: str,
         options: dict | None) -> Cut:
     """The per-segment arrays of `layout` (consecutive linked segments share their boundary
-    sample, which belongs to the later one)."""
-    n1 = max(layout.length) + 1
+    sample, which belongs to the later one), padded to `bucket` sizes: samples per segment
+    to a multiple of 8, segments to `bucket` of their number."""
+    n1 = -(-(max(layout.length) + 1) // 8) * 8
     qds = {}
     t_s, v_s, q_s, w_s, x0_s, where, dur = [], [], [], [], [], [], []
     n_ang = 0
@@ -227,10 +239,18 @@ def cut(trajs: list[Trajectory], layout: Layout, margin: int, velocity: str,
         where.append((e, float(t[s0])))
         dur.append(float(t[s0 + m] - t[s0]))
     dts = np.array([np.mean(np.diff(np.asarray(tr.t))) for tr in trajs]).mean()
+    n_real = len(t_s)
+    for _ in range(bucket(n_real) - n_real):  # empty rows: zero-length steps, no weight
+        t_s.append(np.full(n1, t_s[-1][-1]))
+        v_s.append(np.zeros_like(v_s[-1]))
+        q_s.append(np.zeros_like(q_s[-1]))
+        w_s.append(np.zeros(n1))
+        x0_s.append(np.zeros(4))
+        dur.append(0.0)
     return Cut(t=np.stack(t_s), vext=np.stack(v_s), dt=np.full(len(t_s), dts),
                q=np.stack(q_s), w=np.stack(w_s), X0=np.stack(x0_s),
-               duration=np.array(dur), where=where, n_ang=n_ang)
+               duration=np.array(dur), where=where, n_ang=n_ang, n_real=n_real)
 
 
-__all__ = ["Layout", "Cut", "GROWTH", "MIN_INTERVALS", "held_windows", "growth_rates",
+__all__ = ["Layout", "Cut", "bucket", "GROWTH", "MIN_INTERVALS", "held_windows", "growth_rates",
            "segment_layout", "cut"]

@@ -17,12 +17,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Float
 
 from ..._jit.persistent import persistent_jit
 from ..._model.model import Model
-from ..._simulate.segments import Segment, simulate_segment
+from ..._simulate.segments import Segment, fit_state, simulate_segment
 from .. import lm as lm
 from ..unknowns import Unknowns
 from .layout import Cut
@@ -114,6 +113,8 @@ class Segments(eqx.Module):
 
 def segments(cut: Cut, linked: np.ndarray, *, margin, zoh, delayed, substeps,
              continuity_weight) -> Segments:
+    linked = np.concatenate([np.asarray(linked, float),
+                             np.zeros(cut.w.shape[0] - 1 - len(linked))])  # empty rows
     """The compiled problem's arrays for `cut`; `linked` (S - 1,) says which defects count.
 
     A defect is weighted like one segment's worth of angle residuals (the angles times the
@@ -197,26 +198,19 @@ def final(seg: Segments, unk: Unknowns, z, x):
 
 
 @persistent_jit
-def refine_states(seg: Segments, unk: Unknowns, z, observe: int, max_steps: int = 8):
+def refine_states(seg: Segments, unk: Unknowns, z, observe: int, iterations: int = 8):
     """Each segment's initial state fitted to its first `observe` + 1 angles, parameters held:
-    one small least-squares problem per segment (4 unknowns), solved by optimistix's
-    Levenberg-Marquardt under `jax.vmap`. A short window keeps the fit nearly linear in the
-    state and costs a fraction of a segment. A segment whose solve fails keeps its start."""
+    one small least-squares problem per segment (4 unknowns, `fit_state`'s Gauss-Newton, the
+    k-step predictor's own), under `jax.vmap`. A short window keeps the fit nearly linear in
+    the state and costs a fraction of a segment. A segment whose solve fails keeps its
+    start."""
     model = unk.to_model(z)
-    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+    kw = dict(margin=seg.margin, zoh=seg.zoh, delayed=seg.delayed, substeps=seg.substeps)
 
     def one(x0, data, q, w):
         data = Segment(data.t[: observe + 1], data.vext, data.dt)
-        q, w = q[: observe + 1], w[: observe + 1]
-
-        def residuals(x, _):
-            return (seg.simulate(model, x, data)[:, :2] - q) * w[:, None]
-
-        sol = optx.least_squares(residuals, solver, x0, options={"jac": "fwd"},
-                                 max_steps=max_steps, throw=False)
-        good = jnp.all(jnp.isfinite(sol.value)) & jnp.all(jnp.isfinite(residuals(sol.value,
-                                                                                   None)))
-        return jnp.where(good, sol.value, x0)
+        return fit_state(model, x0, data, q[: observe + 1], w[: observe + 1],
+                         iterations=iterations, **kw)
 
     X = jax.vmap(one)(seg.X0, seg.data, seg.q, seg.w)
     return (X - seg.X0) / XSCALE[None, :]

@@ -96,6 +96,7 @@ class Stage:
     n_res: int
     where: list
     w: np.ndarray
+    n_real: int
 
     @property
     def status(self) -> int:
@@ -185,7 +186,8 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
                            continuity_weight=plan.continuity_weight)
     unk = make_unknowns(model, plan.free, plan.dt)
     if states is not None:
-        x0 = jnp.asarray((np.asarray(states) - c.X0) / problem.XSCALE[None, :])
+        states = np.concatenate([np.asarray(states), c.X0[len(states):]])  # empty rows
+        x0 = jnp.asarray((states - c.X0) / problem.XSCALE[None, :])
     else:
         observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
         x0 = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
@@ -208,20 +210,18 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
         out, dec, gz = jax.block_until_ready((out, dec, gz))
     finally:
         problem._SINK[0] = None
-    return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w)
+    return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w,
+                 c.n_real)
 
 
-def choose_start(plan: Plan, found: dict[str, Model]) -> tuple[Model, str]:
-    """The candidate start with the lowest data cost on linked segments of
-    `start.SCORE_SEGMENT`, each segment's state first fitted to its angles (the cost the fit
-    then lowers); one candidate is returned as it is."""
-    from .start import SCORE_SEGMENT
-
+def choose_start(plan: Plan, found: dict[str, Model], layout: Layout
+                 ) -> tuple[Model, str]:
+    """The candidate start with the lowest data cost on the linked segments of `layout` (the
+    fit's own), each segment's state first fitted to its angles (the cost the fit then
+    lowers); one candidate is returned as it is."""
     if len(found) == 1:
         (name, model), = found.items()
         return model, name
-    layout = segment_layout(plan.trajs, plan.dt, max_seconds=SCORE_SEGMENT, growth=None,
-                            held=plan.held)
     c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
     seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
                            zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
@@ -237,12 +237,16 @@ def choose_start(plan: Plan, found: dict[str, Model]) -> tuple[Model, str]:
     return found[name], name
 
 
-def linked_layout(plan: Plan, model: Model, *, max_seconds: float | None = None,
+def linked_layout(plan: Plan, models: list[Model], *, max_seconds: float | None = None,
                   linked: bool = True, sparse: int | None = None) -> Layout:
     """The segments of `plan`'s data; with adaptive lengths (`segment="auto"`), the growth
-    rates are `model`'s."""
-    growth = (growth_rates(plan.trajs, model, plan.velocity, plan.velocity_options)
-              if plan.adaptive else None)
+    rate is the largest of `models`' at each sample (the shortest segments any of them
+    needs)."""
+    growth = None
+    if plan.adaptive:
+        rates = [growth_rates(plan.trajs, m, plan.velocity, plan.velocity_options)
+                 for m in models]
+        growth = [np.max(np.stack(per), axis=0) for per in zip(*rates, strict=True)]
     seconds = plan.seg_s if max_seconds is None else max_seconds
     return segment_layout(plan.trajs, plan.dt, max_seconds=seconds, growth=growth,
                           held=plan.held, linked=linked, sparse=sparse)
@@ -255,7 +259,7 @@ def warm_up(plan: Plan, model: Model, warmup: tuple[float, int] | None,
     if warmup is None or plan.seg_s is None or not warmup[0] * 1.5 < plan.seg_s:
         return model, None
     per = max(2, min(int(warmup[1]), -(-500 // len(plan.trajs))))
-    layout = linked_layout(plan, model, max_seconds=warmup[0], linked=False, sparse=per)
+    layout = linked_layout(plan, [model], max_seconds=warmup[0], linked=False, sparse=per)
     stage = run_stage(plan, model, layout, 0, 1e-4, 1e-3, sigma2)
     # Levenberg-Marquardt accepts only steps that lower the cost: any finite end is better
     # than the start on these segments.

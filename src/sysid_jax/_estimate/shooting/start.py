@@ -14,8 +14,7 @@ data, judged by how well each predicts the data a tenth of a second ahead.
   rig to change its energy, so it places a balanced pendulum where the energy fit cannot.
 
 Each candidate is made simulable (`simulable`); the fit starts from the one whose cost on
-linked segments of `SCORE_SEGMENT` (states fitted to the data, `stages.choose_start`) is
-lowest. (Not by a k-step prediction error: held near upright, the right model amplifies the
+linked segments (states fitted to the data, `stages.choose_start`) is lowest. (Not by a k-step prediction error: held near upright, the right model amplifies the
 state estimate's error, and a sluggish wrong one predicts a pendulum that barely moves
 better.)
 """
@@ -36,8 +35,6 @@ WINDOWS = (0.02, 0.05, 0.12, 0.25)
 #: determined to this relative standard deviation (a pendulum balanced upright changes its
 #: energy too little: 30-50 % on the balance twin, 0.1 % on the swing-up twin).
 ENERGY_SPREAD = 0.1
-#: The segments [s] on which the candidates' costs are compared.
-SCORE_SEGMENT = 0.1
 
 
 def energy_start(trajs: list[Trajectory]) -> tuple[np.ndarray, float]:

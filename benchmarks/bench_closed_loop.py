@@ -1,0 +1,256 @@
+"""The shooting fit on records that a controller holds near an unstable point, and on a rig
+far from the preset: the acceptance of "Real rigs, part 3".
+
+Cases (one JSON line per seed and case to `benchmarks/results/closed_loop.jsonl`, a summary
+line per case, and a table on stdout):
+
+- `swingup`: `sysid_jax.swingup_twin` (QUBE-Servo 2 preset, Coulomb friction and a cable
+  spring on the arm, a 1-3 ms delay, 2048 counts/rev, 500 Hz, energy pumping then LQR
+  balance under quantised feedback), written as a CSV without a convention line and fitted
+  from the command line as a new user would: `fit RUN --pendulum-zero up --method shooting
+  --estimate-delay --effects coulomb_arm,arm_spring`, and the same without `--effects` and
+  `--estimate-delay`. Errors against the twin's truth, the delay, the effects, the status, the
+  time, and the 0.2 s-ahead fit % of another run of the same rig (held out) against the true
+  model's.
+- `balance`: `sysid_jax.balance_twin` (a noisy policy at ~500 Hz with jittered stamps, a
+  0.65 V deadband), no convention flag: `fit RUN --method shooting --effects deadzone`. The
+  ratio g a4 / a2, and each parameter's error in its own reported standard deviations
+  (parameters reported as barely determined are counted apart).
+- `bangbang`: 10 runs of `sysid_jax.qube_twin` with a motor gain 6 times below the preset's
+  (125 Hz, bang-bang 7 V), `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",))`
+  from the default start and from the preset.
+- `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
+
+Run: `python benchmarks/bench_closed_loop.py [--seeds 20] [--cases swingup,balance,...]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import io
+import json
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import sysid_jax as sj  # noqa: E402
+from sysid_jax import cli  # noqa: E402
+from sysid_jax._simulate.predict import cut_windows, kstep_errors, nrmse  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "results" / "closed_loop.jsonl"
+
+
+def foreign_csv(path: Path, traj) -> Path:
+    """`traj` as a CSV with no convention or hold line (a file sysid_jax did not write)."""
+    data = np.column_stack([np.asarray(traj.t), np.asarray(traj.q), np.asarray(traj.v)])
+    np.savetxt(path, data, delimiter=",", header="t,q1,q2,v", comments="")
+    return path
+
+
+def run_cli(argv: list[str]) -> tuple[int, str]:
+    """The command line in this process (its compiled programs stay warm): status, stderr."""
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = cli.main(argv)
+    return rc, err.getvalue()
+
+
+def held_out_fit(model, traj) -> list[float]:
+    """0.2 s-ahead fit % (100 (1 - NRMSE)) per joint on `traj` (another run of the rig)."""
+    windows = cut_windows([traj.to_lab()], horizon=0.2, observe=0.05, margin=30)
+    return [float(x) for x in 100 * (1 - nrmse(kstep_errors(model, windows), windows))]
+
+
+def errors(record: dict, truth) -> dict:
+    theta = np.array([record["params"][n] for n in sj.PARAM_NAMES])
+    true = np.asarray(truth.params.to_vector())
+    std = np.array([record["std"][n] or np.inf for n in sj.PARAM_NAMES])
+    return {"rel_error": list(map(float, theta / true - 1)),
+            "z": list(map(float, (theta - true) / std)), "theta": list(map(float, theta))}
+
+
+def model_of(record: dict):
+    from sysid_jax._report.fit_json import model_from_json
+
+    return model_from_json(record)
+
+
+def case_swingup(seed: int, tmp: Path) -> dict:
+    run, other = sj.swingup_twin(seed), sj.swingup_twin(seed, run=1)
+    path = foreign_csv(tmp / f"swingup_{seed}.csv", run.traj)
+    out = {"case": "swingup", "seed": seed, "delay_true_ms": 1e3 * float(run.model.delay),
+           "catch_s": run.catch, "true_fit": held_out_fit(run.model, other.traj)}
+    for label, extra in (("effects", ["--estimate-delay", "--effects",
+                                      "coulomb_arm,arm_spring"]), ("nominal", [])):
+        js = tmp / f"swingup_{seed}_{label}.json"
+        t0 = time.perf_counter()
+        rc, err = run_cli(["fit", str(path), "--pendulum-zero", "up", "--method", "shooting",
+                           "--json", str(js), *extra])
+        row = {"rc": rc, "seconds": time.perf_counter() - t0}
+        if rc == 0:
+            rec = json.loads(js.read_text())
+            d = rec["details"]
+            row.update(errors(rec, run.model), converged=rec["converged"],
+                       message=d["message"], objective=d["objective"], start=d["start"],
+                       delay_ms=1e3 * rec["delay"], effects=rec["effects"],
+                       held_out=d["held_out"], fit=held_out_fit(model_of(rec), other.traj),
+                       barely=d["barely_determined"])
+        else:
+            row["error"] = err.strip().splitlines()[-1] if err.strip() else ""
+        out[label] = row
+    return out
+
+
+def case_balance(seed: int, tmp: Path) -> dict:
+    run = sj.balance_twin(seed)
+    path = foreign_csv(tmp / f"balance_{seed}.csv", run.traj)
+    js = tmp / f"balance_{seed}.json"
+    t0 = time.perf_counter()
+    rc, err = run_cli(["fit", str(path), "--method", "shooting", "--effects", "deadzone",
+                       "--json", str(js)])
+    out = {"case": "balance", "seed": seed, "rc": rc, "seconds": time.perf_counter() - t0}
+    p = run.model.params
+    out["ratio_true"] = float(p.gravity_moment / p.pendulum_inertia) * sj.G
+    if rc == 0:
+        rec = json.loads(js.read_text())
+        d = rec["details"]
+        out.update(errors(rec, run.model), converged=rec["converged"], message=d["message"],
+                   start=d["start"], barely=d["barely_determined"],
+                   deadzone=rec["effects"].get("deadzone", {}).get("deadzone"),
+                   ratio=sj.G * rec["params"]["gravity_moment"]
+                   / rec["params"]["pendulum_inertia"])
+    else:
+        out["error"] = err.strip().splitlines()[-1] if err.strip() else ""
+    return out
+
+
+def case_bangbang(seed: int, tmp: Path) -> dict:
+    gain = 1 / 6
+    runs = sj.qube_twin(10, seed=seed, gain=gain)
+    truth = np.asarray(sj.qube_servo2().to_vector()) / gain
+    out = {"case": "bangbang", "seed": seed, "gain": gain}
+    for label, start in (("default", None), ("preset", sj.qube_servo2())):
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fit = sj.fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",),
+                                  start=start, throw=False)
+        out[label] = {"seconds": time.perf_counter() - t0, "converged": fit.converged,
+                      "message": fit.message, "start": fit.start,
+                      "rel_error": list(map(float, np.asarray(fit.theta) / truth - 1)),
+                      "delay_ms": 1e3 * float(fit.delay)}
+    return out
+
+
+def case_conventions(seed: int, tmp: Path) -> dict:
+    from sysid_jax._judge.conventions import ConventionError, detect_convention
+
+    out = {"case": "conventions", "seed": seed}
+    for name, make in (("swingup", sj.swingup_twin), ("balance", sj.balance_twin)):
+        tr = make(seed).traj
+        raw = sj.Trajectory(tr.t, tr.q, tr.v)
+        try:
+            found = detect_convention(raw).convention
+            out[name] = "right" if found == tr.convention else "wrong"
+        except ConventionError:
+            out[name] = "refused"
+    return out
+
+
+CASES = {"swingup": case_swingup, "balance": case_balance, "bangbang": case_bangbang,
+         "conventions": case_conventions}
+
+
+def summary(case: str, rows: list[dict]) -> dict:
+    out = {"case": case, "summary": True, "seeds": len(rows)}
+    if case == "swingup":
+        eff = [r["effects"] for r in rows]
+        ok = [r for r in eff if r["rc"] == 0 and r["converged"]]
+        out["effects_converged"] = len(ok)
+        out["effects_within"] = sum(
+            max(map(abs, r["rel_error"])) <= 0.03
+            and abs(r["delay_ms"] - row["delay_true_ms"]) <= 0.5
+            and _effects_within(r["effects"], 0.10) for r, row in zip(eff, rows, strict=True)
+            if r["rc"] == 0 and r["converged"])
+        out["nominal_stationary"] = sum(r["nominal"]["rc"] == 0 and r["nominal"]["converged"]
+                                        for r in rows)
+        out["fit_points_below_true"] = max(
+            (max(t - f for t, f in zip(row["true_fit"], row["effects"]["fit"], strict=True))
+             for row in rows if row["effects"]["rc"] == 0), default=None)
+        out["negative_delays"] = sum(r["effects"].get("delay_ms", 0) < 0 for r in rows)
+        out["success_worse_than_start"] = sum(
+            _worse(r[k]) for r in rows for k in ("effects", "nominal") if r[k]["rc"] == 0)
+        out["seconds_median"] = float(np.median([r["effects"]["seconds"] for r in rows]))
+    elif case == "balance":
+        ok = [r for r in rows if r["rc"] == 0 and r["converged"]]
+        out["converged"] = len(ok)
+        out["ratio_within_5pc"] = sum(abs(r["ratio"] / r["ratio_true"] - 1) <= 0.05 for r in ok)
+        out["within_3_std"] = sum(all(abs(z) <= 3 for n, z in zip(sj.PARAM_NAMES, r["z"],
+                                                                   strict=True)
+                                      if n not in r["barely"]) for r in ok)
+        out["barely"] = sorted({n for r in ok for n in r["barely"]})
+    elif case == "bangbang":
+        for k in ("default", "preset"):
+            out[f"{k}_converged"] = sum(r[k]["converged"] for r in rows)
+            out[f"{k}_within_2pc"] = sum(r[k]["converged"] and max(map(abs, r[k]["rel_error"]))
+                                         <= 0.02 for r in rows)
+    elif case == "conventions":
+        for k in ("swingup", "balance"):
+            out[k] = {v: sum(r[k] == v for r in rows) for v in ("right", "refused", "wrong")}
+    return out
+
+
+def _effects_within(effects: dict, rel: float) -> bool:
+    truth = {"friction_arm": 0.03, "stiffness": 0.02, "rest_angle_times_stiffness": 0.002}
+    got = {k: v for e in effects.values() for k, v in e.items()}
+    return all(abs(got[k] / v - 1) <= rel for k, v in truth.items())
+
+
+def _worse(r: dict) -> bool:
+    held = r.get("held_out") or {}
+    if not r.get("converged") or not held:
+        return False
+    return held["result"]["score"] > held["start"]["score"] * 1.05 and held.get(
+        "z_worse", 0) > 2
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    meta = {"date": datetime.date.today().isoformat(), "machine": platform.machine(),
+            "jax": jax.__version__}
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for case in args.cases.split(","):
+            rows = []
+            for seed in range(args.seeds):
+                row = {**CASES[case](seed, Path(tmp)), **meta}
+                rows.append(row)
+                lines.append(row)
+                print(json.dumps(row), flush=True)
+            total = {**summary(case, rows), **meta}
+            lines.append(total)
+            print(json.dumps(total), file=sys.stderr, flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.out, "a") as f:
+        for row in lines:
+            f.write(json.dumps(row) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
