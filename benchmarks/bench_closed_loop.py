@@ -20,6 +20,10 @@ line per case, and a table on stdout):
   (125 Hz, bang-bang 7 V), `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",))`
   from the default start and from the preset.
 - `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
+- `timing`: the swing-up command line in new processes: with an empty compilation cache
+  (cold), again on the same file (warm), on another run of the same size (warm, a new
+  file); and `diagnose` of two runs, twice (the second warm). Wall times of the whole
+  command. Seed 0 only.
 
 Run: `python benchmarks/bench_closed_loop.py [--seeds 20] [--cases swingup,balance,...]`.
 """
@@ -168,8 +172,38 @@ def case_conventions(seed: int, tmp: Path) -> dict:
     return out
 
 
+def _timed(cmd: list[str], cache: Path) -> tuple[float, int]:
+    import os
+    import subprocess
+
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "sysid_jax.cli", "--quiet", *cmd],
+                          env={**os.environ, "SYSID_JAX_CACHE": str(cache)},
+                          capture_output=True, text=True)
+    return time.perf_counter() - t0, done.returncode
+
+
+def case_timing(seed: int, tmp: Path) -> dict:
+    if seed:
+        return {"case": "timing", "seed": seed, "skipped": True}
+    cache = tmp / "cache"
+    runs = [foreign_csv(tmp / f"time_{i}.csv", sj.swingup_twin(seed, run=i).traj)
+            for i in (0, 1)]
+    fit = ["fit", "--pendulum-zero", "up", "--method", "shooting", "--estimate-delay",
+           "--effects", "coulomb_arm,arm_spring"]
+    out = {"case": "timing", "seed": seed}
+    for label, path in (("fit_cold", runs[0]), ("fit_warm", runs[0]),
+                        ("fit_warm_new_file", runs[1])):
+        out[label], out[label + "_rc"] = _timed([fit[0], str(path), *fit[1:]], cache)
+    diag = ["diagnose", *map(str, runs), "--pendulum-zero", "up", "--json",
+            str(tmp / "diag.json")]
+    for label in ("diagnose_first", "diagnose_warm"):
+        out[label], out[label + "_rc"] = _timed(diag, cache)
+    return out
+
+
 CASES = {"swingup": case_swingup, "balance": case_balance, "bangbang": case_bangbang,
-         "conventions": case_conventions}
+         "conventions": case_conventions, "timing": case_timing}
 
 
 def summary(case: str, rows: list[dict]) -> dict:
@@ -205,6 +239,9 @@ def summary(case: str, rows: list[dict]) -> dict:
             out[f"{k}_converged"] = sum(r[k]["converged"] for r in rows)
             out[f"{k}_within_2pc"] = sum(r[k]["converged"] and max(map(abs, r[k]["rel_error"]))
                                          <= 0.02 for r in rows)
+    elif case == "timing":
+        out.update({k: v for r in rows for k, v in r.items() if k not in ("case", "seed")
+                    and not r.get("skipped")})
     elif case == "conventions":
         for k in ("swingup", "balance"):
             out[k] = {v: sum(r[k] == v for r in rows) for v in ("right", "refused", "wrong")}
@@ -237,7 +274,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases.split(","):
             rows = []
-            for seed in range(args.seeds):
+            for seed in range(1 if case == "timing" else args.seeds):
                 row = {**CASES[case](seed, Path(tmp)), **meta}
                 rows.append(row)
                 lines.append(row)

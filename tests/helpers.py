@@ -110,3 +110,23 @@ def quantised(traj: sj.Trajectory, step=QSTEP) -> sj.Trajectory:
 
 def rel_err(theta, true) -> np.ndarray:
     return np.asarray(theta).ravel() / np.asarray(true).ravel() - 1.0
+
+
+def foreign_csv(path: Path, traj: sj.Trajectory) -> Path:
+    """`traj` as a CSV with no convention or hold line: a file sysid_jax did not write, in the
+    trajectory's own convention (angles, input; no velocities)."""
+    data = np.column_stack([np.asarray(traj.t), np.asarray(traj.q), np.asarray(traj.v)])
+    np.savetxt(path, data, delimiter=",", header="t,q1,q2,v", comments="")
+    return path
+
+
+@cache
+def swingup(seed: int = 0, run: int = 0) -> sj.TwinRun:
+    """`sj.swingup_twin`, once per session."""
+    return sj.swingup_twin(seed, run=run)
+
+
+@cache
+def balance(seed: int = 0) -> sj.TwinRun:
+    """`sj.balance_twin`, once per session."""
+    return sj.balance_twin(seed)

@@ -166,6 +166,84 @@ def test_unknown_effect_lists_the_valid_ones(shooting, data, tmp_path, capsys, s
     assert not shooting.calls
 
 
+def test_ways_out_pass_through(shooting, data, tmp_path, capsys):
+    # Issue "Real rigs, part 3", build item 6 and 4: --start, --fix, --max-steps, --segment,
+    # --prior and --prior-spread reach the fit as its arguments.
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps(_Fit(_model(delay=0.0)).to_json()))
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--start", str(start),
+                      "--fix", "pendulum_damping, arm_damping", "--max-steps", "300",
+                      "--segment", "0.1", "--prior", "preset", "--prior-spread", "0.3")
+    assert rc == 0, err
+    (call,) = shooting.calls
+    assert call["fixed"] == ("pendulum_damping", "arm_damping")
+    assert call["max_steps"] == 300 and call["segment"] == 0.1
+    assert call["prior_spread"] == 0.3
+    assert call["prior"].params.as_dict() == pytest.approx(qube_servo2().as_dict())
+    assert call["start"].params.as_dict() == pytest.approx(qube_servo2().as_dict())
+    shooting.calls.clear()
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--start", "preset",
+                      "--segment", "auto")
+    assert rc == 0, err
+    (call,) = shooting.calls
+    assert "segment" not in call and call["start"].params.as_dict() == pytest.approx(
+        qube_servo2().as_dict())
+
+
+@pytest.mark.parametrize("flags, words", [
+    (["--max-steps", "0"], ["--max-steps", "at least 1"]),
+    (["--segment", "-0.1"], ["--segment", "positive"]),
+    (["--segment", "long"], ["--segment", "seconds or auto"]),
+    (["--prior", "preset", "--prior-spread", "0"], ["--prior-spread", "positive"]),
+    (["--start", "nowhere.json"], ["--start", "nowhere.json", "no such file"]),
+    (["--fix", " , "], ["--fix"]),
+])
+def test_ways_out_refuse_bad_values(shooting, data, tmp_path, capsys, flags, words):
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", *flags,
+                      "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert all(w in line for w in words), line
+    assert "`" not in line.replace("`diagnose`", "")  # no Python argument names
+    assert not shooting.calls
+
+
+def test_ways_out_need_the_shooting_fit(shooting, data, tmp_path, capsys):
+    rc, _, err = _run(capsys, "fit", str(data), "--prior", "preset", "--max-steps", "9",
+                      "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert "--max-steps, --prior need --method shooting" in line
+
+
+def test_a_convergence_failure_says_what_to_try_in_flags(shooting, data, tmp_path, capsys):
+    # The fit's own account (where it fits worst, what moved), then the flags to try, once
+    # each: no Python argument names, no repeated text.
+    import dataclasses
+
+    failed = dataclasses.replace(
+        _Fit(_model()), result=1, message="the maximum number of steps was reached while the "
+        "cost still falls after 100 steps. Worst-fitting segments: experiment 0 at 2.50 s "
+        "(0.3 rad) (median 0.01 rad).")
+    shooting.result = shooting.ConvergenceError("the shooting fit did not converge: x")
+    shooting.result.fit = failed
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting",
+                      "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert line.count("did not converge") == 1 and "Worst-fitting segments" in line
+    for flag in ("--start", "--segment", "--max-steps", "--prior", "--effects"):
+        assert flag in line
+    assert "`start`" not in line and "max_steps" not in line
+
+
+def test_crop_keeps_the_window(shooting, data, capsys):
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--crop", "0.1:0.2")
+    assert rc == 0, err
+    with pytest.raises(SystemExit) as exit_:
+        _run(capsys, "fit", str(data), "--crop", "0.25:0.2")
+    assert exit_.value.code == 2 and "T1 must be after T0" in capsys.readouterr().err
+    rc, _, err = _run(capsys, "fit", str(data), "--crop", "5:")
+    assert rc == 2 and "--crop 5:inf keeps 0 samples" in err and "0 to 0.3 s" in err
+
+
 @pytest.mark.parametrize("flags", [["--estimate-delay"], ["--effects", "coulomb_arm"],
                                    ["--estimate-delay", "--effects", "deadzone"]])
 def test_shooting_flags_are_refused_with_the_energy_fit(shooting, data, tmp_path, capsys,

@@ -154,7 +154,7 @@ def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names
     barely = []
     if relative is not None:
         ratio = np.sqrt(np.maximum(effect, 0.0) / max(n_ang * s2, 1e-300))
-        for k in np.flatnonzero(np.asarray(relative)[act] & (ratio < BARELY) & ~bad):
+        for k in map(int, np.flatnonzero(np.asarray(relative)[act] & (ratio < BARELY) & ~bad)):
             barely.append(names[k])
             cov_z, cov_hac_z = (_widened(c, k) for c in (cov_z, cov_hac_z))
 

@@ -62,7 +62,7 @@ def assemble(r, c, A, B, Cz, Cx, cn) -> Blocks:
     # A segment with no residuals at all (a row that pads the batch to a compiled size) has a
     # zero block: an identity there holds its state and keeps every solve regular.
     empty = jnp.trace(D, axis1=1, axis2=2) == 0
-    D = D + empty[:, None, None] * jnp.eye(4, dtype=D.dtype)
+    D = D + jnp.where(empty[:, None, None], jnp.eye(4, dtype=D.dtype), 0.0)
     E = jnp.zeros((S, 4, 4), A.dtype).at[:-1].set(Cx.transpose(0, 2, 1) * cn[:, None, :])
     gx = jnp.einsum("snkx,snk->sx", B, r)
     gx = gx.at[:-1].add(jnp.einsum("jkx,jk->jx", Cx, c))
@@ -169,17 +169,16 @@ def levenberg_marquardt(
       its bound whose gradient pushes outwards is held for that step (`pressed`), and the
       step is clipped to the box.
     - `cap`: (P,) the largest change of each unknown in one step (default none); a longer
-      step is rejected and the damping raised, so that a poorly modelled first step cannot
-      throw a parameter far into a region it never returns from.
+      step is shortened to it, so that a poorly modelled step cannot throw a parameter far
+      into a region it never returns from.
     - Converged at a stationary point: the Newton decrement (`decrement`, over the unknowns
       not pressed against a bound) is at most `gtol` times the cost; or at a cost below
-      `floor` (residuals far below any sensor's resolution). Also converged when a
-      nearly Gauss-Newton step (damping <= 1e-6) promising under 1e-4 of the cost is
-      rejected: the cost is at its rounding floor.
+      `floor` (residuals far below any sensor's resolution).
     - Stagnated, away from a stationary point: an accepted step lowers the cost by less than
       `ftol` relative and moves no shared unknown by more than `xtol` (z units: relative for
       parameters, samples for the delay); or over `window` steps the cost fell by less than
-      `crawl` (relative); or the damping exceeds 1e16.
+      `crawl` (relative); or the damping exceeds 1e16; or a nearly Gauss-Newton step
+      (damping <= 1e-6) promising under 1e-4 of the cost is rejected.
     - `progress(*progress_args, step, cost, lam, accepted)` is called from inside the
       compiled loop.
     """
@@ -209,13 +208,21 @@ def levenberg_marquardt(
         dzd, dxd = diags(b)
         dz, dx, pred = schur_solve(b, s["lam"], dzd, dxd, free)
         dz = dz * free
+        # A step longer than `cap` in some unknown is shortened to it (both parts alike);
+        # the quadratic model's promise for the shorter step follows from the long one's:
+        # pred(a) = -a g.d - a^2 d.H.d / 2, with d.H.d = -g.d - damping term.
+        g_dot = b.gz @ dz + jnp.sum(b.gx * dx)
+        damp = s["lam"] * (jnp.sum(dzd * dz**2) + jnp.sum(dxd * dx**2))
+        alpha = jnp.minimum(1.0, jnp.min(cap / jnp.maximum(jnp.abs(dz), 1e-300)))
+        pred = -alpha * g_dot - 0.5 * alpha**2 * (-g_dot - damp)
+        dz, dx = alpha * dz, alpha * dx
         z1 = jnp.clip(s["z"] + dz, lower, upper)
         dz = z1 - s["z"]
         x1 = s["x"] + dx
         c1 = cost_of(z1, x1)
         rho = (s["cost"] - c1) / jnp.where(pred > 0, pred, jnp.inf)
         ok = jnp.isfinite(c1) & (rho > 1e-4) & jnp.all(jnp.isfinite(dz)) & jnp.all(
-            jnp.isfinite(dx)) & jnp.all(jnp.abs(dz) <= cap)
+            jnp.isfinite(dx))
         lam_ok = s["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         lam = jnp.where(ok, jnp.maximum(lam_ok, 1e-12), s["lam"] * s["nu"])
         nu = jnp.where(ok, 2.0, s["nu"] * 2.0)
@@ -238,11 +245,13 @@ def levenberg_marquardt(
         z_new = jnp.where(ok, z1, s["z"])
         step = s["step"] + 1
         status = jnp.where(ok & stationary(cost_new, b_new, z_new), CONVERGED, -1)
-        # At the numerical floor (a near-zero residual, say exact data with only integrator
-        # error left) a nearly Gauss-Newton step (damping <= 1e-6) that promises under 1e-4 of
-        # the cost is rejected on rounding alone: converged too.
+        # A nearly Gauss-Newton step (damping <= 1e-6) that promises under 1e-4 of the cost
+        # and is rejected: no step of this model lowers the cost any more. Converged where
+        # the point is stationary, else stalled.
         flat = (~ok) & (s["lam"] <= 1e-6) & (pred <= 1e-4 * s["cost"]) & jnp.isfinite(pred)
-        status = jnp.where((status < 0) & flat, CONVERGED, status)
+        status = jnp.where((status < 0) & flat,
+                           jnp.where(stationary(s["cost"], b, s["z"]), CONVERGED, STAGNATED),
+                           status)
         # Steps that no longer change the cost nor move the unknowns, away from a stationary
         # point: the solver has stalled.
         small = ok & ((s["cost"] - c1) <= ftol * s["cost"]) & (

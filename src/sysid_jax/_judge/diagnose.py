@@ -529,6 +529,11 @@ def _repairs_note(selection: Selection, criteria: Criteria) -> str:
 WITHIN_NOISE = 1.25
 
 
+def _times(x: float) -> str:
+    """A ratio for a sentence: 1.3, 42, 30,000."""
+    return f"{x:,.0f}" if x >= 100 else f"{x:.2g}"
+
+
 def _conclude(selected, groups, first_round, final, nominal) -> str:
     if not selected:
         best = first_round[0]
@@ -542,9 +547,9 @@ def _conclude(selected, groups, first_round, final, nominal) -> str:
             return head + ("The nominal model explains the data within noise (its held-out "
                            f"k-step error is {over:.2f} times the noise floor), as far as these "
                            "candidates go.")
-        return head + (f"The nominal model leaves a held-out k-step error {over:.3g} times the "
-                       "noise floor: something these candidates do not model separates it from "
-                       "the data (see `unexplained`).")
+        return head + (f"The nominal model leaves a held-out k-step error {_times(over)} times "
+                       "the noise floor: something these candidates do not model separates it "
+                       "from the data (see `unexplained`).")
     parts = []
     for name in selected:
         g = next((g for g in groups if name in g), None)
@@ -555,7 +560,7 @@ def _conclude(selected, groups, first_round, final, nominal) -> str:
     tail = ("" if red >= 0.5 else
             " Most of the gap remains: it has a cause these candidates do not model.")
     if red >= 0.5 and final["over_noise_floor"] > WITHIN_NOISE:
-        tail = (f" What remains is {final['over_noise_floor']:.3g} times the noise floor "
+        tail = (f" What remains is {_times(final['over_noise_floor'])} times the noise floor "
                 "(see `unexplained`).")
     return (f"Best supported: {' + '.join(parts)}. Adding it shrinks the held-out k-step error "
             f"by {100 * red:.0f} % (NRMSE arm {gap['arm']:.2e}, pendulum {gap['pendulum']:.2e} "

@@ -168,7 +168,8 @@ def fit_failures(args: argparse.Namespace, trajectories: list):
     from .._estimate.lstsq import IdentifiabilityError
     from .._estimate.result import UnphysicalFitError
 
-    names = ", ".join(str(p) for p in args.files)
+    names = (", ".join(str(p) for p in args.files) if len(args.files) <= 3
+             else f"{len(args.files)} files ({args.files[0]}, ...)")
     try:
         yield
     except IdentifiabilityError as e:

@@ -81,7 +81,7 @@ def in_conventions(paths, trajs: list, flagged: dict, metas: list[dict],
             traj = Trajectory(traj.t, traj.q, traj.v, traj.qd, traj.mask, hold=traj.hold,
                               convention=conv)
             flags = " ".join(f"{CONVENTION_FLAGS[k]} {parts[k]}" for k in CONVENTION_FLAGS)
-            note = ("" if report is None or report.physical
+            note = ("" if report is None or report.physical or report.determined
                     else " (uncertain: the energy fit is not physical here)")
             tail = (f" ({', '.join(followed)} from the rig's other files, which show it)"
                     if followed else "")

@@ -53,6 +53,7 @@ from .stages import (
     progress_sink,
     restarted,
     run_stage,
+    runaways,
     warm_up,
     worse_than_start,
 )
@@ -254,7 +255,7 @@ def fit_shooting(
         model, source = first, "given, with its segment states"
         plan = dataclasses.replace(plan, held=earlier.layout.held)
     else:
-        model, warm = warm_up(plan, first, warmup, sigma2)
+        model, warm = warm_up(plan, first, warmup, sigma2, layout)
         if warm is not None and np.isfinite(warm.sigma2):
             sigma2 = max(sigma2, warm.sigma2)  # the prior weighed against what the data leave
     stage, steps, used, notes = _solve(plan, model, first, objective, restarts, sigma2,
@@ -299,6 +300,19 @@ def _solve(plan: Plan, model: Model, first: Model, objective: str, restarts: int
         # The warm-up's parameters cannot simulate the long segments: start from the start.
         stage = run_stage(plan, first, layout, kind, plan.rtol, plan.atol, sigma2)
     stage, steps = restarted(plan, layout, stage, first, restarts, sigma2, kind=max(kind, 2))
+    if not stage.stationary and model is not first:
+        # The warm-up's point led astray (a pendulum held upright can drift into a sluggish
+        # basin on short segments): the same solve from the start itself.
+        other = run_stage(plan, first, layout, kind, plan.rtol, plan.atol, sigma2,
+                          states=states)
+        other, more = restarted(plan, layout, other, first, restarts, sigma2,
+                                kind=max(kind, 2))
+        steps += more
+        if other.stationary or other.cost < stage.cost:
+            stage = other
+    again = runaways(plan, layout, stage, first, sigma2, max(kind, 2))
+    if again is not stage:
+        stage, steps = again, steps + again.steps
     used = "prediction error" if objective == "prediction" else "linked"
     notes = []
     if objective == "auto" and not stage.stationary and any(layout.linked):

@@ -154,8 +154,8 @@ def solve(seg: Segments, unk: Unknowns, x0, active, stage, crawl, prior_mean, pr
     towards z = 0 of weight `pull` times the largest diagonal of the data's information at
     the start (the restarts': directions the data barely determine, as in a log where the
     pendulum barely moves, stay near the restart's point instead of drifting for a hundred
-    steps). Returns the `lm.LMResult` and the Newton decrement at its point (without the
-    pull, which the result does not keep)."""
+    steps). Returns the `lm.LMResult`, and at its point the Newton decrement, the gradient in
+    z and the cost, all without the pull (which the result does not keep)."""
     _, b0 = seg.linearise(unk, jnp.zeros(unk.size), x0)[:2]
     mu = pull * jnp.max(jnp.diag(b0.Hzz), initial=0.0)
     mean = prior_mean * prior_weight / jnp.maximum(prior_weight + mu, 1e-300)
@@ -175,7 +175,7 @@ def solve(seg: Segments, unk: Unknowns, x0, active, stage, crawl, prior_mean, pr
     cost, b = seg.linearise(unk, out.z, out.x)[:2]
     cost, b = _with_prior(cost, b, out.z, prior_mean, prior_weight)
     free = active * (1.0 - lm.pressed(out.z, b.gz, lower, upper))
-    return out, lm.decrement(b, free), b.gz
+    return out, lm.decrement(b, free), b.gz, cost
 
 
 @persistent_jit

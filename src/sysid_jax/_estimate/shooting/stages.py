@@ -48,6 +48,9 @@ PULL, PULL_GROWTH = 1e-6, 1e3
 #: clip, so that its gradient never vanishes) and changes by at most a factor
 #: exp(LOG_STEP) in one step.
 LOG_BOX, LOG_STEP = 20.0, 1.0
+#: A base parameter that ends more than a factor exp(RUNAWAY) from its start is tried again
+#: from its start (`runaways`).
+RUNAWAY = 3.0
 #: Horizon and state window [s] of the held-out check (the diagnosis's).
 HORIZON, OBSERVE = 0.2, 0.05
 #: A result whose held-out score exceeds its start's by this factor, with a per-window z
@@ -97,6 +100,7 @@ class Stage:
     where: list
     w: np.ndarray
     n_real: int
+    cost: float  # at the result: the data's and the prior's, without a restart's pull
 
     @property
     def status(self) -> int:
@@ -113,7 +117,7 @@ class Stage:
     @property
     def sigma2(self) -> float:
         """The residual variance at the result (data and prior)."""
-        return 2.0 * float(self.out.cost) / max(self.n_res, 1)
+        return 2.0 * self.cost / max(self.n_res, 1) if np.isfinite(self.cost) else np.inf
 
     @property
     def stationarity(self) -> float:
@@ -122,8 +126,9 @@ class Stage:
 
     @property
     def stationary(self) -> bool:
-        return (self.status == lm.CONVERGED or self.stationarity <= STATIONARY
-                or self.sigma2 <= FLOOR**2)
+        """Stationary for the fit's own cost (a restart's solve converges for its cost with
+        the pull, which the result does not keep)."""
+        return self.stationarity <= STATIONARY or self.sigma2 <= FLOOR**2
 
 
 _STAGE_NAMES = {0: "warm-up", 1: "linked", 2: "restart", 3: "prediction error"}
@@ -201,17 +206,17 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
                  f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
         problem._SINK[0] = emit
     try:
-        out, dec, gz = problem.solve(
+        out, dec, gz, cost = problem.solve(
             seg, unk, x0, jnp.asarray(plan.on), jnp.asarray(stage), jnp.asarray(crawl),
             jnp.asarray(mean), jnp.asarray(weight), jnp.asarray(pull), jnp.asarray(lower),
             jnp.asarray(upper), jnp.asarray(cap), jnp.asarray(STATIONARY * 2.0 / max(n_res, 1)),
             jnp.asarray(0.5 * n_res * FLOOR**2), plan.max_steps,
             ftol, xtol, sink is not None)
-        out, dec, gz = jax.block_until_ready((out, dec, gz))
+        out, dec, gz, cost = jax.block_until_ready((out, dec, gz, cost))
     finally:
         problem._SINK[0] = None
     return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w,
-                 c.n_real)
+                 c.n_real, float(cost))
 
 
 def choose_start(plan: Plan, found: dict[str, Model], layout: Layout
@@ -222,19 +227,26 @@ def choose_start(plan: Plan, found: dict[str, Model], layout: Layout
     if len(found) == 1:
         (name, model), = found.items()
         return model, name
+    costs = linked_costs(plan, layout, found)
+    name = min(costs, key=costs.get)
+    return found[name], name
+
+
+def linked_costs(plan: Plan, layout: Layout, models: dict[str, Model]) -> dict[str, float]:
+    """Each model's data cost on the linked segments of `layout`, each segment's state first
+    fitted to its angles (inf where it cannot be simulated)."""
     c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
     seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
                            zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
                            continuity_weight=plan.continuity_weight)
     observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
     costs = {}
-    for name, model in found.items():
+    for name, model in models.items():
         unk = make_unknowns(model, plan.free, plan.dt)
         x = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
         cost = float(problem.cost_at(seg, unk, x))
         costs[name] = cost if np.isfinite(cost) else np.inf
-    name = min(costs, key=costs.get)
-    return found[name], name
+    return costs
 
 
 def linked_layout(plan: Plan, models: list[Model], *, max_seconds: float | None = None,
@@ -253,19 +265,20 @@ def linked_layout(plan: Plan, models: list[Model], *, max_seconds: float | None 
 
 
 def warm_up(plan: Plan, model: Model, warmup: tuple[float, int] | None,
-            sigma2: float) -> tuple[Model, Stage | None]:
+            sigma2: float, layout: Layout) -> tuple[Model, Stage | None]:
     """The parameters after a fit on short, unlinked segments spread over the data (at most
-    ~500 in all, at least 2 per experiment); `model` itself when there is none or it fails."""
+    ~500 in all, at least 2 per experiment); `model` itself when there is none, when it fails,
+    or when its result costs more than `model` on the linked segments of `layout` (a
+    short-horizon fit of a pendulum held upright can drift into a sluggish basin)."""
     if warmup is None or plan.seg_s is None or not warmup[0] * 1.5 < plan.seg_s:
         return model, None
     per = max(2, min(int(warmup[1]), -(-500 // len(plan.trajs))))
     layout = linked_layout(plan, [model], max_seconds=warmup[0], linked=False, sparse=per)
     stage = run_stage(plan, model, layout, 0, 1e-4, 1e-3, sigma2)
-    # Levenberg-Marquardt accepts only steps that lower the cost: any finite end is better
-    # than the start on these segments.
-    if stage.status != lm.NONFINITE and np.all(np.isfinite(np.asarray(stage.out.z))):
-        return stage.model, stage
-    return model, stage
+    if stage.status == lm.NONFINITE or not np.all(np.isfinite(np.asarray(stage.out.z))):
+        return model, stage
+    costs = linked_costs(plan, layout, {"start": model, "warm-up": stage.model})
+    return (stage.model if costs["warm-up"] <= costs["start"] else model), stage
 
 
 def restarted(plan: Plan, layout: Layout, stage: Stage, first: Model, restarts: int,
@@ -293,6 +306,27 @@ def restarted(plan: Plan, layout: Layout, stage: Stage, first: Model, restarts: 
                           pull=PULL * PULL_GROWTH**k)
         steps += stage.steps
     return stage, steps
+
+
+def runaways(plan: Plan, layout: Layout, stage: Stage, first: Model, sigma2: float,
+             kind: int) -> Stage:
+    """`stage`, or a solve from it with the base parameters that ran away (by more than a
+    factor exp(`RUNAWAY`) from their start, as a barely determined damping can while the
+    others are still far) put back at their start, whichever ends at the lower cost."""
+    z = np.asarray(stage.out.z)
+    log = np.asarray(stage.unk.log, dtype=bool)
+    far = [k for k in range(z.size) if log[k] and abs(z[k]) > RUNAWAY]
+    if not far or stage.status == lm.NONFINITE:
+        return stage
+    theta = np.array(stage.model.params.to_vector(), dtype=float)
+    start = np.asarray(first.params.to_vector(), dtype=float)
+    for k in far:
+        i = plan.names.index(stage.unk.names[k])
+        theta[i] = start[i]
+    m = stage.model
+    again = run_stage(plan, Model(FurutaParams.from_vector(theta), m.delay, m.effects), layout,
+                      kind, plan.rtol, plan.atol, sigma2)
+    return again if again.cost < stage.cost else stage
 
 
 def held_out_scores(plan: Plan, models: dict[str, Model]) -> dict:
@@ -345,6 +379,6 @@ def worse_than_start(held: dict) -> bool:
             and held.get("z_worse", 0.0) > WORSE_Z)
 
 
-__all__ = ["Plan", "Stage", "run_stage", "choose_start", "linked_layout", "warm_up", "restarted",
-           "held_out_scores", "worse_than_start", "noise_variance", "progress_sink",
-           "STATIONARY"]
+__all__ = ["Plan", "Stage", "run_stage", "choose_start", "runaways", "linked_layout",
+           "warm_up", "restarted", "held_out_scores", "worse_than_start", "noise_variance",
+           "progress_sink", "STATIONARY"]

@@ -14,9 +14,9 @@ data, judged by how well each predicts the data a tenth of a second ahead.
   rig to change its energy, so it places a balanced pendulum where the energy fit cannot.
 
 Each candidate is made simulable (`simulable`); the fit starts from the one whose cost on
-linked segments (states fitted to the data, `stages.choose_start`) is lowest. (Not by a k-step prediction error: held near upright, the right model amplifies the
-state estimate's error, and a sluggish wrong one predicts a pendulum that barely moves
-better.)
+linked segments (states fitted to the data, `stages.choose_start`) is lowest. (Not by a
+k-step prediction error: held near upright, the right model amplifies the state estimate's
+error, and a sluggish wrong one predicts a pendulum that barely moves better.)
 """
 
 from __future__ import annotations
@@ -31,6 +31,9 @@ from ..energy import energy_rows, fit_energy
 #: The derivative windows [s] of the equations-of-motion candidates: short ones for a rig
 #: that swings, long ones for a pendulum held still, whose accelerations are small.
 WINDOWS = (0.02, 0.05, 0.12, 0.25)
+#: A regression's coefficient is clear above this t-statistic (the equations of motion give
+#: no candidate where the pendulum's ratios or the arm's inertias are not clear).
+T_CLEAR = 5.0
 #: The energy fit is a candidate only where its inertias, coupling and gravity moment are
 #: determined to this relative standard deviation (a pendulum balanced upright changes its
 #: energy too little: 30-50 % on the balance twin, 0.1 % on the swing-up twin).
@@ -97,17 +100,27 @@ def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray 
         volts.append(smooth_v)
     if not arm:
         return None
-    beta = np.linalg.lstsq(np.concatenate(pend), np.concatenate(pend_y), rcond=None)[0]
+    beta, t_beta = _regression(np.concatenate(pend), np.concatenate(pend_y))
     g_ratio, c_ratio, d_ratio = beta[:3]
-    if not (g_ratio > 0 and c_ratio > 0 and np.isfinite(beta).all()):
-        return None
+    if not (t_beta[0] > T_CLEAR and t_beta[1] > T_CLEAR):
+        return None  # the pendulum's own equation does not show its ratios
     cols = [np.column_stack([a1, x + c_ratio * y, w1, extra]) for a1, x, y, w1, extra in arm]
-    coef = np.linalg.lstsq(np.concatenate(cols), np.concatenate(volts), rcond=None)[0]
+    coef, t_coef = _regression(np.concatenate(cols), np.concatenate(volts))
     a1, a2, a5 = coef[:3]
-    if not (a1 > 0 and a2 > 0 and np.isfinite(coef).all()):
+    if not (t_coef[0] > T_CLEAR and t_coef[1] > T_CLEAR):
         return None
     return np.array([a1, a2, c_ratio * a2, g_ratio * a2, max(a5, 0.0),
                      max(d_ratio, 0.0) * a2])
+
+
+def _regression(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares coefficients of y on X and their t-statistics (zero where not finite)."""
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    dof = max(len(y) - X.shape[1], 1)
+    s2 = float(np.sum((y - X @ coef) ** 2)) / dof
+    se = np.sqrt(np.maximum(s2 * np.diag(np.linalg.pinv(X.T @ X)), 1e-300))
+    t = coef / se
+    return coef, np.where(np.isfinite(t), t, 0.0)
 
 
 def simulable(theta: np.ndarray, dt: float, samples: float = 10.0) -> np.ndarray:
