@@ -270,23 +270,25 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     meta = {"date": datetime.date.today().isoformat(), "machine": platform.machine(),
             "jax": jax.__version__}
-    lines = []
-    with tempfile.TemporaryDirectory() as tmp:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp, open(args.out, "a") as log:
         for case in args.cases.split(","):
             rows = []
             for seed in range(1 if case == "timing" else args.seeds):
                 row = {**CASES[case](seed, Path(tmp)), **meta}
                 rows.append(row)
-                lines.append(row)
-                print(json.dumps(row), flush=True)
+                _write(log, row)
             total = {**summary(case, rows), **meta}
-            lines.append(total)
+            _write(log, total)
             print(json.dumps(total), file=sys.stderr, flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with open(args.out, "a") as f:
-        for row in lines:
-            f.write(json.dumps(row) + "\n")
     return 0
+
+
+def _write(log, row: dict) -> None:
+    """One row to stdout and to the results file at once (an interrupted run keeps its rows)."""
+    print(json.dumps(row), flush=True)
+    log.write(json.dumps(row) + "\n")
+    log.flush()
 
 
 if __name__ == "__main__":

@@ -106,7 +106,8 @@ def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
     """
     at = _at(fit, data, fit.model if model is None else model, max_delay,
              continuity_weight, velocity)
-    cost, *_, F, _, g, _ = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    lin = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    cost, F, g = lin.cost, lin.F, lin.g
     F, g = np.asarray(F), np.asarray(g)
     sigma2 = 2.0 * float(cost) / max(2 * at.n_ang, 1)
     names = list(at.unk.names)
@@ -146,7 +147,8 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
     slots = list(model.effects[residual_at].param_names)
     # Every slot's column, kept or not, so that one compiled program serves every pass.
     # The fit's own linearisation (the program every fit ends with), then the slots'.
-    cost, r, c, A, B, *_, continuity = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    lin = final(at.seg, at.unk, jnp.zeros(at.unk.size), at.x)
+    cost, r, c, A, B, continuity = lin.cost, lin.r, lin.c, lin.A, lin.B, lin.continuity
     F, g = _slot_information(at.seg, at.unk, at.x, (r, c, A, B, *continuity),
                              jnp.asarray(specs, dtype=float),
                              tuple(names.index(n) for n in slots), residual_at)

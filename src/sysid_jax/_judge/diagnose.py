@@ -440,6 +440,18 @@ def _test_json(test: CandidateTest, rnd: Round, criteria: Criteria) -> dict:
 FREE_RUN_GROWTH = 5.0
 
 
+def _longest_unstable(growth: np.ndarray, t: np.ndarray) -> float:
+    """The e-folds gained over the longest unbroken stretch of positive growth. A pendulum
+    that swings through the top gains a little on each pass and loses it on the way down; one
+    held near upright gains all the way."""
+    gain = growth[:-1] * np.diff(t)
+    best = run = 0.0
+    for x in gain:
+        run = run + x if x > 0 else 0.0
+        best = max(best, run)
+    return best
+
+
 def _free_run_fit(model: Model, held: list[Trajectory], bench: Bench) -> dict:
     """MATLAB-compare fit % of a free run over each held-out experiment, from the state
     fitted to its first `observe` seconds (pooled over experiments, per joint); None for
@@ -447,13 +459,14 @@ def _free_run_fit(model: Model, held: list[Trajectory], bench: Bench) -> dict:
     along the data (an unstable system run open loop diverges whatever the model)."""
     from .._estimate.shooting.layout import growth_rates
 
-    growth = max(float(np.sum(g[:-1] * np.diff(np.asarray(tr.t))))
+    growth = max(_longest_unstable(g, np.asarray(tr.t))
                  for g, tr in zip(growth_rates([tr.to_lab() for tr in held], model, "savgol",
                                                None), held, strict=True))
     if growth > FREE_RUN_GROWTH:
         return {j: None for j in JOINTS} | {"not_meaningful": (
-            f"the model amplifies an error by e^{growth:.0f} over the held-out data (it is held "
-            "near an unstable point): a free run diverges whatever the model")}
+            f"the model amplifies an error by e^{growth:.0f} over one unbroken stretch of the "
+            "held-out data (it is held near an unstable point): a free run diverges whatever "
+            "the model")}
     ys, yh = [], []
     n_obs, dt = bench.windows.observe, bench.dt
     for tr in held:

@@ -33,6 +33,7 @@ from ..unknowns import DELAY, leaf_names
 from . import problem
 from .result import (
     CONVERGED,
+    DIVERGED,
     MAX_STEPS,
     MESSAGES,
     NONFINITE,
@@ -64,6 +65,9 @@ from .start import as_start, candidates
 SEGMENT, SEGMENT_SAMPLES = 0.25, 16
 #: A result this many times above or below the stated reference (prior or start) is named.
 FAR = 3.0
+#: A base parameter further than a factor exp(DIVERGE) from the start has run away (a
+#: damping only upwards: zero is a physical value of it).
+DIVERGE = 10.0
 #: The share of each experiment the fit keeps out by default.
 HOLDOUT = 0.15
 
@@ -316,8 +320,9 @@ def _solve(plan: Plan, model: Model, first: Model, objective: str, restarts: int
     used = "prediction error" if objective == "prediction" else "linked"
     notes = []
     if objective == "auto" and not stage.stationary and any(layout.linked):
-        from_ = stage.model if stage.status != NONFINITE else model
-        pem = run_stage(plan, from_, layout.unlinked(), 3, plan.rtol, plan.atol, sigma2)
+        # From the warm-up's point (itself a prediction-error fit, on short segments), not
+        # from where linking stalled.
+        pem = run_stage(plan, model, layout.unlinked(), 3, plan.rtol, plan.atol, sigma2)
         pem, more = restarted(plan, layout.unlinked(), pem, first, min(restarts, 1), sigma2,
                               kind=3)
         why_linked = MESSAGES[_code(stage)]
@@ -360,7 +365,8 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
     from .stages import _prior
 
     seg, unk, out = stage.seg, stage.unk, stage.out
-    cost, r, c, A, B, F, Yz, *_ = problem.final(seg, unk, out.z, out.x)
+    lin = stage.linearisation
+    cost, r, c, A, B, F, Yz = lin.cost, lin.r, lin.c, lin.A, lin.B, lin.F, lin.Yz
     _, weight = _prior(plan, unk, stage.sigma2 if plan.prior is not None else 1.0)
     r_ang = np.asarray(r)
     defect = np.asarray(c)
@@ -386,7 +392,13 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
     model = stage.model
     held = held_out_scores(plan, {"start": first, "result": model})
     status = _code(stage)
-    if status == CONVERGED and worse_than_start(held):
+    ratio = (np.asarray(model.params.to_vector(), dtype=float)
+             / np.asarray(first.params.to_vector(), dtype=float))
+    away = np.log(np.where(ratio > 0, ratio, 1e-300))
+    away[4:] = np.maximum(away[4:], 0.0)  # a damping may well be zero: not a runaway
+    if not np.all(np.abs(away) <= DIVERGE):
+        status = DIVERGED
+    elif status == CONVERGED and worse_than_start(held):
         status = WORSE
     pressed = _pressed_delay(plan, stage)
     if pressed:
@@ -394,10 +406,13 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
     for note in notes:  # what a user of the result must know, said once
         warnings.warn(note[0].upper() + note[1:] + ".", stacklevel=3)
     message = MESSAGES[status]
-    if status not in (CONVERGED, WORSE):
+    if status not in (CONVERGED, WORSE, DIVERGED):
         n = stage.n_real
         message = why(message, r_ang[:n], stage.w[:n], stage.where, unk.names, unk.log, out.z,
                       steps)
+    elif status == DIVERGED:
+        k = int(np.argmax(np.abs(away)))
+        message = f"{message} ({PARAM_NAMES[k]} ended at {ratio[k]:.3g} times its start)"
     elif status == WORSE:
         message = (f"{message}: 0.2 s ahead, the result scores {held['result']['score']:.3g} "
                    f"and its start {held['start']['score']:.3g} (sum of squared NRMSE over the "

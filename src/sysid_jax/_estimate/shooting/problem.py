@@ -13,6 +13,8 @@ start. The Jacobians and the covariance see it through `Hzz` and `gz`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -184,17 +186,36 @@ def cost_at(seg: Segments, unk: Unknowns, x):
     return seg.cost(unk, jnp.zeros(unk.size), x)
 
 
+class Linearisation(NamedTuple):
+    """What `final` returns: the cost, the residuals and their Jacobians (`lm.assemble`'s
+    arguments: `r`, `c`, `A`, `B`, `continuity` = (Cz, Cx, cn)), the marginal information
+    `F` and `Yz` = Hxx^-1 U^T, the marginal gradient `g` of z with the segment states
+    profiled out, and `states_decrement`, the cost a Gauss-Newton step in the states alone
+    would remove (1/2 gx^T Hxx^-1 gx)."""
+
+    cost: Array
+    r: Array
+    c: Array
+    A: Array
+    B: Array
+    F: Array
+    Yz: Array
+    g: Array
+    continuity: tuple
+    states_decrement: Array
+
+
 @persistent_jit
-def final(seg: Segments, unk: Unknowns, z, x):
-    """The linearisation at (z, x): cost, residuals, Jacobians, and the marginal information
-    F, Hxx^-1 U^T and gradient of z with the segment states profiled out (Gauss-Newton);
-    last, the continuity rows' Jacobians (Cz, Cx, cn: `lm.assemble`'s)."""
+def final(seg: Segments, unk: Unknowns, z, x) -> Linearisation:
+    """The linearisation at (z, x), Gauss-Newton (`Linearisation`)."""
     r, c, A, B, Cz, Cx, cn = seg.jacobians(unk, z, x)
     blocks = lm.assemble(r, c, A, B, Cz, Cx, cn)
     cost = 0.5 * (jnp.sum(r**2) + jnp.sum(c**2))
     F, Yz = lm.marginal_information(blocks)
     g = blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
-    return cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn)
+    hx = lm.tridiagonal_solve(blocks.D, blocks.E, blocks.gx[..., None])[..., 0]
+    return Linearisation(cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn),
+                         0.5 * jnp.sum(blocks.gx * hx))
 
 
 @persistent_jit
@@ -216,4 +237,5 @@ def refine_states(seg: Segments, unk: Unknowns, z, observe: int, iterations: int
     return (X - seg.X0) / XSCALE[None, :]
 
 
-__all__ = ["Segments", "segments", "solve", "cost_at", "final", "refine_states", "XSCALE"]
+__all__ = ["Segments", "segments", "solve", "cost_at", "final", "refine_states", "XSCALE",
+           "Linearisation"]

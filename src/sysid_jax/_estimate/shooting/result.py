@@ -21,7 +21,7 @@ from .layout import Layout
 SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, DELAY)
 
 # Outcome codes (`ShootingFit.result`).
-CONVERGED, MAX_STEPS, STAGNATED, NONFINITE, WORSE = 0, 1, 2, 3, 4
+CONVERGED, MAX_STEPS, STAGNATED, NONFINITE, WORSE, DIVERGED = 0, 1, 2, 3, 4, 5
 MESSAGES = {
     CONVERGED: "converged to a stationary point of the cost",
     MAX_STEPS: "the maximum number of steps was reached while the cost still falls",
@@ -29,6 +29,9 @@ MESSAGES = {
                "collapsed, or the cost fell by under 0.3 % over 15 steps)",
     NONFINITE: "the cost is not finite at the start (NaN or inf in the simulation)",
     WORSE: "the result predicts the held-out windows worse than its start does",
+    DIVERGED: "a parameter ran away from its start by more than a factor e^10 (a damping "
+              "only upwards): the model does not describe these data, or they do not "
+              "determine it",
 }
 
 
@@ -175,4 +178,4 @@ def why(reason: str, r_ang, w, where, names, log, z, steps, cli: bool = False) -
 
 
 __all__ = ["ShootingFit", "ConvergenceError", "SHOOTING_NAMES", "MESSAGES", "CONVERGED",
-           "MAX_STEPS", "STAGNATED", "NONFINITE", "WORSE", "why"]
+           "MAX_STEPS", "STAGNATED", "NONFINITE", "WORSE", "DIVERGED", "why"]

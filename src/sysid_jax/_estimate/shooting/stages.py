@@ -17,6 +17,7 @@ fallback, and the held-out check.
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from ..._model.model import FurutaParams, Model
 from ..._model.trajectory import Trajectory
 from ..._signals.quantise import encoder_step
 from .. import lm as lm
+from ..covariance import pinv_scaled
 from ..unknowns import DELAY, Unknowns, make_unknowns
 from . import problem
 from .layout import Layout, cut, growth_rates, segment_layout
@@ -38,6 +40,10 @@ from .start import simulable
 #: share of one angle residual's variance (the parameters are then within about a tenth of a
 #: standard deviation of the stationary point).
 STATIONARY = 0.01
+#: Directions whose relative singular value (of the column-scaled information) is below
+#: 1 / WEAK are undetermined (`fit_shooting`'s default `weak_threshold`): they do not count
+#: against stationarity.
+WEAK = 1e6
 #: Angle residuals [rad] below which the data are fitted beyond any sensor's resolution (a
 #: simulation's exact angles, left with the integrator's error): converged.
 FLOOR = 1e-9
@@ -101,6 +107,9 @@ class Stage:
     w: np.ndarray
     n_real: int
     cost: float  # at the result: the data's and the prior's, without a restart's pull
+    free: np.ndarray  # per unknown, 1 where estimated and not pressed against a bound
+    prior_mean: np.ndarray
+    prior_weight: np.ndarray
 
     @property
     def status(self) -> int:
@@ -119,10 +128,33 @@ class Stage:
         """The residual variance at the result (data and prior)."""
         return 2.0 * self.cost / max(self.n_res, 1) if np.isfinite(self.cost) else np.inf
 
-    @property
+    @functools.cached_property
+    def linearisation(self) -> problem.Linearisation:
+        """The Gauss-Newton linearisation at the result (`problem.final`)."""
+        return problem.final(self.seg, self.unk, self.out.z, self.out.x)
+
+    @functools.cached_property
     def stationarity(self) -> float:
-        """The Newton decrement in units of one residual's variance."""
-        return float(self.decrement) / max(self.sigma2, 1e-300)
+        """The cost a Gauss-Newton step would remove, in units of one residual's variance,
+        over the directions the data determine (the parameters' part through the
+        pseudo-inverse of their marginal information with the prior, as the covariance
+        has it): an undetermined direction that drifts without changing the cost does not
+        make a point less stationary. Unknowns held, or pressed against their bounds, are
+        left out."""
+        if not np.isfinite(self.cost):
+            return np.inf
+        lin = self.linearisation
+        free = np.flatnonzero(self.free)
+        F = np.asarray(lin.F)[np.ix_(free, free)] + np.diag(self.prior_weight[free])
+        g = np.asarray(lin.g)[free] + (self.prior_weight * (np.asarray(self.out.z)
+                                                            - self.prior_mean))[free]
+        dec = float(lin.states_decrement)
+        if free.size and np.all(np.isfinite(F)) and np.all(np.isfinite(g)):
+            inv = pinv_scaled(F, WEAK)[0]
+            dec += 0.5 * float(g @ inv @ g)
+        elif free.size:
+            return np.inf
+        return dec / max(self.sigma2, 1e-300)
 
     @property
     def stationary(self) -> bool:
@@ -215,8 +247,11 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
         out, dec, gz, cost = jax.block_until_ready((out, dec, gz, cost))
     finally:
         problem._SINK[0] = None
+    free = np.asarray(plan.on) * (1.0 - np.asarray(lm.pressed(out.z, jnp.asarray(gz),
+                                                               jnp.asarray(lower),
+                                                               jnp.asarray(upper))))
     return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w,
-                 c.n_real, float(cost))
+                 c.n_real, float(cost), free, mean, weight)
 
 
 def choose_start(plan: Plan, found: dict[str, Model], layout: Layout

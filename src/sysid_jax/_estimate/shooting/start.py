@@ -21,16 +21,21 @@ error, and a sluggish wrong one predicts a pendulum that barely moves better.)
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..._model.model import PARAM_NAMES, FurutaParams, G, Model, as_model
 from ..._model.trajectory import Trajectory
 from ..._signals.velocity import estimate_velocities, savgol_derivative
 from ..energy import energy_rows, fit_energy
+from ..lstsq import IdentifiabilityError
 
 #: The derivative windows [s] of the equations-of-motion candidates: short ones for a rig
 #: that swings, long ones for a pendulum held still, whose accelerations are small.
 WINDOWS = (0.02, 0.05, 0.12, 0.25)
+#: The equations of motion's arm inertia must be within this factor of the energy fit's.
+SCALE = 100.0
 #: A regression's coefficient is clear above this t-statistic (the equations of motion give
 #: no candidate where the pendulum's ratios or the arm's inertias are not clear).
 T_CLEAR = 5.0
@@ -50,6 +55,7 @@ def energy_start(trajs: list[Trajectory]) -> tuple[np.ndarray, float]:
         return theta, spread
     A, d = [], []
     for tr in trajs:
+        tr = jax.tree_util.tree_map(jnp.asarray, tr)  # files' arrays stay NumPy
         a, dd, w = energy_rows(estimate_velocities(tr, "savgol"), quadrature="cubic")
         keep = np.asarray(w) > 0
         A.append(np.asarray(a)[keep])
@@ -83,7 +89,7 @@ def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray 
     pend, pend_y, arm, volts = [], [], [], []
     for tr in trajs:
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
-        if t.size < 50 or np.ptp(v) == 0:
+        if t.size < 50 or not np.any(v):
             continue
         w = savgol_derivative(t, q, window, order=3, deriv=1)
         acc = savgol_derivative(t, q, window, order=3, deriv=2)
@@ -95,8 +101,11 @@ def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray 
         # both sides of the arm's equation then see the same band.
         smooth_sign, smooth_v = savgol_derivative(t, np.stack([np.sign(v), v], axis=1), window,
                                                   order=3, deriv=0).T
+        # (A constant input is itself a constant: then no offset or deadband column.)
+        extra = [np.sign(w1), q[:, 0]] + ([smooth_sign, np.ones_like(t)] if np.ptp(v) > 0
+                                          else [])
         arm.append((a1, s * s * a1 + 2 * s * c * w1 * w2, c * a2 - s * w2**2, w1,
-                    np.stack([np.sign(w1), smooth_sign, q[:, 0], np.ones_like(t)], axis=1)))
+                    np.stack(extra, axis=1)))
         volts.append(smooth_v)
     if not arm:
         return None
@@ -104,6 +113,8 @@ def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray 
     g_ratio, c_ratio, d_ratio = beta[:3]
     if not (t_beta[0] > T_CLEAR and t_beta[1] > T_CLEAR):
         return None  # the pendulum's own equation does not show its ratios
+    if len({e.shape[1] for *_, e in arm}) > 1:  # some runs with a constant input, some not
+        arm = [(*a[:4], a[4][:, :2]) for a in arm]
     cols = [np.column_stack([a1, x + c_ratio * y, w1, extra]) for a1, x, y, w1, extra in arm]
     coef, t_coef = _regression(np.concatenate(cols), np.concatenate(volts))
     a1, a2, a5 = coef[:3]
@@ -194,13 +205,21 @@ def candidates(start, trajs: list[Trajectory], effects, delay, dt: float
         theta[4:] = np.maximum(theta[4:], 1e-3 * theta[0])
         model = Model(FurutaParams.from_vector(theta), base.delay, base.effects)
         return {"given": as_model(model, delay=delay, effects=effects)}
-    energy, spread = energy_start(trajs)
+    try:
+        energy, spread = energy_start(trajs)
+    except IdentifiabilityError as e:  # a constant input: the energy balance cannot place it
+        energy, spread, refused = None, np.inf, e
     found = {}
     for window in WINDOWS:
         dynamic = dynamics_start(trajs, window)
-        if dynamic is not None:
+        # A regression whose arm inertia is more than `SCALE` times off the energy fit's has
+        # explained the input by its effect columns (a constant input), not by the motion.
+        if dynamic is not None and (energy is None or 1 / SCALE < dynamic[0] / energy[0]
+                                    < SCALE):
             found[f"equations of motion ({1e3 * window:.0f} ms)"] = dynamic
-    if spread <= ENERGY_SPREAD or not found:
+    if energy is None and not found:
+        raise refused
+    if energy is not None and (spread <= ENERGY_SPREAD or not found):
         found = {"energy fit": energy, **found}
     return {k: as_model(Model(FurutaParams.from_vector(_lifted(th, dt))), delay=delay,
                         effects=effects) for k, th in found.items()}
