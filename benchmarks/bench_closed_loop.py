@@ -20,6 +20,8 @@ line per case, and a table on stdout):
   (125 Hz, bang-bang 7 V), `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",))`
   from the default start and from the preset.
 - `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
+- `logs`: every shared log (`../shared/data/furuta_macstepien`) through `fit FILE --columns
+  ... --method shooting`, and whether the command warned of a missing first command.
 - `timing`: the swing-up command line in new processes: with an empty compilation cache
   (cold), again on the same file (warm), on another run of the same size (warm, a new
   file); and `diagnose` of two runs, twice (the second warm). Wall times of the whole
@@ -202,8 +204,40 @@ def case_timing(seed: int, tmp: Path) -> dict:
     return out
 
 
+LOGS = HERE.parent.parent / "shared" / "data" / "furuta_macstepien"
+COLUMNS = "q1=theta_arm,q2=theta_pend,v=u_effort"
+
+
+def case_logs(seed: int, tmp: Path) -> dict:
+    """Every shared log with a non-zero input through the command line as the README shows
+    it (and `hardware_signal_response` with its corrected input column too)."""
+    if seed:
+        return {"case": "logs", "seed": seed, "skipped": True}
+    out = {"case": "logs", "seed": seed, "files": {}}
+    runs = [(p.name, COLUMNS) for p in sorted(LOGS.glob("*.csv.gz"))
+            if "oscillations" not in p.name]  # the two logs with u = 0 throughout
+    runs.append(("hardware_signal_response.csv.gz",
+                 COLUMNS.replace("u_effort", "u_effort_corrected")))
+    for name, columns in runs:
+        js = tmp / "log.json"
+        js.unlink(missing_ok=True)
+        t0 = time.perf_counter()
+        rc, err = run_cli(["fit", str(LOGS / name), "--columns", columns, "--method",
+                           "shooting", "--json", str(js)])
+        row = {"columns": columns, "rc": rc, "seconds": time.perf_counter() - t0,
+               "missing_first_command": "lacks its first command" in err}
+        if rc == 0:
+            rec = json.loads(js.read_text())
+            row.update(converged=rec["converged"], message=rec["details"]["message"],
+                       objective=rec["details"]["objective"], params=rec["params"])
+        else:
+            row["error"] = err.strip().splitlines()[-1] if err.strip() else ""
+        out["files"][f"{name} ({columns.rsplit('=', 1)[1]})"] = row
+    return out
+
+
 CASES = {"swingup": case_swingup, "balance": case_balance, "bangbang": case_bangbang,
-         "conventions": case_conventions, "timing": case_timing}
+         "conventions": case_conventions, "timing": case_timing, "logs": case_logs}
 
 
 def summary(case: str, rows: list[dict]) -> dict:
@@ -242,6 +276,11 @@ def summary(case: str, rows: list[dict]) -> dict:
     elif case == "timing":
         out.update({k: v for r in rows for k, v in r.items() if k not in ("case", "seed")
                     and not r.get("skipped")})
+    elif case == "logs":
+        files = rows[0]["files"]
+        out["runs"] = len(files)
+        out["converged"] = sorted(k for k, r in files.items() if r.get("converged"))
+        out["not_converged"] = sorted(k for k, r in files.items() if not r.get("converged"))
     elif case == "conventions":
         for k in ("swingup", "balance"):
             out[k] = {v: sum(r[k] == v for r in rows) for v in ("right", "refused", "wrong")}
@@ -274,7 +313,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp, open(args.out, "a") as log:
         for case in args.cases.split(","):
             rows = []
-            for seed in range(1 if case == "timing" else args.seeds):
+            for seed in range(1 if case in ("timing", "logs") else args.seeds):
                 row = {**CASES[case](seed, Path(tmp)), **meta}
                 rows.append(row)
                 _write(log, row)

@@ -449,3 +449,36 @@ def test_diagnose_failures_are_one_line(monkeypatch, data, tmp_path, capsys, fai
                       "--plot", str(tmp_path / "diag.png"))
     line = _fails_cleanly(rc, err, tmp_path, data)
     assert rc == rc_want and all(w in line for w in words)
+
+
+def test_the_advice_names_other_values_than_those_given(shooting, data, tmp_path, capsys):
+    # A flag the user gave is not suggested again as if it were new.
+    import dataclasses
+
+    failed = dataclasses.replace(_Fit(_model()), result=1,
+                                 message="the cost still falls after 100 steps")
+    shooting.result = shooting.ConvergenceError("the shooting fit did not converge: x")
+    shooting.result.fit = failed
+    rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--start", "preset",
+                      "--segment", "0.1", "--json", str(tmp_path / "fit.json"))
+    line = _fails_cleanly(rc, err, tmp_path, data)
+    assert "another --start than preset" in line and "--start preset or" not in line
+    assert "a shorter --segment than 0.1" in line and "(0.1)" not in line
+    assert "--prior preset" in line
+
+
+def test_a_log_without_its_first_command_is_named(shooting, tmp_path, capsys):
+    # The arm turns steadily while the logged input is still 0 (the logger starts with the
+    # first command it hears): the command says so and names --crop at that command.
+    t = np.arange(0, 2, 0.002)
+    arm = 10.0 * t
+    v = np.where(t >= 1.0, 3.0, 0.0)
+    path = tmp_path / "late.csv"
+    write_trajectory(path, Trajectory(t, np.column_stack([arm, 0 * t]), v))
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
+    assert rc == 0, err
+    assert "logged as 0 until t = 1.00 s" in err and "--crop 1.00:" in err
+    # A free arm that slows down before the command is not named.
+    write_trajectory(path, Trajectory(t, np.column_stack([1 - np.exp(-5 * t), 0 * t]), v))
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
+    assert rc == 0 and "first command" not in err

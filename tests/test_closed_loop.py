@@ -110,7 +110,7 @@ def test_two_runs_of_one_rig_get_one_hold(tmp_path, capsys):
 # ------------------------------------------------------------------------ the shooting fit
 
 
-@pytest.mark.statistical  # ~60 s
+@pytest.mark.statistical  # ~100 s
 def test_swingup_fit_with_its_effects_recovers_the_rig(tmp_path, capsys):
     # Acceptance 1 on one seed, from the command line as a new user runs it (20 seeds in the
     # benchmark). Quantisation gives ~0.05 % errors; 3 %, 0.5 ms and 10 % are the issue's.
@@ -138,7 +138,7 @@ def test_swingup_fit_with_its_effects_recovers_the_rig(tmp_path, capsys):
     assert np.all(fit_pc(model_from_json(rec)) >= fit_pc(run.model) - 2.0)
 
 
-@pytest.mark.statistical  # ~25 s
+@pytest.mark.slow  # ~60 s; bench_closed_loop.py runs 20 seeds of it
 def test_swingup_fit_without_its_effects_ends_at_a_stationary_point():
     # The model lacks the friction, the spring and the delay: the fit is biased, but it ends
     # at a physical stationary point and says so.
@@ -148,7 +148,7 @@ def test_swingup_fit_without_its_effects_ends_at_a_stationary_point():
     assert fit.objective == "linked"
 
 
-@pytest.mark.statistical  # ~35 s
+@pytest.mark.slow  # ~60 s; bench_closed_loop.py runs 20 seeds of it
 def test_balance_fit_converges_and_is_honest():
     # Acceptance 3 on one seed: the gain-free ratio within 5 %, every parameter within 3 of
     # its reported standard deviations, or reported as barely determined (the pendulum's
@@ -256,7 +256,7 @@ def test_a_weak_run_follows_the_rig(tmp_path, capsys):
         assert (c["pendulum_zero"], c["arm_sign"], c["pendulum_sign"]) == ("down", 1, -1), name
 
 
-@pytest.mark.statistical  # ~90 s
+@pytest.mark.statistical  # ~150 s
 def test_diagnose_never_calls_a_gap_far_above_its_floor_noise():
     # Acceptance 10, second half: the swing-up twin's friction, spring and delay are not among
     # the candidates offered, so none passes; the nominal model's held-out error is far above

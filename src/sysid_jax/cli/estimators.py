@@ -134,8 +134,15 @@ def not_converged(error, args: argparse.Namespace) -> str:
     """The shooting fit's failure in one line, with what to try in this command's flags."""
     fit = getattr(error, "fit", None)
     why = " ".join(fit.message.split()) if fit is not None else one_line(error)
-    hints = ["--start preset or --start FIT.json", "a shorter --segment (0.1)",
-             f"more --max-steps than {args.max_steps or 100}", "--prior preset"]
+    given = lambda flag: getattr(args, flag, None) not in (None, "auto")  # noqa: E731
+    hints = [h for h, flag in (("--start preset or --start FIT.json", "start"),
+                               ("a shorter --segment (0.1)", "segment"),
+                               ("--prior preset", "prior")) if not given(flag)]
+    if given("start"):
+        hints.insert(0, f"another --start than {args.start}")
+    if given("segment"):
+        hints.append(f"a shorter --segment than {args.segment}")
+    hints.insert(2, f"more --max-steps than {args.max_steps or 100}")
     hints += [h for h, on in (("fewer --effects", args.effects),
                               ("no --estimate-delay", args.estimate_delay)) if on]
     if not args.effects:

@@ -7,6 +7,7 @@ Standard library only at module level (`sysid-jax --help` must not import JAX).
 from __future__ import annotations
 
 import argparse
+import sys
 
 from .._model.names import VELOCITY_METHODS
 from .common import CliError, one_line
@@ -92,6 +93,34 @@ def _cropped(path, traj, window):
                       traj.hold, traj.convention)
 
 
+#: A leading stretch of zero input is suspect when the arm turns at least this fast [rad/s]
+#: over its last third, and at least `KEPT` times as fast as over its first: a free arm
+#: slows down, a driven one does not.
+DRIVEN_SPEED, KEPT = 1.0, 0.5
+
+
+def missing_first_command(traj) -> str | None:
+    """A warning when the logged input is zero up to its first command while the arm keeps
+    turning: a log that lacks its first command (it starts when the logger first hears one,
+    forward-filled with zeros before), which no model can fit; else None."""
+    import numpy as np
+
+    t, v = np.asarray(traj.t, dtype=float), np.asarray(traj.v, dtype=float)
+    moved = np.flatnonzero(v != 0)
+    if moved.size == 0 or moved[0] < 9:
+        return None
+    arm = np.asarray(traj.q, dtype=float)[: moved[0] + 1, 0]
+    third = len(arm) // 3  # net turn per third: a pendulum that rocks the arm turns it none
+    first, last = (abs(arm[b] - arm[a]) / (t[b] - t[a]) for a, b in
+                   ((0, third), (len(arm) - 1 - third, len(arm) - 1)))
+    if last < DRIVEN_SPEED or last < KEPT * first:
+        return None
+    return (f"the input is logged as 0 until t = {t[moved[0]]:.2f} s while the arm keeps "
+            f"turning at {last:.1f} rad/s: the log probably lacks its first command. Fit "
+            f"from the first logged command with --crop {t[moved[0]]:.2f}: or give the "
+            "column that has it (--columns v=NAME).")
+
+
 def add_reading_options(p, velocity: bool) -> None:
     """The file-reading flags of `fit`, for the commands that read trajectories after it."""
     add_convention_options(p)
@@ -131,6 +160,9 @@ def read_all(args: argparse.Namespace) -> list:
             raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
         read.append(_cropped(path, traj, getattr(args, "crop", None)))
         metas.append(meta)
+        note = missing_first_command(read[-1])
+        if note:
+            print(f"{path}: warning: {note}", file=sys.stderr)
     from .rig import in_conventions, with_hold
 
     read = in_conventions(args.files, read, flagged, metas, args)
