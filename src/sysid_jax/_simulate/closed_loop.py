@@ -37,6 +37,7 @@ from .._model.effects import ArmSpring, CoulombArm, Deadzone
 from .._model.model import G, Model, qube_servo2
 from .._model.trajectory import Convention, Trajectory
 from .._signals.quantise import COUNTS_PER_REV
+from .twin import rk4
 
 #: The convention of the records: pendulum zero upright, positive voltage turns q1 negative.
 FILE_CONVENTION = Convention(pendulum_zero="up", arm_sign=-1, pendulum_sign=1)
@@ -88,19 +89,6 @@ def _events(t: np.ndarray, delay: float):
     return times[order][keep], kinds[order][keep], index[order][keep]
 
 
-def _rk4(model: Model, x, u, h):
-    f = lambda y: model.vector_field(y, u)  # noqa: E731
-
-    def step(x, _):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
-
-    return jax.lax.scan(step, x, None, length=RK4_STEPS)[0]
-
-
 @partial(jax.jit, static_argnames=("controller",))
 def _run(model, x0, times, kinds, index, noise, offset, step, gains, *, controller):
     """Integrate one record between events; the controller `controller(gains, state, q, h,
@@ -110,7 +98,8 @@ def _run(model, x0, times, kinds, index, noise, offset, step, gains, *, controll
     def event(carry, inp):
         x, t_prev, u_seen, vbuf, cstate, t_last = carry
         t_e, kind, k = inp
-        x = _rk4(model, x, u_seen, (t_e - t_prev) / RK4_STEPS)
+        x = rk4(lambda y: model.vector_field(y, u_seen), x, (t_e - t_prev) / RK4_STEPS,
+                RK4_STEPS)
 
         def sample(args):
             vbuf, cstate = args

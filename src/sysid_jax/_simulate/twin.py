@@ -77,7 +77,8 @@ def true_model(delay: float = 0.004, friction: float = 0.02, gain: float = 1.0) 
     return Model(FurutaParams.from_vector(theta), delay, (CoulombArm(friction / gain),))
 
 
-def _rk4(f, x, h, n):
+def rk4(f, x, h, n):
+    """`n` classical Runge-Kutta steps of size `h` of dx/dt = f(x), in a `lax.scan`."""
     def step(x, _):
         k1 = f(x)
         k2 = f(x + 0.5 * h * k1)
@@ -123,8 +124,8 @@ def _closed_loop(model, x0, sign0, uniform, target, *, dt, frac, lag, substeps, 
         v = current * voltage
         history = jnp.concatenate([history[1:], v[None]])
         seen_before, seen_after = history[0], history[1]
-        x_mid = _rk4(lambda y: model.vector_field(y, seen_before), x, frac / substeps, substeps)
-        x_new = _rk4(lambda y: model.vector_field(y, seen_after), x_mid,
+        x_mid = rk4(lambda y: model.vector_field(y, seen_before), x, frac / substeps, substeps)
+        x_new = rk4(lambda y: model.vector_field(y, seen_after), x_mid,
                      (dt - frac) / substeps, substeps)
         return (x_new, history, current), (x, v)
 
