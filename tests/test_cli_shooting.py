@@ -477,8 +477,8 @@ def test_a_log_without_its_first_command_is_named(shooting, tmp_path, capsys):
     write_trajectory(path, Trajectory(t, np.column_stack([arm, 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
     assert rc == 0, err
-    assert "logged as 0 until t = 1.00 s" in err and "--crop 1.00:" in err
-    # A free arm that slows down before the command is not named.
-    write_trajectory(path, Trajectory(t, np.column_stack([1 - np.exp(-5 * t), 0 * t]), v))
+    assert "first command at t = 1.00 s" in err and "--crop 1.00:" in err
+    # An arm that waits for the command (a pendulum rocking it a little) is not named.
+    write_trajectory(path, Trajectory(t, np.column_stack([0.2 * np.sin(9 * t), 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
     assert rc == 0 and "first command" not in err

@@ -51,6 +51,22 @@ CONVENTION = {"pendulum_zero": "down", "arm_sign": 1, "pendulum_sign": -1, "hold
 UNLOGGED_TRAVEL = 0.5  # rad the arm may turn before the first logged command (held arm: 0.01)
 
 
+def unlogged_motion(traj: Trajectory) -> tuple[int, int, float] | None:
+    """Where the arm turns more than `UNLOGGED_TRAVEL` while the logged input is still 0,
+    before its first command (a log that starts with the first command it hears, zeros
+    before): (the first command's sample, the sample where the arm starts to turn, how far
+    it turns [rad]); None where the input moves from the start, never moves, or the arm
+    waits for it."""
+    t, q1, v = (np.asarray(x, dtype=float) for x in (traj.t, traj.q[..., 0], traj.v))
+    if not np.any(v != 0):
+        return None
+    first = int(np.argmax(v != 0))
+    moved = np.abs(q1[: first + 1] - q1[0])
+    if moved.max() <= UNLOGGED_TRAVEL:
+        return None
+    return first, int(np.argmax(moved > 0.01)), float(moved.max())
+
+
 class DataQualityWarning(UserWarning):
     """A data file has a known defect that biases identification (the message says which)."""
 
@@ -126,17 +142,16 @@ def load_macstepien(
     columns = {"q1": "theta_arm", "q2": "theta_pend", "w1": "dtheta_arm", "w2": "dtheta_pend",
                "v": "u_effort_corrected" if "u_effort_corrected" in header else "u_effort"}
     traj = read_trajectory(path, columns=columns, use_velocities=use_velocities, **CONVENTION)
-    t, q1, v = np.asarray(traj.t), np.asarray(traj.q[:, 0]), np.asarray(traj.v)
-    first = int(np.argmax(v != 0)) if np.any(v != 0) else t.size - 1
-    moved = np.abs(q1[: first + 1] - q1[0])
+    t = np.asarray(traj.t)
+    missing = unlogged_motion(traj)
     if isinstance(start, str):
         if start != "command":
             raise ValueError(f"`start` must be a time [s], 'command' or None, got {start!r}.")
-        start = float(t[first]) if moved.max() > UNLOGGED_TRAVEL else None
-    if moved.max() > UNLOGGED_TRAVEL and (start is None or start < t[first]):
-        onset = int(np.argmax(moved > 0.01))
+        start = None if missing is None else float(t[missing[0]])
+    if missing is not None and (start is None or start < t[missing[0]]):
+        first, onset, travel = missing
         warnings.warn(
-            f"{path}: the arm turns {moved.max():.3g} rad from t = {t[onset]:.4f} s while "
+            f"{path}: the arm turns {travel:.3g} rad from t = {t[onset]:.4f} s while "
             f"`{columns['v']}` is 0, before the first logged command at t = {t[first]:.4f} s: "
             f"the command that moved it is missing from the log. Pass `start={float(t[first])!r}` "
             "to drop those samples.",

@@ -93,32 +93,22 @@ def _cropped(path, traj, window):
                       traj.hold, traj.convention)
 
 
-#: A leading stretch of zero input is suspect when the arm turns at least this fast [rad/s]
-#: over its last third, and at least `KEPT` times as fast as over its first: a free arm
-#: slows down, a driven one does not.
-DRIVEN_SPEED, KEPT = 1.0, 0.5
-
-
 def missing_first_command(traj) -> str | None:
-    """A warning when the logged input is zero up to its first command while the arm keeps
-    turning: a log that lacks its first command (it starts when the logger first hears one,
-    forward-filled with zeros before), which no model can fit; else None."""
+    """A warning where the arm turns while the logged input is still 0, before its first
+    command (`unlogged_motion`): no model fits a motion without its cause; else None."""
     import numpy as np
 
-    t, v = np.asarray(traj.t, dtype=float), np.asarray(traj.v, dtype=float)
-    moved = np.flatnonzero(v != 0)
-    if moved.size == 0 or moved[0] < 9:
+    from .._data.datasets import unlogged_motion
+
+    missing = unlogged_motion(traj)
+    if missing is None:
         return None
-    arm = np.asarray(traj.q, dtype=float)[: moved[0] + 1, 0]
-    third = len(arm) // 3  # net turn per third: a pendulum that rocks the arm turns it none
-    first, last = (abs(arm[b] - arm[a]) / (t[b] - t[a]) for a, b in
-                   ((0, third), (len(arm) - 1 - third, len(arm) - 1)))
-    if last < DRIVEN_SPEED or last < KEPT * first:
-        return None
-    return (f"the input is logged as 0 until t = {t[moved[0]]:.2f} s while the arm keeps "
-            f"turning at {last:.1f} rad/s: the log probably lacks its first command. Fit "
-            f"from the first logged command with --crop {t[moved[0]]:.2f}: or give the "
-            "column that has it (--columns v=NAME).")
+    first, onset, travel = missing
+    t = np.asarray(traj.t, dtype=float)
+    return (f"the arm turns {travel:.3g} rad from t = {t[onset]:.2f} s while the input is "
+            f"logged as 0, until its first command at t = {t[first]:.2f} s: the log lacks the "
+            f"command that moved it. Fit from the first logged command with --crop "
+            f"{t[first]:.2f}: or give the column that has it (--columns v=NAME).")
 
 
 def add_reading_options(p, velocity: bool) -> None:
