@@ -21,7 +21,8 @@ line per case, and a table on stdout):
   from the default start and from the preset.
 - `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
 - `logs`: every shared log (`../shared/data/furuta_macstepien`) through `fit FILE --columns
-  ... --method shooting`, and whether the command warned of a missing first command.
+  ... --method shooting`; where the command warns that the log lacks its first command,
+  again with the `--crop` it names.
 - `timing`: the swing-up command line in new processes: with an empty compilation cache
   (cold), again on the same file (warm), on another run of the same size (warm, a new
   file); and `diagnose` of two runs, twice (the second warm). Wall times of the whole
@@ -38,6 +39,7 @@ import datetime
 import io
 import json
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -219,21 +221,31 @@ def case_logs(seed: int, tmp: Path) -> dict:
     runs.append(("hardware_signal_response.csv.gz",
                  COLUMNS.replace("u_effort", "u_effort_corrected")))
     for name, columns in runs:
-        js = tmp / "log.json"
-        js.unlink(missing_ok=True)
-        t0 = time.perf_counter()
-        rc, err = run_cli(["fit", str(LOGS / name), "--columns", columns, "--method",
-                           "shooting", "--json", str(js)])
-        row = {"columns": columns, "rc": rc, "seconds": time.perf_counter() - t0,
-               "missing_first_command": "lacks its first command" in err}
-        if rc == 0:
-            rec = json.loads(js.read_text())
-            row.update(converged=rec["converged"], message=rec["details"]["message"],
-                       objective=rec["details"]["objective"], params=rec["params"])
-        else:
-            row["error"] = err.strip().splitlines()[-1] if err.strip() else ""
+        row = _log_fit(LOGS / name, columns, [], tmp)
+        crop = re.search(r"--crop (\S+:)", row.pop("stderr"))
+        if crop:  # the warning's way out, as a user would take it
+            row["cropped"] = _log_fit(LOGS / name, columns, ["--crop", crop[1]], tmp)
+            row["cropped"].pop("stderr")
         out["files"][f"{name} ({columns.rsplit('=', 1)[1]})"] = row
     return out
+
+
+def _log_fit(path: Path, columns: str, extra: list[str], tmp: Path) -> dict:
+    js = tmp / "log.json"
+    js.unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    rc, err = run_cli(["fit", str(path), "--columns", columns, "--method", "shooting",
+                       "--json", str(js), *extra])
+    row = {"flags": extra, "rc": rc, "seconds": time.perf_counter() - t0, "stderr": err,
+           "missing_first_command": "lacks the command that moved it" in err}
+    if rc == 0:
+        rec = json.loads(js.read_text())
+        row.update(converged=rec["converged"], message=rec["details"]["message"],
+                   objective=rec["details"]["objective"], params=rec["params"],
+                   barely=rec["details"]["barely_determined"])
+    else:
+        row["error"] = err.strip().splitlines()[-1] if err.strip() else ""
+    return row
 
 
 CASES = {"swingup": case_swingup, "balance": case_balance, "bangbang": case_bangbang,
@@ -280,7 +292,10 @@ def summary(case: str, rows: list[dict]) -> dict:
         files = rows[0]["files"]
         out["runs"] = len(files)
         out["converged"] = sorted(k for k, r in files.items() if r.get("converged"))
-        out["not_converged"] = sorted(k for k, r in files.items() if not r.get("converged"))
+        out["converged_after_crop"] = sorted(k for k, r in files.items() if not r.get(
+            "converged") and r.get("cropped", {}).get("converged"))
+        out["not_converged"] = sorted(k for k, r in files.items() if not r.get("converged")
+                                      and not r.get("cropped", {}).get("converged"))
     elif case == "conventions":
         for k in ("swingup", "balance"):
             out[k] = {v: sum(r[k] == v for r in rows) for v in ("right", "refused", "wrong")}

@@ -83,9 +83,11 @@ def main(all_logs: bool = False) -> dict:
     nominal = report["with_effect"]["nominal"]
     extended = report["with_effect"]["with_" + EFFECT]
     assert nominal["converged"] and extended["converged"], report
-    for joint in ("arm", "pendulum"):
-        assert (extended["fit_prediction_percent"][joint]
-                > nominal["fit_prediction_percent"][joint]), (joint, report)
+    # The effect acts on the arm: the arm's prediction improves, the pendulum's stays within
+    # half a point (its 0.2 s-ahead fit % moves by 0.1-0.3 points between fits of these logs).
+    got, base = extended["fit_prediction_percent"], nominal["fit_prediction_percent"]
+    assert got["arm"] > base["arm"] + 1.0, report
+    assert got["pendulum"] > base["pendulum"] - 0.5, report
     if all_logs:
         report["every_log"] = every_log()
         failed = [r["log"] for r in report["every_log"] if not r["converged"]]

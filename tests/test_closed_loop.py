@@ -110,7 +110,7 @@ def test_two_runs_of_one_rig_get_one_hold(tmp_path, capsys):
 # ------------------------------------------------------------------------ the shooting fit
 
 
-@pytest.mark.statistical  # ~100 s
+@pytest.mark.slow  # ~100 s; bench_closed_loop.py runs 20 seeds of it
 def test_swingup_fit_with_its_effects_recovers_the_rig(tmp_path, capsys):
     # Acceptance 1 on one seed, from the command line as a new user runs it (20 seeds in the
     # benchmark). Quantisation gives ~0.05 % errors; 3 %, 0.5 ms and 10 % are the issue's.

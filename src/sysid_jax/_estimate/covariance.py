@@ -69,8 +69,10 @@ def pinv_scaled(F: np.ndarray, threshold: float):
 
 
 #: A relative (log) quantity whose whole effect on the angles, per residual, is below this
-#: share of the residuals' RMS is barely determined (`marginal_covariance`).
-BARELY = 0.3
+#: share of the residuals' RMS is barely determined (`marginal_covariance`): below the noise
+#: itself. On the balance twin the pendulum's damping sits at 0.25-0.31 (0.31 where it came
+#: out 1.7 times too large, at 4.6 % relative std), every other quantity at 5.7 or more.
+BARELY = 1.0
 
 
 def marginal_covariance(F, Yz, A, B, r, *, active, dtheta, free_names, all_names, n_ang,

@@ -62,7 +62,7 @@ class ShootingFit(Fit):
       that the data cannot determine (empty when all are determined).
     - `names`: names of every covariance row.
     - `barely`: names of the parameters the data barely determine (their whole effect on the
-      angles is under a third of the residuals; `covariance.BARELY`): their standard
+      angles is below the residuals' RMS; `covariance.BARELY`): their standard
       deviations are widened to a factor e.
     - `objective`: "linked" (multiple shooting, continuity enforced) or "prediction error"
       (unlinked segments, each from its own fitted state).
