@@ -386,8 +386,9 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
     if barely:
         warnings.warn(
             f"the data barely determine {', '.join(barely)}: each one's whole effect on the "
-            "angles is under a third of what the fit leaves, so small systematic errors shift "
-            "it by its own size; its standard deviation is widened to a factor e (and the "
+            "angles is below the noise the fit leaves (its residuals' RMS), so small "
+            "systematic errors shift it by its own size; its standard deviation is widened to "
+            "a factor e (and the "
             "others' by what leans on it).", stacklevel=3)
     model = stage.model
     held = held_out_scores(plan, {"start": first, "result": model})
