@@ -477,7 +477,12 @@ def test_a_log_without_its_first_command_is_named(shooting, tmp_path, capsys):
     write_trajectory(path, Trajectory(t, np.column_stack([arm, 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
     assert rc == 0, err
-    assert "first command at t = 1.00 s" in err and "--crop 1.00:" in err
+    assert "first command at t = 1.000 s" in err and "--crop 1.00:" in err
+    # The crop is rounded up, so that it keeps no sample of the missing command's stretch.
+    late = t + 0.0003
+    write_trajectory(path, Trajectory(late, np.column_stack([arm, 0 * t]), v))
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
+    assert "first command at t = 1.000 s" in err and "--crop 1.01:" in err
     # An arm that waits for the command (a pendulum rocking it a little) is not named.
     write_trajectory(path, Trajectory(t, np.column_stack([0.2 * np.sin(9 * t), 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")

@@ -7,6 +7,7 @@ Standard library only at module level (`sysid-jax --help` must not import JAX).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from .._model.names import VELOCITY_METHODS
@@ -105,10 +106,11 @@ def missing_first_command(traj) -> str | None:
         return None
     first, onset, travel = missing
     t = np.asarray(traj.t, dtype=float)
+    at = math.ceil(t[first] * 100 - 1e-6) / 100  # rounded up: no zero-input sample kept
     return (f"the arm turns {travel:.3g} rad from t = {t[onset]:.2f} s while the input is "
-            f"logged as 0, until its first command at t = {t[first]:.2f} s: the log lacks the "
+            f"logged as 0, until its first command at t = {t[first]:.3f} s: the log lacks the "
             f"command that moved it. Fit from the first logged command with --crop "
-            f"{t[first]:.2f}: or give the column that has it (--columns v=NAME).")
+            f"{at:.2f}: or give the column that has it (--columns v=NAME).")
 
 
 def add_reading_options(p, velocity: bool) -> None:
