@@ -100,7 +100,6 @@ class Stage:
     unk: Unknowns
     layout: Layout
     out: lm.LMResult
-    decrement: float
     gz: np.ndarray
     n_res: int
     where: list
@@ -238,19 +237,19 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
                  f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
         problem._SINK[0] = emit
     try:
-        out, dec, gz, cost = problem.solve(
+        out, _, gz, cost = problem.solve(
             seg, unk, x0, jnp.asarray(plan.on), jnp.asarray(stage), jnp.asarray(crawl),
             jnp.asarray(mean), jnp.asarray(weight), jnp.asarray(pull), jnp.asarray(lower),
             jnp.asarray(upper), jnp.asarray(cap), jnp.asarray(STATIONARY * 2.0 / max(n_res, 1)),
             jnp.asarray(0.5 * n_res * FLOOR**2), plan.max_steps,
             ftol, xtol, sink is not None)
-        out, dec, gz, cost = jax.block_until_ready((out, dec, gz, cost))
+        out, gz, cost = jax.block_until_ready((out, gz, cost))
     finally:
         problem._SINK[0] = None
     free = np.asarray(plan.on) * (1.0 - np.asarray(lm.pressed(out.z, jnp.asarray(gz),
                                                                jnp.asarray(lower),
                                                                jnp.asarray(upper))))
-    return Stage(seg, unk, layout, out, float(dec), np.asarray(gz), n_res, c.where, c.w,
+    return Stage(seg, unk, layout, out, np.asarray(gz), n_res, c.where, c.w,
                  c.n_real, float(cost), free, mean, weight)
 
 
