@@ -22,7 +22,7 @@ line per case, and a table on stdout):
 - `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
 - `logs`: every shared log (`../shared/data/furuta_macstepien`) through `fit FILE --columns
   ... --method shooting`; where the command warns that the log lacks its first command,
-  again with the `--crop` it names.
+  again with each way out it names (`--crop T:`, and `--backfill-command` for a step).
 - `timing`: the swing-up command line in new processes: with an empty compilation cache
   (cold), again on the same file (warm), on another run of the same size (warm, a new
   file); and `diagnose` of two runs, twice (the second warm). Wall times of the whole
@@ -222,10 +222,14 @@ def case_logs(seed: int, tmp: Path) -> dict:
                  COLUMNS.replace("u_effort", "u_effort_corrected")))
     for name, columns in runs:
         row = _log_fit(LOGS / name, columns, [], tmp)
-        crop = re.search(r"--crop (\S+:)", row.pop("stderr"))
-        if crop:  # the warning's way out, as a user would take it
+        err = row.pop("stderr")
+        crop = re.search(r"--crop (\S+:)", err)
+        if crop:  # the warning's ways out, as a user would take them
             row["cropped"] = _log_fit(LOGS / name, columns, ["--crop", crop[1]], tmp)
             row["cropped"].pop("stderr")
+        if "--backfill-command" in err:
+            row["backfilled"] = _log_fit(LOGS / name, columns, ["--backfill-command"], tmp)
+            row["backfilled"].pop("stderr")
         out["files"][f"{name} ({columns.rsplit('=', 1)[1]})"] = row
     return out
 
@@ -292,10 +296,13 @@ def summary(case: str, rows: list[dict]) -> dict:
         files = rows[0]["files"]
         out["runs"] = len(files)
         out["converged"] = sorted(k for k, r in files.items() if r.get("converged"))
-        out["converged_after_crop"] = sorted(k for k, r in files.items() if not r.get(
-            "converged") and r.get("cropped", {}).get("converged"))
-        out["not_converged"] = sorted(k for k, r in files.items() if not r.get("converged")
-                                      and not r.get("cropped", {}).get("converged"))
+        for way in ("cropped", "backfilled"):
+            out[f"converged_{way}"] = sorted(k for k, r in files.items()
+                                             if r.get(way, {}).get("converged"))
+        out["not_converged"] = sorted(
+            k for k, r in files.items()
+            if not any(x.get("converged") for x in (r, r.get("cropped", {}),
+                                                    r.get("backfilled", {}))))
     elif case == "conventions":
         for k in ("swingup", "balance"):
             out[k] = {v: sum(r[k] == v for r in rows) for v in ("right", "refused", "wrong")}

@@ -318,6 +318,20 @@ def test_weak_input_warns():
         sj.fit_energy(quantised(reference_rig()[1]))
 
 
+def test_a_constant_step_from_rest_identifies_the_rig():
+    # u = 2 V from the first sample on: constant, yet it puts power in (u * dq1) while the arm
+    # spins up and sets the pendulum swinging, which fixes the gain-scaled parameters (only
+    # u = 0 throughout leaves their scale free). Exact velocities, so the error is the
+    # quadrature's O(dt^4), ~1e-12 here; 1e-6 is the noiseless bound of the other tests.
+    params = sj.qube_servo2()
+    t = np.arange(3001) * 1e-3
+    traj = sj.simulate(params, t, np.full_like(t, 2.0))
+    assert np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector()))) <= 1e-6
+    idle = sj.Trajectory(traj.t, traj.q, 0.0 * traj.v, qd=traj.qd)
+    with pytest.raises(sj.IdentifiabilityError, match="zero throughout"):
+        sj.fit_energy(idle)
+
+
 def test_too_few_samples():
     t = np.arange(6) * 1e-3
     traj = sj.Trajectory(t, np.zeros((6, 2)), np.ones(6), qd=np.zeros((6, 2)))

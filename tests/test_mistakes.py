@@ -126,7 +126,7 @@ def test_zero_input_is_refused_with_the_reason(rig, tmp_path, capsys):
     out = tmp_path / "fit.json"
     rc, _, err = _run(capsys, "fit", path, "--json", out)
     assert rc == 2 and not out.exists()
-    assert "input is constant" in err and "not identifiable" in err
+    assert "input is zero throughout" in err and "not identifiable" in err
 
 
 def test_allow_unphysical_keeps_and_labels(rig, tmp_path, capsys):

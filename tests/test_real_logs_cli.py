@@ -122,3 +122,36 @@ def test_quiet_prints_no_progress(tmp_path, capsys):
     assert capsys.readouterr().err == ""
     assert main(["--progress", "simulate", "--out", str(out), "--seconds", "1"]) == 0
     assert capsys.readouterr().err.startswith("sysid-jax simulate: starting")
+
+
+def _shooting(capsys, tmp_path, name, *extra):
+    out = tmp_path / f"{name}.json"
+    capsys.readouterr()
+    rc = main(["fit", str(DATA / name), "--columns", COLUMNS, "--method", "shooting",
+               "--json", str(out), *extra])
+    _, err = capsys.readouterr()
+    assert rc == 0, err
+    record = json.loads(out.read_text())
+    assert record["converged"] and record["physical"], record["details"]["message"]
+    return record, err
+
+
+@pytest.mark.slow
+def test_step_logs_agree_once_the_first_command_is_back(capsys, tmp_path):
+    # The 2 V step has its first command; on 0.25 s segments the fit runs away (gravity
+    # moment to 1e-5 of its start), and the retry on 0.1 s segments converges. The 4 V step
+    # lacks its first command; with --backfill-command its spin-up is back in the fit. One rig
+    # (one motor), so the gain-free pendulum ratio g a4 / a2 and the arm damping a5 (per volt)
+    # of the two must agree: measured 85.8 / 82.5 and 0.271 / 0.264 (4 % and 3 %); 10 % is
+    # well outside what one fit's noise moves them and well inside what a wrong basin gives
+    # (the runaways ended at ratios off by factors of 1e3 and more).
+    two, err = _shooting(capsys, tmp_path, "hardware_step_response_2V.csv.gz")
+    assert "segments of 0.1 s were used" in err
+    four, err = _shooting(capsys, tmp_path, "hardware_step_response_4V.csv.gz",
+                          "--backfill-command")
+    assert "lacks the command" not in err
+    ratio = [9.81 * r["params"]["gravity_moment"] / r["params"]["pendulum_inertia"]
+             for r in (two, four)]
+    damping = [r["params"]["arm_damping"] for r in (two, four)]
+    assert abs(ratio[0] / ratio[1] - 1) < 0.1, ratio
+    assert abs(damping[0] / damping[1] - 1) < 0.1, damping

@@ -16,7 +16,10 @@ The logs (`<data>/furuta_macstepien/*.csv.gz`, see the README there) have column
   already at the steady speed the command gives when it appears (e.g. 3V: 11.2 rad/s before,
   11.2 rad/s after). There the logged input is wrong (0) over that second; `load_macstepien`
   warns (`DataQualityWarning`) whenever the arm turns more than 0.5 rad before the first
-  logged command, and `start=` drops the samples before a given time.
+  logged command, and `start=` drops the samples before a given time. In a step the missing
+  command is the first logged one: `backfilled` (the command line's `--backfill-command`)
+  applies it from where the arm last rests, which keeps the spin-up, the part of a step that
+  determines the arm's inertia.
 - `dtheta_*` are the drive's own estimates (its filtering is undocumented; values come in steps
   of 0.006 rad/s), so they are not used unless asked (`use_velocities=True`); estimators then
   estimate velocities from the angles like for any encoder data.
@@ -54,9 +57,9 @@ UNLOGGED_TRAVEL = 0.5  # rad the arm may turn before the first logged command (h
 def unlogged_motion(traj: Trajectory) -> tuple[int, int, float] | None:
     """Where the arm turns more than `UNLOGGED_TRAVEL` while the logged input is still 0,
     before its first command (a log that starts with the first command it hears, zeros
-    before): (the first command's sample, the sample where the arm starts to turn, how far
-    it turns [rad]); None where the input moves from the start, never moves, or the arm
-    waits for it."""
+    before): (the first command's sample, the last sample before it where the arm is at rest,
+    how far it turns [rad]); None where the input moves from the start, never moves, or the
+    arm waits for it."""
     t, q1, v = (np.asarray(x, dtype=float) for x in (traj.t, traj.q[..., 0], traj.v))
     if not np.any(v != 0):
         return None
@@ -64,7 +67,47 @@ def unlogged_motion(traj: Trajectory) -> tuple[int, int, float] | None:
     moved = np.abs(q1[: first + 1] - q1[0])
     if moved.max() <= UNLOGGED_TRAVEL:
         return None
-    return first, int(np.argmax(moved > 0.01)), float(moved.max())
+    return first, _left_rest(t, q1, first), float(moved.max())
+
+
+def _left_rest(t: np.ndarray, q1: np.ndarray, first: int) -> int:
+    """The last sample before `first` at which the arm is at rest (within 1e-3 rad of where it
+    was 50 ms before), 0 where there is none."""
+    back = np.searchsorted(t, t[: first + 1] - 0.05)
+    still = np.abs(q1[: first + 1] - q1[back]) <= 1e-3
+    still[back == np.arange(first + 1)] = False  # the first 50 ms: no history to judge
+    at = np.flatnonzero(still)
+    return int(at[-1]) if at.size else 0
+
+
+def backfilled(traj: Trajectory) -> Trajectory:
+    """`traj` with its first logged command applied from where the arm last rests before it
+    (`unlogged_motion`'s onset): the repair of a log whose logger joined after the command's
+    first message, right for a step.
+
+    **Raises:** `ValueError` where the arm does not turn before the first logged command, or
+    where its mean velocity changes sign there (another command moved it before).
+    """
+    from .._model.trajectory import Trajectory
+
+    missing = unlogged_motion(traj)
+    if missing is None:
+        raise ValueError("the arm does not turn before the first logged command: there is "
+                         "no missing command to fill in.")
+    first, begin, _ = missing
+    t, q1 = (np.asarray(x, dtype=float) for x in (traj.t, traj.q[..., 0]))
+    after = min(traj.n_samples - 1, first + (first - begin))
+    before_v = (q1[first] - q1[begin]) / (t[first] - t[begin])
+    after_v = (q1[after] - q1[first]) / max(t[after] - t[first], 1e-12)
+    if np.sign(before_v) != np.sign(after_v):
+        raise ValueError(
+            f"the arm turns at {before_v:.3g} rad/s on average before the first logged command "
+            f"(t = {t[first]:.3f} s) and at {after_v:.3g} rad/s after it: another command "
+            "moved it, which the log does not have.")
+    v = np.array(traj.v, dtype=float)
+    v[begin:first] = v[first]
+    return Trajectory(traj.t, traj.q, v.astype(np.asarray(traj.v).dtype), traj.qd, traj.mask,
+                      traj.hold, traj.convention)
 
 
 class DataQualityWarning(UserWarning):

@@ -429,19 +429,20 @@ def fit_energy(
 
 def check_input_varies(batch: Trajectory, joint: bool) -> None:
     """Refuse data without input power: every parameter is divided by the motor gain, so with
-    a constant input only their ratios are identifiable (and the fit returns zeros)."""
+    the input at zero throughout only their ratios are identifiable (and the fit returns
+    zeros). A constant non-zero input (a step logged from its first command on) does put
+    power in, u * dq1, and is left to the conditioning check."""
     v = np.asarray(batch.v, dtype=float).reshape(-1, batch.n_samples)
     m = np.ones(v.shape, bool) if batch.mask is None else \
         np.asarray(batch.mask).reshape(v.shape)
-    spans = [np.ptp(row[k]) if k.any() else np.inf for row, k in zip(v, m, strict=True)]
-    constant = [i for i, sp in enumerate(spans) if sp == 0]
-    if constant and (not joint or len(constant) == len(spans)):
-        which = "the input" if len(spans) == 1 else f"the input of experiment {constant[0]}"
-        level = v[constant[0]][m[constant[0]]][0]
+    idle = [i for i, (row, k) in enumerate(zip(v, m, strict=True))
+            if k.any() and not np.any(row[k])]
+    if idle and (not joint or len(idle) == len(v)):
+        which = "the input" if len(v) == 1 else f"the input of experiment {idle[0]}"
         raise IdentifiabilityError(
-            f"{which} is constant (v = {level:g} throughout): without input power the six "
-            "parameters, all divided by the motor gain, are not identifiable (free swinging "
-            "fixes only their ratios). Fit a recording with a varying input.")
+            f"{which} is zero throughout: without input power the six parameters, all "
+            "divided by the motor gain, are not identifiable (free swinging fixes only "
+            "their ratios). Fit a recording in which the motor is driven.")
 
 
 def lab_numpy(t, q, qd, v) -> np.ndarray:

@@ -136,7 +136,7 @@ def not_converged(error, args: argparse.Namespace) -> str:
     why = " ".join(fit.message.split()) if fit is not None else one_line(error)
     given = lambda flag: getattr(args, flag, None) not in (None, "auto")  # noqa: E731
     hints = [h for h, flag in (("--start preset or --start FIT.json", "start"),
-                               ("a shorter --segment (0.1)", "segment"),
+                               ("a shorter --segment (0.05)", "segment"),
                                ("--prior preset", "prior")) if not given(flag)]
     if given("start"):
         hints.insert(0, f"another --start than {args.start}")

@@ -55,6 +55,10 @@ def add_convention_options(p) -> None:
     p.add_argument("--crop", type=crop, default=None, metavar="T0:T1",
                    help="keep only the samples from T0 to T1 seconds of each file (either may "
                    "be left out: 2:, :8)")
+    p.add_argument("--backfill-command", action="store_true",
+                   help="the log missed its first command (a logger that joined late): apply "
+                   "the first logged command from where the arm last rested before it (a "
+                   "step); refused where the arm turns the other way after it")
 
 
 def crop(text: str) -> tuple[float | None, float | None]:
@@ -94,6 +98,19 @@ def _cropped(path, traj, window):
                       traj.hold, traj.convention)
 
 
+def _backfilled(path, traj):
+    """`traj` with its first logged command filled in (`--backfill-command`); errors name
+    the file and the flag."""
+    from .._data.datasets import backfilled, unlogged_motion
+
+    if unlogged_motion(traj) is None:  # nothing missing in this file: it is kept as it is
+        return traj
+    try:
+        return backfilled(traj)
+    except ValueError as e:
+        raise CliError(f"{path}: --backfill-command: {e}") from e
+
+
 def missing_first_command(traj) -> str | None:
     """A warning where the arm turns while the logged input is still 0, before its first
     command (`unlogged_motion`): no model fits a motion without its cause; else None."""
@@ -104,13 +121,22 @@ def missing_first_command(traj) -> str | None:
     missing = unlogged_motion(traj)
     if missing is None:
         return None
+    from .._data.datasets import backfilled
+
     first, onset, travel = missing
     t = np.asarray(traj.t, dtype=float)
     at = math.ceil(t[first] * 100 - 1e-6) / 100  # rounded up: no zero-input sample kept
+    try:
+        backfilled(traj)
+        step = (f" If that command was already applied from there (a step), "
+                f"--backfill-command applies it from t = {t[onset]:.2f} s, which keeps the "
+                "arm's spin-up in the fit.")
+    except ValueError:
+        step = ""
     return (f"the arm turns {travel:.3g} rad from t = {t[onset]:.2f} s while the input is "
             f"logged as 0, until its first command at t = {t[first]:.3f} s: the log lacks the "
             f"command that moved it. Fit from the first logged command with --crop "
-            f"{at:.2f}: or give the column that has it (--columns v=NAME).")
+            f"{at:.2f}: or give the column that has it (--columns v=NAME).{step}")
 
 
 def add_reading_options(p, velocity: bool) -> None:
@@ -150,6 +176,8 @@ def read_all(args: argparse.Namespace) -> list:
         except (ValueError, OSError, KeyError) as e:
             msg = in_flags(one_line(e))
             raise CliError(msg if str(path) in msg else f"{path}: {msg}") from e
+        if getattr(args, "backfill_command", False):
+            traj = _backfilled(path, traj)
         read.append(_cropped(path, traj, getattr(args, "crop", None)))
         metas.append(meta)
         note = missing_first_command(read[-1])

@@ -63,6 +63,10 @@ from .start import as_start, candidates
 #: The segment length [s] "auto" starts from (shorter where the model amplifies errors fast),
 #: and the fewest samples a segment has at low rates.
 SEGMENT, SEGMENT_SAMPLES = 0.25, 16
+#: The segment length [s] "auto" tries once more with when the fit on its first segments
+#: fails: a far start (a step that spins the arm up in a few samples and leaves the pendulum
+#: swinging) can have a cost that shorter segments make convex enough to descend.
+SHORTER = 0.1
 #: A result this many times above or below the stated reference (prior or start) is named.
 FAR = 3.0
 #: A base parameter further than a factor exp(DIVERGE) from the start has run away (a
@@ -194,7 +198,8 @@ def fit_shooting(
       states too, without a warm-up); default the better of the energy fit and a regression
       of the equations of motion (`start` module).
     - `segment`: segment length [s]; "auto" (at most 0.25 s and at least 16 samples, shorter
-      where the model amplifies errors by more than e: the pendulum near upright); None fits
+      where the model amplifies errors by more than e: the pendulum near upright; tried once
+      more on segments of 0.1 s when the fit on those fails, a note says so); None fits
       each experiment by single shooting.
     - `fixed`: names (from `names`) held at their start values.
     - `delay`, `estimate_delay`, `max_delay`: input delay [s] (default: the start's, else 0),
@@ -264,6 +269,18 @@ def fit_shooting(
             sigma2 = max(sigma2, warm.sigma2)  # the prior weighed against what the data leave
     stage, steps, used, notes = _solve(plan, model, first, objective, restarts, sigma2,
                                        layout, earlier)
+    shorter = max(SHORTER, SEGMENT_SAMPLES * plan.dt)
+    if (plan.adaptive and earlier is None and plan.seg_s > 1.5 * shorter
+            and not (stage.stationary and not ran_away(stage.model, first))):
+        short = dataclasses.replace(plan, seg_s=shorter)
+        again = _solve(short, first, first, objective, restarts, sigma2,
+                       linked_layout(short, list(found.values())))
+        if again[0].stationary and not ran_away(again[0].model, first):
+            why_not = ("it ran away" if stage.stationary else
+                       "it stopped away from a stationary point")
+            stage, steps, used = again[0], steps + again[1], again[2]
+            notes = [f"on segments of {plan.seg_s:g} s the fit failed ({why_not}); segments "
+                     f"of {shorter:g} s were used", *again[3]]
     fit = _result(plan, stage, steps, used, notes, source, first,
                   weak_threshold=weak_threshold, hac_lags=hac_lags)
     _warn_far(fit, plan, start if prior is None else prior, "prior" if prior is not None
@@ -393,10 +410,7 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
     model = stage.model
     held = held_out_scores(plan, {"start": first, "result": model})
     status = _code(stage)
-    ratio = (np.asarray(model.params.to_vector(), dtype=float)
-             / np.asarray(first.params.to_vector(), dtype=float))
-    away = np.log(np.where(ratio > 0, ratio, 1e-300))
-    away[4:] = np.maximum(away[4:], 0.0)  # a damping may well be zero: not a runaway
+    ratio, away = _away(model, first)
     if not np.all(np.abs(away) <= DIVERGE):
         status = DIVERGED
     elif status == CONVERGED and worse_than_start(held):
@@ -436,6 +450,22 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
             "center": dict(zip(PARAM_NAMES, map(float, plan.prior[0]), strict=True)),
             "spread": float(plan.prior[1])},
         notes=tuple(notes), layout=layout)
+
+
+def _away(model: Model, first: Model) -> tuple[np.ndarray, np.ndarray]:
+    """Each base parameter's ratio to its start, and its log (a damping's only upwards: zero
+    is a physical value of it)."""
+    ratio = (np.asarray(model.params.to_vector(), dtype=float)
+             / np.asarray(first.params.to_vector(), dtype=float))
+    away = np.log(np.where(ratio > 0, ratio, 1e-300))
+    away[4:] = np.maximum(away[4:], 0.0)
+    return ratio, away
+
+
+def ran_away(model: Model, first: Model) -> bool:
+    """Whether a base parameter of `model` is further than a factor exp(`DIVERGE`) from
+    `first`'s."""
+    return not np.all(np.abs(_away(model, first)[1]) <= DIVERGE)
 
 
 def _series(stage: Stage) -> list[tuple[np.ndarray, np.ndarray]]:
