@@ -166,7 +166,9 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
                     "--json", str(out))
     assert rc == 0
     record = json.loads(out.read_text())
-    assert record["velocity"].startswith("savgol")
+    assert record["velocity"] == record["details"]["velocity"]
+    assert record["velocity"] == {"method": "savgol", "options": {"window": 0.02},
+                                  "reason": None}  # an object, not a Python repr
     assert record["details"]["rows"] == "windowed"
     true = np.asarray(sj.qube_servo2().to_vector())
     # 3 s of 2048-count angles, windowed rows: quantisation noise limits this (measured 0.9 %).
@@ -190,7 +192,9 @@ def test_fit_without_velocities_chooses_them(tmp_path, capsys, monkeypatch):
     assert rc == 0, err
     assert seen == [{"fit_options": {"rows": "cumulative"}, "progress": False}]
     assert "velocities " in stdout and "(auto: " in stdout
-    assert "(auto: " in json.loads(out.read_text())["velocity"]
+    assert "{" not in stdout and "file(s)" not in stdout  # English, not Python reprs
+    chosen = json.loads(out.read_text())["velocity"]
+    assert chosen["method"] in ("savgol", "butter", "kalman", "diff") and chosen["reason"]
 
 
 @pytest.mark.statistical
@@ -241,11 +245,15 @@ def test_unidentifiable_data_fails_without_output(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_debug_reraises(tmp_path):
+def test_debug_shows_the_traceback_with_the_same_status(tmp_path, capsys):
     bad = tmp_path / "bad.csv"
     bad.write_text("time,angle\n0,1\n")
-    with pytest.raises(ValueError, match="bad.csv"):
-        main(["--debug", "fit", str(bad)])
+    assert main(["fit", str(bad)]) == 2
+    plain = capsys.readouterr().err
+    assert main(["fit", str(bad), "--debug"]) == 2  # after the command's name too
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "Traceback" not in plain
+    assert err.strip().splitlines()[-1] == plain.strip() and "bad.csv" in plain
 
 
 @pytest.mark.parametrize(

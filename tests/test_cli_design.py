@@ -78,7 +78,11 @@ def test_identifiability_of_a_planned_input_and_a_recording(planned, tmp_path, c
     out = capsys.readouterr().out
     assert "planned input, from rest" in out and "weakest combinations" in out
     assert "input_offset / arm_spring" in out  # the structurally equal pair
+    # A plan has no angles: the counts are a guess, said so with the flag that settles it.
+    assert "noise assumed: the rounding of 2048 counts/rev (not known" in out
+    assert "--counts-per-rev N" in out and "lower bounds" in out
     rep = json.loads(js.read_text())
+    assert rep["counts_source"] == "assumed" and "lower bounds" in rep["noise"]
     assert set(rep["std"]) == set(sj.PARAM_NAMES)
     assert ["input_offset", "arm_spring"] in rep["inseparable"]
     # A recording of the same input: its rate, its encoder step, its own energy fit.
@@ -88,7 +92,7 @@ def test_identifiability_of_a_planned_input_and_a_recording(planned, tmp_path, c
     capsys.readouterr()
     assert main(["identifiability", str(rec)]) == 0
     out = capsys.readouterr().out
-    assert "(recording)" in out and "2048 counts/rev" in out
+    assert "(recording)" in out and "2048 counts/rev (read from the angles' step)" in out
 
 
 def test_identifiability_errors_name_the_file_or_flag(tmp_path, capsys):

@@ -62,6 +62,7 @@ class _Shooting:
 
     def fit_shooting(self, trajectories, **kwargs):
         self.calls.append(kwargs)
+        self.trajectories = trajectories
         if self.warn:
             warnings.warn("a warning raised before the failure", stacklevel=2)
         if isinstance(self.result, BaseException):
@@ -305,11 +306,11 @@ def test_other_errors_keep_their_traceback(shooting, data):
         main(["fit", str(data), "--method", "shooting"])
 
 
-def test_debug_reraises_the_convergence_error(shooting, data):
+def test_debug_shows_the_traceback_and_keeps_the_status(shooting, data, capsys):
     shooting.result = shooting.ConvergenceError("no luck")
-    with pytest.raises(ValueError, match="no luck") as exc:
-        main(["--debug", "fit", str(data), "--method", "shooting"])
-    assert isinstance(exc.value.__cause__, shooting.ConvergenceError)
+    rc, _, err = _run(capsys, "--debug", "fit", str(data), "--method", "shooting")
+    assert rc == 2 and "Traceback" in err and "ConvergenceError: no luck" in err
+    assert err.strip().splitlines()[-1].startswith("sysid-jax: error:") and "no luck" in err
 
 
 def test_interrupted_fit(shooting, data, tmp_path, capsys):
@@ -483,7 +484,43 @@ def test_a_log_without_its_first_command_is_named(shooting, tmp_path, capsys):
     write_trajectory(path, Trajectory(late, np.column_stack([arm, 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
     assert "first command at t = 1.000 s" in err and "--crop 1.01:" in err
+    # Steady one way before and after the first command: a step, so the backfill is named.
+    assert "--backfill-command applies it from t = 0.00 s" in err
     # An arm that waits for the command (a pendulum rocking it a little) is not named.
     write_trajectory(path, Trajectory(t, np.column_stack([0.2 * np.sin(9 * t), 0 * t]), v))
     rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
     assert rc == 0 and "first command" not in err
+
+
+def _late_step(path: Path, reverse: bool = False) -> Path:
+    """An arm at rest, then turned by a command the log lacks (from 0.4 s), the first logged
+    command at 1 s; with `reverse`, that command turns it back (another command came first)."""
+    t = np.arange(0, 2, 0.002)
+    speed = np.where(t < 0.4, 0.0, np.where(reverse & (t >= 1.0), -8.0, 8.0))
+    arm = np.concatenate([[0.0], np.cumsum(speed[1:] * np.diff(t))])
+    v = np.where(t >= 1.0, -2.0 if reverse else 2.0, 0.0)
+    return write_trajectory(path, Trajectory(t, np.column_stack([arm, 0 * t]), v))
+
+
+def test_backfill_command_applies_the_first_command_from_rest(shooting, tmp_path, capsys):
+    path = _late_step(tmp_path / "step.csv")
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting", "--backfill-command")
+    assert rc == 0 and "first command" not in err, err
+    traj, = shooting.trajectories
+    t, v = np.asarray(traj.t), np.asarray(traj.v)
+    # From the last sample at rest on (0.398 s: the arm has moved at the next one), 2 V.
+    np.testing.assert_array_equal(v[t < 0.398 - 1e-9], 0.0)
+    np.testing.assert_array_equal(v[t >= 0.398 - 1e-9], 2.0)
+
+
+def test_backfill_command_refuses_a_log_whose_arm_turns_back(shooting, tmp_path, capsys):
+    path = _late_step(tmp_path / "reverse.csv", reverse=True)
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting")
+    assert rc == 0 and "--crop 1.00:" in err and "--backfill-command" not in err
+    rc, _, err = _run(capsys, "fit", str(path), "--method", "shooting", "--backfill-command")
+    line = _fails_cleanly(rc, err, tmp_path, path)
+    assert f"{path}: --backfill-command:" in line and "another command moved it" in line
+    # A file with nothing missing is kept as it is.
+    rc, _, err = _run(capsys, "fit", str(_late_step(tmp_path / "ok.csv")), "--method",
+                      "shooting", "--crop", "1:", "--backfill-command")
+    assert rc == 0, err

@@ -332,6 +332,19 @@ def test_a_constant_step_from_rest_identifies_the_rig():
         sj.fit_energy(idle)
 
 
+def test_a_fit_prints_as_a_table_of_named_values():
+    params, traj = reference_rig()
+    fit = sj.fit_energy(quantised(traj))
+    text = str(fit)
+    assert text.splitlines()[0] == "EnergyFit (energy fit): converged"
+    assert "std (OLS)" in text and "shape" not in text and "Array" not in text
+    for name, value, std in zip(sj.PARAM_NAMES, np.asarray(fit.theta), fit.std, strict=True):
+        line, = [ln for ln in text.splitlines() if ln.startswith(name + " ")]
+        assert f"{value:.6g}" in line and f"{std:.3g}" in line
+    html = fit._repr_html_()  # a notebook's view
+    assert html.count("<tr>") == 7 and "std (OLS)" in html
+
+
 def test_too_few_samples():
     t = np.arange(6) * 1e-3
     traj = sj.Trajectory(t, np.zeros((6, 2)), np.ones(6), qd=np.zeros((6, 2)))

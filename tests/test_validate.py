@@ -70,6 +70,10 @@ def test_true_model_predicts_and_a_wrong_one_is_detected(rig):
     s = bad.to_json()
     assert set(s["fit_prediction_percent"]) == {"arm", "pendulum"}
     assert s["confidence"] == 0.99 and s["horizon_samples"] == 200
+    # print() gives the numbers, not array shapes.
+    text = str(bad)
+    assert "fit % 0.2 s ahead" in text and f"{bad.fit_prediction[0]:.1f}" in text
+    assert "shape" not in text and "array" not in text
 
 
 @pytest.mark.statistical

@@ -387,6 +387,8 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_options) -> I
             break
         except FileExistsError:
             continue
+        except OSError as e:  # named by the file the caller asked for, not the temporary one
+            raise OSError(e.errno, e.strerror, str(path)) from e
     else:
         raise FileExistsError(f"{path}: no free temporary name next to it.")
     _PENDING.add(tmp)

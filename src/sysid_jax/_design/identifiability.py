@@ -68,7 +68,11 @@ class Identifiability:
     quantities asked for; `weakest`: (relative std, {name: weight}) of the least determined
     directions, weakest first; `detectability`: {effect: distance from the nominal model};
     `pairs`: every effect pair, closest first; `threshold`: below it a pair is inseparable;
-    `sigma` [rad], `counts`, `samples`, `seconds`: the noise and the record.
+    `sigma` [rad], `counts`, `samples`, `seconds`: the noise and the record; `counts_source`:
+    where `counts` came from ("given", "read from the angles' step", or "assumed": the
+    angles show no encoder grid, so 2048 is a guess and the std a lower bound at best).
+    The noise is the encoders' rounding alone: errors of the model, which dominate on a real
+    rig, are not in it.
     """
 
     names: tuple[str, ...]
@@ -85,6 +89,7 @@ class Identifiability:
     samples: int
     seconds: float
     information: np.ndarray = field(repr=False)
+    counts_source: str = "given"
 
     @property
     def inseparable(self) -> list[Pair]:
@@ -97,11 +102,22 @@ class Identifiability:
         i = int(np.argmax(self.relative))
         return self.names[i], float(self.relative[i])
 
+    @property
+    def noise_assumption(self) -> str:
+        """The noise the standard deviations assume, in one sentence."""
+        where = {"given": "given", "read": "read from the angles' step",
+                 "assumed": "not known: the angles show no encoder grid, so this is a guess; "
+                 "give `counts=`"}[self.counts_source]
+        return (f"the rounding of {self.counts} counts/rev ({where}), {self.sigma * 1e3:.3g} "
+                "mrad per angle; model errors, which dominate on a real rig, are not "
+                "included, so these are lower bounds")
+
     def to_json(self) -> dict:
         num = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
         return {
             "samples": self.samples, "seconds": self.seconds, "counts_per_rev": self.counts,
-            "noise_std_rad": self.sigma,
+            "counts_source": self.counts_source, "noise_std_rad": self.sigma,
+            "noise": self.noise_assumption,
             "std": {n: num(s) for n, s in zip(self.names, self.std, strict=True)},
             "std_white_noise_bound": {n: num(s) for n, s in zip(self.names, self.std_white,
                                                                   strict=True)},
@@ -116,7 +132,8 @@ class Identifiability:
 
     def lines(self) -> list[str]:
         """The report, as printed by `sysid-jax identifiability`."""
-        out = [f"expected standard deviations ({self.samples} samples over {self.seconds:g} s, "
+        out = [f"noise assumed: {self.noise_assumption}.",
+               f"expected standard deviations ({self.samples} samples over {self.seconds:g} s, "
                f"{self.counts} counts/rev, noise {self.sigma * 1e3:.3g} mrad):"]
         w = max(map(len, self.names))
         for n, v, s, r in zip(self.names, self.values, self.std, self.relative, strict=True):
@@ -158,7 +175,7 @@ def identifiability(
     - `model`: the rig's model; default `qube_servo2()` for a planned input and the energy
       fit of a recording.
     - `counts`: encoder counts per turn; default the step read from the recording's angles,
-      else 2048.
+      else 2048, said to be assumed (`counts_source`).
     - `effects`: candidate effects for the pairs (default all built-in ones).
     - `estimate`: effects (and "input_delay") whose parameters join the six in the standard
       deviations.
@@ -166,7 +183,7 @@ def identifiability(
     - `threshold`: distance [noise std] below which a pair is inseparable.
     - `weakest`: how many weakest combinations to report.
     """
-    t, v, x0, model, counts = _experiment(data, model, counts)
+    t, v, x0, model, counts, source = _experiment(data, model, counts)
     effects = list(EFFECTS) if effects is None else [get_effect(e).name for e in effects]
     mags = {**REFERENCE_MAGNITUDE, **(magnitudes or {})}
     unknown = [e for e in [*effects, *estimate] if e not in EFFECTS]
@@ -219,7 +236,8 @@ def identifiability(
     return Identifiability(
         names=tuple(own), values=values, std=std, std_white=std_white, relative=relative,
         weakest=weak, detectability=detect, pairs=pairs, threshold=threshold, sigma=sigma,
-        counts=counts, samples=int(t.size), seconds=float(t[-1] - t[0]), information=F)
+        counts=counts, samples=int(t.size), seconds=float(t[-1] - t[0]), information=F,
+        counts_source=source)
 
 
 def _residual(y: np.ndarray, X: np.ndarray) -> float:
@@ -243,7 +261,8 @@ def _weakest(F, names, k):
 
 
 def _experiment(data, model, counts):
-    """(t, v, lab initial state, model, counts) of a recording or a planned input."""
+    """(t, v, lab initial state, model, counts, where the counts came from) of a recording
+    or a planned input."""
     from .._signals.quantise import encoder_step
 
     if isinstance(data, Trajectory):
@@ -267,9 +286,11 @@ def _experiment(data, model, counts):
                 raise ValueError(f"the recording's energy fit, which gives the model here, "
                                  f"failed ({' '.join(str(e).split())}); give the rig's model "
                                  "(`model=`).") from e
+        source = "given"
         if counts is None:
             step = encoder_step(q)
             counts = int(round(2 * np.pi / step)) if step > 0 else COUNTS_PER_REV
+            source = "read" if step > 0 else "assumed"
     else:
         try:
             t, v = (np.asarray(a, dtype=float) for a in data)
@@ -283,8 +304,9 @@ def _experiment(data, model, counts):
             from .._model.model import qube_servo2
 
             model = qube_servo2()
+        source = "assumed" if counts is None else "given"
         counts = COUNTS_PER_REV if counts is None else counts
-    return t, v, x0, as_model(model), int(counts)
+    return t, v, x0, as_model(model), int(counts), source
 
 
 __all__ = ["Identifiability", "Pair", "identifiability"]

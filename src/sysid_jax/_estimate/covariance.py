@@ -52,6 +52,28 @@ def newey_west_series(series: list[np.ndarray], lags: int) -> np.ndarray:
     return omega
 
 
+def white(series: list[np.ndarray], lags: int = 20, alpha: float = 0.01) -> bool:
+    """Whether every channel of every series, each (time, channels), passes the Ljung-Box
+    test of whiteness over lags 1..`lags` at level `alpha` (Bonferroni over the channels and
+    series); series shorter than 2 `lags` are not judged."""
+    from scipy.stats import chi2
+
+    judged = [x - x.mean(axis=0) for x in series if x.shape[0] > 2 * lags]
+    if not judged:
+        return True
+    level = alpha / sum(x.shape[1] for x in judged)
+    for x in judged:
+        n = x.shape[0]
+        var = np.sum(x**2, axis=0)
+        if not np.all(var > 0):
+            continue
+        rho = np.stack([np.sum(x[k:] * x[:-k], axis=0) / var for k in range(1, lags + 1)])
+        q = n * (n + 2) * np.sum(rho**2 / (n - np.arange(1, lags + 1))[:, None], axis=0)
+        if np.any(chi2.sf(q, lags) < level):
+            return False
+    return True
+
+
 def pinv_scaled(F: np.ndarray, threshold: float):
     """Pseudo-inverse of a symmetric PSD matrix after scaling to unit diagonal.
 

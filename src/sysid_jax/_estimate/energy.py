@@ -232,8 +232,23 @@ class EnergyFit(Fit):
             "quadrature": self.quadrature,
             "joint": self.joint,
             "stride": self.stride,
-            "velocity": self.velocity,
+            "velocity": self.velocity_record,
         }
+
+    @property
+    def std_label(self) -> str:
+        return "std (OLS)"
+
+    @property
+    def velocity_record(self) -> str | dict:
+        """Where the velocities came from, JSON-ready: "given", or `{"method", "options",
+        "reason"}` (the reason where `choose_velocity` chose)."""
+        if not self.velocity_choice:
+            return "given"
+        method, options = self.velocity_choice
+        _, auto, reason = self.velocity.partition(" (auto: ")
+        return {"method": method, "options": dict(options),
+                "reason": reason[:-1] if auto else None}
 
 
 @eqx.filter_jit

@@ -103,6 +103,59 @@ class Fit(eqx.Module):
             "details": self.details(),
         }
 
+    @property
+    def std_label(self) -> str:
+        """What kind of standard deviation `std` is, as a table's column says it."""
+        return "std"
+
+    def summary(self) -> tuple[str, list[list[str]]]:
+        """A title line and rows (name, value, std, unit) of the fitted quantities: the
+        table `print(fit)` shows (rigs side by side for independent fits)."""
+        from .._model.model import PARAM_UNITS
+
+        theta = np.asarray(self.params.to_vector(), dtype=float).reshape(-1, 6)
+        std = np.asarray(self.std, dtype=float).reshape(theta.shape[0], -1)
+        delay, effects = self.delay_and_effects()
+        values = [(n, theta[:, i], std[:, i], u)
+                  for i, (n, u) in enumerate(zip(PARAM_NAMES, PARAM_UNITS, strict=True))]
+        if "input_delay" in self.names:
+            k = self.names.index("input_delay")
+            values.append(("input_delay", np.array([1e3 * delay]), 1e3 * std[:, k], "ms"))
+        for effect, params in effects.items():
+            for name, x in params.items():
+                k = self.names.index(name) if name in self.names else None
+                values.append((f"{effect}.{name}", np.array([x]),
+                               std[:, k] if k is not None else np.array([np.nan]), ""))
+        cell = lambda x: "-" if not np.isfinite(x) else f"{x:.3g}"  # noqa: E731
+        rows = [[n, "  ".join(f"{x:.6g}" for x in v), "  ".join(cell(x) for x in sd), u]
+                for n, v, sd, u in values]
+        status = "converged" if self.converged else "NOT converged"
+        physical = "" if self.physical else ", NOT physical"
+        rigs = "" if theta.shape[0] == 1 else f", {theta.shape[0]} rigs"
+        return f"{type(self).__name__} ({self.method} fit{rigs}): {status}{physical}", rows
+
+    def __str__(self) -> str:
+        title, rows = self.summary()
+        return title + "\n" + text_table(["quantity", "value", self.std_label, "unit"], rows)
+
+    def _repr_html_(self) -> str:
+        import html
+
+        title, rows = self.summary()
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in
+                       ("quantity", "value", self.std_label, "unit"))
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                       for r in rows)
+        return (f"<p>{html.escape(title)}</p><table><thead><tr>{head}</tr></thead>"
+                f"<tbody>{body}</tbody></table>")
+
+
+def text_table(headers: list[str], rows: list[list[str]]) -> str:
+    """A plain-text table, columns left-aligned."""
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
+    return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
+
 
 class UnphysicalFitError(ValueError):
     """A fit whose parameters no real rig can have (`sysid_jax.check_physical`).

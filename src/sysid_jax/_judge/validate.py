@@ -66,6 +66,18 @@ class Validation(eqx.Module):
     residual_kind: str = eqx.field(static=True)
     confidence: float = eqx.field(static=True)
 
+    def __str__(self) -> str:
+        ok = lambda b: "yes" if b else "no"  # noqa: E731
+        rows = [[j, f"{s:.1f}", f"{p:.1f}", ok(w), ok(i)] for j, s, p, w, i in zip(
+            ("arm", "pendulum"), self.fit_simulation, self.fit_prediction, self.white,
+            self.independent, strict=True)]
+        from .._estimate.result import text_table
+
+        return (f"Validation ({self.t.shape[0]} samples; {self.horizon:g} s ahead; residual "
+                f"tests at {100 * self.confidence:g} %)\n" + text_table(
+                    ["joint", "fit % free run", f"fit % {self.horizon:g} s ahead",
+                     "residuals white", "independent of input"], rows))
+
     def to_json(self) -> dict:
         """The validation's numbers, JSON-ready (per joint: fit %, largest correlations,
         whether the residual tests pass; the horizon, band and sample count)."""

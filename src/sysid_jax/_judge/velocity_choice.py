@@ -18,7 +18,7 @@ from .._estimate.energy import auto_stride, default_quadrature, fit_energy
 from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
 from .._model.model import FurutaParams
 from .._model.trajectory import Trajectory
-from .._signals.velocity import DEFAULT_VELOCITY, VelocitySetting, estimate_velocities
+from .._signals.velocity import DEFAULT_VELOCITY, VelocitySetting, estimate_velocities, label
 from .._simulate.predict import Windows, cut_windows, kstep_errors
 
 DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
@@ -335,10 +335,10 @@ def _decide(cands: list[tuple[str, dict]], excess: np.ndarray, best: int,
     admissible = excess < 2.0
     if pref is not None and admissible[pref]:
         return _Decision(pref, (
-            f"kept the preferred {cands[pref][0]} {cands[pref][1]}: its held-out error is "
+            f"kept the preferred {label(*cands[pref])}: its held-out error is "
             f"within two standard errors of the best ({excess[pref]:.1f} SE)"), admissible)
     reason = "the best held-out prediction"
     if pref is not None:
-        reason += (f"; the preferred {cands[pref][0]} {cands[pref][1]} is "
+        reason += (f"; the preferred {label(*cands[pref])} is "
                    f"{excess[pref]:.1f} standard errors worse")
     return _Decision(best, reason, admissible)

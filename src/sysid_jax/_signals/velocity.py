@@ -56,8 +56,17 @@ class VelocitySetting:
             raise ValueError(f"velocity `method` must be one of {METHODS}, got {self.method!r}.")
 
     def describe(self) -> str:
-        text = f"{self.method} {dict(self.options)}" if self.options else self.method
+        text = label(self.method, self.options)
         return f"{text} (auto: {self.reason})" if self.reason else text
+
+
+def label(method: str, options: Mapping | None) -> str:
+    """An estimator as people write it: "savgol (window=0.02)"."""
+    if not options:
+        return method
+    parts = [f"{k}={v:g}" if isinstance(v, int | float) else f"{k}={v}"
+             for k, v in dict(options).items()]
+    return f"{method} ({', '.join(parts)})"
 
 
 # Both fits' estimator when none is named: Savitzky-Golay over 20 ms. (`choose_velocity` keeps

@@ -10,8 +10,9 @@ needs when it runs.
 To add a subcommand `X`, write a module `X` with `add(subparsers)` (which creates the
 subparser and calls `set_defaults(func=run)`) and `run(args) -> int`, and add it to
 `COMMANDS`. Commands raise `ValueError`/`OSError` with a message for the user; `main` prints
-it on one line and returns 2 (`--debug` re-raises instead, with the traceback). Running out of
-memory is reported the same way, and Ctrl-C is one line and status 130.
+it on one line and returns 2 (`--debug` prints the traceback first; the status is the same).
+Running out of memory is reported the same way, and Ctrl-C is one line and status 130. The
+global flags (`GLOBAL_FLAGS`) go before or after the command's name.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import sys
 import warnings
 
 from . import demo, design, diagnose, fit, identifiability, ports, record, simulate, validate
-from .common import PROG, WRITTEN, CliError, one_line, out_of_memory
+from .common import PROG, WRITTEN, CliError, check_outputs, one_line, out_of_memory
 from .flags import in_flags
 
 #: One module per subcommand, in the order `--help` lists them.
@@ -42,23 +43,77 @@ def _version() -> str:
         return "0.0.0"
 
 
+#: The flags every command takes, before or after its name: (flag, help).
+GLOBAL_FLAGS = (
+    ("--debug", "show the full traceback on errors (the exit status stays the same)"),
+    ("--quiet", "no progress on stderr (errors and warnings still show)"),
+    ("--progress", "progress on stderr even when it is not a terminal (a log, a pipe)"),
+    ("--mkdir", "create the folders of output files that do not exist yet"),
+)
+
+EPILOG = ("exit status: 0 done, 2 a usage or data error (one line on stderr), 130 "
+          "interrupted (Ctrl-C); the same with --debug.")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An `ArgumentParser` whose "unrecognized arguments" error names the closest flag."""
+
+    def error(self, message: str):
+        if message.startswith("unrecognized arguments:"):
+            message = near_misses(self, message)
+        super().error(message)
+
+
+def near_misses(parser: argparse.ArgumentParser, message: str) -> str:
+    """`message` ("unrecognized arguments: ...") with "did you mean --X?" for each unknown
+    flag close to one of `parser`'s."""
+    import difflib
+
+    known = [s for a in parser._actions for s in a.option_strings if s.startswith("--")]
+    hints = []
+    for word in message.split(":", 1)[1].split():
+        flag = word.split("=", 1)[0]
+        close = difflib.get_close_matches(flag, known, n=1, cutoff=0.7) if \
+            flag.startswith("--") else []
+        if close:
+            hints.append((flag, close[0]))
+    if len(hints) == 1:
+        return f"{message} (did you mean {hints[0][1]}?)"
+    return message if not hints else \
+        f"{message} (did you mean {', '.join(f'{b} for {a}' for a, b in hints)}?)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every subcommand (standard library only: no JAX is imported)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog=PROG,
         description="Identify the physics of a motor-driven Furuta pendulum from data.",
+        epilog=EPILOG,
     )
-    parser.add_argument("--debug", action="store_true",
-                        help="show the full traceback on errors")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
-    parser.add_argument("--quiet", action="store_true",
-                        help="no progress on stderr (errors and warnings still show)")
-    parser.add_argument("--progress", action="store_true",
-                        help="progress on stderr even when it is not a terminal (a log, a pipe)")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for flag, text in GLOBAL_FLAGS:
+        parser.add_argument(flag, action="store_true", help=text)
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
+                                       parser_class=_Parser)
     for command in COMMANDS:
         command.add(subparsers)
+    for sub in subparsers.choices.values():  # also after the command's name, listed there
+        group = sub.add_argument_group("global options (also before the command)")
+        for flag, text in GLOBAL_FLAGS:
+            group.add_argument(flag, action="store_true", default=argparse.SUPPRESS,
+                               help=text)
+        sub.epilog = sub.epilog or EPILOG
+    parser.subcommands = subparsers.choices
     return parser
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    """`argv` parsed; an error in a command's flags shows that command's usage."""
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        parser.subcommands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -148,8 +203,13 @@ def main(argv: list[str] | None = None) -> int:
 
     **Returns:** the exit status: 0, 2 for a failure (one line on stderr), 130 for Ctrl-C.
     """
-    args = build_parser().parse_args(argv)
+    args = parse(argv)
     WRITTEN.clear()
+    try:
+        check_outputs(args)  # before any work: a bad path costs no minutes
+    except CliError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
     # Progress goes to a terminal by default; --progress sends it to a log too.
     args.show_progress = not args.quiet and (args.progress or sys.stderr.isatty())
     if args.show_progress and args.command not in ("ports", "record"):
@@ -162,20 +222,28 @@ def main(argv: list[str] | None = None) -> int:
             _enable_x64()
             return int(args.func(args) or 0)
     except (ValueError, OSError) as e:
-        if args.debug:
-            raise
+        _traceback(args.debug)
         print(f"{PROG}: error: {in_flags(one_line(e))}", file=sys.stderr)
         return 2
     except Exception as e:  # out of memory outside a fit (`fit` says more: fit_failures)
-        if args.debug or not out_of_memory(e):
+        if not out_of_memory(e):
             raise
+        _traceback(args.debug)
         print(f"{PROG}: error: out of memory ({type(e).__name__}): give fewer or shorter "
               "files", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        if args.debug:
-            raise
+        _traceback(args.debug)
         # Outputs are written at the end (JSON and trajectories atomically), so an interrupt
         # during the work leaves none.
         print(_interrupted_message(), file=sys.stderr)
         return 130
+
+
+def _traceback(debug: bool) -> None:
+    """With `--debug`, the traceback of the exception being handled, before its one line
+    (the exit status does not change)."""
+    if debug:
+        import traceback
+
+        traceback.print_exc(file=sys.stderr)

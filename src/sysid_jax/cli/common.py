@@ -54,9 +54,92 @@ def written(path) -> Path:
     return Path(path)
 
 
+def replacing(path) -> str:
+    """" (replacing the file that was there)" where `path` existed before this run, else ""."""
+    return " (replacing the file that was there)" if str(path) in REPLACING else ""
+
+
 def wrote(path) -> None:
-    """Say that `path` was written (and remember it)."""
-    print(f"wrote {written(path)}")
+    """Say that `path` was written (and remember it), and whether it replaced a file."""
+    print(f"wrote {written(path)}{replacing(path)}")
+
+
+# ------------------------------------------------------------------------------ outputs
+
+#: Output attributes of the parsed arguments and the flag that sets each.
+OUTPUT_FLAGS = {"json": "--out", "out": "--out", "plot": "--plot", "out_dir": "--out"}
+#: Input attributes (a path, or a list of paths, or a spec that may be a file).
+INPUT_FLAGS = {"files": "FILE", "file": "FILE", "data": "DATA", "params": "--params",
+               "excitation_file": "--excitation-file",
+               "start": "--start", "prior": "--prior", "pilot": "--pilot"}
+#: The existing files this run's outputs replace (what `wrote` says).
+REPLACING: set[str] = set()
+
+
+def check_outputs(args) -> None:
+    """Before any work: every output of `args` can be written, none is an input of the same
+    command or another output, and the folders exist (created with `--mkdir`). Raises
+    `CliError` naming the user's path and the flag."""
+    import os
+
+    REPLACING.clear()
+    inputs = []
+    for attr in INPUT_FLAGS:
+        value = getattr(args, attr, None)
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, str | Path) and Path(item).is_file():
+                inputs.append(Path(item))
+    seen: dict[Path, str] = {}
+    for attr, flag in OUTPUT_FLAGS.items():
+        value = getattr(args, attr, None)
+        if value is None:
+            continue
+        path = Path(value)
+        folder = attr == "out_dir"
+        for given in inputs:
+            if path.exists() and os.path.samefile(path, given) or (
+                    path.resolve() == given.resolve()):
+                raise CliError(f"{flag} {path}: that file is an input of this command, and "
+                               "writing would destroy it; give another name.")
+        key = path.resolve()
+        if key in seen:
+            raise CliError(f"{flag} {path}: {seen[key]} names the same file; give each "
+                           "output its own name.")
+        seen[key] = flag
+        if path.is_dir() and not folder:
+            raise CliError(f"{flag} {path}: that is a folder; give a file name in it.")
+        if path.exists() and folder and not path.is_dir():
+            raise CliError(f"{flag} {path}: that is a file; give a folder.")
+        parent = path if folder else path.parent
+        if folder and not path.exists():
+            parent = path.parent
+        _ensure_folder(flag, path, parent, getattr(args, "mkdir", False))
+        if path.is_file():
+            if getattr(args, "command", None) == "record":
+                raise CliError(f"{flag} {path}: that file exists, and a recording is never "
+                               "written over; give another name.")
+            REPLACING.add(str(value))
+
+
+def _ensure_folder(flag: str, path: Path, folder: Path, mkdir: bool) -> None:
+    """`folder` exists and takes new files (created with `--mkdir`)."""
+    import os
+
+    folder = folder if str(folder) else Path(".")
+    if not folder.exists():
+        if not mkdir:
+            raise CliError(f"{flag} {path}: the folder {folder} does not exist; create it, "
+                           "or add --mkdir.")
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise CliError(f"{flag} {path}: cannot create the folder {folder} "
+                           f"({(e.strerror or str(e)).lower()}).") from e
+    if not folder.is_dir():
+        raise CliError(f"{flag} {path}: {folder} is not a folder.")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CliError(f"{flag} {path}: cannot write into the folder {folder} (permission "
+                       "denied).")
 
 
 def table(headers: list[str], rows: list[list[str]]) -> str:

@@ -16,7 +16,8 @@ def add(subparsers) -> None:
         "input, quantise the angles to 2048 counts/rev, estimate velocities (Savitzky-Golay) "
         "and identify the six parameters with the energy method.",
     )
-    p.add_argument("--out-dir", default="sysid_demo", type=Path,
+    p.add_argument("-o", "--out", "--out-dir", dest="out_dir", default="sysid_demo",
+                   type=Path,
                    help="folder for demo.png and demo_fit.json (default: ./sysid_demo)")
     p.add_argument("--seed", type=int, default=None,
                    help="zero the encoders at a random sub-count offset drawn with this seed "

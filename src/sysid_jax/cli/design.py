@@ -8,7 +8,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import CliError, load_model, positive, table, written, wrote
+from .common import CliError, load_model, positive, replacing, table, written, wrote
 
 
 def add(subparsers) -> None:
@@ -29,7 +29,8 @@ def add(subparsers) -> None:
                    help="keep the pendulum from swinging over the top")
     p.add_argument("--slew", type=float, default=None, metavar="V_PER_S",
                    help="largest input slew rate [V/s] (default: none)")
-    p.add_argument("--out", type=Path, required=True, help="excitation CSV file to write")
+    p.add_argument("-o", "--out", type=Path, default=Path("excitation.csv"),
+                   help="excitation CSV file to write (default excitation.csv)")
     p.add_argument("--params", default=None, metavar="FIT.json",
                    help="the rig's model: a fit's JSON (`fit --json`) or inline JSON as for "
                    "`simulate --params` (default: the QUBE-Servo 2 preset)")
@@ -102,7 +103,6 @@ def run(args: argparse.Namespace) -> int:
                + f"; for {','.join(fits)}, criterion {args.criterion}"
                + (f"; separating {','.join(effects)}" if effects else "")
                + f"\nplay it held (zero-order hold) at {args.rate:g} Hz from rest")
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     written(write_excitation(args.out, d.t, d.v, comment))
     rows = []
     for i, n in enumerate(d.names):
@@ -114,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
     print(table(["quantity", "value", "expected std (trajectory fit)", "relative",
                  "energy fit"], rows))
     arm = float(abs(d.q[:, 0] - d.q[0, 0]).max())
-    print(f"\nwrote {args.out}: {d.t.size} samples, |v| <= {abs(d.v).max():.3g} V, arm within "
+    print(f"\nwrote {args.out}{replacing(args.out)}: {d.t.size} samples, "
+          f"|v| <= {abs(d.v).max():.3g} V, arm within "
           f"{arm:.3g} rad in simulation; designed in {d.seconds_taken:.0f} s ({d.steps} "
           "steps)")
     if args.plot is not None:

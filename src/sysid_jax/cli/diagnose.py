@@ -22,7 +22,9 @@ def add(subparsers) -> None:
         "a dictionary of state and input features and reported as what is left unexplained.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
-    p.add_argument("--json", type=Path, required=True, metavar="OUT", help="the report")
+    p.add_argument("-o", "--out", "--json", dest="json", type=Path,
+                   default=Path("diagnosis.json"), metavar="OUT",
+                   help="the report (default diagnosis.json)")
     p.add_argument("--plot", type=Path, default=None, metavar="OUT.png", help="the figure")
     p.add_argument("--candidates", default=None, metavar="NAME,...",
                    help="effects to try (default: all built-in ones)")

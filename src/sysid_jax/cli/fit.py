@@ -18,12 +18,13 @@ def add(subparsers) -> None:
         help="identify the parameters from trajectory files",
         description="Identify the six parameters from one or more experiments of one rig "
         "(one joint fit by default). Velocities in the files are used unless --velocity is "
-        "given; files without velocities get Savitzky-Golay estimates.",
+        "given; files without velocities get estimates (see --velocity).",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="trajectory files")
     p.add_argument("--method", choices=("energy", "shooting"), default="energy",
                    help="estimator (default energy)")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT",
+    p.add_argument("-o", "--out", "--json", dest="json", type=Path, default=None,
+                   metavar="OUT",
                    help="write the result as JSON (only if the fit succeeds)")
     add_convention_options(p)
     p.add_argument("--hold", choices=("zoh", "continuous"), default=None,
@@ -38,10 +39,10 @@ def add(subparsers) -> None:
                    help="energy-balance rows from t0 or over sliding windows (default "
                    "cumulative)")
     p.add_argument("--velocity", choices=("auto", *VELOCITY_METHODS), default=None,
-                   help="estimate velocities with this method, ignoring any in the files; "
-                   "files without velocities get 'auto' (energy: chosen by held-out "
-                   "prediction, sysid_jax.choose_velocity, see the printed choice; shooting: "
-                   "savgol)")
+                   help="estimate velocities with this method, ignoring any in the files "
+                   "(default for files without velocities: auto, the method that predicts "
+                   "held-out data best, printed; the shooting fit, which needs them only to "
+                   "start its segments: savgol)")
     p.add_argument("--allow-unphysical", action="store_true",
                    help="keep a result no real rig can have (negative inertia, damping, "
                    "coupling or gravity moment), labelled as such, instead of refusing it")
@@ -66,7 +67,8 @@ def add(subparsers) -> None:
                           help="Levenberg-Marquardt steps per stage (default 100)")
     shooting.add_argument("--segment", default=None, metavar="SECONDS",
                           help="longest segment [s] (default auto: 0.25 s, shorter where the "
-                          "model amplifies errors, as near upright)")
+                          "model amplifies errors, as near upright; once more with 0.1 s "
+                          "where that fit fails)")
     shooting.add_argument("--prior", default=None, metavar="preset|FIT.json",
                           help="a log-normal prior on the six parameters centred on this "
                           "model, which keeps what the data barely determine near it")
@@ -118,7 +120,9 @@ def _rows(fit, theta, boot: dict | None) -> tuple[list[list[str]], str]:
     else:
         # The energy fit's least-squares formula ignores the correlation of cumulative rows
         # and the velocity filter's bias: --bootstrap measures both.
-        label = "std (OLS)" if fit.method == "energy" else "std"
+        # The shooting fit's: Newey-West where its residuals are not white (fit.std_kind).
+        label = "std (OLS)" if fit.method == "energy" else \
+            f"std ({'HAC' if fit.std_kind == 'hac' else 'white residuals'})"
     rows = [[n, f"{x:.6e}", fmt(std.get(n)), u]
             for n, x, u in zip(PARAM_NAMES, theta, PARAM_UNITS, strict=True)]
     if fit.method != "shooting":
@@ -173,15 +177,15 @@ def run(args: argparse.Namespace) -> int:
         rows = [[n, *(f"{x:.6e}" for x in theta[:, i]), PARAM_UNITS[i]]
                 for i, n in enumerate(PARAM_NAMES)]
         print(table(["parameter", *heads, "unit"], rows))
-    summary = [f"{args.method} fit of {len(names)} file(s) "
+    summary = [f"{args.method} fit of {len(names)} file{'s' if len(names) > 1 else ''} "
                f"({'independent' if theta.ndim > 1 else 'joint'})"]
     for key, label, fmt in (("condition_number", "condition number", ".4g"),
                             ("residual_rms", "residual RMS", ".3e")):
         if key in details:
             summary.append(f"{label} " + ", ".join(
                 format(x, fmt) for x in np.atleast_1d(np.asarray(details[key], dtype=float))))
-    if details.get("velocity", "given") != "given":
-        summary.append(f"velocities {details['velocity']}")
+    if getattr(fit, "velocity", "given") != "given":
+        summary.append(f"velocities {fit.velocity}")
     if args.method == "shooting":
         summary.append(f"input delay {1e3 * delay:.3g} ms")
         summary.append("effects " + (", ".join(effects) or "none"))
@@ -201,6 +205,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         if "velocity" in details:  # the energy fit says where its velocities came from
             velocity = "from file" if details["velocity"] == "given" else details["velocity"]
+            # (an object: {"method", "options", "reason"})
         else:
             velocity = "from file" if args.velocity is None and all(
                 tr.qd is not None for tr in trajectories) else (

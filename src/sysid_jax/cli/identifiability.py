@@ -29,7 +29,8 @@ def add(subparsers) -> None:
                    "comma-separated")
     p.add_argument("--threshold", type=float, default=3.0, metavar="D",
                    help="distance [noise std] below which a pair is inseparable (default 3)")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT",
+    p.add_argument("-o", "--out", "--json", dest="json", type=Path, default=None,
+                   metavar="OUT",
                    help="write the report as JSON")
     add_reading_options(p, velocity=False)
     p.set_defaults(func=run)
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.file}: {e}".replace("(`model=`)", "(--params FIT.json)")) from None
     print(f"{args.file} ({what}):")
     for line in rep.lines():
-        print(line)
+        print(line.replace("`counts=`", "--counts-per-rev N"))
     if rep.pairs:
         print()
         print(table(["effect pair", "distance [noise std]", "separable"],

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 from .common import PROG, CliError, one_line
 
@@ -15,10 +16,12 @@ from .common import PROG, CliError, one_line
 def add(subparsers) -> None:
     p = subparsers.add_parser(
         "record", help="run an excitation on a rig over a serial port and record it",
+        epilog="exit status: 0 done; 1 the rig or the link failed (every sample received is "
+        "kept); 2 a usage error; 130 interrupted (Ctrl-C), samples kept. The same with "
+        "--debug.",
         description="Drive the motor with an excitation (host-side voltage limit) and write "
         "every frame received to a CSV file as it arrives; the motor is commanded to 0 V on "
-        "every exit. Exit status: 0 done, 1 rig or link failure (the samples received are "
-        "kept), 2 usage error, 130 interrupted. Protocol: docs/protocol.md.")
+        "every exit. Protocol: docs/protocol.md.")
     p.add_argument("--port", help="serial port (see `sysid-jax ports`)")
     p.add_argument("--seconds", type=float, default=None,
                    help="duration [s, device clock] (default: the excitation file's)")
@@ -28,7 +31,9 @@ def add(subparsers) -> None:
     p.add_argument("--excitation-file", default=None, metavar="CSV",
                    help="play this input instead (columns t,v, e.g. from `sysid-jax design`), "
                    "held at its sample times; 0 V after its end")
-    p.add_argument("--out", required=True, help="CSV file to write")
+    p.add_argument("-o", "--out", default=time.strftime("recording-%Y%m%d-%H%M%S.csv"),
+                   help="CSV file to write, never over an existing one (default "
+                   "recording-DATE-TIME.csv)")
     p.add_argument("--limit", type=float, default=5.0, help="host-side voltage limit [V]")
     p.add_argument("--stall-timeout", type=float, default=5.0, metavar="SECONDS",
                    help="give up after this many seconds without a valid frame (default 5)")

@@ -6,7 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
-from .common import CliError, load_params, written
+from .common import CliError, load_params, replacing, written
 
 
 def add(subparsers) -> None:
@@ -16,7 +16,8 @@ def add(subparsers) -> None:
         description="Simulate the rig (pendulum starting hanging at rest, zero-order-hold "
         "input) and write the trajectory with sysid_jax's file writer.",
     )
-    p.add_argument("--out", required=True, type=Path, help="file to write")
+    p.add_argument("-o", "--out", type=Path, default=Path("simulated.csv"),
+                   help="file to write (default simulated.csv)")
     p.add_argument("--seconds", type=float, default=10.0, help="duration [s] (default 10)")
     p.add_argument("--rate", type=float, default=1000.0, help="sample rate [Hz] (default 1000)")
     p.add_argument("--excitation", choices=("swing", "multisine", "chirp", "step", "prbs"),
@@ -85,13 +86,13 @@ def run(args: argparse.Namespace) -> int:
 
         q = quantise(q, counts_per_rev=args.counts_per_rev)  # in the file's own convention
     traj = Trajectory(traj.t, q, traj.v, qd, hold="zoh", convention=conv)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     written(write_trajectory(args.out, traj))
     what = "angles" + ("" if args.no_velocities else " and exact velocities")
     source = (args.excitation if args.excitation_file is None
               else f"the input of {args.excitation_file}")
     quant = ("" if args.counts_per_rev is None
              else f", quantised to {args.counts_per_rev} counts/rev")
-    print(f"wrote {args.out}: {n + 1} samples over {t[-1]:.6g} s at {args.rate:g} Hz, "
+    print(f"wrote {args.out}{replacing(args.out)}: {n + 1} samples over {t[-1]:.6g} s at "
+          f"{args.rate:g} Hz, "
           f"{source} input, {what}{quant}, pendulum zero {args.pendulum_zero}")
     return 0

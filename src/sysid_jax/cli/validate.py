@@ -13,10 +13,10 @@ def add(subparsers) -> None:
     p = subparsers.add_parser(
         "validate",
         help="compare an identified model with a measurement (fit %%, residual tests, figure)",
-        description="Simulate the model given by --params on the measurement DATA: fit %% as "
+        description="Simulate the model given by --params on the measurement DATA: fit % as "
         "MATLAB's compare defines it for the free run and the k-step-ahead prediction "
         "(--horizon, default 0.2 s), and the residual tests of MATLAB's resid (autocorrelation "
-        "and input cross-correlation, lags +-25, 99 %% band).",
+        "and input cross-correlation, lags +-25, 99 % band).",
     )
     p.add_argument("data", type=Path, metavar="DATA", help="trajectory file (not fitted on)")
     p.add_argument("--params", required=True, metavar="FIT.json",
@@ -24,7 +24,8 @@ def add(subparsers) -> None:
                    "whole model), or inline JSON as for `simulate --params`")
     p.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                    help="write the validation figure")
-    p.add_argument("--json", type=Path, default=None, metavar="OUT",
+    p.add_argument("-o", "--out", "--json", dest="json", type=Path, default=None,
+                   metavar="OUT",
                    help="write the validation summary as JSON")
     p.add_argument("--horizon", type=float, default=0.2, help="prediction horizon [s]")
     p.add_argument("--residuals", choices=("prediction", "simulation"), default="prediction",

@@ -27,7 +27,7 @@ from ..._model.effects import Effect, get_effect
 from ..._model.model import PARAM_NAMES, FurutaParams, Model
 from ..._model.trajectory import Trajectory
 from ..._simulate.segments import substeps_for
-from ..covariance import marginal_covariance
+from ..covariance import marginal_covariance, white
 from ..result import refuse_unphysical
 from ..unknowns import DELAY, leaf_names
 from . import problem
@@ -396,6 +396,7 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
         threshold=weak_threshold, hac_lags=hac_lags, series=_series(stage),
         relative=np.asarray(unk.log, dtype=bool), prior=weight,
     )
+    std_kind = "iid" if white([r_ang[s, k] for s, k in _series(stage)], hac_lags) else "hac"
     if weak:
         warnings.warn(
             "the data cannot determine these parameter combinations (their standard deviations "
@@ -449,7 +450,7 @@ def _result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list[st
         prior=None if plan.prior is None else {
             "center": dict(zip(PARAM_NAMES, map(float, plan.prior[0]), strict=True)),
             "spread": float(plan.prior[1])},
-        notes=tuple(notes), layout=layout)
+        notes=tuple(notes), layout=layout, std_kind=std_kind)
 
 
 def _away(model: Model, first: Model) -> tuple[np.ndarray, np.ndarray]:

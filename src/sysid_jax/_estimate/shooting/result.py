@@ -55,6 +55,9 @@ class ShootingFit(Fit):
       held quantities, infinite diagonal for combinations the data cannot determine.
     - `covariance_hac`: the same with a Newey-West (Bartlett) correction for serially
       correlated angle residuals (quantisation error is correlated when the rig moves slowly).
+    - `std_kind`: which of the two `std` reports: "hac" where the residuals fail a test of
+      whiteness (`covariance.white`), else "iid" (the two then agree, and "iid" is the more
+      precise estimate of the same thing).
     - `segment_states`: (segments, 4) fitted initial states, all experiments concatenated.
     - `cost`, `residual_rms` (angles [rad]), `continuity_rms` (largest defect, scaled units).
     - `n_steps`, `result` (`CONVERGED` = 0, else the code of `MESSAGES`), `message`.
@@ -98,6 +101,7 @@ class ShootingFit(Fit):
     start: str = eqx.field(static=True, default="given")
     prior: dict | None = eqx.field(static=True, default=None)
     notes: tuple[str, ...] = eqx.field(static=True, default=())
+    std_kind: str = eqx.field(static=True, default="iid")
     layout: Layout | None = eqx.field(static=True, default=None)
     method: ClassVar[str] = "shooting"
 
@@ -128,12 +132,29 @@ class ShootingFit(Fit):
         return self.params.to_vector()
 
     @property
+    def std_iid(self) -> Float[np.ndarray, " names"]:
+        """From `covariance`: residuals taken as independent."""
+        return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance, dtype=float)), 0.0,
+                               None))
+
+    @property
     def std_hac(self) -> Float[np.ndarray, " names"]:
+        """From `covariance_hac`: serially correlated residuals allowed for."""
         return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance_hac, dtype=float)), 0.0,
                                None))
 
+    @property
+    def std_label(self) -> str:
+        return f"std ({'HAC' if self.std_kind == 'hac' else 'white residuals'})"
+
+    @property
+    def std(self) -> Float[np.ndarray, " names"]:
+        """The one standard deviation to report: `std_hac` or `std_iid`, by `std_kind`."""
+        return self.std_hac if self.std_kind == "hac" else self.std_iid
+
     def details(self) -> dict:
-        """The solver's outcome, residuals, the HAC std by name, what was estimated."""
+        """The solver's outcome, residuals, both stds by name (`std` is `std_kind`'s), what
+        was estimated."""
         fin = lambda x: [float(v) if np.isfinite(v) else None for v in np.asarray(x)]  # noqa: E731
         out = {
             "result": self.result,
@@ -143,6 +164,8 @@ class ShootingFit(Fit):
             "residual_rms": float(self.residual_rms),
             "continuity_rms": float(self.continuity_rms),
             "estimated": list(self.estimated),
+            "std_kind": self.std_kind,
+            "std_iid": dict(zip(self.names, fin(self.std_iid), strict=True)),
             "std_hac": dict(zip(self.names, fin(self.std_hac), strict=True)),
             "undetermined": list(self.weak),
             "barely_determined": list(self.barely),

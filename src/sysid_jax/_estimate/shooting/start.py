@@ -21,6 +21,8 @@ error, and a sluggish wrong one predicts a pendulum that barely moves better.)
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,7 +50,9 @@ ENERGY_SPREAD = 0.1
 def energy_start(trajs: list[Trajectory]) -> tuple[np.ndarray, float]:
     """The energy fit's six parameters, bounded where unphysical (module doc), and the
     largest relative standard deviation of its inertias, coupling and gravity moment."""
-    fit = fit_energy(trajs, velocity="savgol", allow_unphysical=True)  # a start, bounded below
+    with warnings.catch_warnings():  # a start's weak parameters are not the result's
+        warnings.simplefilter("ignore")
+        fit = fit_energy(trajs, velocity="savgol", allow_unphysical=True)  # bounded below
     theta = np.asarray(fit.theta, dtype=float)
     spread = float(np.max(np.asarray(fit.std, dtype=float)[:4] / np.abs(theta[:4])))
     if np.all(theta[:4] > 0):
