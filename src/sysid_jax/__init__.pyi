@@ -38,6 +38,7 @@ from ._model.effects import (
     InputOffset,
     PendulumInertia,
 )
+from ._model.linear import LinearModel, linearize
 from ._model.model import (
     PARAM_NAMES,
     FurutaParams,

@@ -81,7 +81,8 @@ class Fit(eqx.Module):
         **Returns:** `{"method", "names", "params": {name: value} (the six parameters; a list
         per name for independent fits), "delay" [s], "effects" {effect: {parameter: value}},
         "std": {name: value} (over `names`; None where the data cannot determine it),
-        "converged", "details": {...}}`. `sysid_jax._report.fit_json.read_fit` reads the
+        "std_kind" (the table's label of it), "covariance" (over `names`), "converged",
+        "details": {...}}`. `sysid_jax._report.fit_json.read_fit` reads the
         model back from `params`, `delay` and `effects`.
         """
         theta = np.asarray(self.params.to_vector(), dtype=float)
@@ -97,11 +98,19 @@ class Fit(eqx.Module):
             "effects": {e: {k: _finite_or_none(x) for k, x in values.items()}
                         for e, values in effects.items()},
             "std": {n: _finite_or_none(s) for n, s in zip(self.names, std, strict=True)},
+            "std_kind": self.std_label,
+            # over `names` (None where infinite): what `sysid-jax export` propagates
+            "covariance": _finite_or_none(self.reported_covariance),
             "converged": bool(self.converged),
             "physical": all(p.physical for p in checks),
             "violations": [v.quantity + ": " + v.meaning for p in checks for v in p.violations],
             "details": self.details(),
         }
+
+    @property
+    def reported_covariance(self) -> Float[np.ndarray, "*batch names names"]:
+        """The covariance whose diagonal `std` is (`covariance` unless a fit says otherwise)."""
+        return np.asarray(self.covariance, dtype=float)
 
     @property
     def std_label(self) -> str:

@@ -287,6 +287,8 @@ class PhysicalParams(NamedTuple):
     arm_viscous_friction: float | None
     pendulum_mass: float | None
     pendulum_com: float | None
+    pendulum_length: float | None = None
+    arm_inertia_own: float | None = None
 
 
 def from_physical(
@@ -348,7 +350,9 @@ def to_physical(
     coupling / gravity_moment; with km the arm's viscous friction separates from back-EMF
     (without current measurement the data cannot do this on its own). The pendulum mass and
     centre of mass separate only for a uniform rod (J_p = m_p L_p^2/3 = 4/3 m_p l_c^2); they are
-    reported under that assumption.
+    reported under that assumption, and with them the pendulum's length (2 l_c) and the arm's
+    own inertia (the total less m_p L_r^2). The arm's mass never enters the dynamics (only its
+    inertia does).
     """
     p = params.as_dict()
     k = kt / Rm
@@ -369,6 +373,10 @@ def to_physical(
         arm_viscous_friction=None if km is None else (p["arm_damping"] - km) * k,
         pendulum_mass=None if lc is None else mlc / lc,
         pendulum_com=lc,
+        pendulum_length=None if lc is None else 2 * lc,
+        # the arm alone: the total less the pendulum's mass at the arm's tip
+        arm_inertia_own=None if lc is None or lr is None else
+        p["arm_inertia"] * k - mlc / lc * lr**2,
     )
 
 

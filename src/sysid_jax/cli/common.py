@@ -69,7 +69,8 @@ def wrote(path) -> None:
 #: Output attributes of the parsed arguments and the flag that sets each.
 OUTPUT_FLAGS = {"json": "--out", "out": "--out", "plot": "--plot", "out_dir": "--out"}
 #: Input attributes (a path, or a list of paths, or a spec that may be a file).
-INPUT_FLAGS = {"files": "FILE", "file": "FILE", "data": "DATA", "params": "--params",
+INPUT_FLAGS = {"files": "FILE", "file": "FILE", "data": "DATA", "fit": "FIT.json",
+               "params": "--params",
                "excitation_file": "--excitation-file",
                "start": "--start", "prior": "--prior", "pilot": "--pilot"}
 #: The existing files this run's outputs replace (what `wrote` says).

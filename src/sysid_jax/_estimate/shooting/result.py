@@ -144,6 +144,11 @@ class ShootingFit(Fit):
                                None))
 
     @property
+    def reported_covariance(self) -> Float[np.ndarray, "names names"]:
+        return np.asarray(self.covariance_hac if self.std_kind == "hac" else self.covariance,
+                          dtype=float)
+
+    @property
     def std_label(self) -> str:
         return f"std ({'HAC' if self.std_kind == 'hac' else 'white residuals'})"
 
