@@ -26,6 +26,7 @@ import warnings
 from .common import PROG, WRITTEN, CliError, check_outputs, one_line, out_of_memory
 from .flags import in_flags
 from .parser import build_parser, parse
+from .pulse import heartbeat, log_compiles
 
 __all__ = ["CliError", "build_parser", "main"]
 
@@ -129,11 +130,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.show_progress and args.command not in ("ports", "record"):
         print(f"{PROG} {args.command}: starting (loading JAX; the first run also compiles)",
               file=sys.stderr, flush=True)
+    beat = args.show_progress and args.command not in ("ports", "record")
     try:
-        with warnings.catch_warnings(), _ctrl_c_exits(args.command, args.debug):
+        with warnings.catch_warnings(), _ctrl_c_exits(args.command, args.debug), \
+                heartbeat(f"{PROG} {args.command}", beat):
             if not args.debug:
                 warnings.showwarning = _show_warning
             _enable_x64()
+            if beat:
+                log_compiles()
             return int(args.func(args) or 0)
     except (ValueError, OSError) as e:
         _traceback(args.debug)
