@@ -24,7 +24,7 @@ def _gaps(argv: list[str], cwd, env) -> tuple[int, float, str]:
     """Run `argv` on a pty: its status, the longest time between two writes (from the
     start to the exit) and what it wrote."""
     master, slave = pty.openpty()
-    start = last = time.monotonic()
+    last = time.monotonic()
     proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=slave, stdout=slave, stderr=slave)
     os.close(slave)
     longest, out = 0.0, b""
