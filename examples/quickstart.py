@@ -6,7 +6,6 @@ Ends in assertions, and runs in the test suite.
 """
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
@@ -37,13 +36,18 @@ def main(out_dir: Path) -> dict:
     #    the parameters come back in the lab convention (pendulum zero upright).
     data = sj.read_trajectory(path)
     fit = sj.fit_energy(data)
+    print(fit)  # each parameter with its standard deviation
     est = fit.params.as_dict()
     errors = {k: est[k] / v - 1 for k, v in true.as_dict().items()}
     for name, err in errors.items():
-        print(f"{name:17s} {est[name]:.6e}  rel. error {err:+.2e}")
+        print(f"{name:17s} rel. error {err:+.2e}")
     print("condition number", float(fit.solution.condition_number))
-    (out_dir / "fit.json").write_text(json.dumps({"theta": list(est.values()),
-                                                  "names": list(est)}))
+
+    # 4. Save it with the library's writer, and read the model back (also what
+    #    `sysid-jax validate --params` and `sysid-jax export` read).
+    sj.write_fit(out_dir / "fit.json", fit)
+    again = sj.read_fit(out_dir / "fit.json")
+    assert again.params.as_dict() == est
     return errors
 
 

@@ -343,6 +343,10 @@ def test_a_fit_prints_as_a_table_of_named_values():
         assert f"{value:.6g}" in line and f"{std:.3g}" in line
     html = fit._repr_html_()  # a notebook's view
     assert html.count("<tr>") == 7 and "std (OLS)" in html
+    # std by name, as params: the same numbers as the array in `names` order.
+    assert fit.std["coupling"] == fit.std[2] and fit.std.as_dict()["coupling"] == fit.std[2]
+    with pytest.raises(KeyError, match="'inertia' is not among"):
+        fit.std["inertia"]
 
 
 def test_too_few_samples():

@@ -24,6 +24,41 @@ def _finite_or_none(x) -> float | list | None:
     return float(x) if np.isfinite(x) else None
 
 
+class Named(np.ndarray):
+    """A NumPy array over `names` (its last axis) that also takes a name: `fit.std["coupling"]`
+    as `fit.params.coupling`; `as_dict()` by name. Slices and arithmetic give plain arrays."""
+
+    names: tuple[str, ...]
+
+    def __new__(cls, values, names):
+        obj = np.asarray(values, dtype=float).view(cls)
+        obj.names = tuple(names)
+        return obj
+
+    def __array_finalize__(self, obj):
+        self.names = getattr(obj, "names", ())
+
+    def __array_wrap__(self, out, context=None, return_scalar=False):
+        out = np.asarray(out)
+        return out[()] if return_scalar else out
+
+    def __getitem__(self, key):
+        if isinstance(key, str):
+            if key not in self.names:
+                raise KeyError(f"{key!r} is not among {self.names}.")
+            return np.asarray(self)[..., self.names.index(key)][()]
+        return np.asarray(self)[key]
+
+    def as_dict(self) -> dict:
+        """{name: value} (a list per name for independent fits)."""
+        plain = np.asarray(self)
+        return {n: (plain[..., i].tolist()) for i, n in enumerate(self.names)}
+
+    def __repr__(self) -> str:
+        body = ", ".join(f"{n}={v}" for n, v in self.as_dict().items())
+        return f"Named({body})"
+
+
 class Fit(eqx.Module):
     """What a fit returns, whichever estimator made it. Abstract.
 
@@ -72,8 +107,10 @@ class Fit(eqx.Module):
 
     @property
     def std(self) -> Float[np.ndarray, "*batch names"]:
+        """The standard deviations over `names`, also by name (`fit.std["coupling"]`)."""
         cov = np.asarray(self.covariance, dtype=float)
-        return np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
+        return Named(np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None)),
+                     self.names)
 
     def to_json(self) -> dict:
         """The fit as a JSON-ready dict; the only serialiser of either fit.

@@ -12,7 +12,7 @@ from jaxtyping import Array, Float
 
 from ..._model.effects import Effect
 from ..._model.model import PARAM_NAMES, FurutaParams, Model
-from ..result import Fit
+from ..result import Fit, Named
 from ..unknowns import DELAY
 from .layout import Layout
 
@@ -154,8 +154,9 @@ class ShootingFit(Fit):
 
     @property
     def std(self) -> Float[np.ndarray, " names"]:
-        """The one standard deviation to report: `std_hac` or `std_iid`, by `std_kind`."""
-        return self.std_hac if self.std_kind == "hac" else self.std_iid
+        """The one standard deviation to report: `std_hac` or `std_iid`, by `std_kind`; also
+        by name (`fit.std["input_delay"]`)."""
+        return Named(self.std_hac if self.std_kind == "hac" else self.std_iid, self.names)
 
     def details(self) -> dict:
         """The solver's outcome, residuals, both stds by name (`std` is `std_kind`'s), what
