@@ -116,12 +116,18 @@ def test_a_near_miss_is_named_with_the_commands_usage(run_csv):
 
 def test_help_texts_are_clean_and_list_the_global_flags():
     parser = build_parser()
-    for name, sub in parser.subcommands.items():
-        text = sub.format_help()
+    for name in [None, *parser.subcommands]:
+        proc = _cli(*([] if name is None else [name]), "--help", timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        text = proc.stdout
         assert "%%" not in text and "%(" not in text, name
-        assert "global options" in text and "--quiet" in text and "--mkdir" in text, name
         assert "exit status:" in text, name
-    assert "%%" not in parser.format_help()
+        if name is not None:
+            assert "global options" in text and "--quiet" in text and "--mkdir" in text, name
+    # One default for the velocity in fit's help, said once.
+    fit_help = _cli("fit", "--help").stdout
+    assert "Savitzky-Golay" not in fit_help and "default for files without velocities: auto" \
+        in " ".join(fit_help.split())
 
 
 @pytest.mark.parametrize("command", ["fit", "validate", "diagnose", "identifiability"])

@@ -136,8 +136,9 @@ def test_the_fit_protocol():
     assert isinstance(fit.std, np.ndarray) and fit.std.shape == (len(fit.names),)
     assert isinstance(fit.covariance, np.ndarray) and fit.converged is True
     doc = fit.to_json()
-    assert set(doc) == {"method", "names", "params", "delay", "effects", "std", "converged",
-                        "physical", "violations", "details"}
+    assert set(doc) == {"method", "names", "params", "delay", "effects", "std", "std_kind",
+                        "covariance", "converged", "physical", "violations", "details"}
+    assert doc["std_kind"] == "std (white residuals)" and len(doc["covariance"]) == 8
     assert doc["method"] == "shooting" and doc["std"]["input_delay"] == pytest.approx(1e-4)
     assert doc["delay"] == pytest.approx(DELAY) and json.loads(json.dumps(doc)) == doc
 

@@ -197,12 +197,15 @@ def test_cli_record_simulated_and_disconnect(tmp_path, capsys):
     assert main(["record", "--simulated", "--speed", "10", "--seconds", "1", "--out",
                  str(out)]) == 0
     assert sj.read_trajectory(out).n_samples == 1001
-    assert main(["record", "--simulated", "--speed", "10", "--seconds", "5", "--out", str(out),
+    cut = tmp_path / "cut.csv"  # a recording is never written over
+    assert main(["record", "--simulated", "--speed", "10", "--seconds", "5", "--out", str(cut),
                  "--fault", "disconnect=1.5"]) == 1
     err = capsys.readouterr().err
     assert "lost the serial link" in err and "samples received so far" in err
-    assert sj.read_trajectory(out).n_samples == 1500
-    assert main(["record", "--seconds", "1", "--out", str(out)]) == 2  # neither port nor sim
+    assert sj.read_trajectory(cut).n_samples == 1500
+    none = tmp_path / "none.csv"
+    assert main(["record", "--seconds", "1", "--out", str(none)]) == 2  # neither port nor sim
+    assert not none.exists()
     assert main(["ports"]) == 0
 
 

@@ -155,3 +155,28 @@ def test_step_logs_agree_once_the_first_command_is_back(capsys, tmp_path):
     damping = [r["params"]["arm_damping"] for r in (two, four)]
     assert abs(ratio[0] / ratio[1] - 1) < 0.1, ratio
     assert abs(damping[0] / damping[1] - 1) < 0.1, damping
+
+
+def test_the_shooting_table_has_one_labelled_std_and_no_warning_from_its_start(capsys,
+                                                                              tmp_path):
+    # A newcomer's trust, acceptance 3: the 2 V sine log, the shooting fit at the command
+    # line. Its start (the energy fit) finds pendulum_damping poorly determined; that is the
+    # start's business, and the table beside it must not be contradicted.
+    log = DATA / "hardware_sin_response_2V_1s.csv.gz"
+    out = tmp_path / "fit.json"
+    rc = main(["fit", str(log), "--columns", COLUMNS, "--method", "shooting", "-o", str(out)])
+    stdout, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "warning" not in err, err
+    header = stdout.splitlines()[0].split()
+    assert header.count("std") == 1 and ("(HAC)" in header or "(white" in header), header
+    record = json.loads(out.read_text())
+    kind = record["details"]["std_kind"]
+    shown = record["details"]["std_hac" if kind == "hac" else "std_iid"]
+    assert record["std"] == shown  # the JSON's std is the table's
+    # ... and identifiability on that log says what noise it assumes.
+    capsys.readouterr()
+    assert main(["identifiability", str(log), "--columns", COLUMNS]) == 0
+    text = capsys.readouterr().out
+    assert "noise assumed: the rounding of 2048 counts/rev (not known" in text
+    assert "--counts-per-rev N" in text and "lower bounds" in text

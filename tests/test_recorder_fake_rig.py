@@ -274,10 +274,11 @@ def test_9_stall_timeout_is_a_flag(tmp_path, capsys):
                      "--stall-timeout", "1"])
     err = capsys.readouterr().err
     assert code == 1 and "for 1 s" in err and "--stall-timeout" in err
+    again = tmp_path / "st_again.csv"  # a recording is never written over
     with RigProcess(speed=2.0, stall=(0.5, 2.0)) as rig:
-        code = main(["record", "--port", rig.port, "--seconds", "1.5", "--out", str(out),
+        code = main(["record", "--port", rig.port, "--seconds", "1.5", "--out", str(again),
                      "--stall-timeout", "4"])
-    assert code == 0 and len(rows(out)) == 1501
+    assert code == 0 and len(rows(again)) == 1501
 
 
 # ---------------------------------------------------------------------- 10. gaps
