@@ -199,7 +199,8 @@ def fit_shooting(
       of the equations of motion (`start` module).
     - `segment`: segment length [s]; "auto" (at most 0.25 s and at least 16 samples, shorter
       where the model amplifies errors by more than e: the pendulum near upright; tried once
-      more on segments of 0.1 s when the fit on those fails, a note says so); None fits
+      more on segments of 0.1 s when the fit on those fails, a note says so, except with
+      `active`, whose searches compare fits on the same segments); None fits
       each experiment by single shooting.
     - `fixed`: names (from `names`) held at their start values.
     - `delay`, `estimate_delay`, `max_delay`: input delay [s] (default: the start's, else 0),
@@ -270,7 +271,9 @@ def fit_shooting(
     stage, steps, used, notes = _solve(plan, model, first, objective, restarts, sigma2,
                                        layout, earlier)
     shorter = max(SHORTER, SEGMENT_SAMPLES * plan.dt)
-    if (plan.adaptive and earlier is None and plan.seg_s > 1.5 * shorter
+    # Not in a search over `active` effects: its fits must share their segments (and their
+    # compiled solver) for their costs to compare.
+    if (plan.adaptive and earlier is None and active is None and plan.seg_s > 1.5 * shorter
             and not (stage.stationary and not ran_away(stage.model, first))):
         short = dataclasses.replace(plan, seg_s=shorter)
         again = _solve(short, first, first, objective, restarts, sigma2,
