@@ -174,6 +174,7 @@ class EnergyFit(Fit):
     - `velocity`: where the velocities came from: "given", or the estimator and its options
       (with the automatic choice's reason when it chose).
     - `stride`: a row every `stride` samples (what `stride="auto"` resolved to).
+    - `velocity_reason`: why `choose_velocity` chose the estimator ("" where it did not).
 
     **Properties** (the `Fit` protocol): `model` (the parameters alone), `names`
     (`PARAM_NAMES`), `covariance`
@@ -189,6 +190,7 @@ class EnergyFit(Fit):
     velocity: str = eqx.field(static=True, default="given")
     velocity_choice: tuple = eqx.field(static=True, default=())
     stride: int = eqx.field(static=True, default=1)
+    velocity_reason: str = eqx.field(static=True, default="")
     method: ClassVar[str] = "energy"
 
     @property
@@ -246,9 +248,8 @@ class EnergyFit(Fit):
         if not self.velocity_choice:
             return "given"
         method, options = self.velocity_choice
-        _, auto, reason = self.velocity.partition(" (auto: ")
         return {"method": method, "options": dict(options),
-                "reason": reason[:-1] if auto else None}
+                "reason": self.velocity_reason or None}
 
 
 @eqx.filter_jit
@@ -412,7 +413,7 @@ def fit_energy(
         raise ValueError(
             f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
         )
-    check_input_varies(batch, joint)
+    check_input_power(batch, joint)
     estimated = batch.qd is None
     if estimated:
         if velocity is None:
@@ -421,8 +422,9 @@ def fit_energy(
         source = setting.describe()
         batch = estimate_velocities(batch, setting)
         choice_key = (setting.method, tuple(sorted(dict(setting.options).items())))
+        reason = setting.reason
     else:
-        source, choice_key = "given", ()
+        source, choice_key, reason = "given", (), ""
     quad = quadrature or default_quadrature(estimated)
     if stride == "auto":
         stride = auto_stride(batch, rows, window, estimated)
@@ -438,11 +440,11 @@ def fit_energy(
         hint="Excite the rig more: a larger input, and a pendulum that swings.",
     )
     params = _params(sol.theta) if params is None else params
-    fit = EnergyFit(params, sol, rows, quad, joint, source, choice_key, stride)
+    fit = EnergyFit(params, sol, rows, quad, joint, source, choice_key, stride, reason)
     return refuse_unphysical(fit, allow_unphysical)
 
 
-def check_input_varies(batch: Trajectory, joint: bool) -> None:
+def check_input_power(batch: Trajectory, joint: bool) -> None:
     """Refuse data without input power: every parameter is divided by the motor gain, so with
     the input at zero throughout only their ratios are identifiable (and the fit returns
     zeros). A constant non-zero input (a step logged from its first command on) does put

@@ -14,6 +14,7 @@ from jaxtyping import Float
 
 from .._model.model import PARAM_NAMES, FurutaParams, Model
 from .._model.plausibility import Plausibility, check_physical
+from .._model.tables import table
 
 
 def _finite_or_none(x) -> float | list | None:
@@ -22,6 +23,12 @@ def _finite_or_none(x) -> float | list | None:
     if x.ndim:
         return [_finite_or_none(v) for v in x]
     return float(x) if np.isfinite(x) else None
+
+
+def std_of(covariance) -> np.ndarray:
+    """The square roots of a covariance's diagonal (its last two axes), negatives as 0."""
+    cov = np.asarray(covariance, dtype=float)
+    return np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None))
 
 
 class Named(np.ndarray):
@@ -107,10 +114,9 @@ class Fit(eqx.Module):
 
     @property
     def std(self) -> Float[np.ndarray, "*batch names"]:
-        """The standard deviations over `names`, also by name (`fit.std["coupling"]`)."""
-        cov = np.asarray(self.covariance, dtype=float)
-        return Named(np.sqrt(np.clip(np.diagonal(cov, axis1=-2, axis2=-1), 0.0, None)),
-                     self.names)
+        """The standard deviations over `names` (of `reported_covariance`), also by name
+        (`fit.std["coupling"]`)."""
+        return Named(std_of(self.reported_covariance), self.names)
 
     def to_json(self) -> dict:
         """The fit as a JSON-ready dict; the only serialiser of either fit.
@@ -182,7 +188,7 @@ class Fit(eqx.Module):
 
     def __str__(self) -> str:
         title, rows = self.summary()
-        return title + "\n" + text_table(["quantity", "value", self.std_label, "unit"], rows)
+        return title + "\n" + table(["quantity", "value", self.std_label, "unit"], rows)
 
     def _repr_html_(self) -> str:
         import html
@@ -194,13 +200,6 @@ class Fit(eqx.Module):
                        for r in rows)
         return (f"<p>{html.escape(title)}</p><table><thead><tr>{head}</tr></thead>"
                 f"<tbody>{body}</tbody></table>")
-
-
-def text_table(headers: list[str], rows: list[list[str]]) -> str:
-    """A plain-text table, columns left-aligned."""
-    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
-    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
-    return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
 
 
 class UnphysicalFitError(ValueError):

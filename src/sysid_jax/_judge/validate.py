@@ -28,6 +28,7 @@ import numpy as np
 
 from .._estimate.result import Fit
 from .._model.model import FurutaParams, Model
+from .._model.tables import table
 from .._model.trajectory import Trajectory
 from .._signals.velocity import velocity as estimate
 from .._simulate.segments import Segment, simulate_segment, substeps_for
@@ -71,10 +72,8 @@ class Validation(eqx.Module):
         rows = [[j, f"{s:.1f}", f"{p:.1f}", ok(w), ok(i)] for j, s, p, w, i in zip(
             ("arm", "pendulum"), self.fit_simulation, self.fit_prediction, self.white,
             self.independent, strict=True)]
-        from .._estimate.result import text_table
-
         return (f"Validation ({self.t.shape[0]} samples; {self.horizon:g} s ahead; residual "
-                f"tests at {100 * self.confidence:g} %)\n" + text_table(
+                f"tests at {100 * self.confidence:g} %)\n" + table(
                     ["joint", "fit % free run", f"fit % {self.horizon:g} s ahead",
                      "residuals white", "independent of input"], rows))
 

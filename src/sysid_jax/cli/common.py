@@ -11,6 +11,8 @@ import json
 import warnings
 from pathlib import Path
 
+from .._model.tables import table  # noqa: F401  (the commands print their tables with it)
+
 PROG = "sysid-jax"
 
 
@@ -111,9 +113,7 @@ def check_outputs(args) -> None:
             raise CliError(f"{flag} {path}: that is a folder; give a file name in it.")
         if path.exists() and folder and not path.is_dir():
             raise CliError(f"{flag} {path}: that is a file; give a folder.")
-        parent = path if folder else path.parent
-        if folder and not path.exists():
-            parent = path.parent
+        parent = path if folder and path.exists() else path.parent
         _ensure_folder(flag, path, parent, getattr(args, "mkdir", False))
         if path.is_file():
             if getattr(args, "command", None) == "record":
@@ -141,13 +141,6 @@ def _ensure_folder(flag: str, path: Path, folder: Path, mkdir: bool) -> None:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise CliError(f"{flag} {path}: cannot write into the folder {folder} (permission "
                        "denied).")
-
-
-def table(headers: list[str], rows: list[list[str]]) -> str:
-    """A plain-text table, columns left-aligned."""
-    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(headers)]
-    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()  # noqa: E731
-    return "\n".join([line(headers), line(["-" * w for w in widths]), *map(line, rows)])
 
 
 def positive(flag: str, value: float) -> None:

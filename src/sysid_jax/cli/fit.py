@@ -119,10 +119,9 @@ def _rows(fit, theta, boot: dict | None) -> tuple[list[list[str]], str]:
         label = "std (bootstrap)"
     else:
         # The energy fit's least-squares formula ignores the correlation of cumulative rows
-        # and the velocity filter's bias: --bootstrap measures both.
-        # The shooting fit's: Newey-West where its residuals are not white (fit.std_kind).
-        label = "std (OLS)" if fit.method == "energy" else \
-            f"std ({'HAC' if fit.std_kind == 'hac' else 'white residuals'})"
+        # and the velocity filter's bias: --bootstrap measures both. The shooting fit's is
+        # Newey-West where its residuals are not white (fit.std_kind).
+        label = fit.std_label
     rows = [[n, f"{x:.6e}", fmt(std.get(n)), u]
             for n, x, u in zip(PARAM_NAMES, theta, PARAM_UNITS, strict=True)]
     if fit.method != "shooting":

@@ -12,7 +12,7 @@ from jaxtyping import Array, Float
 
 from ..._model.effects import Effect
 from ..._model.model import PARAM_NAMES, FurutaParams, Model
-from ..result import Fit, Named
+from ..result import Fit, std_of
 from ..unknowns import DELAY
 from .layout import Layout
 
@@ -134,29 +134,22 @@ class ShootingFit(Fit):
     @property
     def std_iid(self) -> Float[np.ndarray, " names"]:
         """From `covariance`: residuals taken as independent."""
-        return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance, dtype=float)), 0.0,
-                               None))
+        return std_of(self.covariance)
 
     @property
     def std_hac(self) -> Float[np.ndarray, " names"]:
         """From `covariance_hac`: serially correlated residuals allowed for."""
-        return np.sqrt(np.clip(np.diagonal(np.asarray(self.covariance_hac, dtype=float)), 0.0,
-                               None))
+        return std_of(self.covariance_hac)
 
     @property
     def reported_covariance(self) -> Float[np.ndarray, "names names"]:
+        """`covariance_hac` or `covariance`, by `std_kind`: `std` is its diagonal's root."""
         return np.asarray(self.covariance_hac if self.std_kind == "hac" else self.covariance,
                           dtype=float)
 
     @property
     def std_label(self) -> str:
         return f"std ({'HAC' if self.std_kind == 'hac' else 'white residuals'})"
-
-    @property
-    def std(self) -> Float[np.ndarray, " names"]:
-        """The one standard deviation to report: `std_hac` or `std_iid`, by `std_kind`; also
-        by name (`fit.std["input_delay"]`)."""
-        return Named(self.std_hac if self.std_kind == "hac" else self.std_iid, self.names)
 
     def details(self) -> dict:
         """The solver's outcome, residuals, both stds by name (`std` is `std_kind`'s), what
