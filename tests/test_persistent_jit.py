@@ -147,8 +147,8 @@ def test_a_shooting_fit_in_a_second_process_reads_its_programs_and_agrees(tmp_pa
         import sysid_jax as sj
         import numpy as np
         t = np.arange(2000) / 1000.0
-        traj = sj.simulate(sj.qube_servo2(), t, sj.multisine(t, seed=3), q0=(0.0, 0.2))
-        fit = sj.fit_shooting(traj, segment=0.5)
+        traj = sj.simulate(sj.qube_servo2(), t, sj.excitation.multisine(t, seed=3), q0=(0.0, 0.2))
+        fit = sj.fit_shooting(traj, solver=sj.MultipleShooting(segment=0.5))
         print(json.dumps([float(v) for v in fit.theta]))
     """)
     def run():

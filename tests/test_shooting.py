@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+
 import numpy as np
 import pytest
 
@@ -9,6 +12,7 @@ import sysid_jax as sj
 from helpers import QSTEP, quantised, reference_rig, rel_err, unchecked
 from sysid_jax._data import excitation as excitation
 from sysid_jax._estimate.shooting import SHOOTING_NAMES, ConvergenceError, fit_shooting
+from sysid_jax._model.model import G
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +30,7 @@ def test_recovers_quantised_rig_from_50_percent_off():
     params, traj = reference_rig()
     true = np.asarray(params.to_vector())
     fit = fit_shooting(quantised(traj), start=sj.FurutaParams.from_vector(1.5 * true))
-    assert fit.converged and fit.result == 0
+    assert fit.converged and fit.details()["result"] == 0
     err = rel_err(fit.theta, true)
     assert np.max(np.abs(err)) <= 1e-3, err
     # The reported standard deviations are consistent with the error actually made.
@@ -42,7 +46,7 @@ def test_exact_angles_recovered_to_integrator_accuracy():
     # (Tsit5, 1 ms steps: ~1e-9 rad) and the continuity penalty remain.
     params, traj = reference_rig(3.0)
     data = sj.Trajectory(traj.t, traj.q, traj.v)
-    fit = fit_shooting(data, warmup=None)
+    fit = fit_shooting(data, solver=sj.MultipleShooting(warmup=None))
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 1e-6
 
 
@@ -70,7 +74,7 @@ def test_input_delay_estimated(short_rig):
     applied = np.concatenate([np.zeros(lag), v[:-lag]])
     traj = sj.simulate(params, t, applied)
     data = sj.Trajectory(t, sj.quantise(traj.q, QSTEP), v)
-    fit = fit_shooting(data, start=params, estimate_delay=True, warmup=None)
+    fit = fit_shooting(data, params, solver=sj.MultipleShooting(estimate_delay=True, warmup=None))
     assert "input_delay" in fit.estimated
     # The covariance rows are named: the six parameters, then the delay.
     assert fit.names == SHOOTING_NAMES == (*sj.PARAM_NAMES, "input_delay")
@@ -85,7 +89,7 @@ def test_joint_fit_of_two_experiments(short_rig):
     params, data = short_rig
     other = sj.simulate(params, np.arange(2001) * 1e-3,
                         excitation.multisine(np.arange(2001) * 1e-3, amplitude=3.0))
-    fit = fit_shooting([data, quantised(other)], warmup=None)
+    fit = fit_shooting([data, quantised(other)], solver=sj.MultipleShooting(warmup=None))
     assert fit.converged
     assert np.max(np.abs(rel_err(fit.theta, params.to_vector()))) < 2e-3
     # One state per segment of both experiments, none longer than 0.25 s, windows kept out
@@ -101,7 +105,8 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
     # A heavier penalty shrinks the continuity defects roughly as 1 / weight^2 ... and the
     # parameters converge (their change falls with the weight).
     params, data = short_rig
-    fits = [fit_shooting(data, start=params, continuity_weight=w, warmup=None)
+    fits = [fit_shooting(data, params,
+                         solver=sj.MultipleShooting(continuity_weight=w, warmup=None))
             for w in (1.0, 10.0, 100.0)]
     defects = [float(f.continuity_rms) / w for f, w in zip(fits, (1.0, 10.0, 100.0), strict=True)]
     assert defects[1] < 0.1 * defects[0] and defects[2] < 0.1 * defects[1]
@@ -114,17 +119,17 @@ def test_continuity_penalty_converges_to_the_constraint(short_rig):
 def test_non_convergence_is_reported(short_rig):
     params, data = short_rig
     start = sj.FurutaParams.from_vector(1.5 * np.asarray(params.to_vector()))
-    fit = fit_shooting(data, start=start, max_steps=2, warmup=None, throw=False, restarts=0,
-                       objective="linked")
-    assert not fit.converged and fit.result != 0
+    failing = sj.MultipleShooting(max_steps=2, warmup=None, throw=False, restarts=0,
+                                  objective="linked")
+    fit = fit_shooting(data, start, solver=failing)
+    assert not fit.converged and fit.details()["result"] != 0
     assert "maximum number of steps" in fit.message
     # It says why: where the fit is worst, and which quantity moved furthest.
     assert "Worst-fitting segments: experiment 0 at" in fit.message
     assert "furthest from its start is" in fit.message
     assert fit.to_json()["converged"] is False
     with pytest.raises(ConvergenceError, match="did not converge.*after 2 steps"):
-        fit_shooting(data, start=start, max_steps=2, warmup=None, restarts=0,
-                     objective="linked")
+        fit_shooting(data, start, solver=dataclasses.replace(failing, throw=True))
 
 
 @pytest.mark.statistical
@@ -136,25 +141,48 @@ def test_undetermined_direction_is_named():
     noise = 1e-3 * np.random.default_rng(0).standard_normal((t.size, 2))
     data = sj.Trajectory(t, np.array([0.0, np.pi]) + noise, np.zeros(t.size))
     with pytest.warns(UserWarning, match="cannot determine.*arm_inertia"):
-        fit = fit_shooting(data, start=params, warmup=None, throw=False)
+        fit = fit_shooting(data, params, solver=sj.MultipleShooting(warmup=None, throw=False))
     assert len(fit.weak) >= 1
     assert np.all(np.isinf(np.asarray(fit.std)[:6]))
     assert fit.to_json()["std"]["coupling"] is None  # JSON: null, not a number
 
 
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "kwargs, settings, match",
     [
-        ({"fixed": ("mass",)}, "`fixed` names"),
-        ({"segment": -1.0}, "`segment` must be"),
-        ({"delay": 0.2}, "exceeds `max_delay`"),
-        ({"start": sj.FurutaParams(0.05, 0.001, -0.001, 0.02, 0.1, 0.01)}, "coupling"),
+        ({"fixed": ("mass",)}, {}, "`fixed` names"),
+        ({}, {"segment": -1.0}, "`segment` must be"),
+        ({}, {"delay": 0.2}, "exceeds `max_delay`"),
+        ({"start": sj.FurutaParams(0.05, 0.001, -0.001, 0.02, 0.1, 0.01)}, {}, "coupling"),
     ],
 )
-def test_argument_errors(short_rig, kwargs, match):
+def test_argument_errors(short_rig, kwargs, settings, match):
     _, data = short_rig
     with pytest.raises(ValueError, match=match):
-        fit_shooting(data, **kwargs)
+        fit_shooting(data, solver=sj.MultipleShooting(**settings), **kwargs)
+
+
+@pytest.mark.parametrize("settings, match", [
+    ({"max_steps": 0}, "`max_steps` must be at least 1"),
+    ({"objective": "fast"}, "`objective` must be"),
+    ({"holdout": 0.5}, "`holdout` must be in"),
+    ({"prior_spread": 0.0}, "`prior_spread` must be positive"),
+    ({"velocity": "auto"}, "choose_velocity"),
+])
+def test_settings_are_checked_when_built(settings, match):
+    with pytest.raises(ValueError, match=match):
+        sj.MultipleShooting(**settings)
+
+
+@pytest.mark.parametrize("keyword, field", [
+    ("rtol", "rtol"), ("segment", "segment"), ("velocity_options", "velocity")])
+def test_old_keywords_name_their_new_home(keyword, field):
+    # Issue 27, acceptance 2: the settings are one object; an old keyword says where it went.
+    with pytest.raises(TypeError, match=rf"`{keyword}`.*solver=MultipleShooting\({field}="):
+        fit_shooting([], **{keyword: 1e-6})
+    assert len(inspect.signature(sj.fit_shooting).parameters) <= 6
+    with unchecked(), pytest.raises(TypeError, match="`solver` must be a sysid_jax.Multiple"):
+        fit_shooting([], solver={"rtol": 1e-6})
 
 
 def test_argument_errors_data():
@@ -216,7 +244,7 @@ def test_standard_deviations_are_honest():
     for seed in range(60):
         data = _noise_seed_data(seed, params, t)
         if seed < 20:
-            fit = fit_shooting(data, warmup=None)
+            fit = fit_shooting(data, solver=sj.MultipleShooting(warmup=None))
             z_shoot.append((np.asarray(fit.theta) - true) / np.asarray(fit.std)[:6])
         boot = energy_bootstrap(data, n=60, seed=seed)
         z_energy.append((boot.theta - true) / boot.std)
@@ -238,9 +266,13 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
 
     write_trajectory(path, quantised(traj))
     original = shooting.fit_shooting
-    monkeypatch.setattr(shooting, "fit_shooting",
-                        lambda *a, **k: original(*a, **{**k, "max_steps": 2, "warmup": None,
-                                                         "restarts": 0, "objective": "linked"}))
+
+    def failing(*args, solver=None, **kwargs):
+        solver = dataclasses.replace(solver or sj.MultipleShooting(), max_steps=2,
+                                     warmup=None, restarts=0, objective="linked")
+        return original(*args, solver=solver, **kwargs)
+
+    monkeypatch.setattr(shooting, "fit_shooting", failing)
     out = tmp_path / "fit.json"
     rc = cli.main(["fit", str(path), "--method", "shooting", "--json", str(out)])
     assert rc != 0
@@ -252,8 +284,10 @@ def test_cli_non_convergence_exits_non_zero_and_writes_nothing(tmp_path, monkeyp
 # ---------------------------------------------------------------- real-rig-like data (twin)
 
 def _twin_fit(seed: int):
-    runs = sj.qube_twin(10, seed=seed)  # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
-    return fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
+    # 10 runs of 4 s at 125 Hz, bang-bang +-7 V, in motion
+    runs = sj.datasets.qube_twin(10, seed=seed)
+    return fit_shooting(runs, solver=sj.MultipleShooting(estimate_delay=True, throw=False),
+                        effects=("coulomb_arm",))
 
 
 def _twin_ok(fit) -> tuple[bool, str]:
@@ -301,5 +335,5 @@ def test_unphysical_starts(short_rig):
     tiny[0], tiny[1] = 1e-6, 1e-7
     fixed = _simulable(tiny, 1e-3)
     assert fixed[0] / fixed[4] >= 10e-3 * (1 - 1e-12)
-    assert 2 * np.pi * np.sqrt(fixed[1] / (sj.G * fixed[3])) >= 10e-3 * (1 - 1e-12)
+    assert 2 * np.pi * np.sqrt(fixed[1] / (G * fixed[3])) >= 10e-3 * (1 - 1e-12)
     np.testing.assert_array_equal(_simulable(p, 1e-3), p)

@@ -1,12 +1,9 @@
 """The shooting fit's parameter covariance, from the same block structure as its solve.
 
-The Gauss-Newton information of all unknowns (shared quantities z and segment states) is
-never formed: `sysid_jax._lm.marginal_information` gives the Schur complement
-F = Hzz - U Hxx^-1 U^T (the information of z once the nuisance states are profiled out) and
-Hxx^-1 U^T block by block, in time and memory linear in the number of segments. The
-covariance of z is s^2 F^-1; a Newey-West (Bartlett-kernel) sandwich over each segment's
-residual series corrects for serially correlated angle errors. Directions the data cannot
-determine are named and get infinite standard deviations.
+The information of all unknowns is never formed: from the Schur complement that
+`sysid_jax._estimate.lm.marginal_information` gives, the covariance of z is s^2 F^-1, in time and
+memory linear in the number of segments, with a Newey-West sandwich over each segment's
+residual series. Directions the data cannot determine get infinite standard deviations.
 """
 
 from __future__ import annotations

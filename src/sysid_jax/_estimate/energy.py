@@ -1,15 +1,8 @@
 """The energy regressor: one linear equation per sample, d = A theta, solved in closed form.
 
-Energy balance between two times ta < tb (lab convention, REFERENCE.md section 1):
-
-    H(tb) - H(ta) + a5 int q1d^2 + a6 int q2d^2 = int v q1d,
-
-linear in theta = (a1..a6). `"cumulative"` rows take ta = t0 for every sample (the seed);
-`"windowed"` rows take ta = tb - window, which keeps rows from sharing one error at t0 and so
-are less correlated. With a zero-order-hold input the power integral is exact from the angles.
-
-The work for one trajectory is written once and `jax.vmap`-ed over a batch; `jax.jit` sits at
-the public entry points. A batch can also be sharded across devices (`shard_batch`).
+`fit_energy` (lab convention) fits theta = (a1..a6) in H(tb) - H(ta) + a5 int q1d^2 +
+a6 int q2d^2 = int v q1d, with "cumulative" (ta = t0) or "windowed" (ta = tb - window) rows;
+written for one trajectory, `jax.vmap`-ed over a batch, jitted at the entry points.
 """
 
 from __future__ import annotations
@@ -23,9 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .._model.experiments import as_batch
 from .._model.model import PARAM_NAMES, FurutaParams, Model, energy_basis
-from .._model.trajectory import Trajectory, stack
-from .._signals.velocity import VelocitySetting, as_setting, estimate_velocities
+from .._model.trajectory import Trajectory
+from .._signals.velocity import AbstractVelocitySetting, as_setting, estimate_velocities
 from .lstsq import (
     IdentifiabilityError,
     LstsqSolution,
@@ -143,8 +137,9 @@ def energy_rows(
 
     - `traj`: a single (unbatched) trajectory with `qd`; any convention.
     - `rows`: "cumulative" (from t0, the lab's) or "windowed" (`window` samples long).
-    - `quadrature`: "trapezoid" (the lab's), "cubic" or "interval" (see `sysid_jax._quadrature`);
-      default "interval" (exact velocities) -- `fit_energy` picks "cubic" for estimated ones.
+    - `quadrature`: "trapezoid" (the lab's), "cubic" or "interval" (see
+      `sysid_jax._estimate.quadrature`); default "interval" (exact velocities) -- `fit_energy`
+      picks "cubic" for estimated ones.
     - `stride`: one row every `stride` samples (the integrals still use every sample), which
       cuts the work after the integrals by `stride`. With exact or smooth velocities rows up
       to ~10 ms apart lose nothing; with velocities estimated from quantised angles every row
@@ -356,12 +351,6 @@ def default_quadrature(estimated: bool) -> Rule:
 _params = eqx.filter_jit(FurutaParams.from_vector)
 
 
-def _as_batch(data: Trajectory | Sequence[Trajectory]) -> Trajectory:
-    if isinstance(data, Trajectory):
-        return data if data.batch_shape else jax.tree_util.tree_map(lambda x: x[None], data)
-    return stack(list(data))
-
-
 def fit_energy(
     data: Trajectory | Sequence[Trajectory],
     *,
@@ -370,7 +359,7 @@ def fit_energy(
     window: int = 200,
     quadrature: Rule | None = None,
     stride: int | Literal["auto"] = "auto",
-    velocity: str | VelocitySetting | None = "savgol",
+    velocity: str | AbstractVelocitySetting | None = "savgol",
     velocity_options: dict | None = None,
     warn_condition: float = 1e6,
     max_condition: float = 1e12,
@@ -389,8 +378,8 @@ def fit_energy(
       at every sample when they are estimated.
     - `velocity`, `velocity_options`: estimator (and its options) used when the data has no
       velocities (`sysid_jax.estimate_velocities`): a method name, default Savitzky-Golay over
-      20 ms, or a `VelocitySetting` such as what `sysid_jax.choose_velocity(data)` returns
-      (chosen by held-out prediction, which costs several fits); None to require
+      20 ms, a `VelocitySetting`, or the `VelocityChoice` that `sysid_jax.choose_velocity(data)`
+      returns (chosen by held-out prediction, which costs several fits); None to require
       velocities. What was used is in `EnergyFit.velocity`.
     - `warn_condition`, `max_condition`: condition numbers (of the column-scaled regressor) above
       which the fit warns (`IllConditionedWarning`) or raises (`IdentifiabilityError`), naming
@@ -408,11 +397,7 @@ def fit_energy(
     if not (isinstance(stride, str) and stride == "auto") and (
             isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1):
         raise ValueError(f"`stride` must be a positive integer or 'auto', got {stride!r}.")
-    batch = _as_batch(data)
-    if batch.n_samples < 7:
-        raise ValueError(
-            f"the energy fit needs more samples than parameters (6); got {batch.n_samples}."
-        )
+    batch = as_batch(data)
     check_input_power(batch, joint)
     estimated = batch.qd is None
     if estimated:
@@ -462,33 +447,6 @@ def check_input_power(batch: Trajectory, joint: bool) -> None:
             "their ratios). Fit a recording in which the motor is driven.")
 
 
-def lab_numpy(t, q, qd, v) -> np.ndarray:
-    """The lab's algorithm in plain NumPy/SciPy: cumulative rows, trapezoid rule, `lstsq`.
-
-    Arrays in the lab convention: `t` (time,), `q` and `qd` (time, 2), `v` (time,). The
-    baseline for tests and benchmarks.
-    """
-    from scipy.integrate import cumulative_trapezoid
-
-    s, c = np.sin(q[:, 1]), np.cos(q[:, 1])
-    w1, w2 = qd[:, 0], qd[:, 1]
-    basis = np.stack([0.5 * w1**2, 0.5 * (s**2 * w1**2 + w2**2), c * w1 * w2, 9.81 * c], 1)
-    A = np.column_stack([
-        basis - basis[0],
-        cumulative_trapezoid(w1**2, t, initial=0.0),
-        cumulative_trapezoid(w2**2, t, initial=0.0),
-    ])
-    d = cumulative_trapezoid(v * w1, t, initial=0.0)
-    theta, *_ = np.linalg.lstsq(A[1:], d[1:], rcond=None)
-    return theta
-
-
-def fit_energy_lab(traj: Trajectory) -> np.ndarray:
-    """`lab_numpy` on one unbatched trajectory with velocities (any convention)."""
-    tr = traj.to_lab()
-    return lab_numpy(*(np.asarray(x) for x in (tr.t, tr.q, tr.qd, tr.v)))
-
-
 def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
     """Place a batch across devices along its leading axis with `jax.sharding`.
 
@@ -517,5 +475,4 @@ def shard_batch(batch: Trajectory, devices=None) -> tuple[Trajectory, int]:
     return jax.device_put(batch, sharding), n
 
 
-__all__ = ["EnergyFit", "auto_stride", "energy_rows", "fit_energy", "fit_energy_lab", "lab_numpy",
-           "shard_batch", "PARAM_NAMES"]
+__all__ = ["EnergyFit", "auto_stride", "energy_rows", "fit_energy", "shard_batch", "PARAM_NAMES"]

@@ -1,21 +1,9 @@
-"""Levenberg-Marquardt for multiple shooting, with the segment states eliminated by a Schur
-complement (as bundle adjusters do; Ceres Solver's Schur solvers are the model).
+"""Levenberg-Marquardt for multiple shooting, in optimistix's shape, with the segment states
+eliminated by a Schur complement (as bundle adjusters do).
 
-The unknowns are z (the few shared quantities: parameters, delay, effects) and one initial
-state x_s (4 numbers) per segment. Segment s's angle residuals depend on z and x_s only; the
-continuity defect of link j depends on z, x_j and x_{j+1}. So the Gauss-Newton matrix is
-
-    [ Hzz   U   ]      U = [U_0 ... U_{S-1}]  (P x 4 blocks),
-    [ U^T  Hxx  ]      Hxx block tridiagonal: D_s on the diagonal, E_s next to it,
-
-and the damped step is found without ever forming it: a block-tridiagonal (Thomas) solve of
-Hxx against [U^T, g_x], the P x P Schur complement Hzz - U Hxx^-1 U^T, then back-substitution.
-Memory and time are linear in the number of segments; only per-segment Jacobians (from
-`jax.jacfwd` over the segment's 4 states and the P shared unknowns) are ever stored.
-
-The trust region is Nielsen's: after a step with gain ratio rho > 0 the damping falls by
-max(1/3, 1 - (2 rho - 1)^3), after a rejected one it grows by a doubling factor. Damping is
-Marquardt's diag(H), so the iteration does not depend on the units of the unknowns.
+`least_squares` runs `SchurLevenbergMarquardt` (init / step / terminate / postprocess over an
+`LMState`) in one `lax.while_loop` and reports a `RESULTS` item; its step (`schur_solve`) never
+forms the Gauss-Newton matrix, in time and memory linear in the number of segments.
 """
 
 from __future__ import annotations
@@ -23,12 +11,27 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float, Int
 
-# Outcome codes of `levenberg_marquardt` (`shooting.result.MESSAGES` says them in words).
-CONVERGED, MAX_STEPS, STAGNATED, NONFINITE = 0, 1, 2, 3
+# Guards a division or a floor against an exact zero (far below any cost or curvature here).
+TINY = 1e-300
+# Relative damping of `decrement`'s step: keeps undetermined directions from blowing it up.
+DECREMENT_DAMPING = 1e-9
+# An unknown within this much (relative to 1 + |z|) of its bound sits on it (`pressed`).
+BOUND_TOLERANCE = 1e-9
+
+
+class RESULTS(eqx.Enumeration):
+    """How `least_squares` ended (as `optimistix.RESULTS`; the items' messages say it)."""
+
+    successful = "converged to a stationary point of the cost"
+    max_steps_reached = "the maximum number of steps was reached while the cost still falls"
+    stagnation = ("the solver stagnated away from a stationary point (the trust region "
+                  "collapsed, or the cost fell by under 0.3 % over 15 steps)")
+    nonfinite = "the cost is not finite at the start (NaN or inf in the simulation)"
 
 
 class Blocks(NamedTuple):
@@ -129,29 +132,262 @@ def marginal_information(b: Blocks) -> tuple[Float[Array, "P P"], Float[Array, "
     return 0.5 * (F + F.T), Yz
 
 
-class LMResult(NamedTuple):
-    z: Array
-    x: Array
-    cost: Array
-    steps: Array
-    status: Array
-    lam: Array
-
-
 def pressed(z, gz, lower, upper):
     """(P,) 1.0 where an unknown sits on its bound with the descent direction pointing out of
     the box (the gradient `gz` pushes it further): such an unknown is held for the step."""
-    tiny = 1e-9 * (1.0 + jnp.abs(z))
+    tiny = BOUND_TOLERANCE * (1.0 + jnp.abs(z))
     return (((z <= lower + tiny) & (gz > 0)) | ((z >= upper - tiny) & (gz < 0))).astype(z.dtype)
 
 
 def decrement(b: Blocks, active) -> Float[Array, ""]:
     """The cost reduction a full Gauss-Newton step would promise from the linearisation `b`
-    (the Newton decrement, 1/2 g^T H^-1 g, with a damping of 1e-9 of the diagonal so that
-    undetermined directions do not blow it up): zero at a stationary point."""
-    dzd = jnp.maximum(jnp.diag(b.Hzz), 1e-300) * active + (1.0 - active)
-    dxd = jnp.maximum(jnp.diagonal(b.D, axis1=1, axis2=2), 1e-300)
-    return schur_solve(b, 1e-9, dzd, dxd, active)[2]
+    (the Newton decrement, 1/2 g^T H^-1 g, damped by `DECREMENT_DAMPING` of the diagonal so
+    that undetermined directions do not blow it up): zero at a stationary point."""
+    dzd = jnp.maximum(jnp.diag(b.Hzz), TINY) * active + (1.0 - active)
+    dxd = jnp.maximum(jnp.diagonal(b.D, axis1=1, axis2=2), TINY)
+    return schur_solve(b, DECREMENT_DAMPING, dzd, dxd, active)[2]
+
+
+class Problem(eqx.Module):
+    """What `SchurLevenbergMarquardt` minimises: 1/2 |residuals|^2 over (z, x). Final.
+
+    **Fields:**
+
+    - `linearise(z, x) -> (cost, Blocks)`; `cost_of(z, x) -> cost` (no Jacobian).
+    - `active`: (P,) 0/1 weights; inactive unknowns do not move.
+    - `lower`, `upper`: (P,) bounds of z. The step is projected: an unknown on its bound
+      whose gradient pushes outwards is held for that step (`pressed`), and the step is
+      clipped to the box.
+    - `cap`: (P,) the largest change of each unknown in one step; a longer step is shortened
+      to it, so that a poorly modelled step cannot throw a parameter far into a region it
+      never returns from.
+    - `progress(*progress_args, step, cost, lam, accepted)`, if given, is called from inside
+      the compiled loop after each step.
+    """
+
+    linearise: Callable[[Array, Array], tuple[Array, Blocks]] = eqx.field(static=True)
+    cost_of: Callable[[Array, Array], Array] = eqx.field(static=True)
+    active: Float[Array, " P"]
+    lower: Float[Array, " P"]
+    upper: Float[Array, " P"]
+    cap: Float[Array, " P"]
+    progress: Callable | None = eqx.field(static=True, default=None)
+    progress_args: tuple = ()
+
+
+class LMState(eqx.Module):
+    """The solver's state between steps (the iterate y = (z, x) is carried beside it).
+    Final."""
+
+    cost: Float[Array, ""]
+    blocks: Blocks  # the linearisation at y
+    lam: Float[Array, ""]  # damping
+    nu: Float[Array, ""]  # Nielsen's growth factor for the next rejection
+    step: Int[Array, ""]
+    c_ref: Float[Array, ""]  # the cost at the last `window` check
+    done: Bool[Array, ""]
+    result: RESULTS
+
+
+class LMResult(eqx.Module):
+    """What `least_squares` returns (`postprocess`). Final."""
+
+    z: Float[Array, " P"]
+    x: Float[Array, "S 4"]
+    cost: Float[Array, ""]
+    steps: Int[Array, ""]
+    result: RESULTS
+    lam: Float[Array, ""]
+
+
+def _stop(done, result, pred, why):
+    """(done, result) once `pred` also ends the solve with `why`: an earlier reason stays."""
+    return done | pred, RESULTS.where(~done & pred, why, result)
+
+
+class SchurLevenbergMarquardt(eqx.Module):
+    """Levenberg-Marquardt with the Schur-complement step (docs/design/estimation.md). Final.
+
+    Converged (`RESULTS.successful`) at a stationary point: the Newton decrement
+    (`decrement`, over the unknowns not pressed against a bound) is at most `gtol` times the
+    cost; or at a cost below `floor`. Stagnated (`RESULTS.stagnation`), away from one: an
+    accepted step lowers the cost by less than `rtol` relative and moves no shared unknown by
+    more than `atol`; or over `window` steps the cost fell by less than `crawl` (relative); or
+    the damping exceeds `max_damping`; or a nearly Gauss-Newton step (damping at most
+    `gauss_newton_damping`) promising under `flat_promise` of the cost is rejected.
+
+    **Fields:**
+
+    - `rtol`: relative cost decrease of a stalled step.
+    - `atol`: largest change of a shared unknown in a stalled step (z units: relative for
+      parameters, samples for the delay).
+    - `gtol`, `floor`, `crawl`, `window`: as above.
+    - `initial_damping`: the damping of the first step (times diag(H)).
+    - `damping_growth`: after a rejected step the damping grows by Nielsen's nu, which starts
+      at this factor and grows by it with each further rejection.
+    - `max_damping_fall`: after an accepted step with gain ratio rho the damping falls by
+      max(1 / `max_damping_fall`, 1 - (2 rho - 1)^3) (Nielsen's).
+    - `min_damping`, `max_damping`: the damping's floor, and the ceiling past which the
+      trust region has collapsed.
+    - `accept_ratio`: the least gain ratio (actual over predicted reduction) of an accepted
+      step.
+    - `gauss_newton_damping`, `flat_promise`: see `RESULTS.stagnation` above.
+    - `diagonal_floor`: Marquardt's diag(H) is kept above this share of its largest entry,
+      so that a direction without curvature is still damped.
+    """
+
+    rtol: float | Float[Array, ""]
+    atol: float | Float[Array, ""]
+    gtol: float | Float[Array, ""] = 0.0
+    floor: float | Float[Array, ""] = 0.0
+    crawl: float | Float[Array, ""] = 3e-3
+    window: int = eqx.field(static=True, default=15)
+    initial_damping: float = 1e-3
+    damping_growth: float = 2.0
+    max_damping_fall: float = 3.0
+    min_damping: float = 1e-12
+    max_damping: float = 1e16
+    accept_ratio: float = 1e-4
+    gauss_newton_damping: float = 1e-6
+    flat_promise: float = 1e-4
+    diagonal_floor: float = 1e-12
+
+    def __check_init__(self):
+        if not self.window >= 1:
+            raise ValueError(f"`window` must be at least 1 step, got {self.window}.")
+
+    def _stationary(self, problem: Problem, cost, b: Blocks, z) -> Bool[Array, ""]:
+        free = problem.active * (1.0 - pressed(z, b.gz, problem.lower, problem.upper))
+        return (decrement(b, free) <= self.gtol * cost) | (cost <= self.floor)
+
+    def _diagonals(self, problem: Problem, b: Blocks):
+        """Marquardt's damping diagonals of z and x, floored (`diagonal_floor`)."""
+        dz = jnp.diag(b.Hzz)
+        dx = jnp.diagonal(b.D, axis1=1, axis2=2)
+        floor = self.diagonal_floor * jnp.maximum(jnp.max(dz, initial=0.0), jnp.max(dx))
+        return (jnp.maximum(dz, floor) * problem.active + (1.0 - problem.active),
+                jnp.maximum(dx, floor))
+
+    def init(self, problem: Problem, y: tuple[Array, Array]) -> LMState:
+        """The state at the start: its linearisation; done already where the cost is not
+        finite (`RESULTS.nonfinite`) or the start is stationary."""
+        z0, x0 = y
+        cost0, b0 = problem.linearise(z0, x0)
+        finite = jnp.isfinite(cost0)
+        done = ~finite | self._stationary(problem, cost0, b0, z0)
+        result = RESULTS.where(finite, RESULTS.successful, RESULTS.nonfinite)
+        return LMState(cost=cost0, blocks=b0, lam=jnp.asarray(self.initial_damping, z0.dtype),
+                       nu=jnp.asarray(self.damping_growth, z0.dtype), step=jnp.asarray(0),
+                       c_ref=cost0, done=done, result=result)
+
+    def step(self, problem: Problem, y: tuple[Array, Array], state: LMState
+             ) -> tuple[tuple[Array, Array], LMState]:
+        """One damped step from y: taken where it lowers the cost as its model promises, the
+        damping updated either way; the new iterate and state."""
+        z, x = y
+        s, b = state, state.blocks
+        lower, upper, cap = problem.lower, problem.upper, problem.cap
+        free = problem.active * (1.0 - pressed(z, b.gz, lower, upper))
+        dzd, dxd = self._diagonals(problem, b)
+        dz, dx, pred = schur_solve(b, s.lam, dzd, dxd, free)
+        dz = dz * free
+        # A step longer than `cap` in some unknown is shortened to it (both parts alike);
+        # the quadratic model's promise for the shorter step follows from the long one's:
+        # pred(a) = -a g.d - a^2 d.H.d / 2, with d.H.d = -g.d - damping term.
+        g_dot = b.gz @ dz + jnp.sum(b.gx * dx)
+        damp = s.lam * (jnp.sum(dzd * dz**2) + jnp.sum(dxd * dx**2))
+        alpha = jnp.minimum(1.0, jnp.min(cap / jnp.maximum(jnp.abs(dz), TINY)))
+        pred = -alpha * g_dot - 0.5 * alpha**2 * (-g_dot - damp)
+        dz, dx = alpha * dz, alpha * dx
+        z1 = jnp.clip(z + dz, lower, upper)
+        dz = z1 - z
+        x1 = x + dx
+        c1 = problem.cost_of(z1, x1)
+        rho = (s.cost - c1) / jnp.where(pred > 0, pred, jnp.inf)
+        ok = jnp.isfinite(c1) & (rho > self.accept_ratio) & jnp.all(jnp.isfinite(dz)) & (
+            jnp.all(jnp.isfinite(dx)))
+        lam_ok = s.lam * jnp.maximum(1.0 / self.max_damping_fall,
+                                     1.0 - (2.0 * rho - 1.0) ** 3)
+        grown = s.lam * s.nu
+        lam = jnp.where(ok, jnp.maximum(lam_ok, self.min_damping), grown)
+        nu = jnp.where(ok, self.damping_growth, s.nu * self.damping_growth)
+
+        cost_new, b_new = jax.lax.cond(ok, lambda: problem.linearise(z1, x1),
+                                       lambda: (s.cost, b))
+        # A point whose Jacobian is not finite (a mass matrix near singular, say) is no
+        # better than a failed step: stay, and damp more.
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in b_new]))
+        lam = jnp.where(ok & ~finite, grown, lam)
+        nu = jnp.where(ok & ~finite, s.nu * self.damping_growth, nu)
+        ok = ok & finite
+        cost_new = jnp.where(ok, cost_new, s.cost)
+        b_new = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), b_new, b)
+        z_new = jnp.where(ok, z1, z)
+        step = s.step + 1
+        done = ok & self._stationary(problem, cost_new, b_new, z_new)
+        result = RESULTS.successful
+        # A nearly Gauss-Newton step that promises under `flat_promise` of the cost and is
+        # rejected: no step of this model lowers the cost any more. Converged where the point
+        # is stationary, else stalled.
+        flat = ((~ok) & (s.lam <= self.gauss_newton_damping)
+                & (pred <= self.flat_promise * s.cost) & jnp.isfinite(pred))
+        done, result = _stop(done, result, flat, RESULTS.where(
+            self._stationary(problem, s.cost, b, z), RESULTS.successful, RESULTS.stagnation))
+        # Steps that no longer change the cost nor move the unknowns, away from a stationary
+        # point: the solver has stalled.
+        small = ok & ((s.cost - c1) <= self.rtol * s.cost) & (
+            jnp.max(jnp.abs(dz), initial=0.0) <= self.atol)
+        done, result = _stop(done, result, small, RESULTS.stagnation)
+        # Every `window` steps the cost must have fallen by more than `crawl`: else it crawls
+        # along a valley it will not leave within the budget; stop, so that the caller can
+        # restart from better segment states.
+        check = (step % self.window) == 0
+        fell = (s.c_ref - cost_new) / jnp.maximum(s.c_ref, TINY)
+        done, result = _stop(done, result, check & (fell <= self.crawl), RESULTS.stagnation)
+        c_ref = jnp.where(check, cost_new, s.c_ref)
+        done, result = _stop(done, result, lam > self.max_damping, RESULTS.stagnation)
+        if problem.progress is not None:
+            jax.debug.callback(problem.progress, *problem.progress_args, step, cost_new, lam,
+                               ok, ordered=True)
+        state = LMState(cost=cost_new, blocks=b_new, lam=lam, nu=nu, step=step, c_ref=c_ref,
+                        done=done, result=result)
+        return (z_new, jnp.where(ok, x1, x)), state
+
+    def terminate(self, problem: Problem, y: tuple[Array, Array], state: LMState
+                  ) -> tuple[Bool[Array, ""], RESULTS]:
+        """Whether to stop, and why (decided by the step that got there)."""
+        del problem, y
+        return state.done, state.result
+
+    def postprocess(self, problem: Problem, y: tuple[Array, Array], state: LMState,
+                    result: RESULTS) -> LMResult:
+        """The `LMResult` of the final iterate and state."""
+        del problem
+        z, x = y
+        return LMResult(z=z, x=x, cost=state.cost, steps=state.step, result=result,
+                        lam=state.lam)
+
+
+def least_squares(solver: SchurLevenbergMarquardt, problem: Problem,
+                  y0: tuple[Float[Array, " P"], Float[Array, "S 4"]], *,
+                  max_steps: int | Int[Array, ""]) -> LMResult:
+    """Run `solver` on `problem` from y0 = (z0, x0): `init`, then `step` while `terminate`
+    says go on, at most `max_steps` times (then `RESULTS.max_steps_reached` unless the last
+    step ended the solve), then `postprocess`. One `lax.while_loop`."""
+    state = solver.init(problem, y0)
+
+    def cond(carry):
+        y, state = carry
+        done, _ = solver.terminate(problem, y, state)
+        return ~done & (state.step < max_steps)
+
+    def body(carry):
+        return solver.step(problem, *carry)
+
+    y, state = jax.lax.while_loop(cond, body, (y0, state))
+    done, result = solver.terminate(problem, y, state)
+    result = RESULTS.where(done, result, RESULTS.max_steps_reached)
+    return solver.postprocess(problem, y, state, result)
 
 
 def levenberg_marquardt(
@@ -161,123 +397,15 @@ def levenberg_marquardt(
     progress: Callable | None = None, progress_args=(), lam0: float = 1e-3, window: int = 15,
     crawl: float | Float[Array, ""] = 3e-3, lower=None, upper=None, cap=None,
 ) -> LMResult:
-    """Minimise 1/2 |residuals|^2 over (z, x), z within [`lower`, `upper`].
-
-    - `linearise(z, x) -> (cost, Blocks)`; `cost_of(z, x) -> cost` (no Jacobian).
-    - `active`: (P,) 0/1 weights; inactive unknowns do not move.
-    - `lower`, `upper`: (P,) bounds of z (default none). The step is projected: an unknown on
-      its bound whose gradient pushes outwards is held for that step (`pressed`), and the
-      step is clipped to the box.
-    - `cap`: (P,) the largest change of each unknown in one step (default none); a longer
-      step is shortened to it, so that a poorly modelled step cannot throw a parameter far
-      into a region it never returns from.
-    - Converged at a stationary point: the Newton decrement (`decrement`, over the unknowns
-      not pressed against a bound) is at most `gtol` times the cost; or at a cost below
-      `floor` (residuals far below any sensor's resolution).
-    - Stagnated, away from a stationary point: an accepted step lowers the cost by less than
-      `ftol` relative and moves no shared unknown by more than `xtol` (z units: relative for
-      parameters, samples for the delay); or over `window` steps the cost fell by less than
-      `crawl` (relative); or the damping exceeds 1e16; or a nearly Gauss-Newton step
-      (damping <= 1e-6) promising under 1e-4 of the cost is rejected.
-    - `progress(*progress_args, step, cost, lam, accepted)` is called from inside the
-      compiled loop.
-    """
+    """Minimise 1/2 |residuals|^2 over (z, x), z within [`lower`, `upper`]: `least_squares`
+    with `SchurLevenbergMarquardt(rtol=ftol, atol=xtol, gtol, floor, crawl, window,
+    initial_damping=lam0)` on the `Problem` of the other arguments (`lower`, `upper`, `cap`
+    default to none)."""
     lower = jnp.full_like(z0, -jnp.inf) if lower is None else jnp.asarray(lower, z0.dtype)
     upper = jnp.full_like(z0, jnp.inf) if upper is None else jnp.asarray(upper, z0.dtype)
     cap = jnp.full_like(z0, jnp.inf) if cap is None else jnp.asarray(cap, z0.dtype)
-    inactive = 1.0 - active
-
-    def stationary(cost, b, z):
-        free = active * (1.0 - pressed(z, b.gz, lower, upper))
-        return (decrement(b, free) <= gtol * cost) | (cost <= floor)
-
-    cost0, b0 = linearise(z0, x0)
-
-    def diags(b):
-        dz = jnp.diag(b.Hzz)
-        dx = jnp.diagonal(b.D, axis1=1, axis2=2)
-        floor = 1e-12 * jnp.maximum(jnp.max(dz, initial=0.0), jnp.max(dx))
-        return jnp.maximum(dz, floor) * active + inactive, jnp.maximum(dx, floor)
-
-    def cond(s):
-        return s["status"] < 0
-
-    def body(s):
-        b = s["blocks"]
-        free = active * (1.0 - pressed(s["z"], b.gz, lower, upper))
-        dzd, dxd = diags(b)
-        dz, dx, pred = schur_solve(b, s["lam"], dzd, dxd, free)
-        dz = dz * free
-        # A step longer than `cap` in some unknown is shortened to it (both parts alike);
-        # the quadratic model's promise for the shorter step follows from the long one's:
-        # pred(a) = -a g.d - a^2 d.H.d / 2, with d.H.d = -g.d - damping term.
-        g_dot = b.gz @ dz + jnp.sum(b.gx * dx)
-        damp = s["lam"] * (jnp.sum(dzd * dz**2) + jnp.sum(dxd * dx**2))
-        alpha = jnp.minimum(1.0, jnp.min(cap / jnp.maximum(jnp.abs(dz), 1e-300)))
-        pred = -alpha * g_dot - 0.5 * alpha**2 * (-g_dot - damp)
-        dz, dx = alpha * dz, alpha * dx
-        z1 = jnp.clip(s["z"] + dz, lower, upper)
-        dz = z1 - s["z"]
-        x1 = s["x"] + dx
-        c1 = cost_of(z1, x1)
-        rho = (s["cost"] - c1) / jnp.where(pred > 0, pred, jnp.inf)
-        ok = jnp.isfinite(c1) & (rho > 1e-4) & jnp.all(jnp.isfinite(dz)) & jnp.all(
-            jnp.isfinite(dx))
-        lam_ok = s["lam"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-        lam = jnp.where(ok, jnp.maximum(lam_ok, 1e-12), s["lam"] * s["nu"])
-        nu = jnp.where(ok, 2.0, s["nu"] * 2.0)
-
-        def relinearise(_):
-            return linearise(z1, x1)
-
-        def keep(_):
-            return s["cost"], b
-
-        cost_new, b_new = jax.lax.cond(ok, relinearise, keep, None)
-        # A point whose Jacobian is not finite (a mass matrix near singular, say) is no
-        # better than a failed step: stay, and damp more.
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in b_new]))
-        lam = jnp.where(ok & ~finite, s["lam"] * s["nu"], lam)
-        nu = jnp.where(ok & ~finite, s["nu"] * 2.0, nu)
-        ok = ok & finite
-        cost_new = jnp.where(ok, cost_new, s["cost"])
-        b_new = jax.tree_util.tree_map(lambda new, old: jnp.where(ok, new, old), b_new, b)
-        z_new = jnp.where(ok, z1, s["z"])
-        step = s["step"] + 1
-        status = jnp.where(ok & stationary(cost_new, b_new, z_new), CONVERGED, -1)
-        # A nearly Gauss-Newton step (damping <= 1e-6) that promises under 1e-4 of the cost
-        # and is rejected: no step of this model lowers the cost any more. Converged where
-        # the point is stationary, else stalled.
-        flat = (~ok) & (s["lam"] <= 1e-6) & (pred <= 1e-4 * s["cost"]) & jnp.isfinite(pred)
-        status = jnp.where((status < 0) & flat,
-                           jnp.where(stationary(s["cost"], b, s["z"]), CONVERGED, STAGNATED),
-                           status)
-        # Steps that no longer change the cost nor move the unknowns, away from a stationary
-        # point: the solver has stalled.
-        small = ok & ((s["cost"] - c1) <= ftol * s["cost"]) & (
-            jnp.max(jnp.abs(dz), initial=0.0) <= xtol)
-        status = jnp.where((status < 0) & small, STAGNATED, status)
-        # Every `window` steps the cost must have fallen by more than `crawl`: else it crawls
-        # along a valley it will not leave within the budget; stop, so that the caller can
-        # restart from better segment states.
-        check = (step % window) == 0
-        fell = (s["c_ref"] - cost_new) / jnp.maximum(s["c_ref"], 1e-300)
-        status = jnp.where((status < 0) & check & (fell <= crawl), STAGNATED, status)
-        c_ref = jnp.where(check, cost_new, s["c_ref"])
-        status = jnp.where((status < 0) & (lam > 1e16), STAGNATED, status)
-        status = jnp.where((status < 0) & (step >= max_steps), MAX_STEPS, status)
-        if progress is not None:
-            jax.debug.callback(progress, *progress_args, step, cost_new, lam, ok, ordered=True)
-        return {
-            "z": z_new, "x": jnp.where(ok, x1, s["x"]), "cost": cost_new,
-            "blocks": b_new, "lam": lam, "nu": nu, "step": step, "status": status,
-            "c_ref": c_ref,
-        }
-
-    start = jnp.where(jnp.isfinite(cost0), jnp.where(stationary(cost0, b0, z0), CONVERGED, -1),
-                      NONFINITE)
-    init = {"z": z0, "x": x0, "cost": cost0, "blocks": b0, "lam": jnp.asarray(lam0, z0.dtype),
-            "nu": jnp.asarray(2.0, z0.dtype), "step": jnp.asarray(0), "status": start,
-            "c_ref": cost0}
-    out = jax.lax.while_loop(cond, body, init)
-    return LMResult(out["z"], out["x"], out["cost"], out["step"], out["status"], out["lam"])
+    solver = SchurLevenbergMarquardt(rtol=ftol, atol=xtol, gtol=gtol, floor=floor, crawl=crawl,
+                                     window=window, initial_damping=lam0)
+    problem = Problem(linearise, cost_of, active, lower, upper, cap, progress,
+                      tuple(progress_args))
+    return least_squares(solver, problem, (z0, x0), max_steps=max_steps)

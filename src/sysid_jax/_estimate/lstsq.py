@@ -1,29 +1,9 @@
 """Closed-form weighted least squares, solved stably, with identifiability diagnostics.
 
-Two solvers for one problem. `solve_lstsq` (the reference): columns are scaled to unit norm
-(the six regressor columns differ by orders of magnitude), the scaled matrix is
-QR-factorised, and the small triangular factor is inverted through its SVD, so that a
-rank-deficient problem returns the minimum-norm solution and its singular values instead of
-infinities; no explicit inverse of A^T A. `solve_normal` (the energy fit's fast path, below)
-works from the Gram matrix with iterative refinement and hands anything it cannot solve to
-QR accuracy back to `solve_lstsq`.
-
-The QR is Cholesky QR applied twice (CholeskyQR2: Yamamoto, Nakatsukasa, Yanagisawa and
-Fukaya, "Roundoff error analysis of the CholeskyQR2 algorithm", ETNA 44, 2015), which gives an
-orthogonal factor and a backward stable R like Householder QR whenever the condition number
-is below about 1/sqrt(eps), but runs as a few matrix products: several times faster than
-LAPACK's Householder on the tall, six-column matrices here. Above that bound (data that
-cannot determine the parameters anyway) the Cholesky factorisation breaks down, which is
-detected and answered with an eigen-decomposition that names the undetermined directions.
-`qr="householder"` selects `jnp.linalg.qr` instead.
-
-`solve_normal` is the fast path for the energy fit's batches: it never forms the tall matrix's
-QR factors, only the small Gram matrix of the (column-major) regressor, solved by Cholesky and
-one step of iterative refinement with the true residual. Its rounding error is of order
-eps * cond^2 before refinement and (eps * cond^2)^2 after, i.e. as accurate as the QR for
-condition numbers up to `fast_condition` (1e4: eps * cond^2 ~ 2e-8, refined to ~1e-16); it
-reports `ok = False` above that (or when a column vanishes), and the caller re-solves those
-problems with `solve_lstsq`.
+`solve_lstsq` (the reference) scales columns to unit norm and factorises by CholeskyQR2; a
+rank-deficient problem gets the minimum-norm solution and its singular values, never an explicit
+inverse of A^T A. `solve_normal` (the energy fit's fast path) solves the Gram matrix with one
+refinement, as accurate as the QR up to condition `fast_condition`, and reports `ok = False` above.
 """
 
 from __future__ import annotations
@@ -55,21 +35,15 @@ def _upper_cholesky(G):
     return jnp.linalg.cholesky(G).T
 
 
-def thin_qr(M: Float[Array, "rows k"], method: str = "cholesky") -> tuple[Array, Array, Array]:
+def thin_qr(M: Float[Array, "rows k"]) -> tuple[Array, Array, Array]:
     """Thin QR factorisation M = Q R, Q (rows, k) with orthonormal columns, R (k, k) upper.
 
     Returns (Q, R, ok); ok is False when M is numerically rank deficient and the Cholesky
     refinement broke down (then R is the shifted first pass and must not be trusted).
 
-    `method="cholesky"`: Cholesky QR applied twice (CholeskyQR2): each pass factors the small
-    Gram matrix and multiplies by the inverse of its triangular factor (k x k).
-    `method="householder"`: LAPACK's Householder QR (`jnp.linalg.qr`).
+    Cholesky QR applied twice (CholeskyQR2): each pass factors the small Gram matrix and
+    multiplies by the inverse of its triangular factor (k x k).
     """
-    if method == "householder":
-        Q, R = jnp.linalg.qr(M, mode="reduced")
-        return Q, R, jnp.array(True)
-    if method != "cholesky":
-        raise ValueError(f"`qr` must be 'cholesky' or 'householder', got {method!r}.")
     n, k = M.shape
     eye = jnp.eye(k, dtype=M.dtype)
     # Cholesky QR twice (CholeskyQR2): orthogonal to working precision whenever the first
@@ -107,14 +81,13 @@ def solve_lstsq(
     A: Float[ArrayLike, "rows p"],
     d: Float[ArrayLike, " rows"],
     w: Float[ArrayLike, " rows"],
-    qr: str = "cholesky",
 ) -> LstsqSolution:
     """Minimise sum_i w_i^2 (d_i - A_i theta)^2 (rows with w = 0 are ignored)."""
     Aw = A * w[:, None]
     dw = d * w
     negligible, safe = _column_scale(jnp.linalg.norm(Aw, axis=0), A.shape[0])
     As = jnp.where(negligible[None, :], 0.0, Aw / safe[None, :])
-    Q, R, ok = thin_qr(As, qr)
+    Q, R, ok = thin_qr(As)
     U, S, Vt = jnp.linalg.svd(R)
     # Rank-deficient data (the QR refinement broke down): singular values and directions from
     # the eigen-decomposition of the small Gram matrix, accurate enough to expose the
@@ -167,7 +140,7 @@ def solve_normal(
     projection for the refinement), so a batch of long experiments costs two streaming passes
     instead of a QR's several. Returns the solution and `ok`: False where the condition number
     exceeds `fast_condition`, a column vanishes or the factorisation failed; re-solve those
-    with `solve_lstsq` (see the module docstring for the error bound).
+    with `solve_lstsq` (docs/design/estimation.md gives the error bound).
     """
     p = M.shape[-2] - 1
     if center:

@@ -1,22 +1,9 @@
 """Per-interval integrals of sampled signals, for the energy balance.
 
-Three rules, each giving the integral over every interval [t_k, t_k+1] (cumulative sums then
-give integrals from t0):
-
-- `"trapezoid"`: the lab's rule, O(dt^2).
-- `"cubic"`: the cubic through four neighbouring samples, integrated exactly (two-point Gauss),
-  on any time grid; O(dt^4) for smooth integrands. One-sided stencils at the ends.
-- `"interval"`: uses only the interval's own two samples plus the angle change over it: the
-  velocity is the quadratic that matches both end velocities and integrates to the measured
-  angle change. It never reaches across a sample, so a zero-order-hold input's kinks in the
-  velocity do not spoil it. A held input's power integral(v qd) is then exact for that
-  quadratic. A continuous input is the cubic through four neighbouring samples (O(dt^4)),
-  chosen among the three stencils that hold the interval as the smoothest one (the smallest
-  third divided difference: the "essentially non-oscillatory" choice), so a kink of a saturated
-  input at or beside a sample is not interpolated across; the cubic times the quadratic
-  velocity is integrated exactly (three-point Gauss). A voltage linear between the samples
-  would be O(dt^2): 1.5e-5 worst relative error on a smooth 1 kHz input, where the cubic gives
-  well under 1e-7 (`tests/test_continuous.py`).
+Three rules give the integral over every interval [t_k, t_k+1] (cumulative sums then give
+integrals from t0): `"trapezoid"` (the lab's rule, O(dt^2)), `"cubic"` (the cubic through four
+neighbouring samples, O(dt^4), any time grid) and `"interval"` (the interval's own two samples
+and angle change only, so a zero-order-hold input's kinks in the velocity do not spoil it).
 """
 
 from __future__ import annotations
@@ -156,7 +143,7 @@ def _crossing(Tn, Vn, ta, h, level, rising_into: bool):
 
 def _cubic_power(nb, ta, h, a, b, c, linear):
     """integral over [ta, ta + h] of the voltage times the velocity a (1 - s) + b s +
-    c s (1 - s), s = (t - ta) / h (module doc): the ENO cubic where the input is not
+    c s (1 - s), s = (t - ta) / h (docs/design/estimation.md): the ENO cubic where the input is not
     saturated; v_k times the angle change where it stays saturated; and where it runs into or
     out of a saturation, the cubic of its unsaturated side up to where it reaches the level,
     the level after (the saturation's corner found, not interpolated across). `linear` where

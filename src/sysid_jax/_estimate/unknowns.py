@@ -1,16 +1,9 @@
 """The shared unknowns of a fit: the free leaves of a `Model`, as one scaled vector.
 
-Which leaves are free is an `eqx.partition` mask over the `Model` pytree, built from names
-(`PARAM_NAMES`, "input_delay", and the effects' parameter names); nothing indexes a flat
-vector by position. The vector z is dimensionless and zero at the start:
-
-- the six base parameters are positive, so they are `start * exp(z)` (log parameterisation,
-  z clipped to +-23);
-- the delay is `start + dt * z` (one unit of z is one sample);
-- an effect parameter is `start + scale * z`, its `param_scales` entry.
-
-`active` (a dynamic 0/1 weight per free leaf) switches leaves off without recompiling: an
-inactive leaf stays at its start and its Jacobian column vanishes.
+The free leaves are an `eqx.partition` mask over the `Model` pytree, built from names. The vector
+z is dimensionless and zero at the start: a base parameter is `start * exp(z)` (z clipped to
++-23), the delay `start + dt * z`, an effect parameter `start + scale * z`. `active` (0/1 per
+leaf) switches leaves off without recompiling: an inactive leaf stays at its start.
 """
 
 from __future__ import annotations

@@ -1,18 +1,9 @@
 """Where the shooting fit cuts the data: segments whose length follows the local instability,
 and the windows it keeps out to judge itself.
 
-A segment simulated from a wrong initial state drifts from the data at the rate of the
-model's fastest growing mode. Hanging, the Furuta pendulum's modes are damped, and a quarter
-of a second is a good segment. Held near upright the pendulum doubles an error every 45-65 ms
-(QUBE-like values), so a segment of 0.25 s there amplifies its initial error 15-60 times,
-and the fit's cost is far from quadratic in the segment states. So segments end where the
-growth accumulated along them, the integral of the linearised model's largest positive
-eigenvalue over the data, reaches `GROWTH` (one e-fold), or at `max_seconds`, or earlier at
-the end of a stretch of data; they are at least `MIN_INTERVALS` samples long.
-
-The held-out windows (`observe` + `horizon` seconds each, about `holdout` of each
-experiment, spread evenly) are cut out of the fitted data: the segments on either side of one
-are not linked. The fit predicts them 0.2 s ahead, from its start and from its result.
+`segment_layout` ends a segment where the integrated largest positive eigenvalue of the
+linearised model reaches `GROWTH` (one e-fold), at `max_seconds` or at a stretch's end, never
+shorter than `MIN_INTERVALS` samples; `held_windows` cuts out about `holdout` of each experiment.
 """
 
 from __future__ import annotations
@@ -22,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..._model.trajectory import Trajectory
+from ..._signals.velocity import AbstractVelocitySetting, as_setting
 from ..._signals.velocity import velocity as estimate
 
 #: The growth (in e-folds) a segment may accumulate along the data.
@@ -96,11 +88,20 @@ def _pieces(n_samples: list[int], held) -> list[tuple[int, int, int]]:
     return out
 
 
-def growth_rates(trajs: list[Trajectory], model, velocity: str, options: dict | None
-                 ) -> list[np.ndarray]:
+def velocities(tr: Trajectory, velocity: AbstractVelocitySetting) -> np.ndarray:
+    """`tr`'s own velocities, else those `velocity` estimates from its angles."""
+    if tr.qd is not None:
+        return np.asarray(tr.qd)
+    return estimate(np.asarray(tr.t, dtype=float), np.asarray(tr.q, dtype=float),
+                    velocity.method, **velocity.options)
+
+
+def growth_rates(trajs: list[Trajectory], model, velocity: AbstractVelocitySetting | str,
+                 options: dict | None = None) -> list[np.ndarray]:
     """Per experiment, per sample: the largest positive real part of the eigenvalues of
     `model`'s linearised six-parameter dynamics at the data's state (angles, filtered
-    velocities, input) [1/s]."""
+    velocities, input) [1/s]. `velocity`: a setting (`VelocitySetting`), or a method name
+    with its `options`."""
     import jax
     import jax.numpy as jnp
 
@@ -108,11 +109,11 @@ def growth_rates(trajs: list[Trajectory], model, velocity: str, options: dict | 
 
     nominal = Model(model.params)
     jac = jax.jit(jax.vmap(jax.jacfwd(nominal.vector_field), in_axes=(0, 0)))
+    velocity = as_setting(velocity, options)
     out = []
     for tr in trajs:
-        t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
-        qd = np.asarray(tr.qd) if tr.qd is not None else estimate(t, q, velocity,
-                                                                   **(options or {}))
+        q, v = (np.asarray(a, dtype=float) for a in (tr.q, tr.v))
+        qd = velocities(tr, velocity)
         A = np.asarray(jac(jnp.asarray(np.concatenate([q, qd], axis=1)), jnp.asarray(v)))
         lam = np.max(np.linalg.eigvals(A).real, axis=1)
         out.append(np.where(np.isfinite(lam), np.maximum(lam, 0.0), 0.0))
@@ -208,8 +209,8 @@ class Cut:
     n_real: int
 
 
-def cut(trajs: list[Trajectory], layout: Layout, margin: int, velocity: str,
-        options: dict | None) -> Cut:
+def cut(trajs: list[Trajectory], layout: Layout, margin: int,
+        velocity: AbstractVelocitySetting) -> Cut:
     """The per-segment arrays of `layout` (consecutive linked segments share their boundary
     sample, which belongs to the later one), padded to `bucket` sizes: samples per segment
     to a multiple of 8, segments to `bucket` of their number."""
@@ -222,8 +223,7 @@ def cut(trajs: list[Trajectory], layout: Layout, margin: int, velocity: str,
         tr = trajs[e]
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
         if e not in qds:
-            qds[e] = (np.asarray(tr.qd) if tr.qd is not None
-                      else estimate(t, q, velocity, **(options or {})))
+            qds[e] = velocities(tr, velocity)
         n = t.size
         idx = np.minimum(np.arange(s0, s0 + n1), s0 + m)  # padding repeats the last sample
         t_s.append(t[idx])
@@ -253,4 +253,4 @@ def cut(trajs: list[Trajectory], layout: Layout, margin: int, velocity: str,
 
 
 __all__ = ["Layout", "Cut", "bucket", "GROWTH", "MIN_INTERVALS", "held_windows", "growth_rates",
-           "segment_layout", "cut"]
+           "segment_layout", "cut", "velocities"]

@@ -1,14 +1,9 @@
 """The shooting fit's least-squares problem: segment residuals and Jacobians, and the compiled
 programs that solve it, linearise it at the result and fit segment states.
 
-The residuals are the simulated minus the measured angles of every segment (never
-velocities) and the continuity defects between linked segments, weighted by a penalty that
-makes them vanish as the weight grows (the defect falls as 1 / weight^2). A segment's 4
-states touch only its own angle residuals and the two defects beside it, which `lm` exploits.
-
-Besides the data, the cost may hold a quadratic prior on z (`prior_mean`, `prior_weight`):
-the user's log-normal prior on the six parameters, and the restarts' pull towards their
-start. The Jacobians and the covariance see it through `Hzz` and `gz`.
+Residuals are simulated minus measured angles (never velocities) and penalty-weighted continuity
+defects between linked segments, plus an optional quadratic prior on z (`prior_mean`,
+`prior_weight`); a segment's 4 states touch only its own residuals and the two defects beside it.
 """
 
 from __future__ import annotations
@@ -131,11 +126,11 @@ def segments(cut: Cut, linked: np.ndarray, *, margin, zoh, delayed, substeps,
                     jnp.asarray(cscale.reshape(-1, 4)), margin, zoh, delayed, substeps)
 
 
-_SINK: list = [None]  # where the compiled loop's progress goes (set by the caller)
+SINK: list = [None]  # where the compiled loop's progress goes (set by the caller)
 
 
 def _report(stage, step, cost, lam, ok):
-    sink = _SINK[0]
+    sink = SINK[0]
     if sink is not None:
         sink(int(stage), int(step), float(cost), float(lam), bool(ok))
 

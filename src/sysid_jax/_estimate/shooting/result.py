@@ -1,5 +1,5 @@
-"""The shooting fit's result: `ShootingFit`, its outcome codes and the sentence that says why a
-fit failed."""
+"""The shooting fit's result: `ShootingFit`, its outcomes (`RESULTS`) and the sentence that
+says why a fit failed."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from jaxtyping import Array, Float
 
 from ..._model.effects import Effect
 from ..._model.model import PARAM_NAMES, FurutaParams, Model
+from .. import lm as lm
 from ..result import Fit, std_of
 from ..unknowns import DELAY
 from .layout import Layout
@@ -20,19 +21,39 @@ from .layout import Layout
 #: and the delay).
 SHOOTING_NAMES: tuple[str, ...] = (*PARAM_NAMES, DELAY)
 
-# Outcome codes (`ShootingFit.result`).
-CONVERGED, MAX_STEPS, STAGNATED, NONFINITE, WORSE, DIVERGED = 0, 1, 2, 3, 4, 5
-MESSAGES = {
-    CONVERGED: "converged to a stationary point of the cost",
-    MAX_STEPS: "the maximum number of steps was reached while the cost still falls",
-    STAGNATED: "the solver stagnated away from a stationary point (the trust region "
-               "collapsed, or the cost fell by under 0.3 % over 15 steps)",
-    NONFINITE: "the cost is not finite at the start (NaN or inf in the simulation)",
-    WORSE: "the result predicts the held-out windows worse than its start does",
-    DIVERGED: "a parameter ran away from its start by more than a factor e^10 (a damping "
-              "only upwards): the model does not describe these data, or they do not "
-              "determine it",
-}
+
+class RESULTS(lm.RESULTS):  # pyright: ignore
+    """How a shooting fit ended (`ShootingFit.result`; `RESULTS[item]` says it in words): the
+    solver's outcomes (`lm.RESULTS`) and two that the fit adds."""
+
+    worse_than_start = "the result predicts the held-out windows worse than its start does"
+    diverged = ("a parameter ran away from its start by more than a factor e^10 (a damping "
+                "only upwards): the model does not describe these data, or they do not "
+                "determine it")
+
+
+#: The outcomes by their code, the integer `ShootingFit.details()["result"]` (the fit's
+#: JSON) gives.
+CODES: tuple[RESULTS, ...] = (RESULTS.successful, RESULTS.max_steps_reached,
+                              RESULTS.stagnation, RESULTS.nonfinite,
+                              RESULTS.worse_than_start, RESULTS.diverged)
+
+
+def code_of(result: RESULTS) -> int:
+    """The code of an outcome (its index in `CODES`)."""
+    return next(k for k, item in enumerate(CODES) if bool(item == result))
+
+
+def as_result(result: RESULTS | lm.RESULTS | int) -> RESULTS:
+    """A fit's outcome from a `RESULTS` item, the solver's (`lm.RESULTS`) or a code."""
+    if isinstance(result, RESULTS):
+        return result
+    if isinstance(result, lm.RESULTS):
+        return RESULTS.promote(result)
+    if isinstance(result, int) and 0 <= result < len(CODES):
+        return CODES[result]
+    raise TypeError(f"`result` must be a `RESULTS` item or a code 0..{len(CODES) - 1}, got "
+                    f"{result!r}.")
 
 
 class ConvergenceError(RuntimeError):
@@ -60,7 +81,8 @@ class ShootingFit(Fit):
       precise estimate of the same thing).
     - `segment_states`: (segments, 4) fitted initial states, all experiments concatenated.
     - `cost`, `residual_rms` (angles [rad]), `continuity_rms` (largest defect, scaled units).
-    - `n_steps`, `result` (`CONVERGED` = 0, else the code of `MESSAGES`), `message`.
+    - `n_steps`, `result` (a `RESULTS` item: `RESULTS.successful`, or why not; a code of
+      `CODES` is converted), `message` (`RESULTS[result]`, with the details).
     - `estimated`: names of the estimated quantities; `weak`: descriptions of the combinations
       that the data cannot determine (empty when all are determined).
     - `names`: names of every covariance row.
@@ -88,7 +110,7 @@ class ShootingFit(Fit):
     residual_rms: Float[Array, ""]
     continuity_rms: Float[Array, ""]
     n_steps: int = eqx.field(static=True)
-    result: int = eqx.field(static=True)
+    result: RESULTS = eqx.field(converter=as_result)
     message: str = eqx.field(static=True)
     estimated: tuple[str, ...] = eqx.field(static=True)
     weak: tuple[str, ...] = eqx.field(static=True)
@@ -125,7 +147,7 @@ class ShootingFit(Fit):
 
     @property
     def converged(self) -> bool:
-        return self.result == CONVERGED
+        return bool(self.result == RESULTS.successful)
 
     @property
     def theta(self) -> Float[Array, " 6"]:
@@ -156,7 +178,7 @@ class ShootingFit(Fit):
         was estimated."""
         fin = lambda x: [float(v) if np.isfinite(v) else None for v in np.asarray(x)]  # noqa: E731
         out = {
-            "result": self.result,
+            "result": code_of(self.result),
             "message": self.message,
             "n_steps": self.n_steps,
             "cost": float(self.cost),
@@ -180,9 +202,8 @@ class ShootingFit(Fit):
         return out
 
 
-def why(reason: str, r_ang, w, where, names, log, z, steps, cli: bool = False) -> str:
-    """Which segments fit worst, which quantity is least settled, what to try: one
-    paragraph (`cli`: the advice in the command line's flags)."""
+def why(reason: str, r_ang, w, where, names, log, z, steps) -> str:
+    """Which segments fit worst and which quantity is least settled: one paragraph."""
     per = np.sqrt(np.sum(r_ang**2, axis=(1, 2)) / np.maximum(2 * w.sum(axis=1), 1))
     worst = np.argsort(-per)[:3]
     med = float(np.median(per))
@@ -199,5 +220,5 @@ def why(reason: str, r_ang, w, where, names, log, z, steps, cli: bool = False) -
             f"rad){moved}.")
 
 
-__all__ = ["ShootingFit", "ConvergenceError", "SHOOTING_NAMES", "MESSAGES", "CONVERGED",
-           "MAX_STEPS", "STAGNATED", "NONFINITE", "WORSE", "DIVERGED", "why"]
+__all__ = ["ShootingFit", "ConvergenceError", "SHOOTING_NAMES", "RESULTS", "CODES", "code_of",
+           "as_result", "why"]

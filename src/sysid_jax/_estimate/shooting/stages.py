@@ -1,18 +1,9 @@
 """The stages of one shooting fit: warm-up, linked solve, restarts, the prediction-error
 fallback, and the held-out check.
 
-1. *Warm-up*: short, unlinked segments spread over the data. Over a short horizon the
-   predicted angles are nearly linear in the parameters, so the fit reaches the basin of the
-   long-segment problem from a poor start.
-2. *Linked segments* (`layout.segment_layout`: lengths follow the instability), states first
-   fitted to their first 50 ms of angles (`problem.refine_states`). If the solve stops away
-   from a stationary point it is restarted from freshly fitted states, with a pull towards
-   its start that grows each time.
-3. *Prediction error*: where linking fails (the solve never reaches a stationary point), the
-   same segments unlinked, each from its own fitted state: a multi-step prediction-error
-   objective, which stays well posed where the model amplifies errors fast.
-4. *Held-out check*: the result predicts the windows kept out of the fit 0.2 s ahead; one
-   that predicts them worse than its start is not a success.
+A warm-up on short unlinked segments; the linked solve, restarted from freshly fitted states with
+a growing pull towards its start; the same segments unlinked where linking never reaches a
+stationary point; a result that predicts the held-out windows worse than its start fails.
 """
 
 from __future__ import annotations
@@ -34,6 +25,8 @@ from ..covariance import pinv_scaled
 from ..unknowns import DELAY, Unknowns, make_unknowns
 from . import problem
 from .layout import Layout, cut, growth_rates, segment_layout
+from .result import RESULTS
+from .settings import MultipleShooting
 from .start import simulable
 
 #: A result is stationary when a Gauss-Newton step would still lower the cost by at most this
@@ -67,9 +60,10 @@ WORSE_FACTOR, WORSE_Z = 1.05, 2.0
 @dataclass(frozen=True)
 class Plan:
     """What every stage of one fit shares: the data, the unknowns, the simulation and the
-    solver settings (`fit_shooting`'s arguments, checked)."""
+    solver settings (`solver`, checked against the data and the start)."""
 
     trajs: list[Trajectory]
+    solver: MultipleShooting
     names: tuple[str, ...]
     free: list[str]
     on: np.ndarray
@@ -80,13 +74,6 @@ class Plan:
     zoh: bool
     delayed: bool
     substeps: int
-    max_delay: float
-    continuity_weight: float
-    velocity: str
-    velocity_options: dict | None
-    rtol: float
-    atol: float
-    max_steps: int
     held: tuple
     prior: tuple[np.ndarray, float] | None
     sink: Callable[[str], None] | None
@@ -111,8 +98,8 @@ class Stage:
     prior_weight: np.ndarray
 
     @property
-    def status(self) -> int:
-        return int(self.out.status)
+    def status(self) -> lm.RESULTS:
+        return self.out.result
 
     @property
     def steps(self) -> int:
@@ -190,11 +177,11 @@ def _bounds(plan: Plan, unk: Unknowns) -> tuple[np.ndarray, np.ndarray, np.ndarr
         k = unk.names.index(DELAY)
         d0 = float(unk.start.delay)
         lower[k] = (0.0 - d0) / plan.dt
-        upper[k] = (plan.max_delay - d0) / plan.dt
+        upper[k] = (plan.solver.max_delay - d0) / plan.dt
     return lower, upper, cap
 
 
-def _prior(plan: Plan, unk: Unknowns, sigma2: float) -> tuple[np.ndarray, np.ndarray]:
+def prior_terms(plan: Plan, unk: Unknowns, sigma2: float) -> tuple[np.ndarray, np.ndarray]:
     """The prior's (mean, weight) in z: for each free base parameter, log(center / start)
     and sigma2 / spread^2 (the data's cost is in rad^2, not in units of its noise)."""
     mean = np.zeros(unk.size)
@@ -211,15 +198,21 @@ def _prior(plan: Plan, unk: Unknowns, sigma2: float) -> tuple[np.ndarray, np.nda
     return mean, weight
 
 
+def _segments(plan: Plan, layout: Layout) -> tuple:
+    """The data of `layout`'s segments (`layout.Cut`) and their compiled problem."""
+    c = cut(plan.trajs, layout, plan.margin, plan.solver.velocity)
+    seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
+                           zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
+                           continuity_weight=plan.solver.continuity_weight)
+    return c, seg
+
+
 def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float, xtol: float,
               sigma2: float, crawl: float = 3e-3, pull: float = 0.0,
               states: np.ndarray | None = None) -> Stage:
     """One solve of `layout`'s segments from `model`, states first fitted to the data (or
     from `states`, (segments, 4), those of an earlier fit on the same layout)."""
-    c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
-    seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
-                           zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
-                           continuity_weight=plan.continuity_weight)
+    c, seg = _segments(plan, layout)
     unk = make_unknowns(model, plan.free, plan.dt)
     if states is not None:
         states = np.concatenate([np.asarray(states), c.X0[len(states):]])  # empty rows
@@ -228,24 +221,24 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
         observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
         x0 = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
     lower, upper, cap = _bounds(plan, unk)
-    mean, weight = _prior(plan, unk, sigma2)
+    mean, weight = prior_terms(plan, unk, sigma2)
     n_res = 2 * c.n_ang
     sink = plan.sink
     if sink is not None:
         def emit(st, step, cost, lam, ok):
             sink(f"shooting [{_STAGE_NAMES[st]}] step {step:3d}  cost {cost:.6e}  "
                  f"damping {lam:.1e}{'' if ok else '  (rejected)'}")
-        problem._SINK[0] = emit
+        problem.SINK[0] = emit
     try:
         out, _, gz, cost = problem.solve(
             seg, unk, x0, jnp.asarray(plan.on), jnp.asarray(stage), jnp.asarray(crawl),
             jnp.asarray(mean), jnp.asarray(weight), jnp.asarray(pull), jnp.asarray(lower),
             jnp.asarray(upper), jnp.asarray(cap), jnp.asarray(STATIONARY * 2.0 / max(n_res, 1)),
-            jnp.asarray(0.5 * n_res * FLOOR**2), plan.max_steps,
+            jnp.asarray(0.5 * n_res * FLOOR**2), plan.solver.max_steps,
             ftol, xtol, sink is not None)
         out, gz, cost = jax.block_until_ready((out, gz, cost))
     finally:
-        problem._SINK[0] = None
+        problem.SINK[0] = None
     free = np.asarray(plan.on) * (1.0 - np.asarray(lm.pressed(out.z, jnp.asarray(gz),
                                                                jnp.asarray(lower),
                                                                jnp.asarray(upper))))
@@ -269,10 +262,7 @@ def choose_start(plan: Plan, found: dict[str, Model], layout: Layout
 def linked_costs(plan: Plan, layout: Layout, models: dict[str, Model]) -> dict[str, float]:
     """Each model's data cost on the linked segments of `layout`, each segment's state first
     fitted to its angles (inf where it cannot be simulated)."""
-    c = cut(plan.trajs, layout, plan.margin, plan.velocity, plan.velocity_options)
-    seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
-                           zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
-                           continuity_weight=plan.continuity_weight)
+    c, seg = _segments(plan, layout)
     observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
     costs = {}
     for name, model in models.items():
@@ -290,26 +280,27 @@ def linked_layout(plan: Plan, models: list[Model], *, max_seconds: float | None 
     needs)."""
     growth = None
     if plan.adaptive:
-        rates = [growth_rates(plan.trajs, m, plan.velocity, plan.velocity_options)
-                 for m in models]
+        rates = [growth_rates(plan.trajs, m, plan.solver.velocity) for m in models]
         growth = [np.max(np.stack(per), axis=0) for per in zip(*rates, strict=True)]
     seconds = plan.seg_s if max_seconds is None else max_seconds
     return segment_layout(plan.trajs, plan.dt, max_seconds=seconds, growth=growth,
                           held=plan.held, linked=linked, sparse=sparse)
 
 
-def warm_up(plan: Plan, model: Model, warmup: tuple[float, int] | None,
-            sigma2: float, layout: Layout) -> tuple[Model, Stage | None]:
+def warm_up(plan: Plan, model: Model, sigma2: float, layout: Layout
+            ) -> tuple[Model, Stage | None]:
     """The parameters after a fit on short, unlinked segments spread over the data (at most
     ~500 in all, at least 2 per experiment); `model` itself when there is none, when it fails,
     or when its result costs more than `model` on the linked segments of `layout` (a
-    short-horizon fit of a pendulum held upright can drift into a sluggish basin)."""
+    short-horizon fit of a pendulum held upright can drift into a sluggish basin). Its
+    segments and their number: `plan.solver.warmup`."""
+    warmup = plan.solver.warmup
     if warmup is None or plan.seg_s is None or not warmup[0] * 1.5 < plan.seg_s:
         return model, None
     per = max(2, min(int(warmup[1]), -(-500 // len(plan.trajs))))
     layout = linked_layout(plan, [model], max_seconds=warmup[0], linked=False, sparse=per)
     stage = run_stage(plan, model, layout, 0, 1e-4, 1e-3, sigma2)
-    if stage.status == lm.NONFINITE or not np.all(np.isfinite(np.asarray(stage.out.z))):
+    if stage.status == lm.RESULTS.nonfinite or not np.all(np.isfinite(np.asarray(stage.out.z))):
         return model, stage
     costs = linked_costs(plan, layout, {"start": model, "warm-up": stage.model})
     return (stage.model if costs["warm-up"] <= costs["start"] else model), stage
@@ -323,7 +314,7 @@ def restarted(plan: Plan, layout: Layout, stage: Stage, first: Model, restarts: 
     for k in range(restarts):
         if stage.stationary:
             break
-        if stage.status != lm.NONFINITE:
+        if stage.status != lm.RESULTS.nonfinite:
             # From where the solve stopped, inertias raised where its time constants fell
             # below what the fixed-step simulator resolves (10 samples; a real log whose
             # model lacks an effect can drive the arm inertia towards zero).
@@ -335,7 +326,7 @@ def restarted(plan: Plan, layout: Layout, stage: Stage, first: Model, restarts: 
         # Each restart holds the directions the data barely determine near its start (a pull,
         # 1000 times stronger each time: such a crawl is an ill-posed valley). The last try
         # may crawl to the end of its budget; earlier ones stop crawling early.
-        stage = run_stage(plan, model, layout, kind, plan.rtol, plan.atol, sigma2,
+        stage = run_stage(plan, model, layout, kind, plan.solver.rtol, plan.solver.atol, sigma2,
                           crawl=0.0 if k == restarts - 1 else 3e-3,
                           pull=PULL * PULL_GROWTH**k)
         steps += stage.steps
@@ -350,7 +341,7 @@ def runaways(plan: Plan, layout: Layout, stage: Stage, first: Model, sigma2: flo
     z = np.asarray(stage.out.z)
     log = np.asarray(stage.unk.log, dtype=bool)
     far = [k for k in range(z.size) if log[k] and abs(z[k]) > RUNAWAY]
-    if not far or stage.status == lm.NONFINITE:
+    if not far or stage.status == lm.RESULTS.nonfinite:
         return stage
     theta = np.array(stage.model.params.to_vector(), dtype=float)
     start = np.asarray(first.params.to_vector(), dtype=float)
@@ -359,8 +350,65 @@ def runaways(plan: Plan, layout: Layout, stage: Stage, first: Model, sigma2: flo
         theta[i] = start[i]
     m = stage.model
     again = run_stage(plan, Model(FurutaParams.from_vector(theta), m.delay, m.effects), layout,
-                      kind, plan.rtol, plan.atol, sigma2)
+                      kind, plan.solver.rtol, plan.solver.atol, sigma2)
     return again if again.cost < stage.cost else stage
+
+
+def solve(plan: Plan, model: Model, first: Model, sigma2: float, layout: Layout,
+          states: np.ndarray | None = None) -> tuple[Stage, int, str, list[str]]:
+    """The linked solve on `layout` with its restarts, or the prediction-error one (module
+    doc), by `plan.solver.objective`; the stage kept, the steps taken, the objective used and
+    notes on the way there. With `states`, from an earlier fit's segment states on `layout`."""
+    objective, restarts = plan.solver.objective, plan.solver.restarts
+    rtol, atol = plan.solver.rtol, plan.solver.atol
+    if objective == "prediction":
+        layout = layout.unlinked()
+    kind = 3 if objective == "prediction" else 1
+    stage = run_stage(plan, model, layout, kind, rtol, atol, sigma2, states=states)
+    if stage.status == lm.RESULTS.nonfinite and model is not first:
+        # The warm-up's parameters cannot simulate the long segments: start from the start.
+        stage = run_stage(plan, first, layout, kind, rtol, atol, sigma2)
+    stage, steps = restarted(plan, layout, stage, first, restarts, sigma2, kind=max(kind, 2))
+    if not stage.stationary and model is not first:
+        # The warm-up's point led astray (a pendulum held upright can drift into a sluggish
+        # basin on short segments): the same solve from the start itself.
+        other = run_stage(plan, first, layout, kind, rtol, atol, sigma2, states=states)
+        other, more = restarted(plan, layout, other, first, restarts, sigma2,
+                                kind=max(kind, 2))
+        steps += more
+        if other.stationary or other.cost < stage.cost:
+            stage = other
+    again = runaways(plan, layout, stage, first, sigma2, max(kind, 2))
+    if again is not stage:
+        stage, steps = again, steps + again.steps
+    used = "prediction error" if objective == "prediction" else "linked"
+    notes = []
+    if objective == "auto" and not stage.stationary and any(layout.linked):
+        # From the warm-up's point (itself a prediction-error fit, on short segments), not
+        # from where linking stalled.
+        pem = run_stage(plan, model, layout.unlinked(), 3, rtol, atol, sigma2)
+        pem, more = restarted(plan, layout.unlinked(), pem, first, min(restarts, 1), sigma2,
+                              kind=3)
+        why_linked = RESULTS[code(stage)]
+        if pem.stationary:
+            notes.append(f"linking did not reach a stationary point ({why_linked}); the "
+                         "prediction-error objective (unlinked segments, each from its own "
+                         "fitted state) was used instead")
+            return pem, more, "prediction error", notes
+        notes.append(f"the prediction-error objective (unlinked segments) did not reach a "
+                     f"stationary point either ({RESULTS[code(pem)]})")
+    return stage, steps, used, notes
+
+
+def code(stage: Stage) -> RESULTS:
+    """`stage`'s outcome as a `ShootingFit.result`: the solver's, but stagnation where the
+    solver's test of stationarity passed and the fit's stricter one (`Stage.stationary`) did
+    not."""
+    if stage.stationary:
+        return RESULTS.successful
+    if stage.status == lm.RESULTS.successful:
+        return RESULTS.stagnation
+    return RESULTS.promote(stage.status)
 
 
 def held_out_scores(plan: Plan, models: dict[str, Model]) -> dict:
@@ -414,5 +462,5 @@ def worse_than_start(held: dict) -> bool:
 
 
 __all__ = ["Plan", "Stage", "run_stage", "choose_start", "runaways", "linked_layout",
-           "warm_up", "restarted", "held_out_scores", "worse_than_start", "noise_variance",
-           "progress_sink", "STATIONARY"]
+           "warm_up", "restarted", "solve", "code", "held_out_scores", "worse_than_start",
+           "noise_variance", "prior_terms", "progress_sink", "STATIONARY"]

@@ -1,22 +1,9 @@
 """Where the shooting fit starts: the user's point, or the better of two regressions of the
 data, judged by how well each predicts the data a tenth of a second ahead.
 
-- *The energy fit* (`fit_energy`, Savitzky-Golay velocities): excellent where the rig swings,
-  poor where it barely moves (a pendulum balanced upright changes its energy by little: it is
-  no candidate where its own standard deviations say so, `ENERGY_SPREAD`), and
-  refused or unphysical when an effect the model lacks dominates the energy balance. Where it
-  is unphysical, the same regression is solved with the inertias, coupling and gravity
-  moment bounded below by 1e-3 of the largest of them and the damping by zero.
-- *The equations of motion* (inverse dynamics): both Lagrange equations are linear in the six
-  parameters given angles, velocities and accelerations (Savitzky-Golay derivatives); the arm
-  equation carries the scale (the voltage), the pendulum's own equation the gain-free ratios
-  (g a4 / a2, a3 / a2, a6 / a2). Biased by the derivatives' noise, but it does not need the
-  rig to change its energy, so it places a balanced pendulum where the energy fit cannot.
-
-Each candidate is made simulable (`simulable`); the fit starts from the one whose cost on
-linked segments (states fitted to the data, `stages.choose_start`) is lowest. (Not by a
-k-step prediction error: held near upright, the right model amplifies the state estimate's
-error, and a sluggish wrong one predicts a pendulum that barely moves better.)
+`candidates` are the energy fit (`energy_start`, bounded where unphysical) and the equations of
+motion (`dynamics_start`: inverse dynamics on Savitzky-Golay derivatives), each made `simulable`;
+the fit starts from the one whose cost on linked segments is lowest (`stages.choose_start`).
 """
 
 from __future__ import annotations
@@ -48,8 +35,8 @@ ENERGY_SPREAD = 0.1
 
 
 def energy_start(trajs: list[Trajectory]) -> tuple[np.ndarray, float]:
-    """The energy fit's six parameters, bounded where unphysical (module doc), and the
-    largest relative standard deviation of its inertias, coupling and gravity moment."""
+    """The energy fit's six parameters, bounded where unphysical (docs/design/estimation.md),
+    and the largest relative standard deviation of its inertias, coupling and gravity moment."""
     with warnings.catch_warnings():  # a start's weak parameters are not the result's
         warnings.simplefilter("ignore")
         fit = fit_energy(trajs, velocity="savgol", allow_unphysical=True)  # bounded below
@@ -80,9 +67,9 @@ def _bounded(A: np.ndarray, d: np.ndarray, big: float) -> np.ndarray:
 
 
 def dynamics_start(trajs: list[Trajectory], window: float = 0.04) -> np.ndarray | None:
-    """The six parameters from the two equations of motion (module doc), with Savitzky-Golay
-    derivatives over `window` [s]; None when the data cannot place them (no input, too
-    short, or a regression that gives no positive inertia).
+    """The six parameters from the two equations of motion (docs/design/estimation.md), with
+    Savitzky-Golay derivatives over `window` [s]; None when the data cannot place them (no
+    input, too short, or a regression that gives no positive inertia).
 
     The pendulum's own equation, divided by a2, gives the gain-free ratios:
     q2dd - s c q1d^2 = (a4 / a2) g s - (a3 / a2) c q1dd - (a6 / a2) q2d. With them the arm's
@@ -201,7 +188,7 @@ def candidates(start, trajs: list[Trajectory], effects, delay, dt: float
                ) -> dict[str, Model]:
     """The start `Model`s to choose from (with the effects and delay given), by where they
     came from: the user's `start` alone, else the energy fit and the equations of motion over
-    each of `WINDOWS` (module doc)."""
+    each of `WINDOWS` (docs/design/estimation.md)."""
     if start is not None:
         base = as_start(start)
         theta = np.array(base.params.to_vector(), dtype=float)

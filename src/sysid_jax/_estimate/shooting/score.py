@@ -1,23 +1,9 @@
 """Screen quantities a shooting fit held fixed, from one linearisation at its optimum (the
 score, or Lagrange-multiplier, test).
 
-At the fit's optimum the cost's gradient with respect to what it estimated vanishes; its
-gradient g with respect to a held quantity c (an effect parameter at zero, a dictionary
-feature's coefficient) says how much freeing c would lower the cost. To second order
-(Gauss-Newton, segment states profiled out) the fall of the cost is
-
-    g_c^T [F^-1]_cc g_c / 2,
-
-where F is the marginal information of the estimated quantities and c together. In units of the
-residual variance (sigma^2 = 2 cost / residuals) this is about chi-square with dim(c) degrees
-of freedom when c does nothing. It is computed by the same compiled linearisation the fit
-ended with (`shooting.problem.final`), on the same segments and angles: no velocities or
-accelerations from differentiated data, no refit, and a change of a `ResidualTorque`'s
-features is a change of data, not of structure, so nothing recompiles.
-
-The residuals are serially correlated (quantisation, segment defects), so the statistic is
-not calibrated as a test; the diagnosis uses it only to *rank* candidates and refits the best
-by trajectory, where the held-out test decides.
+`score_tests` gives each candidate's g_c^T [F^-1]_cc g_c / 2 in units of the residual variance,
+from the fit's own compiled linearisation (`problem.final`): no refit, no recompilation. It only
+ranks candidates: serially correlated residuals leave it uncalibrated as a test.
 """
 
 from __future__ import annotations
@@ -31,16 +17,18 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from .._jit.persistent import persistent_jit
-from .._model.model import Model
-from .._model.residual import ResidualTorque
-from .._model.trajectory import Trajectory
-from .._simulate.segments import substeps_for
-from . import lm
-from .shooting import ShootingFit, experiments
-from .shooting.layout import cut
-from .shooting.problem import XSCALE, Segments, final, segments
-from .unknowns import Unknowns, leaf_names, make_unknowns
+from ..._jit.persistent import persistent_jit
+from ..._model.experiments import experiments
+from ..._model.model import Model
+from ..._model.residual import ResidualTorque
+from ..._model.trajectory import Trajectory
+from ..._signals.velocity import AbstractVelocitySetting, as_setting
+from ..._simulate.segments import substeps_for
+from .. import lm
+from ..unknowns import Unknowns, leaf_names, make_unknowns
+from .layout import cut
+from .problem import XSCALE, Segments, final, segments
+from .result import ShootingFit
 
 
 @dataclass(frozen=True)
@@ -61,7 +49,7 @@ def _at(fit: ShootingFit, data, model: Model, max_delay, continuity_weight, velo
         raise ValueError("`fit` carries no segment layout; pass a fit made by `fit_shooting`.")
     dt = float(np.mean(np.diff(np.asarray(trajs[0].t))))
     margin = int(np.ceil(max_delay / dt)) + 2
-    c = cut(trajs, fit.layout, margin, velocity, None)
+    c = cut(trajs, fit.layout, margin, as_setting(velocity))
     states = np.asarray(fit.segment_states)
     if states.shape[0] != c.n_real:
         raise ValueError(f"`fit` has {states.shape[0]} segments, these data give "
@@ -88,8 +76,8 @@ def _statistic(F: np.ndarray, g: np.ndarray, k: int, sigma2: float) -> float:
 def score_tests(fit: ShootingFit, data: Trajectory | Sequence[Trajectory],
                 candidates: Mapping[str, Sequence[str]], *, model: Model | None = None,
                 max_delay: float, continuity_weight: float = 10.0,
-                velocity: str = "savgol") -> dict[str, float]:
-    """The score statistic of each candidate at `fit`'s optimum (module doc).
+                velocity: AbstractVelocitySetting | str = "savgol") -> dict[str, float]:
+    """The score statistic of each candidate at `fit`'s optimum (docs/design/estimation.md).
 
     **Arguments:**
 
@@ -123,7 +111,8 @@ def score_residual_slots(fit: ShootingFit, data: Trajectory | Sequence[Trajector
                          model: Model, specs: Float[np.ndarray, "batches slots 6"],
                          groups: Sequence[Sequence[Sequence[str]]], *,
                          max_delay: float, continuity_weight: float = 10.0,
-                         velocity: str = "savgol") -> list[list[float]]:
+                         velocity: AbstractVelocitySetting | str = "savgol"
+                         ) -> list[list[float]]:
     """The score statistics of many feature choices of `model`'s `ResidualTorque`, at
     `fit`'s optimum, from one linearisation.
 

@@ -14,7 +14,7 @@ import pytest
 
 import sysid_jax as sj
 from sysid_jax._data import excitation
-from sysid_jax._estimate.score_test import score_residual_slots, score_tests
+from sysid_jax._estimate.shooting.score import score_residual_slots, score_tests
 from sysid_jax._judge.discover import screen, with_residual
 from sysid_jax._judge.evidence import MAX_DELAY
 from sysid_jax._model.dictionary import Family
@@ -36,8 +36,8 @@ def case():
     step = 2 * np.pi / 2048
     data = sj.Trajectory(t, sj.quantise(truth.q, step, offset=np.array([0.3, 0.7]) * step), v)
     fit = sj.fit_shooting(data, effects=[with_features(ResidualTorque(), [COG])],
-                          active=["c1"], segment=SEGMENT, max_delay=MAX_DELAY,
-                          estimate_delay=True)
+                          solver=sj.MultipleShooting(active=["c1"], segment=SEGMENT,
+                                                     max_delay=MAX_DELAY, estimate_delay=True))
     assert fit.converged, fit.message
     return data, fit
 
@@ -68,8 +68,9 @@ def test_the_screen_ranks_the_missing_feature_first_and_pads_without_effect():
     data, fit = case()
     # On top of a fit *without* the cogging torque's slot estimated, the screen over a few
     # families puts the cogging family first; the padding choices change nothing.
-    nominal = sj.fit_shooting(data, effects=[ResidualTorque()], active=[], segment=SEGMENT,
-                              max_delay=MAX_DELAY, estimate_delay=True)
+    nominal = sj.fit_shooting(data, effects=[ResidualTorque()],
+                              solver=sj.MultipleShooting(active=[], segment=SEGMENT,
+                                                         max_delay=MAX_DELAY, estimate_delay=True))
     cog = Family("periodic in q1", "arm",
                  (COG, Feature("harmonic", "q1", "arm", a=3, b=np.pi / 2, norm=1.0)),
                  "3 per turn")
