@@ -18,7 +18,8 @@ def planned(tmp_path_factory):
     """An excitation file (2 s at 100 Hz of a 2.5 V multisine), as `design` writes them."""
     t = np.arange(201) / 100.0
     out = tmp_path_factory.mktemp("planned") / "excitation.csv"
-    return sj.write_excitation(out, t, sj.multisine(t, amplitude=2.5), "play it held"), None
+    u = sj.excitation.multisine(t, amplitude=2.5)
+    return sj.excitation.write_excitation(out, t, u, "play it held"), None
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def designed(tmp_path_factory):
 @pytest.mark.slow
 def test_design_writes_the_file_and_prints_the_expected_stds(designed):
     path, printed = designed
-    t, v = sj.read_excitation(path)
+    t, v = sj.excitation.read_excitation(path)
     assert t.size == 201 and np.max(np.abs(v)) <= 3.0
     for name in sj.PARAM_NAMES:
         assert name in printed
@@ -56,7 +57,7 @@ def test_simulate_plays_the_excitation_file_sample_for_sample(planned, tmp_path,
     out = tmp_path / "sim.csv"
     assert main(["simulate", "--excitation-file", str(path), "--out", str(out)]) == 0
     tr = sj.read_trajectory(out)
-    t, v = sj.read_excitation(path)
+    t, v = sj.excitation.read_excitation(path)
     assert np.allclose(np.asarray(tr.v), v, atol=1e-8)
     assert np.allclose(np.asarray(tr.t), t, atol=1e-8)
     assert "the input of" in capsys.readouterr().out
@@ -126,7 +127,7 @@ def test_record_plays_the_excitation_file(planned, tmp_path, capsys):
                "--limit", "3", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     tr = sj.read_trajectory(out)
-    t_file, v_file = sj.read_excitation(path)
+    t_file, v_file = sj.excitation.read_excitation(path)
     held = excitation.held(t_file, v_file)
     t = np.asarray(tr.t) - float(np.asarray(tr.t)[0])
     assert t[-1] >= 1.9

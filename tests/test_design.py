@@ -4,6 +4,7 @@ scatter against Monte Carlo refits."""
 
 from __future__ import annotations
 
+import inspect
 import warnings
 
 import jax
@@ -57,7 +58,7 @@ def test_savgol_operator_is_the_library_filter():
 
 def test_energy_estimate_is_fit_energy():
     # The differentiable twin must be the same estimate, to rounding (1e-12 relative).
-    tr = sj.withheld_data(seed=3, seconds=2.0)
+    tr = sj.datasets.withheld_data(seed=3, seconds=2.0)
     theirs = np.asarray(sj.fit_energy(tr, allow_unphysical=True).theta)
     lab = tr.to_lab()
     ours = np.asarray(jax.jit(energy_estimate(np.asarray(lab.t), lab.v))(lab.q))
@@ -94,15 +95,16 @@ def test_design_stays_within_limits_and_beats_a_chirp():
     # from its start, and its worst expected relative std is below that of a chirp scaled to
     # the same arm range and voltage limit.
     limits = sj.Limits(voltage=4.0, arm_range=1.0, full_turns=False, slew=40.0)
-    d = sj.design_excitation(sj.qube_servo2(), 3.0, 200.0, limits, max_steps=25,
-                             bandwidth=3.0, fits=("shooting",))
+    d = sj.design_excitation(sj.qube_servo2(), 3.0, 200.0, limits,
+                             method=sj.InputDesign(max_steps=25, bandwidth=3.0,
+                                                   fits=("shooting",)))
     assert np.max(np.abs(d.v)) <= 4.0
     assert d.criterion > d.start_criterion
     check = sj.simulate(sj.qube_servo2(), d.t, d.v)
     assert limits.violations(d.t, np.asarray(check.q), d.v) == []
     assert np.max(np.abs(np.diff(d.v))) * 200.0 <= 40.0
-    gain = _largest_gain(d.t, sj.chirp(d.t, amplitude=1.0), limits)
-    chirp = np.clip(gain * sj.chirp(d.t, amplitude=1.0), -4, 4)
+    gain = _largest_gain(d.t, sj.excitation.chirp(d.t, amplitude=1.0), limits)
+    chirp = np.clip(gain * sj.excitation.chirp(d.t, amplitude=1.0), -4, 4)
     theirs = predict(Model(sj.qube_servo2()), d.t, chirp, list(sj.PARAM_NAMES), energy=False)
     assert np.max(d.std[:6] / THETA) < np.max(theirs["std"] / THETA)
 
@@ -133,28 +135,63 @@ def test_limits_refuse_bad_values_and_name_them():
     assert any("slews" in s for s in said)
 
 
+@pytest.mark.parametrize(("old", "new"), [("delay", "estimate_delay"),
+                                          ("counts", "counts_per_rev"), ("seed", "seed")])
+def test_design_excitation_names_the_new_home_of_an_old_keyword(old, new):
+    limits = sj.Limits(voltage=5.0, arm_range=1.0)
+    value = {"delay": True, "counts": 2048, "seed": 1}[old]
+    with pytest.raises(TypeError, match=rf"`{old}`.*method=InputDesign\({new}=\.\.\.\)"):
+        sj.design_excitation(sj.qube_servo2(), 2.0, 100.0, limits, **{old: value})
+
+
+def test_design_excitation_takes_its_settings_in_one_object():
+    assert len(inspect.signature(sj.design_excitation).parameters) <= 6
+    method = sj.InputDesign(effects="deadzone", fits="shooting")
+    assert method.effects == ("deadzone",) and method.fits == ("shooting",)
+    assert sj.InputDesign().fits == ("shooting", "energy")
+    limits = sj.Limits(voltage=5.0, arm_range=1.0)
+    # (The suite's runtime type checks may say so before the function's own check does.)
+    with pytest.raises(TypeError, match="InputDesign"):
+        sj.design_excitation(sj.qube_servo2(), 2.0, 100.0, limits, method={"seed": 1})
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"fits": ("kalman",)}, "`fits` must name 'shooting' and/or 'energy'"),
+    ({"fits": ()}, "`fits` must name"),
+    ({"criterion": "E"}, "`criterion` must be 'worst', 'A' or 'D'"),
+    ({"counts_per_rev": 0}, "`counts_per_rev` must be a positive number"),
+    ({"bandwidth": -1.0}, "`bandwidth` must be a positive frequency"),
+    ({"design_rate": 0.0}, "`design_rate` must be a positive frequency"),
+    ({"max_steps": 0}, "`max_steps` must be a positive integer"),
+    ({"rounds": -1}, "`rounds` must be a positive integer"),
+])
+def test_input_design_refuses_bad_values_and_names_them(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sj.InputDesign(**kwargs)
+
+
 def test_excitation_file_round_trip_and_errors(tmp_path):
     t = np.arange(11) / 10.0
     v = np.sin(t)
-    path = sj.write_excitation(tmp_path / "e.csv", t, v, "a comment\nsecond line")
-    t2, v2 = sj.read_excitation(path)
+    path = sj.excitation.write_excitation(tmp_path / "e.csv", t, v, "a comment\nsecond line")
+    t2, v2 = sj.excitation.read_excitation(path)
     assert np.allclose(t2, t, atol=1e-9) and np.allclose(v2, v, atol=1e-9)
     assert path.read_text().startswith("# sysid_jax excitation\n# a comment\n")
     bad = tmp_path / "bad.csv"
     bad.write_text("time,volts\n0,1\n")
     with pytest.raises(ValueError, match=r"bad.csv: no column 't' or 'v'"):
-        sj.read_excitation(bad)
+        sj.excitation.read_excitation(bad)
     bad.write_text("t,v\n0,1\n0.1,x\n")
     with pytest.raises(ValueError, match="row 3"):
-        sj.read_excitation(bad)
+        sj.excitation.read_excitation(bad)
     bad.write_text("t,v\n0,1\n0,2\n")
     with pytest.raises(ValueError, match="column `t` must increase"):
-        sj.read_excitation(bad)
+        sj.excitation.read_excitation(bad)
 
 
 def test_prbs_is_a_binary_sequence_switching_on_its_period():
     t = np.arange(1000) / 1000.0
-    v = sj.prbs(t, amplitude=0.5, period=0.05)
+    v = sj.excitation.prbs(t, amplitude=0.5, period=0.05)
     assert set(np.unique(v)) == {-0.5, 0.5}
     changes = np.flatnonzero(np.diff(v)) + 1
     assert np.all(changes % 50 == 0)
@@ -165,8 +202,8 @@ def test_identifiability_names_the_structurally_equal_pair():
     # experiment leaves them inseparable (distance ~0), while Coulomb friction and the
     # deadzone differ on this swing.
     t = np.arange(1001) / 100.0
-    v = sj.swing(t)
-    rep = sj.identifiability((t, v))
+    v = sj.excitation.swing(t)
+    rep = sj.identifiability(None, (t, v))
     pair = {(p.first, p.second): p.distance for p in rep.pairs}
     assert pair[("input_offset", "arm_spring")] < 1e-3
     assert ["input_offset", "arm_spring"] in rep.to_json()["inseparable"]
@@ -174,7 +211,7 @@ def test_identifiability_names_the_structurally_equal_pair():
     assert rep.names == sj.PARAM_NAMES and np.all(np.isfinite(rep.std))
     assert rep.worst[0] in sj.PARAM_NAMES
     # The delay and an effect join the six on request (the same Jacobian, other columns).
-    more = sj.identifiability((t, v), estimate=["input_delay", "coulomb_arm"])
+    more = sj.identifiability(None, (t, v), estimate=["input_delay", "coulomb_arm"])
     assert more.names == (*sj.PARAM_NAMES, "input_delay", "friction_arm")
     assert np.all(np.isfinite(more.std)) and np.all(more.std > 0)
     # Estimating more can only loosen the six's Cramer-Rao bound.
@@ -189,8 +226,8 @@ def test_predicted_std_agrees_with_monte_carlo_refits():
     # (sqrt(1 / (2 * 29))), so 30 % is over two of them. The white-noise bound is shown to
     # differ, which is why the prediction models the rounding.
     limits = sj.Limits(voltage=5.0, arm_range=1.5)
-    d = sj.design_excitation(sj.qube_servo2(), 4.0, 250.0, limits, max_steps=30,
-                             fits=("shooting",))
+    d = sj.design_excitation(sj.qube_servo2(), 4.0, 250.0, limits,
+                             method=sj.InputDesign(max_steps=30, fits=("shooting",)))
     est = []
     for seed in range(30):
         rng = np.random.default_rng(seed)
@@ -199,7 +236,8 @@ def test_predicted_std_agrees_with_monte_carlo_refits():
         q = sj.quantise(tr.q, STEP, offset=rng.uniform(0, STEP, 2))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = sj.fit_shooting(sj.Trajectory(tr.t, q, tr.v), segment=None)
+            fit = sj.fit_shooting(sj.Trajectory(tr.t, q, tr.v),
+                                  solver=sj.MultipleShooting(segment=None))
         est.append(np.asarray(fit.theta))
     mc = np.std(est, axis=0, ddof=1)
     ratio = mc / d.std[:6]

@@ -2,6 +2,7 @@
 1 kHz, 10 s). Each withheld-effect case costs a full diagnosis (~30-60 s on 2 cores), so only
 two run by default; the others carry the slow marker (`pytest -m slow`)."""
 
+import inspect
 import json
 from functools import cache
 
@@ -9,12 +10,12 @@ import numpy as np
 import pytest
 
 import sysid_jax as sj
-from sysid_jax import REFERENCE_MAGNITUDE  # noqa: E402
-from sysid_jax import withheld_data as withheld  # noqa: E402
 from sysid_jax._judge.diagnose import diagnose
 from sysid_jax._model.effects import EFFECTS, with_values
 from sysid_jax._model.model import Model
 from sysid_jax._simulate.predict import cut_windows, kstep_errors
+from sysid_jax.datasets import REFERENCE_MAGNITUDE  # noqa: E402
+from sysid_jax.datasets import withheld_data as withheld  # noqa: E402
 
 # Test magnitude: 1.5x the reference one, so the premise (the nominal model's held-out error
 # at least doubles) holds with margin; checked below, since the test is meaningless without it.
@@ -106,11 +107,33 @@ def test_parameter_shift_is_reported():
 def test_bad_arguments():
     data = withheld(None, seconds=1.0)
     with pytest.raises(ValueError, match="`holdout` must be between 0 and 1"):
-        diagnose(data, holdout=1.5)
+        sj.EffectSearch(holdout=1.5)
     with pytest.raises(ValueError, match="unknown effect 'backlash'"):
-        diagnose(data, candidates=["backlash"])
+        sj.EffectSearch(candidates=["backlash"])
+    with pytest.raises(ValueError, match="`candidates` is empty"):
+        sj.EffectSearch(candidates=[])
+    with pytest.raises(TypeError, match="search"):  # said by the checker in the tests
+        diagnose(data, search={"holdout": 0.5})
     with pytest.raises(ValueError, match="prediction windows"):
         diagnose(data)
+
+
+@pytest.mark.parametrize("old", [{"holdout": 0.5}, {"candidates": ["deadzone"]},
+                                 {"screen_top": 7, "horizon": 0.1}])
+def test_an_old_keyword_names_its_new_home(old):
+    # The settings moved into one object; a call written for the keyword list says where.
+    data = withheld(None, seconds=1.0)
+    with pytest.raises(TypeError, match=r"diagnose\(\.\.\., search=EffectSearch\(") as err:
+        diagnose(data, **old)
+    assert all(f"`{k}`" in str(err.value) for k in old)
+
+
+def test_the_signature_is_short_and_the_defaults_live_in_the_settings():
+    params = inspect.signature(sj.diagnose).parameters
+    assert len(params) <= 6
+    assert list(params) == ["data", "start", "search", "progress"]
+    assert params["search"].default == sj.EffectSearch()
+    assert sj.EffectSearch().holdout == pytest.approx(1 / 3) and sj.EffectSearch().horizon == 0.2
 
 
 def test_cli_refuses_short_data_and_writes_nothing(tmp_path, capsys):

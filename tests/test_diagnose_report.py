@@ -2,13 +2,13 @@
 runs here, so these take a second, not minutes."""
 
 import json
+import types
 
 import numpy as np
 import pytest
 
 import sysid_jax as sj
 from sysid_jax._judge import diagnose as diagnose_module
-from sysid_jax._judge.diagnose import Diagnosis
 from sysid_jax._report.diagnosis_figure import MAX_SCATTER, _figure, diagnosis_figure
 from sysid_jax._simulate.predict import Windows
 from sysid_jax.cli.diagnose import unexplained_lines
@@ -35,8 +35,9 @@ def _series(entry: dict, rng, n: int = 12_000) -> dict:
             "residual": torque + rng.normal(0, 0.5, n), "joint": entry["joint"]}
 
 
-def fake_diagnosis(discovered: list, *, searched: bool = True, tried: list = ()) -> Diagnosis:
-    """A diagnosis of every field the report reads, with `discovered` residual torques."""
+def fake_diagnosis(discovered: list, *, searched: bool = True, tried: list = ()):
+    """A stand-in for a `Diagnosis`: the report (`to_json`) of every field the command line
+    and the figure read, with `discovered` residual torques, and the figure's series."""
     rng = np.random.default_rng(0)
     n_w, obs, k = 6, 5, 20
     t = 0.1 * np.arange(n_w)[:, None] + 1e-3 * np.arange(obs + k + 1)[None, :]
@@ -54,20 +55,20 @@ def fake_diagnosis(discovered: list, *, searched: bool = True, tried: list = ())
                 "selected": False}
     region = {"equation": "arm", "label": "low arm speed", "mean": 1e-3, "z": 4.0}
     bands = [{"band_hz": [0, 2], "power_share": 0.7}, {"band_hz": [2, None], "power_share": 0.3}]
-    values = dict(
+    report = dict(
         verdict=["coulomb_arm"], effects=[effect, screened], rounds=[[effect, screened]],
         groups=[],
         where={"regions": [region], "frequency": {"arm": bands, "pendulum": bands},
                "strongest_regions": ["arm, low arm speed"]},
         nominal={}, final={}, conclusion="Coulomb friction on the arm.", split={},
         settings={"horizon_s": 0.2, "min_reduction": 0.1}, seconds=12.0,
-        unexplained={"gap_share": 0.34, "searched": searched, "discovered": discovered,
+        unexplained={"gap_share": 0.34, "searched": searched, "discovered": list(discovered),
                      "tried": [*tried, *({**d, "z": 9.0, "passes": True} for d in discovered)]},
-        _series={"windows": windows, "e_nominal": rng.normal(0, 1e-3, (n_w, k, 2)),
-                 "e_final": rng.normal(0, 5e-4, (n_w, k, 2)),
-                 "discovered": [_series(d, rng) for d in discovered]},
     )
-    return Diagnosis(**values)
+    series = {"windows": windows, "e_nominal": rng.normal(0, 1e-3, (n_w, k, 2)),
+              "e_final": rng.normal(0, 5e-4, (n_w, k, 2)),
+              "discovered": [_series(d, rng) for d in discovered]}
+    return types.SimpleNamespace(**report, to_json=lambda advice=None: report, _series=series)
 
 
 def test_cli_prints_the_gap_share_and_each_discovered_torque():
@@ -135,3 +136,35 @@ def test_figure_refuses_series_that_do_not_match_the_entries(tmp_path):
     with pytest.raises(ValueError, match=r"of one shape \(samples,\)"):
         diagnosis_figure(diag, tmp_path / "d.png")
     assert not (tmp_path / "d.png").exists()
+
+
+def test_a_suggested_setting_is_a_flag_on_the_command_line_and_an_argument_in_python():
+    # The judging layer returns the setting as data; each front end says it its own way.
+    from sysid_jax._judge.evidence import out_of_bounds
+    from sysid_jax._judge.findings import continuous_input
+    from sysid_jax._model.advice import Setting
+    from sysid_jax._model.effects import get_effect
+    from sysid_jax._report.diagnosis_text import bound_text, finding_text
+    from sysid_jax.cli.flags import flag_words
+
+    negative = {"input_delay": {"value": -5e-4, "std": 1e-5}}
+    bound = out_of_bounds(get_effect("input_delay"), negative)
+    assert bound.cause == "out_of_bounds" and bound.setting == Setting(
+        "hold", "continuous", "read_trajectory")
+    python, cli = bound_text(bound), bound_text(bound, flag_words)
+    assert 'held (`hold="continuous"` of `read_trajectory`)' in python and "--" not in python
+    assert python.startswith("input_delay = -0.0005 < 0: no rig has a negative delay")
+    assert "held (--hold continuous), or the input column" in cli
+    assert out_of_bounds(get_effect("input_delay"), {"input_delay": {"value": 1e-3,
+                                                                     "std": 1e-5}}) is None
+
+    test = lambda d: types.SimpleNamespace(  # noqa: E731
+        name="input_delay", params={"input_delay": {"value": d, "std": 1e-5}})
+    hold = continuous_input([test(-0.49e-3)], 1e-3, True)
+    assert hold.cause == "continuous_input" and hold.evidence["delay"] == -0.49e-3
+    assert finding_text(hold, flag_words).endswith("read the files with --hold continuous.")
+    assert finding_text(hold).endswith('read the files with `hold="continuous"` of '
+                                       "`read_trajectory`.")
+    assert continuous_input([test(2e-3)], 1e-3, True) is None
+    assert continuous_input([test(-2e-3)], 1e-3, True) is None
+    assert continuous_input([test(-0.5e-3)], 1e-3, False) is None  # read as continuous already

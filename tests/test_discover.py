@@ -14,6 +14,7 @@ import sysid_jax as sj
 from sysid_jax._data import excitation
 from sysid_jax._judge.diagnose import diagnose
 from sysid_jax._model.residual import Feature, ResidualTorque, with_features
+from sysid_jax.cli.flags import flag_words
 
 STEP = 2 * np.pi / 2048
 
@@ -67,8 +68,14 @@ def test_a_negative_delay_is_not_selected_and_the_report_says_why():
     assert row["evidence"]["refitted"], "the delay should be screened as promising"
     delay = row["params"]["input_delay"]["value"]
     assert -0.75e-3 < delay < -0.25e-3  # about minus half a sample
-    assert row["evidence"]["bound"] is not None and "hold continuous" in row["evidence"]["bound"]
-    assert "--hold continuous" in d.conclusion
+    # Python says the suggested setting as an argument, the command line as a flag.
+    assert row["evidence"]["bound"] is not None and 'hold="continuous"' in row["evidence"]["bound"]
+    assert 'read the files with `hold="continuous"` of `read_trajectory`' in d.conclusion
+    assert "--" not in d.conclusion
+    cli = d.to_json(advice=flag_words)
+    assert "read the files with --hold continuous" in cli["conclusion"]
+    bound = next(e for e in cli["effects"] if e["name"] == "input_delay")["evidence"]["bound"]
+    assert "(--hold continuous)" in bound
 
 
 @pytest.mark.slow
@@ -92,10 +99,11 @@ def test_a_forced_wrong_first_pick_is_dropped_by_the_backward_step(monkeypatch):
         return sel.Round(tests, dz, ["deadzone"], {})
 
     monkeypatch.setattr(sel, "select", wrong_first)
-    R = sj.REFERENCE_MAGNITUDE
-    data = sj.withheld_data({"coulomb_arm": R["coulomb_arm"], "input_delay": R["input_delay"]},
-                            seed=1, scale=1.5)
-    d = diagnose(data, screen_top=7)  # every candidate refitted in the first round
+    R = sj.datasets.REFERENCE_MAGNITUDE
+    data = sj.datasets.withheld_data(
+        {"coulomb_arm": R["coulomb_arm"], "input_delay": R["input_delay"]}, seed=1, scale=1.5)
+    # Every candidate refitted in the first round.
+    d = diagnose(data, search=sj.EffectSearch(screen_top=7))
     assert sorted(d.verdict) == ["coulomb_arm", "input_delay"], d.conclusion
     assert "deadzone was dropped again" in d.conclusion
 
@@ -107,8 +115,8 @@ def test_a_spring_taken_first_for_an_offset_gives_way_to_it():
     # contains the offset, over input_offset itself (measured: both remove ~100 % of the gap,
     # the spring significantly more). Once the deadzone is in, the simpler offset must take the
     # spring's place: the exact set.
-    R = sj.REFERENCE_MAGNITUDE
-    data = sj.withheld_data({"deadzone": R["deadzone"], "input_offset": R["input_offset"]},
+    R = sj.datasets.REFERENCE_MAGNITUDE
+    data = sj.datasets.withheld_data({"deadzone": R["deadzone"], "input_offset": R["input_offset"]},
                             seed=0, scale=1.5)
     d = diagnose(data)
     assert d.rounds[0][0]["name"] == "arm_spring" and d.rounds[0][0]["evidence"]["passes"]

@@ -1,15 +1,8 @@
 """The energy fit's sensitivity to the encoders' rounding, by autodiff through the fit itself.
 
-The energy fit is not the efficient estimator: its velocities come from a Savitzky-Golay
-filter of the rounded angles, and its regressor is quadratic in them, so its scatter is not
-the Cramer-Rao bound of `information`. It is, however, a differentiable function of the
-measured angles: the filter is linear (here a JAX convolution with SciPy's coefficients, and
-the polynomial fits at the edges of `scipy.signal.savgol_filter(mode="interp")`), and the
-regressor and its closed-form solve are `fit_energy`'s own (`energy_rows`, `solve_lstsq`).
-So the map G = d theta / d q (6, samples, 2) at the noise-free angles is `jax.jacrev` of the
-fit, and its covariance under rounding follows as for the shooting fit
-(`information.offset_covariance`). To first order in the rounding; the fit's quadratic terms
-add a little (measured: the prediction is 10-25 % below 20 refits on rounded data).
+`energy_map` is G = d theta / d q (6, samples, 2): `jax.jacrev` of `fit_energy`'s own rows and
+solve behind a differentiable Savitzky-Golay filter, at the noise-free angles; its covariance
+under rounding is `information.offset_covariance`'s, to first order in the rounding.
 """
 
 from __future__ import annotations

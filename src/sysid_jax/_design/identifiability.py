@@ -1,36 +1,21 @@
-"""What an experiment can determine, before or after it is recorded: the expected standard
-deviation of each quantity, the weakest combinations, and the effect pairs it cannot tell
-apart.
+"""What an experiment can determine, before or after it is recorded: each quantity's expected
+standard deviation, the weakest combinations and the effect pairs it cannot tell apart.
 
-All three come from one Jacobian of the angles (`information.angle_jacobian`) in the six
-parameters, the delay, every candidate effect's parameters and the initial state, at the
-model (effects at zero: the nominal model).
-
-- **Standard deviations** are those of a least-squares trajectory fit of the six parameters
-  (and the delay and effects asked for) under the encoders' rounding with a random grid offset
-  (`information.quantised_covariance`); the Cramer-Rao bound under white noise of the same
-  variance, sigma = step / sqrt(12) per angle, is kept beside them.
-- **Weakest combinations** are the eigenvectors of the information in log units (relative
-  changes), smallest first: a direction whose relative standard deviation is large is what
-  the experiment leaves open.
-- **Effect pairs.** Effect a at its reference size (`REFERENCE_MAGNITUDE`) changes the
-  predicted angles by J_a m_a. The best the model with effect b instead can do (the six
-  parameters, the initial state and b's parameters refitted, linearised) leaves the residual
-  r_ab; its size |r_ab| / sigma is the distance of the two predictions in noise units (the
-  square root of the likelihood-ratio statistic of the two models). The pair's distance is
-  the smaller of the two directions. Below `threshold` the experiment cannot separate them.
-  Each effect's distance from the nominal model alone is its detectability.
+`identifiability` returns an `Identifiability` from one angle Jacobian at the nominal model: the
+standard deviations under the encoders' rounding (the white-noise Cramer-Rao bound beside them),
+the weakest directions in log units, and each `Pair`'s distance in noise units.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .._model.effects import EFFECTS, get_effect
+from .._model.experiments import experiments
 from .._model.model import PARAM_NAMES, FurutaParams, Model, as_model
 from .._model.trajectory import Trajectory
 from .._simulate.withheld import REFERENCE_MAGNITUDE
@@ -49,18 +34,16 @@ from .information import (
 DELAY = "input_delay"
 
 
-@dataclass(frozen=True)
-class Pair:
-    """Two effects and the distance of their predictions [noise standard deviations]."""
+class Pair(eqx.Module):
+    """Two effects and the distance of their predictions [noise standard deviations]. Final."""
 
     first: str
     second: str
     distance: float
 
 
-@dataclass(frozen=True)
-class Identifiability:
-    """What an experiment determines (module doc).
+class Identifiability(eqx.Module):
+    """What an experiment determines (docs/design/design-of-experiments.md). Final.
 
     **Fields:** `names`, `values`, `std` (physical units: a trajectory fit under the
     encoders' rounding, `information.quantised_covariance`), `std_white` (the Cramer-Rao
@@ -68,11 +51,11 @@ class Identifiability:
     quantities asked for; `weakest`: (relative std, {name: weight}) of the least determined
     directions, weakest first; `detectability`: {effect: distance from the nominal model};
     `pairs`: every effect pair, closest first; `threshold`: below it a pair is inseparable;
-    `sigma` [rad], `counts`, `samples`, `seconds`: the noise and the record; `counts_source`:
-    where `counts` came from ("given", "read from the angles' step", or "assumed": the
-    angles show no encoder grid, so 2048 is a guess and the std a lower bound at best).
-    The noise is the encoders' rounding alone: errors of the model, which dominate on a real
-    rig, are not in it.
+    `sigma` [rad], `counts_per_rev`, `samples`, `seconds`: the noise and the record;
+    `counts_source`: where `counts_per_rev` came from ("given", "read from the angles'
+    step", or "assumed": the angles show no encoder grid, so 2048 is a guess and the std a
+    lower bound at best). The noise is the encoders' rounding alone: errors of the model,
+    which dominate on a real rig, are not in it.
     """
 
     names: tuple[str, ...]
@@ -85,10 +68,10 @@ class Identifiability:
     pairs: list[Pair]
     threshold: float
     sigma: float
-    counts: int
+    counts_per_rev: int
     samples: int
     seconds: float
-    information: np.ndarray = field(repr=False)
+    information: np.ndarray = eqx.field(repr=False)
     counts_source: str = "given"
 
     @property
@@ -107,15 +90,15 @@ class Identifiability:
         """The noise the standard deviations assume, in one sentence."""
         where = {"given": "given", "read": "read from the angles' step",
                  "assumed": "not known: the angles show no encoder grid, so this is a guess; "
-                 "give `counts=`"}[self.counts_source]
-        return (f"the rounding of {self.counts} counts/rev ({where}), {self.sigma * 1e3:.3g} "
-                "mrad per angle; model errors, which dominate on a real rig, are not "
-                "included, so these are lower bounds")
+                 "give `counts_per_rev=`"}[self.counts_source]
+        return (f"the rounding of {self.counts_per_rev} counts/rev ({where}), "
+                f"{self.sigma * 1e3:.3g} mrad per angle; model errors, which dominate on a "
+                "real rig, are not included, so these are lower bounds")
 
     def to_json(self) -> dict:
         num = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731
         return {
-            "samples": self.samples, "seconds": self.seconds, "counts_per_rev": self.counts,
+            "samples": self.samples, "seconds": self.seconds, "counts_per_rev": self.counts_per_rev,
             "counts_source": self.counts_source, "noise_std_rad": self.sigma,
             "noise": self.noise_assumption,
             "std": {n: num(s) for n, s in zip(self.names, self.std, strict=True)},
@@ -134,7 +117,7 @@ class Identifiability:
         """The report, as printed by `sysid-jax identifiability`."""
         out = [f"noise assumed: {self.noise_assumption}.",
                f"expected standard deviations ({self.samples} samples over {self.seconds:g} s, "
-               f"{self.counts} counts/rev, noise {self.sigma * 1e3:.3g} mrad):"]
+               f"{self.counts_per_rev} counts/rev, noise {self.sigma * 1e3:.3g} mrad):"]
         w = max(map(len, self.names))
         for n, v, s, r in zip(self.names, self.values, self.std, self.relative, strict=True):
             out.append(f"  {n:<{w}}  {v:11.5g} +- {s:9.3g}  ({100 * r:.3g} %)")
@@ -154,27 +137,27 @@ class Identifiability:
 
 
 def identifiability(
+    model: Model | FurutaParams | None,
     data: Trajectory | tuple[np.ndarray, np.ndarray],
-    model: Model | FurutaParams | None = None,
     *,
-    counts: int | None = None,
+    counts_per_rev: int | None = None,
     effects: Sequence[str] | None = None,
     estimate: Sequence[str] = (),
     magnitudes: dict[str, Sequence[float]] | None = None,
     threshold: float = 3.0,
     weakest: int = 3,
 ) -> Identifiability:
-    """What the experiment `data` determines (module doc).
+    """What the experiment `data` determines (docs/design/design-of-experiments.md).
 
     Needs `jax.config.update("jax_enable_x64", True)`.
 
     **Arguments:**
 
+    - `model`: the rig's model; None for `qube_servo2()` with a planned input and the energy
+      fit of a recording.
     - `data`: a recording (`Trajectory`: its input, from its first angles with velocities
       estimated there) or a planned input `(t, v)` (from rest, hanging).
-    - `model`: the rig's model; default `qube_servo2()` for a planned input and the energy
-      fit of a recording.
-    - `counts`: encoder counts per turn; default the step read from the recording's angles,
+    - `counts_per_rev`: encoder counts per turn; default the step read from the recording's angles,
       else 2048, said to be assumed (`counts_source`).
     - `effects`: candidate effects for the pairs (default all built-in ones).
     - `estimate`: effects (and "input_delay") whose parameters join the six in the standard
@@ -183,7 +166,7 @@ def identifiability(
     - `threshold`: distance [noise std] below which a pair is inseparable.
     - `weakest`: how many weakest combinations to report.
     """
-    t, v, x0, model, counts, source = _experiment(data, model, counts)
+    t, v, x0, model, counts, source = _experiment(data, model, counts_per_rev)
     effects = list(EFFECTS) if effects is None else [get_effect(e).name for e in effects]
     mags = {**REFERENCE_MAGNITUDE, **(magnitudes or {})}
     unknown = [e for e in [*effects, *estimate] if e not in EFFECTS]
@@ -236,7 +219,7 @@ def identifiability(
     return Identifiability(
         names=tuple(own), values=values, std=std, std_white=std_white, relative=relative,
         weakest=weak, detectability=detect, pairs=pairs, threshold=threshold, sigma=sigma,
-        counts=counts, samples=int(t.size), seconds=float(t[-1] - t[0]), information=F,
+        counts_per_rev=counts, samples=int(t.size), seconds=float(t[-1] - t[0]), information=F,
         counts_source=source)
 
 
@@ -265,10 +248,8 @@ def _experiment(data, model, counts):
     or a planned input."""
     from .._signals.quantise import encoder_step
 
-    if isinstance(data, Trajectory):
-        tr = data.to_lab()
-        if tr.t.ndim != 1:
-            raise ValueError("`identifiability` takes one experiment, not a batch.")
+    if not isinstance(data, tuple):
+        (tr,) = experiments(data, single=True)
         t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
         if tr.qd is not None:
             qd0 = np.asarray(tr.qd, dtype=float)[0]

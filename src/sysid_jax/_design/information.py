@@ -1,37 +1,9 @@
 """The Fisher information of an experiment: what its input lets the encoders tell about the
 model's quantities, by autodiff through the segment simulator.
 
-The experiment is one record from a known initial state, simulated on the sample grid by
-`simulate_segment` (the diffrax Tsit5 steps of the shooting fit: a held input is exact there,
-and a fractional delay is a switch between samples). The angles' Jacobian J (samples, 2,
-quantities + 4 initial states) is `jax.jacfwd` of that simulation, in the fit's own units of
-z (`make_unknowns`: log units for the six parameters, samples for the delay, an effect's
-`param_scales` for its parameters). Under white measurement noise of standard deviation
-`sigma` per angle, the information is
-
-    F = J^T J / sigma^2,
-
-and the information of the quantities with the initial state profiled out (the fit estimates
-it) is the Schur complement F_zz - F_zx F_xx^-1 F_xz. An encoder of `counts` per turn rounds
-to a grid of step 2 pi / counts, which, for a moving angle, is noise uniform over one step:
-sigma = step / sqrt(12).
-
-**Quantisation is not white noise.** The rounding error of one record is a sawtooth of the
-angle, e_k = step * saw(q_k / step - o), fixed once the grid's offset o is: samples at nearly
-the same angle (a swing revisiting it) share their error, and an angle moving a fraction of
-a step per sample gives errors that alternate. Over a uniformly random offset (one per
-encoder) the errors' covariance is exact in closed form: with the sawtooth's Fourier series,
-
-    Cov(e_j, e_k) = step^2 sum_m cos(2 pi m (q_j - q_k) / step) / (2 pi^2 m^2),
-
-which is 1/12 step^2 on the diagonal. The least-squares estimate's covariance is then the
-sandwich (J^T J)^-1 J^T Cov(e) J (J^T J)^-1, computed harmonic by harmonic in O(samples x
-harmonics) (`quantised_covariance`). On a designed 10 s record at 1 kHz it matched 20 refits
-by single shooting within 15 %, where the white-noise bound was up to 1.9 times too large
-(docs/notes.md); tests/test_design.py checks a 4 s design against 30 refits. The design's
-criterion stays the white-noise information, smooth in the input.
-
-Everything here is differentiable in the input, which is what `design_excitation` optimises.
+`information` is J^T J / sigma^2 of the angles' Jacobian (`angle_jacobian`, in the fit's units
+z), the initial state profiled out; `quantised_covariance` is the fit's covariance under the
+encoders' rounding with a random grid offset. Everything is differentiable in the input.
 """
 
 from __future__ import annotations
@@ -123,7 +95,7 @@ def information(J: Float[Array, "n1 2 k"], sigma: float, size: int) -> Float[Arr
 def offset_covariance(G, q, step: float, harmonics: int = 200) -> np.ndarray:
     """(p, p) covariance of G e, for a linear map `G` (p, samples, 2) of the rounding errors
     e of the noise-free angles `q` (samples, 2) [rad] to a grid of `step` [rad] with a
-    uniformly random offset per joint (module doc)."""
+    uniformly random offset per joint (docs/design/design-of-experiments.md)."""
     G, q = np.asarray(G, dtype=float), np.asarray(q, dtype=float)
     m = np.arange(1, harmonics + 1)
     w = 1.0 / (2 * np.pi**2 * m**2)
@@ -187,10 +159,11 @@ def setting(model: Model, rate: float, free: Sequence[str], delayed: bool | None
     return unk, margin, substeps_for(dt, delayed), delayed
 
 
-def default_free(model: Model, effects: Sequence[str] = (), delay: bool = False) -> list[str]:
-    """The six parameters, then "input_delay" when asked, then the named effects'
+def default_free(model: Model, effects: Sequence[str] = (), estimate_delay: bool = False
+                 ) -> list[str]:
+    """The six parameters, then "input_delay" with `estimate_delay`, then the named effects'
     parameters."""
-    names = list(PARAM_NAMES) + (["input_delay"] if delay else [])
+    names = list(PARAM_NAMES) + (["input_delay"] if estimate_delay else [])
     for e in model.effects:
         if e.name in effects:
             names += list(e.param_names)

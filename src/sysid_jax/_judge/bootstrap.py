@@ -1,14 +1,8 @@
 """Parameter uncertainty of the energy fit: a parametric bootstrap.
 
-(The shooting fit's covariance, marginalised over its segment states, is in
-`sysid_jax._covariance`, built from the blocks of its solve.)
-
-Energy fit (`energy_bootstrap`): the cumulative rows share every error made before them, so the
-OLS formula s^2 (A^T A)^-1 is far too optimistic; and with quantised angles the velocity
-filter biases the estimate by more than its scatter, so no variance formula alone can cover
-the truth. A parametric bootstrap measures both: the fitted model is re-measured through the
-quantiser with random sub-count offsets and refitted; the replicates' mean offset is the bias
-(removed), their spread the uncertainty.
+`energy_bootstrap` re-measures the fitted model through the quantiser with random sub-count
+offsets and refits; the replicates' mean offset is the bias (removed), their spread the
+uncertainty (`EnergyBootstrap`). The shooting fit's is in `sysid_jax._estimate.covariance`.
 """
 
 from __future__ import annotations
@@ -16,11 +10,13 @@ from __future__ import annotations
 import functools
 import sys
 
+import equinox as eqx
 import jax
 import numpy as np
 from tqdm.auto import tqdm
 
 from .._estimate.energy import fit_energy
+from .._model.experiments import experiments
 from .._model.model import FurutaParams, Model
 from .._model.trajectory import Trajectory
 from .._signals.quantise import encoder_step, quantise
@@ -29,8 +25,8 @@ from .._simulate.segments import Segment, simulate_segment, substeps_for
 from .velocity_choice import choose_velocity
 
 
-class EnergyBootstrap:
-    """Result of `energy_bootstrap` (plain NumPy; lab convention).
+class EnergyBootstrap(eqx.Module):
+    """Result of `energy_bootstrap` (plain NumPy; lab convention). Final.
 
     - `theta`: the bias-corrected estimate theta_hat - bias.
     - `theta_raw`: the energy fit's own estimate theta_hat.
@@ -39,9 +35,12 @@ class EnergyBootstrap:
     - `replicates`: (n, 6) refitted parameters; `step`: quantisation step used [rad].
     """
 
-    def __init__(self, theta, theta_raw, bias, covariance, replicates, step):
-        self.theta, self.theta_raw, self.bias = theta, theta_raw, bias
-        self.covariance, self.replicates, self.step = covariance, replicates, step
+    theta: np.ndarray
+    theta_raw: np.ndarray
+    bias: np.ndarray
+    covariance: np.ndarray
+    replicates: np.ndarray
+    step: float
 
     @property
     def std(self) -> np.ndarray:
@@ -85,18 +84,16 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
     import jax.numpy as jnp
 
 
-    if not isinstance(data, Trajectory) or data.batch_shape:
-        raise ValueError("`data` must be one unbatched Trajectory.")
+    (tr,) = experiments(data, single=True)
     if n < 2:
         raise ValueError(f"`n` must be at least 2 replicates, got {n}.")
-    if data.qd is not None:
+    if tr.qd is not None:
         # The replicates are angles only; fitting the data with its own velocities would
         # compare two different analyses.
         raise ValueError(
             "`data` has velocities, but energy_bootstrap models velocities estimated from the "
             "angles; pass `data.with_velocities(None)` to bootstrap that fit."
         )
-    tr = data.to_lab()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     step = encoder_step(q) if step is None else float(step)
     if fit_options.get("velocity", "auto") == "auto":
@@ -107,7 +104,7 @@ def energy_bootstrap(data, *, n: int = 20, step: float | None = None, noise_std:
                                                                         "velocity_options")}
         choice = choose_velocity(tr, fit_options=settings)
         fit_options = {**fit_options, "velocity": choice.method,
-                       "velocity_options": choice.options}
+                       "velocity_options": dict(choice.options)}
     fit = fit_energy(tr, **fit_options)
     theta_hat = np.asarray(fit.theta, dtype=float)
     method = fit_options["velocity"] or "savgol"

@@ -1,20 +1,9 @@
 """The data's angle convention, read from the data: which way the arm turns under a positive
 input, where the pendulum rests, and which signs make the energy fit physical.
 
-Three pieces of evidence, each of which can be missing:
-
-- *drive*: a positive input accelerates the arm positively in the lab convention, so the sign
-  of sum(v * q1dd) is the arm's sign (none when the input is constant);
-- *rest*: a hanging pendulum spends its time around its rest angle; the circular mean of the
-  pendulum angle (when the samples cluster, resultant length > 0.5) says whether the data's
-  zero is hanging ("down") or upright ("up");
-- *signs*: the energy regressor's columns only change sign under a convention flip
-  (`sysid_jax._model.plausibility`), so the signs of an energy fit name the flips.
-
-The drive and rest evidence decide the arm's sign and the pendulum's zero; the fit, done in
-that convention, decides the pendulum's sign (the coupling's sign, which nothing else shows).
-Where the fit's signs contradict the drive or rest evidence, the data are not what either
-reading assumes (most often swapped columns) and the detection says so instead of guessing.
+`detect_convention` returns a `ConventionReport` from the drive (the sign of sum(v q1dd)), the
+pendulum's rest angle and the energy fit's signs; where these contradict each other it raises
+`ConventionError` instead of guessing (the evidence: docs/design/judging.md).
 """
 
 from __future__ import annotations
@@ -22,12 +11,14 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
 
+import equinox as eqx
 import numpy as np
 
 from .._estimate.energy import fit_energy
 from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
+from .._model.advice import Cause, Setting, cause
+from .._model.experiments import experiments
 from .._model.plausibility import check_physical, convention_flips, undo_flips
 from .._model.trajectory import Convention, Trajectory
 from .._signals.velocity import savgol_derivative
@@ -50,15 +41,16 @@ ENERGY_SPREAD = 0.1
 class ConventionError(ValueError):
     """The data contradict the convention given for them, or no convention makes them physical.
 
-    `detected` is what the data say (a `ConventionReport`)."""
+    `cause` is the reason and the settings to change (a `Cause`; the message says them in
+    `read_trajectory`'s argument names), `detected` what the data say (a `ConventionReport`)."""
 
-    def __init__(self, message: str, detected: ConventionReport):
-        super().__init__(message)
+    def __init__(self, cause: Cause, detected: ConventionReport):
+        super().__init__(str(cause))
+        self.cause = cause
         self.detected = detected
 
 
-@dataclass(frozen=True)
-class ConventionReport:
+class ConventionReport(eqx.Module):
     """What `detect_convention` found.
 
     - `convention`: the detected `Convention` of the data's angles.
@@ -92,11 +84,6 @@ class ConventionReport:
         """Whether the data show `part` of the convention themselves (direct evidence, or
         the energy fit's signs where it determines the rig)."""
         return bool(self.shown and self.shown.get(part))
-
-    def flags(self) -> str:
-        c = self.convention
-        return (f"--pendulum-zero {c.pendulum_zero} --arm-sign {c.arm_sign:+d} "
-                f"--pendulum-sign {c.pendulum_sign:+d}").replace("+1", "1")
 
 
 def _drive_sign(t: np.ndarray, q1: np.ndarray, v: np.ndarray) -> tuple[int | None, str]:
@@ -197,20 +184,21 @@ def _energy_theta(traj: Trajectory) -> tuple[np.ndarray | None, float]:
     return theta, float(np.max(std / np.maximum(np.abs(theta[:4]), 1e-300)))
 
 
-def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = None
+def detect_convention(data: Trajectory, given: Mapping[str, object] | None = None
                       ) -> ConventionReport:
-    """Detect the angle convention of one experiment (angles as recorded, `traj.q`).
+    """Detect the angle convention of one experiment (angles as recorded, `data.q`).
 
     **Arguments:**
 
-    - `traj`: the experiment; its own `convention` is ignored (the numbers are read raw).
+    - `data`: the experiment; its own `convention` is ignored (the numbers are read raw).
     - `given`: parts of the convention the user stated (`arm_sign`, `pendulum_zero`,
       `pendulum_sign`); a stated part that the data contradict raises `ConventionError`,
-      naming the flag to change.
+      naming the setting to change.
 
     **Returns:** a `ConventionReport`. **Raises:** `ConventionError` as above, when the
     columns look swapped, or when the evidence disagrees with itself in both column orders.
     """
+    (traj,) = experiments(data, single=True, lab=False)
     given = {k: v for k, v in dict(given or {}).items() if v is not None and v != "auto"}
     bad = set(given) - set(PARTS)
     if bad:
@@ -219,10 +207,10 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
     for part in PARTS:  # only a physical reading can contradict what the user said
         if part in given and report.flips[part] and report.physical:
             now = getattr(report.convention, part)
-            raise ConventionError(
-                f"the data contradict {_FLAG[part]} {given[part]}: {report.evidence[-1]}, "
-                f"which means {_FLAG[part]} {now}. Pass {_FLAG[part]} {now} (or leave it out "
-                f"to detect it).", report)
+            said, meant = Setting(part, given[part]), Setting(part, now)
+            raise ConventionError(cause(
+                f"the data contradict {{}}: {report.evidence[-1]}, which means {{}}. Pass {{}} "
+                "(or leave it out to detect it).", said, meant, meant), report)
     weak = abs(report.t_gravity) < T_CLEAR
     if conflict or weak or (not report.physical and report.drive_sign is not None):
         # Is the other column order a Furuta pendulum (physical, and its pendulum behaving
@@ -232,18 +220,19 @@ def detect_convention(traj: Trajectory, given: Mapping[str, object] | None = Non
         other, other_conflict = _read(swapped, {})
         if not other_conflict and other.physical and (
                 abs(other.t_gravity) > SWAPPED * abs(report.t_gravity)):
-            raise ConventionError(
+            raise ConventionError(cause(
                 "the angle columns look swapped: the joint read as the pendulum is the one the "
                 "input drives (" + "; ".join(other.evidence) + "). Map q1 to the arm and q2 to "
-                "the pendulum with --columns (e.g. --columns q1=theta_pend,q2=theta_arm if they "
-                "are named so).", other)
+                "the pendulum with {} (e.g. {} if they are named so).",
+                Setting("columns", function="read_trajectory"),
+                Setting("columns", {"q1": "theta_pend", "q2": "theta_arm"})), other)
         if not conflict:
             return report  # unphysical in every reading: the fit's gate says why
-        raise ConventionError(
+        raise ConventionError(cause(
             "the data show no consistent sign convention (" + "; ".join(report.evidence)
             + "): the input may be too weak to identify the rig. Give the convention with "
-            "--pendulum-zero, --arm-sign and --pendulum-sign, or record with a larger input.",
-            report)
+            "{}, {} and {}, or record with a larger input.", Setting("pendulum_zero"),
+            Setting("arm_sign"), Setting("pendulum_sign")), report)
     return report
 
 
@@ -304,6 +293,3 @@ def _read(traj: Trajectory, given: Mapping[str, object]) -> tuple[ConventionRepo
         flips["pendulum_sign"] and coupling is not None)
     return report, bool(conflict)
 
-
-_FLAG = {"arm_sign": "--arm-sign", "pendulum_zero": "--pendulum-zero",
-         "pendulum_sign": "--pendulum-sign"}

@@ -1,18 +1,9 @@
 """Discovery: a residual torque from the feature dictionary, for the gap no library effect
 explains (`diagnose`'s last step).
 
-1. The feature families (`sysid_jax._model.dictionary`) are normalised on the fitting data
-   (each feature divided by its RMS there, so a coefficient is an RMS torque in volts).
-2. **Screening.** Each family's score statistic at the final model's fit (`score_tests`: one
-   linearisation of the shooting fit per batch of up to four features, angles only, nothing
-   refitted or recompiled) ranks the families. An energy-balance screen with filtered
-   velocities was tried first and dropped: at the library's reference magnitudes it ranked the
-   withheld effect 4th-7th of 7 for Coulomb friction and an extra pendulum inertia (see the
-   issue note); the trajectory linearisation ranks from the same residuals the fit uses.
-3. **Refit and judge.** The best few families are refitted by multiple shooting on top of the
-   final model, one at a time, and judged on the held-out windows by the same test as the
-   library's candidates (`diagnose._judge`); the best that passes is kept, and the search
-   goes on once more on top of it (at most `SLOTS` features in all).
+`discover` screens the dictionary's families (each feature divided by its RMS on the fitting
+data) by their score statistic at the final model's fit, refits the best by shooting on top of
+it and keeps one only by the library candidates' held-out test (at most `SLOTS` features).
 """
 
 from __future__ import annotations
@@ -26,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._estimate.score_test import score_residual_slots
 from .._estimate.shooting import ShootingFit
+from .._estimate.shooting.score import score_residual_slots
 from .._model.dictionary import Family, dictionary
 from .._model.model import Model, mass_and_forces
 from .._model.residual import SLOTS, ResidualTorque, feature_values, slot_names, with_features
@@ -38,10 +29,10 @@ from .evidence import MAX_DELAY, Base, Bench, Criteria, Refit, Verdict, compare
 
 
 def _samples(trajs: Sequence[Trajectory]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Angles, filtered velocities and input of every sample (lab convention), stacked."""
+    """Angles, filtered velocities and input of every sample of `trajs` (in the lab
+    convention, as `sysid_jax._model.experiments.experiments` gives them), stacked."""
     q, qd, v = [], [], []
     for tr in trajs:
-        tr = tr.to_lab()
         t, qq = np.asarray(tr.t, dtype=float), np.asarray(tr.q, dtype=float)
         q.append(qq)
         qd.append(estimate(t, qq, "savgol"))
@@ -50,8 +41,9 @@ def _samples(trajs: Sequence[Trajectory]) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def families_for(trajs: Sequence[Trajectory]) -> list[Family]:
-    """The dictionary for these data, each feature divided by its RMS on them (a feature that
-    is zero on them, a saturation level above the input, say, is left out)."""
+    """The dictionary for these data (lab convention), each feature divided by its RMS on
+    them (a feature that is zero on them, a saturation level above the input, say, is left
+    out)."""
     q, qd, v = _samples(trajs)
     out = []
     for fam in dictionary(float(np.max(np.abs(v)))):
@@ -149,11 +141,12 @@ def terms_of(fit: ShootingFit, family: Family, at: int) -> list[dict]:
 def series(final: Model, found: Model, family: Family, at: int,
            trajs: Sequence[Trajectory]) -> dict:
     """For the figure: the family's torque and the final model's torque residual (from
-    filtered accelerations) on its joint, against its first variable, over the samples."""
+    filtered accelerations) on its joint, against its first variable, over the samples of
+    `trajs` (lab convention)."""
     joint = 0 if family.joint == "arm" else 1
     q, qd, v = _samples(trajs)
     qdd = np.concatenate([savgol_derivative(np.asarray(tr.t, dtype=float),
-                                            np.asarray(tr.to_lab().q, dtype=float), 0.03,
+                                            np.asarray(tr.q, dtype=float), 0.03,
                                             deriv=2) for tr in trajs])
     residual = next(e for e in found.effects if isinstance(e, ResidualTorque))
     c = jnp.stack([getattr(residual, n) for n in residual.param_names])
@@ -203,18 +196,6 @@ class Found:
     param_z: float
     passes: bool
 
-    def to_json(self, criteria: Criteria) -> dict:
-        return {
-            "joint": self.family.joint, "features": self.family.variables,
-            "description": self.family.describe([t["coefficient"] for t in self.terms]),
-            "reduction": self.verdict.reduction, "terms": self.terms,
-            "evidence": {"score": self.score, "z": self.verdict.z,
-                         "z_critical": criteria.z_critical,
-                         "mse_reduction": self.verdict.mse_reduction,
-                         "param_z": self.param_z, "converged": bool(self.fit.converged),
-                         "retried": self.retried, "passes": self.passes},
-        }
-
 
 @dataclass(frozen=True)
 class Unexplained:
@@ -239,13 +220,6 @@ class Unexplained:
     final: Base
     series: list[dict]
 
-    def to_json(self, criteria: Criteria) -> dict:
-        return {"gap_share": self.gap_share, "over_noise_floor": self.over_floor,
-                "searched": self.searched,
-                "discovered": [f.to_json(criteria) for f in self.found],
-                "tried": [{**{k: v for k, v in f.to_json(criteria).items() if k != "terms"},
-                           "z": f.verdict.z, "passes": f.passes} for f in self.tried]}
-
 
 def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, bench: Bench,
            criteria: Criteria) -> Found:
@@ -264,7 +238,7 @@ def _judge(fam: Family, score: float, base: Base, kept: list, refit: Refit, benc
 def discover(final: Base, nominal: Base, refit: Refit, bench: Bench, criteria: Criteria,
              say: Callable[[str], None], *, top: int = 3, max_found: int = 2,
              min_over_floor: float = 1.25, enough: float = 0.8) -> Unexplained:
-    """The dictionary search on top of the verdict's model `final` (module doc).
+    """The dictionary search on top of the verdict's model `final` (docs/design/judging.md).
 
     - `top`: families refitted in the first pass (the best by score); later passes refit
       one fewer (at least one), as forward selection does in its later rounds.

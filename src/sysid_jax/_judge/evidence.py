@@ -1,5 +1,5 @@
 """The diagnosis's evidence: how a model is refitted on the fitting part and judged on the
-held-out windows (`diagnose`'s module doc, steps 3-5), shared by the selection of library
+held-out windows (docs/design/judging.md, diagnose steps 3-5), shared by the selection of library
 effects (`selection`) and the dictionary search (`discover`).
 """
 
@@ -11,11 +11,13 @@ import equinox as eqx
 import numpy as np
 
 from .._estimate.covariance import newey_west
-from .._estimate.shooting import ShootingFit, fit_shooting
+from .._estimate.shooting import MultipleShooting, ShootingFit, fit_shooting
+from .._model.advice import Cause, cause
 from .._model.effects import Effect
 from .._model.model import PARAM_NAMES, Model
 from .._model.trajectory import Trajectory
 from .._simulate.predict import Windows, kstep_errors, nrmse
+from .findings import READ_CONTINUOUS, Finding
 
 JOINTS = ("arm", "pendulum")
 
@@ -24,17 +26,17 @@ MAX_DELAY = 0.05
 
 #: Physical bounds of the library effects' parameters: (effect, parameter) that no rig has
 #: negative, with what a negative estimate suggests instead.
-BOUNDS: dict[tuple[str, str], str] = {
-    ("input_delay", "input_delay"): (
+BOUNDS: dict[tuple[str, str], Cause] = {
+    ("input_delay", "input_delay"): cause(
         "no rig has a negative delay: an input that is continuous between samples read as "
-        "held (--hold continuous), or the input column logged a sample late"),
-    ("coulomb_arm", "friction_arm"): (
+        "held ({}), or the input column logged a sample late", READ_CONTINUOUS),
+    ("coulomb_arm", "friction_arm"): cause(
         "negative friction adds energy: the arm damping is overestimated (a friction the "
         "linear damping absorbs), or the input's or the arm's sign is flipped"),
-    ("coulomb_pendulum", "friction_pendulum"): (
+    ("coulomb_pendulum", "friction_pendulum"): cause(
         "negative friction adds energy: the pendulum damping is overestimated, or the "
         "pendulum's sign is flipped"),
-    ("deadzone", "deadzone"): (
+    ("deadzone", "deadzone"): cause(
         "a negative deadzone is a motor that does more than the model at small voltages: "
         "look for a saturation at large ones (the dictionary's), or an input scale error"),
 }
@@ -70,8 +72,8 @@ class Bench:
 
 @dataclass(frozen=True)
 class Criteria:
-    """The evidence thresholds (`diagnose`'s module doc, step 5) and the noise floor they judge
-    against.
+    """The evidence thresholds (docs/design/judging.md, diagnose step 5) and the noise floor
+    they judge against.
 
     `z_critical` is the one-sided normal quantile of `alpha` over the number of candidates;
     `floor` the k-step MSE [rad^2] a perfect model would leave (`diagnose._noise_floor`).
@@ -101,10 +103,13 @@ class Refit:
     effects: tuple[Effect, ...]
     segment: float | str
 
-    def __call__(self, active: list[str], start: Model | ShootingFit | None, **options
+    def __call__(self, active: list[str], start: Model | ShootingFit | None, **settings
                  ) -> ShootingFit:
-        return fit_shooting(self.data, active=active, start=start, effects=self.effects,
-                            segment=self.segment, max_delay=MAX_DELAY, throw=False, **options)
+        """The fit with `active` estimated, from `start`; `settings`: other fields of its
+        `MultipleShooting`."""
+        solver = MultipleShooting(active=active, segment=self.segment, max_delay=MAX_DELAY,
+                                  throw=False, **settings)
+        return fit_shooting(self.data, start, solver=solver, effects=self.effects)
 
     def retried(self, active: list[str], start: Model, base: ShootingFit
                 ) -> tuple[ShootingFit, bool]:
@@ -216,13 +221,15 @@ def effect_params(fit: ShootingFit, effect: Effect) -> dict:
     return out
 
 
-def out_of_bounds(effect: Effect, params: dict) -> str | None:
-    """What a negative estimate of a bounded parameter suggests (`BOUNDS`); None when every
-    parameter of `effect` is within its bounds."""
+def out_of_bounds(effect: Effect, params: dict) -> Finding | None:
+    """The "out_of_bounds" finding of a negative estimate of a bounded parameter, with what it
+    suggests (`BOUNDS`); None when every parameter of `effect` is within its bounds."""
     for n, p in params.items():
         why = BOUNDS.get((effect.name, n))
         if why is not None and p["value"] < 0:
-            return f"{n} = {p['value']:.3g} < 0: {why}"
+            return Finding("out_of_bounds", effect.name,
+                           {"parameter": n, "value": p["value"], "reason": why},
+                           why.settings[0][0] if why.settings else None)
     return None
 
 

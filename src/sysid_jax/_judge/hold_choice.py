@@ -1,39 +1,21 @@
 """Whether a rig's input was held between samples or continuous, read from its data.
 
-A held input (a DAC or PWM updated once per sample, what a rig records) is constant between the
-samples, so the power the motor puts in over an interval is v_k times the arm's angle change. A
-continuous input (what a Simulink model logs from a continuous plant) changes within the
-interval, and its power needs the voltage interpolated. Read as held, a continuous input looks
-like an input delay of minus half a sample, which the energy balance can measure: its input side
-under a hold mixing the two readings, d_zoh + beta (d_continuous - d_zoh), is linear in beta, so
-beta is one more column of the regressor (`hold_share`), estimated with the six parameters by
-the same least squares. A held input gives beta near 0, a continuous one near 1.
-
-`detect_hold` reads one hold for all the files of a rig (their rows in one regression):
-
-- time stamps that jitter (intervals varying by more than `JITTER`) are a rig host's receive
-  times; such a rig's input is held, and the share is not needed;
-- otherwise "continuous" when beta is above `THRESHOLD` (on 1 kHz records with 2048
-  counts/rev, beta is -0.02-0.02 for held inputs and 0.95-0.98 for continuous ones,
-  `benchmarks/bench_continuous.py`);
-- a beta outside `RANGE` is neither reading: an input delay (below: the motor answers later
-  than the held reading assumes), a deadband, friction or feedback on the encoders (the next
-  sample's input then depends on the angle it follows) shifts it there. The input is then
-  read as held, and the report says so.
-
-The residual alone cannot tell held from continuous: quantisation noise dominates it, and the
-two readings' residuals differ by a few per cent.
+`detect_hold` reads one hold for all of a rig's files (a `HoldReport`): held when the stamps
+jitter, else "continuous" when the share beta of the continuous reading (`hold_share`, one more
+column of the energy regressor) is above `THRESHOLD`; a beta outside `RANGE` is read as held and
+the report says so (why, and the numbers: docs/design/judging.md).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .._estimate.energy import default_quadrature, energy_rows
+from .._model.experiments import experiments
 from .._model.trajectory import Trajectory
 from .._signals.velocity import estimate_velocities
 
@@ -45,11 +27,11 @@ RANGE = (-0.25, 1.25)
 JITTER = 0.05
 
 
-@dataclass(frozen=True)
-class HoldReport:
+class HoldReport(eqx.Module):
     """`detect_hold`'s answer: `hold` ("zoh" or "continuous"), `beta` (the share of the
     continuous reading in the input power that fits best; None where not computed),
-    `reading` ("held", "continuous", "neither" or "jitter") and `evidence` (one line)."""
+    `reading` ("held", "continuous", "neither" or "jitter") and `evidence` (one line).
+    Final."""
 
     hold: str
     beta: float | None
@@ -74,7 +56,7 @@ def _rows(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hold_share(traj: Trajectory | Sequence[Trajectory]) -> float:
-    """beta (module doc): the least-squares share of the continuous reading of the input
+    """beta (docs/design/judging.md): the least-squares share of the continuous reading of the input
     power, over one experiment or several of one rig (one regression). Velocities are
     estimated from the angles where there are none."""
     trajs = [traj] if isinstance(traj, Trajectory) else list(traj)
@@ -93,10 +75,10 @@ def jitter(traj: Trajectory) -> float:
     return float(hi / lo - 1.0) if lo > 0 else np.inf
 
 
-def detect_hold(traj: Trajectory | Sequence[Trajectory]) -> HoldReport:
+def detect_hold(data: Trajectory | Sequence[Trajectory]) -> HoldReport:
     """The hold of a rig's input ("zoh" or "continuous") from one experiment or all of them
-    (module doc); the experiments' own `hold` is ignored."""
-    trajs = [traj] if isinstance(traj, Trajectory) else list(traj)
+    (docs/design/judging.md); the experiments' own `hold` is ignored."""
+    trajs = experiments(data, lab=False)
     spread = max(jitter(tr) for tr in trajs)
     if spread > JITTER:
         return HoldReport("zoh", None, (

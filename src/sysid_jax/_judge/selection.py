@@ -1,4 +1,4 @@
-"""Selection of library effects (`diagnose`'s module doc, steps 4-7): screened by the score
+"""Selection of library effects (docs/design/judging.md, diagnose steps 4-7): screened by the score
 test, the promising refitted and judged on the held-out windows, grouped where the data cannot
 tell them apart, added one by one with a backward look after each addition.
 """
@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._estimate.score_test import score_tests
 from .._estimate.shooting import ShootingFit
+from .._estimate.shooting.score import score_tests
 from .._model.effects import Effect, with_values
 from .._model.model import Model
 from .evidence import (
@@ -30,6 +30,7 @@ from .evidence import (
     param_z,
     shift,
 )
+from .findings import Finding
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,8 @@ class CandidateTest:
     - `verdict`: the refit against the base on the held-out windows (None when not refitted).
     - `gap_before`, `gap_after`: held-out NRMSE per joint of the base and of the refit.
     - `params`: `{parameter: {"value", "std"}}`; `param_z`: the largest |value| / std.
-    - `bound`: what an estimate outside its physical bound suggests (None when within).
+    - `bound`: the "out_of_bounds" `Finding` of an estimate outside its physical bound, with
+      what it suggests (None when within).
     - `parameter_shift`: relative change of the six parameters from the base fit.
     - `passes`: whether all evidence conditions hold.
     """
@@ -58,7 +60,7 @@ class CandidateTest:
     gap_after: dict | None = None
     params: dict = field(default_factory=dict)
     param_z: float = 0.0
-    bound: str | None = None
+    bound: Finding | None = None
     parameter_shift: dict | None = None
     passes: bool = False
 

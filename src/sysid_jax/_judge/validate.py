@@ -1,20 +1,8 @@
 """Validation of an identified model against a measurement it was not fitted on.
 
-- Fit % as MATLAB's `compare` defines it, per angle: 100 (1 - ||y - y_hat|| / ||y - mean(y)||),
-  for the free-run simulation (from the measured initial angles and estimated velocities) and
-  for the k-step-ahead prediction (default horizon 0.2 s): y_hat(t) is the model simulated for
-  k samples from the state at t - k (measured angles, velocities estimated from the angles by
-  the zero-phase Savitzky-Golay filter, or the data's own `qd`). k-step residuals localise model
-  error; a free run of a swinging pendulum drifts away even for a nearly right model.
-- Residual tests as MATLAB's `resid` does them: normalised autocorrelation of the residuals at
-  lags 0..25 and their cross-correlation with the input at lags -25..25, against the band
-  +-z_{(1+c)/2} / sqrt(N) (99 %: 2.576 / sqrt(N)) that a white residual independent of the input
-  stays inside. The residuals are the k-step prediction errors by default (`residuals=`).
-
-Simulations use the shooting fit's engine (`sysid_jax._segments.simulate_segment`: diffrax
-Tsit5 steps of at most about 4 ms inside each sample interval (`substeps_for`), exact for a
-zero-order-hold input and for the model's input delay), with the model's effects in every
-simulation.
+`validate` returns a `Validation`: MATLAB `compare`'s fit % per angle, free run and k-step ahead
+(0.2 s by default), and `resid`'s residual correlations (lags 0..25, with the input -25..25)
+against the 99 % whiteness band; every simulation is `simulate_segment`'s, with the effects.
 """
 
 from __future__ import annotations
@@ -27,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._estimate.result import Fit
+from .._model.experiments import experiments
 from .._model.model import FurutaParams, Model
 from .._model.tables import table
 from .._model.trajectory import Trajectory
@@ -204,17 +193,13 @@ def validate(
     **Returns:** a `Validation`.
     """
 
-    if not isinstance(data, Trajectory) or data.batch_shape:
-        raise ValueError(
-            "`data` must be one unbatched Trajectory; validate experiments one by one."
-        )
+    (tr,) = experiments(data, single=True)
     if residuals not in ("prediction", "simulation"):
         raise ValueError(f"`residuals` must be 'prediction' or 'simulation', got {residuals!r}.")
     model = _model_of(model)
     if delay is not None:
         model = Model(model.params, float(delay), model.effects)
     delay = float(model.delay)
-    tr = data.to_lab()
     t, q, v = (np.asarray(a, dtype=float) for a in (tr.t, tr.q, tr.v))
     n = t.shape[0]
     dt = float(np.mean(np.diff(t)))

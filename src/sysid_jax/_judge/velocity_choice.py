@@ -8,17 +8,25 @@ from __future__ import annotations
 
 import sys
 import warnings
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
+import equinox as eqx
 import numpy as np
 from tqdm.auto import tqdm
 
 from .._estimate.energy import auto_stride, default_quadrature, fit_energy
 from .._estimate.lstsq import IdentifiabilityError, IllConditionedWarning
+from .._model.experiments import experiments
 from .._model.model import FurutaParams
 from .._model.trajectory import Trajectory
-from .._signals.velocity import DEFAULT_VELOCITY, VelocitySetting, estimate_velocities, label
+from .._signals.velocity import (
+    DEFAULT_VELOCITY,
+    AbstractVelocitySetting,
+    Options,
+    estimate_velocities,
+    label,
+)
 from .._simulate.predict import Windows, cut_windows, kstep_errors
 
 DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
@@ -32,9 +40,9 @@ DEFAULT_CANDIDATES: tuple[tuple[str, dict], ...] = (
 PREFERRED_VELOCITY: tuple[str, dict] = (DEFAULT_VELOCITY.method, dict(DEFAULT_VELOCITY.options))
 
 
-@dataclass(frozen=True, kw_only=True)
-class VelocityChoice(VelocitySetting):
-    """What `choose_velocity` chose, and why: a `VelocitySetting`, so pass it as `velocity=`.
+class VelocityChoice(AbstractVelocitySetting):
+    """What `choose_velocity` chose, and why: a velocity setting, so pass it as `velocity=`.
+    Final.
 
     **Fields:**
 
@@ -48,7 +56,11 @@ class VelocityChoice(VelocitySetting):
     - `horizon`, `n_windows`: prediction horizon [s] and number of held-out windows scored.
     """
 
-    scores: tuple[dict, ...] = field(default=(), repr=False)
+    method: str = eqx.field(default=DEFAULT_VELOCITY.method, static=True)
+    options: Mapping = eqx.field(default=DEFAULT_VELOCITY.options, static=True,
+                                 converter=Options)
+    reason: str = eqx.field(default="", static=True)
+    scores: tuple[dict, ...] = eqx.field(default=(), repr=False)
     horizon: float = float("nan")
     n_windows: int = 0
 
@@ -72,12 +84,6 @@ def _middle(tr: Trajectory, max_samples: int | None) -> Trajectory:
                       convention=tr.convention)
 
 
-def _as_list(data) -> list[Trajectory]:
-    if isinstance(data, Trajectory):
-        return data.unpad() if data.batch_shape else [data]
-    return list(data)
-
-
 def choose_velocity(
     data: Trajectory | Sequence[Trajectory],
     candidates: Sequence[tuple[str, dict]] | None = None,
@@ -99,8 +105,8 @@ def choose_velocity(
     Velocities are estimated once on the whole record per candidate. Windows start every
     `spacing` seconds in the held-out parts; in each, the model's state is fitted to the
     first `observe` seconds of angles and the model predicts the next `horizon` seconds
-    (`sysid_jax._predict`). The score is the RMS angle prediction error; smoothness plays no
-    part.
+    (`sysid_jax._simulate.predict`). The score is the RMS angle prediction error; smoothness
+    plays no part.
 
     The rule: the candidates whose mean squared prediction error exceeds the best one's by
     less than two standard errors (paired on the log of the errors of blocks of windows
@@ -131,7 +137,7 @@ def choose_velocity(
     """
     if not 0 < holdout <= 0.5:
         raise ValueError(f"`holdout` must be in (0, 0.5], got {holdout}.")
-    trajs = [_middle(tr.to_lab(), max_samples) for tr in _as_list(data)]
+    trajs = [_middle(tr, max_samples) for tr in experiments(data)]
     folds = _folds(trajs, holdout, horizon, observe, spacing)
     fs = 1.0 / float(np.median(np.diff(np.asarray(trajs[0].t))))
     cands = _candidates(DEFAULT_CANDIDATES if candidates is None else candidates, fs)

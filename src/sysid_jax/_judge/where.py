@@ -1,13 +1,8 @@
 """Where a model and a measurement disagree: by joint, over time, over state, over frequency.
 
-The measure is the gap itself: the k-step prediction errors (`sysid_jax._predict`), measured
-minus predicted angles over each horizon. Each error sample is tagged with the measured state
-and input at its time and the errors are judged in bins of the state: a region is strong when
-its mean error is many standard errors from zero (`z`; errors within a horizon are strongly
-correlated, so a quarter of a horizon counts as one independent sample), and regions are
-ranked by the size of that mean. A missing effect leaves a sign pattern: Coulomb friction on
-the arm, say, makes the measured arm lag the model in whichever direction it turns ("arm,
-low arm speed, both directions, the error opposing the motion").
+`locate` bins the k-step prediction errors (measured minus predicted angles) by joint, time
+window, state region and frequency band; a region is strong when its mean error is many standard
+errors from zero (a quarter of a horizon counts as one independent sample).
 """
 
 from __future__ import annotations

@@ -1,8 +1,4 @@
-"""Figures for the command line (matplotlib, Agg canvas; imported only when a plot is asked for).
-
-Figures are drawn on a `matplotlib.figure.Figure` with the Agg canvas directly, without
-`pyplot`, so that no global backend state changes and nothing needs a display.
-"""
+"""The demo's figure: the measured angles against the identified model's re-simulation."""
 
 from __future__ import annotations
 
@@ -13,21 +9,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .._data.files import atomic_write
-
-MEASURED = "#1f77b4"
-RESIMULATED = "#d62728"
-
-
-def write_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
-    """Save `fig` (drawn on an Agg canvas) to `path`, format by suffix (PNG without one), all at
-    once: a failed save leaves no partial file (`atomic_write`). The folder is created."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path) as f:
-        # "tight": the saved area grows to every text drawn, so nothing is clipped
-        fig.savefig(f, format=path.suffix[1:] or None, dpi=dpi, bbox_inches="tight")
-    return path
+from .figure import MEASURED, RESIMULATED, write_figure
 
 
 def demo_figure(

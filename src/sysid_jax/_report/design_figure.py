@@ -19,7 +19,7 @@ def design_figure(design, path, others: dict[str, np.ndarray] | None = None,
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from .demo_figure import write_figure
+    from .figure import write_figure
 
     d = design
     t = d.t - d.t[0]

@@ -14,22 +14,24 @@ MAX_SCATTER = 5000
 _UNITS = {"q1": "rad", "q2": "rad", "q1d": "rad/s", "q2d": "rad/s", "v": "V"}
 
 
-def diagnosis_figure(diag, path, title: str = "") -> Path:
+def diagnosis_figure(diag, path, title: str = "", *, advice=None) -> Path:
     """Four panels: held-out k-step error over time (nominal and final model); the gap by state
     region; its spectrum; the candidates' held-out gap reductions. Then one panel per
     discovered residual torque (`diag.unexplained["discovered"]`): the final model's residual
     against the variable it depends on most, with the discovered torque over it. Writes `path`
-    (PNG)."""
-    from .demo_figure import write_figure
+    (PNG). `advice` says a suggested setting in the title's conclusion (`Diagnosis.to_json`).
+    """
+    from .figure import write_figure
 
-    return write_figure(_figure(diag, title), path)
+    return write_figure(_figure(diag, title, advice), path)
 
 
-def _figure(diag, title: str):
+def _figure(diag, title: str, advice=None):
     """The figure of `diagnosis_figure`, not yet written."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    report = diag.to_json(advice)
     s = diag._series
     # Diagnoses from before discovery have no "discovered" series: the four panels alone.
     found = s.get("discovered", [])
@@ -42,23 +44,23 @@ def _figure(diag, title: str):
     ax = np.array([[fig.add_subplot(grid[i, j]) for j in range(2)] for i in range(2)])
     # Wrapped to the figure's width: a title line longer than it would be cut at the edges.
     head = textwrap.fill(f"sysid-jax diagnose{': ' + title if title else ''}", 150)
-    fig.suptitle(head + "\n" + textwrap.fill(diag.conclusion, 150), fontsize=10)
+    fig.suptitle(head + "\n" + textwrap.fill(report["conclusion"], 150), fontsize=10)
 
     a = ax[0, 0]
+    with_ = "with " + (" + ".join(report["verdict"]) or "nothing")
     for err, label, style in ((s["e_nominal"], "nominal model", "-"),
-                              (s["e_final"], "with " + (" + ".join(diag.verdict) or "nothing"),
-                               "--")):
+                              (s["e_final"], with_, "--")):
         rms = 1e3 * np.sqrt(np.mean(err**2, axis=(1, 2)))
         a.plot(t[:, 0], rms, style, marker="o", ms=3, label=label)
     a.set_xlabel("start of prediction [s] (held-out data)")
     a.set_ylabel("k-step error RMS [mrad]")
-    a.set_title(f"held-out gap over time ({diag.settings['horizon_s']:g} s horizon)")
+    a.set_title(f"held-out gap over time ({report['settings']['horizon_s']:g} s horizon)")
     a.set_yscale("log")
     a.legend(fontsize=8)
     a.grid(alpha=0.3)
 
     a = ax[0, 1]
-    regions = diag.where["regions"][:10]
+    regions = report["where"]["regions"][:10]
     if regions:
         labels = [f"{r['equation']}: {r['label']}" for r in regions][::-1]
         vals = [1e3 * r["mean"] for r in regions][::-1]
@@ -71,7 +73,7 @@ def _figure(diag, title: str):
     a.grid(alpha=0.3, axis="x")
 
     a = ax[1, 0]
-    freq = diag.where["frequency"]
+    freq = report["where"]["frequency"]
     width = 0.38
     for j, (joint, rows) in enumerate(freq.items()):
         x = np.arange(len(rows)) + (j - 0.5) * width
@@ -86,19 +88,19 @@ def _figure(diag, title: str):
     a.grid(alpha=0.3, axis="y")
 
     a = ax[1, 1]
-    eff = [e for e in diag.effects if e["evidence"]["refitted"]]
+    eff = [e for e in report["effects"] if e["evidence"]["refitted"]]
     red = [100 * e["reduction"] for e in eff]
     colors = ["tab:green" if e["selected"] else ("tab:orange" if e["evidence"]["passes"]
                                                   else "tab:gray") for e in eff]
     a.barh(range(len(eff))[::-1], red, color=colors)
     a.set_yticks(range(len(eff))[::-1], [f"{e['name']} (z={e['evidence']['z']:.1f})"
                                          for e in eff], fontsize=8)
-    a.axvline(100 * diag.settings["min_reduction"], color="k", ls=":", lw=0.8)
+    a.axvline(100 * report["settings"]["min_reduction"], color="k", ls=":", lw=0.8)
     a.set_xlabel("held-out gap reduction once added [%] (green: selected)")
     a.set_title("which: candidate effects refitted in the first round")
     a.grid(alpha=0.3, axis="x")
 
-    entries = diag.unexplained["discovered"] if found else []
+    entries = report["unexplained"]["discovered"] if found else []
     if len(entries) != len(found):
         raise ValueError(f"`diag._series['discovered']` has {len(found)} items but "
                          f"`diag.unexplained['discovered']` {len(entries)}: they must be one "

@@ -32,7 +32,7 @@ def physical(params: FurutaParams, covariance: np.ndarray | None, *, kt: float, 
     (`covariance`: of the six parameters; None gives none): `{"values", "std", "motor",
     "undetermined"}`."""
     theta = np.asarray(params.to_vector(), dtype=float)
-    center = to_physical(params, kt=kt, Rm=Rm, km=km)._asdict()
+    center = to_physical(params, kt=kt, Rm=Rm, km=km).as_dict()
     known = [k for k, v in center.items() if v is not None]
     std = dict.fromkeys(center)
     if covariance is not None:
@@ -42,8 +42,8 @@ def physical(params: FurutaParams, covariance: np.ndarray | None, *, kt: float, 
             up, down = theta.copy(), theta.copy()
             up[i] += h
             down[i] -= h
-            hi = to_physical(FurutaParams.from_vector(up), kt=kt, Rm=Rm, km=km)._asdict()
-            lo = to_physical(FurutaParams.from_vector(down), kt=kt, Rm=Rm, km=km)._asdict()
+            hi = to_physical(FurutaParams.from_vector(up), kt=kt, Rm=Rm, km=km).as_dict()
+            lo = to_physical(FurutaParams.from_vector(down), kt=kt, Rm=Rm, km=km).as_dict()
             jac[:, i] = [(hi[k] - lo[k]) / (2 * h) for k in known]
         cov = jac @ np.asarray(covariance, dtype=float) @ jac.T
         std.update(zip(known, np.sqrt(np.clip(np.diag(cov), 0.0, None)).tolist(),

@@ -2,9 +2,7 @@
 
 The document is the fit's `to_json()` (`sysid_jax._estimate.result.Fit`: `method`, `names`,
 `params` {name: value}, `delay`, `effects`, `std`, `converged`, `details`), plus the units
-and the convention, plus whatever the caller adds (the files fitted, the wall time, ...).
-`read_fit` also reads the files that `sysid-jax fit --json` wrote before (the six parameters
-as a `theta` list, the diagnostics under `diagnostics`).
+and the convention, plus whatever the caller adds; `read_fit` also reads older fit files.
 """
 
 from __future__ import annotations
@@ -90,7 +88,7 @@ def _theta(obj: dict) -> np.ndarray:
             raise ValueError(f"missing key `params.{missing[0]}` (`params` must hold "
                              f"{', '.join(PARAM_NAMES)}).")
         if any(isinstance(params[n], list) for n in PARAM_NAMES):
-            raise ValueError("`params` holds several independent fits (`fit --independent`); "
+            raise ValueError("`params` holds several independent fits (one per file fitted); "
                              "write one fit per file to read it back.")
         bad = {n: params[n] for n in PARAM_NAMES if not _number(params[n])}
         if bad:
@@ -107,7 +105,7 @@ def _theta(obj: dict) -> np.ndarray:
 
 
 def model_from_json(obj) -> Model:
-    """The `Model` in a fit's JSON document (what `write_fit` and `sysid-jax fit --json` write).
+    """The `Model` in a fit's JSON document (what `write_fit` and the command line's fit write).
 
     Reads the six parameters (`"params"`, {name: value}; or, in files written before, a
     `"theta"` list in `PARAM_NAMES` order), the optional `"delay"` [s] (before: also under
@@ -160,7 +158,7 @@ def model_from_json(obj) -> Model:
 
 
 def read_fit(path: str | os.PathLike) -> Model:
-    """The `Model` of a fit's JSON file (`write_fit`'s, or an older `sysid-jax fit --json`'s).
+    """The `Model` of a fit's JSON file (`write_fit`'s, or an older one of the command line's fit).
 
     **Arguments:**
 

@@ -11,7 +11,7 @@ import numpy as np
 
 
 def validation_figure(validation, path: str | os.PathLike, title: str | None = None) -> Path:
-    """Draw `validation` (a `Validation` from `sysid_jax._validate.validate`) to `path`.
+    """Draw `validation` (a `Validation` from `sysid_jax._judge.validate.validate`) to `path`.
 
     Layout, one column per joint (arm, pendulum): angles (measured, free run, k-step
     prediction, lab convention), the residuals used by the tests, and their autocorrelation
@@ -22,7 +22,7 @@ def validation_figure(validation, path: str | os.PathLike, title: str | None = N
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from .demo_figure import write_figure
+    from .figure import write_figure
 
     val = validation
     t = val.t - val.t[0]

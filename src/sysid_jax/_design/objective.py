@@ -1,0 +1,156 @@
+"""The excitation design's objective: for an input of harmonics squashed into the voltage
+limit, (the criterion, the limits' penalty) as a JAX function of the harmonics' coefficients
+on the solve's grids (docs/design/design-of-experiments.md says which criterion)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._model.model import PARAM_NAMES, Model
+from .._simulate.segments import simulate_segment
+from .energy_information import energy_estimate
+from .information import angle_jacobian, information, quantisation_sigma, record_segment, setting
+from .settings import InputDesign, Limits
+
+#: Rest, hanging (lab convention).
+REST = (0.0, math.pi, 0.0, 0.0)
+#: The power of the relative variances in the "worst" criterion's mean.
+WORST_POWER = 4.0
+_SIX = len(PARAM_NAMES)
+#: The design simulation's solver: Tsit5 with loops that reverse mode can differentiate.
+_SOLVER = diffrax.Tsit5(scan_kind="bounded")
+
+Objective = Callable[[Float[Array, " w"]], tuple[Float[Array, ""], Float[Array, ""]]]
+
+
+class Problem(eqx.Module):
+    """One design problem, checked: the `model` (with the effects asked for), the quantities
+    `free` the criterion is of, the record's `seconds` and `rate` [Hz], the `limits`, the
+    harmonics' `freqs` [Hz] and the `method`. Final."""
+
+    model: Model
+    free: tuple[str, ...] = eqx.field(static=True)
+    seconds: float = eqx.field(static=True)
+    rate: float = eqx.field(static=True)
+    limits: Limits
+    freqs: np.ndarray
+    method: InputDesign
+
+    def grid(self, rate: float) -> np.ndarray:
+        """The sample times [s] of the record at `rate` [Hz]."""
+        return np.arange(int(round(self.seconds * rate)) + 1) / rate
+
+    def voltage(self, w) -> np.ndarray:
+        """The input [V] of the coefficients `w` at the record's rate."""
+        basis_w = basis(self.grid(self.rate), self.freqs) @ np.asarray(w)
+        return np.asarray(self.limits.voltage * np.tanh(basis_w))
+
+
+def basis(t: np.ndarray, freqs: np.ndarray) -> np.ndarray:
+    """(samples, 2K): the cosines, then the sines, of the harmonics `freqs` at the times `t`."""
+    arg = 2 * np.pi * t[:, None] * freqs[None, :]
+    return np.concatenate([np.cos(arg), np.sin(arg)], axis=1)
+
+
+def penalty(q, v, rate, limits: Limits):
+    """Mean squared relative excess of each soft limit over the record."""
+    relu2 = lambda x: jnp.mean(jnp.maximum(x, 0.0) ** 2)  # noqa: E731
+    out = relu2(jnp.abs(q[:, 0] - q[0, 0]) / (limits.margin * limits.arm_range) - 1.0)
+    if not limits.full_turns:
+        out = out + relu2(jnp.abs(q[:, 1] - math.pi) / (limits.turn_margin * math.pi) - 1.0)
+    if limits.slew is not None:
+        out = out + relu2(jnp.abs(jnp.diff(v)) * rate / (limits.margin * limits.slew) - 1.0)
+    return out
+
+
+def log_precision(var, kind: str):
+    """Minus half the log of a power mean of relative variances `var`: the mean ("A") or
+    the mean of their `WORST_POWER`-th powers ("worst"), in units of log(1 / std)."""
+    if kind == "A":
+        return -0.5 * jnp.log(jnp.mean(var))
+    p = WORST_POWER
+    return -0.5 * jnp.log(jnp.mean((var / jnp.max(var)) ** p)) / p - 0.5 * jnp.log(jnp.max(var))
+
+
+def energy_term(problem: Problem, rate: float) -> Objective:
+    """(The energy fit's criterion, the limits' penalty) as functions of the coefficients on
+    a grid at `rate`: the criterion from the fit's covariance relative to the parameters
+    under white rounding noise (whose scale only shifts it)."""
+    model, limits, kind = problem.model, problem.limits, problem.method.criterion
+    t = problem.grid(rate)
+    Phi = jnp.asarray(basis(t, problem.freqs))
+    tj = jnp.asarray(t)
+    _, margin, substeps, delayed = setting(model, rate, [])
+    theta0 = model.params.to_vector()
+    x0 = jnp.asarray(REST)
+
+    def value(w):
+        v = limits.voltage * jnp.tanh(Phi @ w)
+        q = simulate_segment(model, x0, record_segment(tj, v, margin), margin=margin,
+                             delayed=delayed, substeps=substeps, solver=_SOLVER)[:, :2]
+        G = jax.jacrev(lambda qm: energy_estimate(t, v)(qm) / theta0)(q).reshape(_SIX, -1)
+        pen = penalty(q, v, rate, limits)
+        if kind == "D":
+            return -jnp.linalg.slogdet(G @ G.T)[1] / (2.0 * _SIX), pen
+        return log_precision(jnp.sum(G**2, axis=1), kind), pen
+
+    return value
+
+
+def shooting_term(problem: Problem, rate: float) -> Objective:
+    """(The trajectory fit's criterion, the limits' penalty) as functions of the coefficients
+    on a grid at `rate`: the criterion from the information of the quantities `free` with the
+    initial state profiled out, in log(1 / relative std)."""
+    limits, kind = problem.limits, problem.method.criterion
+    t = problem.grid(rate)
+    Phi = jnp.asarray(basis(t, problem.freqs))
+    tj = jnp.asarray(t)
+    unk, margin, substeps, delayed = setting(problem.model, rate, problem.free)
+    sigma = quantisation_sigma(problem.method.counts_per_rev)
+    x0 = jnp.asarray(REST)
+
+    def value(w):
+        v = limits.voltage * jnp.tanh(Phi @ w)
+        states, J = angle_jacobian(unk, tj, v, x0, margin=margin, substeps=substeps,
+                                   delayed=delayed, solver=_SOLVER)
+        F = information(J, sigma, unk.size)
+        if kind == "D":
+            crit = jnp.linalg.slogdet(F)[1] / unk.size
+        else:
+            crit = 2.0 * log_precision(jnp.diag(jnp.linalg.inv(F)), kind)
+        return 0.5 * crit, penalty(states[:, :2], v, rate, limits)
+
+    return value
+
+
+def objective(problem: Problem) -> Objective:
+    """w -> (the criterion: the sum over the fits asked for of their log(1 / std), the
+    limits' penalty). With the energy fit, its grid is the finer: its simulation gives the
+    penalty."""
+    method = problem.method
+    terms = []
+    if "shooting" in method.fits:
+        terms.append(shooting_term(problem, min(problem.rate, method.design_rate)))
+    if "energy" in method.fits:
+        terms.append(energy_term(problem, min(problem.rate, method.energy_rate)))
+
+    def value(w):
+        total, pen = 0.0, None
+        for term in terms:
+            crit, pen = term(w)
+            total = total + crit
+        return total, pen
+
+    return value
+
+
+__all__ = ["REST", "WORST_POWER", "Problem", "basis", "penalty", "log_precision",
+           "energy_term", "shooting_term", "objective"]
