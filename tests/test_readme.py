@@ -30,7 +30,7 @@ def test_the_readme_starts_with_the_two_setup_commands():
 @pytest.mark.slow
 def test_python_blocks_run_as_written(tmp_path):
     code = "\n\n".join(blocks("python"))
-    assert "traj_a" in code  # the blocks make what they use
+    assert "qube_twin" in code  # the blocks make the data they use
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                           text=True, timeout=1500, env={**os.environ, "MPLBACKEND": "Agg"})
     assert proc.returncode == 0, proc.stderr[-3000:]
