@@ -4,7 +4,7 @@ far from the preset: the acceptance of "Real rigs, part 3".
 Cases (one JSON line per seed and case to `benchmarks/results/closed_loop.jsonl`, a summary
 line per case, and a table on stdout):
 
-- `swingup`: `sysid_jax.swingup_twin` (QUBE-Servo 2 preset, Coulomb friction and a cable
+- `swingup`: `sysid_jax.datasets.swingup_twin` (QUBE-Servo 2 preset, Coulomb friction and a cable
   spring on the arm, a 1-3 ms delay, 2048 counts/rev, 500 Hz, energy pumping then LQR
   balance under quantised feedback), written as a CSV without a convention line and fitted
   from the command line as a new user would: `fit RUN --pendulum-zero up --method shooting
@@ -12,12 +12,13 @@ line per case, and a table on stdout):
   `--estimate-delay`. Errors against the twin's truth, the delay, the effects, the status, the
   time, and the 0.2 s-ahead fit % of another run of the same rig (held out) against the true
   model's.
-- `balance`: `sysid_jax.balance_twin` (a noisy policy at ~500 Hz with jittered stamps, a
+- `balance`: `sysid_jax.datasets.balance_twin` (a noisy policy at ~500 Hz with jittered stamps, a
   0.65 V deadband), no convention flag: `fit RUN --method shooting --effects deadzone`. The
   ratio g a4 / a2, and each parameter's error in its own reported standard deviations
   (parameters reported as barely determined are counted apart).
-- `bangbang`: 10 runs of `sysid_jax.qube_twin` with a motor gain 6 times below the preset's
-  (125 Hz, bang-bang 7 V), `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",))`
+- `bangbang`: 10 runs of `sysid_jax.datasets.qube_twin` with a motor gain 6 times below the preset's
+  (125 Hz, bang-bang 7 V), `fit_shooting(runs, effects=("coulomb_arm",),
+  solver=MultipleShooting(estimate_delay=True))`
   from the default start and from the preset.
 - `conventions`: convention detection with no flag on 20 records of each closed-loop twin.
 - `logs`: every shared log (`../shared/data/furuta_macstepien`) through `fit FILE --columns
@@ -53,6 +54,7 @@ jax.config.update("jax_enable_x64", True)
 
 import sysid_jax as sj  # noqa: E402
 from sysid_jax import cli  # noqa: E402
+from sysid_jax._model.model import G  # noqa: E402
 from sysid_jax._simulate.predict import cut_windows, kstep_errors, nrmse  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -95,7 +97,7 @@ def model_of(record: dict):
 
 
 def case_swingup(seed: int, tmp: Path) -> dict:
-    run, other = sj.swingup_twin(seed), sj.swingup_twin(seed, run=1)
+    run, other = sj.datasets.swingup_twin(seed), sj.datasets.swingup_twin(seed, run=1)
     path = foreign_csv(tmp / f"swingup_{seed}.csv", run.traj)
     out = {"case": "swingup", "seed": seed, "delay_true_ms": 1e3 * float(run.model.delay),
            "catch_s": run.catch, "true_fit": held_out_fit(run.model, other.traj)}
@@ -121,7 +123,7 @@ def case_swingup(seed: int, tmp: Path) -> dict:
 
 
 def case_balance(seed: int, tmp: Path) -> dict:
-    run = sj.balance_twin(seed)
+    run = sj.datasets.balance_twin(seed)
     path = foreign_csv(tmp / f"balance_{seed}.csv", run.traj)
     js = tmp / f"balance_{seed}.json"
     t0 = time.perf_counter()
@@ -129,14 +131,14 @@ def case_balance(seed: int, tmp: Path) -> dict:
                        "--json", str(js)])
     out = {"case": "balance", "seed": seed, "rc": rc, "seconds": time.perf_counter() - t0}
     p = run.model.params
-    out["ratio_true"] = float(p.gravity_moment / p.pendulum_inertia) * sj.G
+    out["ratio_true"] = float(p.gravity_moment / p.pendulum_inertia) * G
     if rc == 0:
         rec = json.loads(js.read_text())
         d = rec["details"]
         out.update(errors(rec, run.model), converged=rec["converged"], message=d["message"],
                    start=d["start"], barely=d["barely_determined"],
                    deadzone=rec["effects"].get("deadzone", {}).get("deadzone"),
-                   ratio=sj.G * rec["params"]["gravity_moment"]
+                   ratio=G * rec["params"]["gravity_moment"]
                    / rec["params"]["pendulum_inertia"])
     else:
         out["error"] = err.strip().splitlines()[-1] if err.strip() else ""
@@ -145,15 +147,15 @@ def case_balance(seed: int, tmp: Path) -> dict:
 
 def case_bangbang(seed: int, tmp: Path) -> dict:
     gain = 1 / 6
-    runs = sj.qube_twin(10, seed=seed, gain=gain)
+    runs = sj.datasets.qube_twin(10, seed=seed, gain=gain)
     truth = np.asarray(sj.qube_servo2().to_vector()) / gain
     out = {"case": "bangbang", "seed": seed, "gain": gain}
     for label, start in (("default", None), ("preset", sj.qube_servo2())):
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            fit = sj.fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",),
-                                  start=start, throw=False)
+            fit = sj.fit_shooting(runs, start, effects=("coulomb_arm",),
+                                  solver=sj.MultipleShooting(estimate_delay=True, throw=False))
         out[label] = {"seconds": time.perf_counter() - t0, "converged": fit.converged,
                       "message": fit.message, "start": fit.start,
                       "rel_error": list(map(float, np.asarray(fit.theta) / truth - 1)),
@@ -165,7 +167,8 @@ def case_conventions(seed: int, tmp: Path) -> dict:
     from sysid_jax._judge.conventions import ConventionError, detect_convention
 
     out = {"case": "conventions", "seed": seed}
-    for name, make in (("swingup", sj.swingup_twin), ("balance", sj.balance_twin)):
+    twins = (("swingup", sj.datasets.swingup_twin), ("balance", sj.datasets.balance_twin))
+    for name, make in twins:
         tr = make(seed).traj
         raw = sj.Trajectory(tr.t, tr.q, tr.v)
         try:
@@ -191,7 +194,7 @@ def case_timing(seed: int, tmp: Path) -> dict:
     if seed:
         return {"case": "timing", "seed": seed, "skipped": True}
     cache = tmp / "cache"
-    runs = [foreign_csv(tmp / f"time_{i}.csv", sj.swingup_twin(seed, run=i).traj)
+    runs = [foreign_csv(tmp / f"time_{i}.csv", sj.datasets.swingup_twin(seed, run=i).traj)
             for i in (0, 1)]
     fit = ["fit", "--pendulum-zero", "up", "--method", "shooting", "--estimate-delay",
            "--effects", "coulomb_arm,arm_spring"]

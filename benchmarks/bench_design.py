@@ -43,10 +43,10 @@ STEP = 2 * np.pi / 2048
 def standard_inputs(sj, t):
     """The standard signals' shapes (unit gain)."""
     return {
-        "swing": sj.swing(t, amplitude=1.0, limit=np.inf),
-        "multisine": sj.multisine(t, amplitude=1.0),
-        "chirp": sj.chirp(t, amplitude=1.0),
-        "prbs": sj.prbs(t, amplitude=1.0),
+        "swing": sj.excitation.swing(t, amplitude=1.0, limit=np.inf),
+        "multisine": sj.excitation.multisine(t, amplitude=1.0),
+        "chirp": sj.excitation.chirp(t, amplitude=1.0),
+        "prbs": sj.excitation.prbs(t, amplitude=1.0),
     }
 
 
@@ -76,7 +76,7 @@ def monte_carlo(sj, t, v, seeds, truth):
         data = sj.Trajectory(tr.t, q, tr.v)
         est["energy"].append(np.asarray(sj.fit_energy(data, allow_unphysical=True).theta))
         for name, seg in (("single shooting", None), ("multiple shooting", "auto")):
-            fit = sj.fit_shooting(data, segment=seg, throw=False)
+            fit = sj.fit_shooting(data, solver=sj.MultipleShooting(segment=seg, throw=False))
             if fit.converged:
                 est[name].append(np.asarray(fit.theta))
             else:
@@ -94,8 +94,8 @@ def part_design(sj, limits, say):
     for label, fits, crit in (("designed", ("shooting", "energy"), "worst"),
                               ("designed, D-optimal for shooting", ("shooting",), "D")):
         began = time.perf_counter()
-        d = sj.design_excitation(sj.qube_servo2(), SECONDS, RATE, limits, fits=fits,
-                                 criterion=crit, progress=say)
+        d = sj.design_excitation(sj.qube_servo2(), SECONDS, RATE, limits,
+                                 method=sj.InputDesign(fits=fits, criterion=crit), progress=say)
         took = time.perf_counter() - began
         designs[label] = d
         rows.append({"part": "design", "input": label, "fits": list(fits), "criterion": crit,
@@ -144,8 +144,9 @@ def part_separate(sj, limits, seeds, baseline, say):
     t = np.arange(int(SECONDS * RATE) + 1) / RATE
     began = time.perf_counter()
     d = sj.design_excitation(sj.qube_servo2(), SECONDS, RATE, limits,
-                             effects=("coulomb_arm", "deadzone"), fits=("shooting",),
-                             criterion="D", progress=say)
+                             method=sj.InputDesign(effects=("coulomb_arm", "deadzone"),
+                                                   fits=("shooting",), criterion="D"),
+                             progress=say)
     took = time.perf_counter() - began
     inputs = {"designed to separate": d.v}
     if baseline is not None:
@@ -153,7 +154,7 @@ def part_separate(sj, limits, seeds, baseline, say):
     rows = []
     pair = ("coulomb_arm", "deadzone")
     for name, v in inputs.items():
-        rep = sj.identifiability((t, v))
+        rep = sj.identifiability(None, (t, v))
         dist = next(p.distance for p in rep.pairs if {p.first, p.second} == set(pair))
         for effect in pair:
             other = pair[1 - pair.index(effect)]
@@ -208,7 +209,7 @@ def main(argv=None) -> list[dict]:
         rows += part_mc(sj, limits, designs, args.seeds, say)
     if args.part in ("separate", "all"):
         t = np.arange(int(SECONDS * RATE) + 1) / RATE
-        base = scaled(sj, t, sj.chirp(t, amplitude=1.0), limits)[0]
+        base = scaled(sj, t, sj.excitation.chirp(t, amplitude=1.0), limits)[0]
         rows += part_separate(sj, limits, args.separate_seeds, ("chirp", base), say)
     summary = {"summary": True, "date": datetime.date.today().isoformat(),
                "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",

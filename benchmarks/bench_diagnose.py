@@ -60,9 +60,9 @@ PROGRAMS = directory() is not None  # traced programs kept between processes (`_
 
 sys.path.insert(0, str(Path(__file__).parent))
 import outside  # noqa: E402
-from sysid_jax import REFERENCE_MAGNITUDE  # noqa: E402
-from sysid_jax import withheld_data as withheld  # noqa: E402
 from sysid_jax._judge.diagnose import diagnose  # noqa: E402
+from sysid_jax.datasets import REFERENCE_MAGNITUDE  # noqa: E402
+from sysid_jax.datasets import withheld_data as withheld  # noqa: E402
 
 
 def run(effect, scale, seed, kind) -> dict:

@@ -35,6 +35,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import sysid_jax as sj  # noqa: E402
+from lab_baseline import lab_numpy  # noqa: E402
 from sysid_jax._data import excitation as excitation  # noqa: E402
 
 
@@ -83,7 +84,7 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
     # third over tens of seconds, so the speed-up is the median of the rounds' own ratios,
     # each taken from the two sides measured within a fraction of a second of each other.
     def numpy_loop():
-        return [sj.lab_numpy(*a) for a in arrays]
+        return [lab_numpy(*a) for a in arrays]
 
     np_repeats = max(1, 16 // B)
     jax_t, np_t = [], []
@@ -92,7 +93,7 @@ def run_case(B: int, repeats: int, stride: int | str, rounds: int) -> dict:
         np_t.append(time_min(numpy_loop, np_repeats))
     ratios = np.asarray(np_t) / np.asarray(jax_t)
     jax_s, np_s = min(jax_t), min(np_t)
-    seed_theta = np.stack([sj.lab_numpy(*a) for a in arrays])
+    seed_theta = np.stack([lab_numpy(*a) for a in arrays])
     return {
         "case": f"B={B} stride={stride}" + (f" ({used})" if stride == "auto" else ""),
         "batch": B,

@@ -40,6 +40,7 @@ import sysid_jax as sj  # noqa: E402
 from sysid_jax._data import excitation as excitation  # noqa: E402
 from sysid_jax._estimate.shooting import fit_shooting  # noqa: E402
 from sysid_jax._judge.validate import validate  # noqa: E402
+from sysid_jax._model.model import G  # noqa: E402
 
 COUNTS = 2048
 STEP = 2 * math.pi / COUNTS
@@ -87,7 +88,7 @@ def _rhs_numpy(theta, x, u):
     m11 = a1 + a2 * s**2
     m12 = a3 * c
     f1 = u - a5 * w1 - 2 * a2 * s * c * w1 * w2 + a3 * s * w2**2
-    f2 = -a6 * w2 + a2 * s * c * w1**2 + a4 * sj.G * s
+    f2 = -a6 * w2 + a2 * s * c * w1**2 + a4 * G * s
     det = m11 * a2 - m12**2
     return np.stack([w1, w2, (a2 * f1 - m12 * f2) / det, (m11 * f2 - m12 * f1) / det])
 
@@ -224,9 +225,10 @@ def run(quick: bool, out, only=None, single=True):
         off = sj.FurutaParams.from_vector(1.5 * true)
         for label, start, kw in (("energy-start", None, {"warmup": None}),
                                  ("50%-off", off, {})):
+            solver = sj.MultipleShooting(throw=False, **kw)
             fit, wall, comp = timed(
-                lambda start=start, kw=kw, data=data: fit_shooting(data, start=start,
-                                                                   throw=False, **kw),
+                lambda start=start, solver=solver, data=data: fit_shooting(data, start,
+                                                                           solver=solver),
                 repeats)
             emit(f"shooting/{label}", fit.theta, wall, comp,
                  {"converged": fit.converged, "n_steps": fit.n_steps,
@@ -238,7 +240,8 @@ def run(quick: bool, out, only=None, single=True):
                 warnings.simplefilter("ignore")
                 fit, wall, comp = timed(
                     lambda start=start, data=data: fit_shooting(
-                        data, start=start, segment=None, warmup=None, throw=False), 0)
+                        data, start, solver=sj.MultipleShooting(segment=None, warmup=None,
+                                                                throw=False)), 0)
             emit(f"single-shooting/{label}", fit.theta, wall, comp,
                  {"converged": fit.converged, "n_steps": fit.n_steps,
                   "residual_rms_rad": float(fit.residual_rms)})

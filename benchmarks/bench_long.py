@@ -3,9 +3,9 @@ the 2,000,001-sample file it writes (angles only, 2048 counts/rev: velocities es
 velocity filter chosen by held-out prediction), each timed as a whole command in its own
 process, with its peak resident memory (`ru_maxrss` of the child).
 
-Baseline in the same run: the lab's algorithm (`sj.lab_numpy`: cumulative trapezoid rows and
-`numpy.linalg.lstsq`, in plain NumPy) on the same angles, with Savitzky-Golay velocities, in
-its own process too.
+Baseline in the same run: the lab's algorithm (`lab_baseline.lab_numpy`: cumulative
+trapezoid rows and `numpy.linalg.lstsq`, in plain NumPy) on the same angles, with
+Savitzky-Golay velocities, in its own process too.
 
 Goals (issue "Real rigs, part 2"): simulate <= 60 s; fit <= 60 s and <= 2 GB peak.
 
@@ -33,10 +33,13 @@ BASELINE = """
 import sys, time, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 import sysid_jax as sj
+from sysid_jax._signals.velocity import velocity
+sys.path.insert(0, sys.argv[2])
+from lab_baseline import lab_numpy
 tr = sj.read_trajectory(sys.argv[1]).to_lab()
 t, q, v = (np.asarray(a) for a in (tr.t, tr.q, tr.v))
-qd = sj.velocity(t, q, "savgol", window=0.02)
-theta = sj.lab_numpy(t, q, qd, v)
+qd = velocity(t, q, "savgol", window=0.02)
+theta = lab_numpy(t, q, qd, v)
 print(" ".join(repr(float(x)) for x in theta))
 """
 
@@ -73,7 +76,7 @@ def main() -> None:
 
     sim = _child([*CLI, "simulate", "--out", str(data), "--seconds", str(args.seconds),
                   "--counts-per-rev", "2048", "--no-velocities"])
-    base = _child([sys.executable, "-c", BASELINE, str(data)])
+    base = _child([sys.executable, "-c", BASELINE, str(data), str(Path(__file__).parent)])
     fit = _child([*CLI, "fit", str(data), "--json", str(fit_json)])
 
     import numpy as np

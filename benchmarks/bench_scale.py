@@ -1,13 +1,14 @@
 """How the shooting fit scales with the number of runs, beside a scipy prediction-error baseline.
 
-Data: `sysid_jax.qube_twin` runs (QUBE-Servo-2-like: 125 Hz, 4 s, bang-bang 7 V, 4 ms input
+Data: `sysid_jax.datasets.qube_twin` runs (QUBE-Servo-2-like: 125 Hz, 4 s, bang-bang 7 V, 4 ms input
 delay, Coulomb arm friction 0.02 V, 2048 counts/rev, angles only), the first N of one seed for
 every size N, so that the sizes are nested.
 
 Per size, two child processes (`--case shooting`, `--case scipy`), so that each one's peak
 resident memory (`ru_maxrss`) is its own:
 
-- shooting: `fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)`
+- shooting: `fit_shooting(runs, effects=("coulomb_arm",), solver=MultipleShooting(
+  estimate_delay=True, throw=False))`
   from its default start (the energy fit), timed as the first call (compilation and run) and
   again on the same data in the same process ("steady");
 - scipy: `scipy_pem.fit_pem` (0.2 s RK4 windows from Savitzky-Golay states; six parameters,
@@ -116,10 +117,11 @@ def child_shooting(path: str, n: int, dry_run: bool) -> dict:
             jax.block_until_ready(fit.params.to_vector())
             return fit
     else:
-        from sysid_jax._estimate.shooting import fit_shooting
+        from sysid_jax import MultipleShooting, fit_shooting
 
         def fit_once():
-            fit = fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",), throw=False)
+            fit = fit_shooting(runs, effects=("coulomb_arm",),
+                               solver=MultipleShooting(estimate_delay=True, throw=False))
             jax.block_until_ready(jax.tree_util.tree_leaves(fit.params))
             return fit
 
@@ -256,7 +258,7 @@ def main(argv=None) -> None:
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)  # the twin needs float64 (see its docstring)
-    from sysid_jax import qube_twin
+    from sysid_jax.datasets import qube_twin
 
     start = time.perf_counter()
     runs = qube_twin(max(sizes), seed=LAB, delay=DELAY, friction=FRICTION)

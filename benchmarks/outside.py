@@ -3,7 +3,7 @@ checked on.
 
 Each effect is a final `Effect` (scalar fields are its parameters, zero is the nominal model;
 torques divided by the motor gain, i.e. V-equivalent). `outside_data` simulates the QUBE-Servo
-2 preset with one of them exactly like `sysid_jax.withheld_data` (10 s at 1 kHz, 2048
+2 preset with one of them exactly like `sysid_jax.datasets.withheld_data` (10 s at 1 kHz, 2048
 counts/rev with a random sub-count offset, angles and input only), so at `scale=0` it returns
 the nominal twin of `withheld_data(None, seed=seed, kind=input)` sample for sample. A seed varies
 what a real rig would: the input's frequencies (swing) or phases (multisine), the encoder
@@ -92,9 +92,9 @@ import numpy as np
 from jaxtyping import Array, Float
 
 import sysid_jax as sj
-from sysid_jax import Effect, EffectTerms
 from sysid_jax._model.effects import COULOMB_EPS
 from sysid_jax._simulate.withheld import COUNTS_PER_REV, _input
+from sysid_jax.effects import Effect, EffectTerms
 
 
 def _param():
@@ -243,7 +243,7 @@ def outside_effect(kind: str, magnitude: float, rng: np.random.Generator) -> Eff
 def outside_data(kind: str, *, seed: int = 0, scale: float = 1.0, input: str = "swing",
                  seconds: float = 10.0, rate: float = 1000.0) -> sj.Trajectory:
     """Angles-only, quantised data of the QUBE-Servo 2 preset with the outside effect `kind`
-    at `scale` times its reference magnitude, shaped like `sysid_jax.withheld_data`.
+    at `scale` times its reference magnitude, shaped like `sysid_jax.datasets.withheld_data`.
 
     Needs `jax_enable_x64` (like `withheld_data`).
 
@@ -301,7 +301,7 @@ def calibrate(kind: str | None, *, seed: int = 0, scale: float = 1.0,
     from sysid_jax._judge.diagnose import diagnose
 
     data = (outside_data(kind, seed=seed, scale=scale, input=input) if kind else
-            sj.withheld_data(None, seed=seed, kind=input))
+            sj.datasets.withheld_data(None, seed=seed, kind=input))
     t0 = time.perf_counter()
     d = diagnose(data)
     rms = np.array([d.nominal["kstep_rms_rad"][j] for j in ("arm", "pendulum")])

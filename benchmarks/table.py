@@ -57,7 +57,7 @@ def diagnose(path):
     print("| effect | reference magnitude | " + " | ".join(
         f"detected at {s:g}x" for s in scales) + " | smallest detected in 80 % |")
     print("|---|---|" + "---|" * len(scales) + "---|")
-    from sysid_jax import REFERENCE_MAGNITUDE
+    from sysid_jax.datasets import REFERENCE_MAGNITUDE
 
     for effect in REFERENCE_MAGNITUDE:
         rs = [r for r in runs if r["effect"] == effect]

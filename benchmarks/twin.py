@@ -1,4 +1,5 @@
-"""Statistics of the QUBE-Servo-2-like twin (`sysid_jax.qube_twin`, the real-rig-like data the
+"""Statistics of the QUBE-Servo-2-like twin (`sysid_jax.datasets.qube_twin`, the real-rig-like
+data the
 benchmarks and the tests use), and the time to generate it.
 
 Run: `python benchmarks/twin.py [n_runs]` (default 150 runs, seeds 0 and 1).
@@ -11,8 +12,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # the twin needs float64 (see its docstring)
 
-from sysid_jax import qube_twin  # noqa: E402
 from sysid_jax._simulate.twin import twin_stats  # noqa: E402
+from sysid_jax.datasets import qube_twin  # noqa: E402
 
 if __name__ == "__main__":
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 150

@@ -25,7 +25,8 @@ LOGS = ("hardware_sin_response_1V_1s", "hardware_sin_response_4V_1s",
 
 def main(out_dir: str | Path = "diagnose_real_logs") -> dict:
     jax.config.update("jax_enable_x64", True)
-    from sysid_jax import diagnose, diagnosis_figure, load_macstepien
+    from sysid_jax import diagnose, diagnosis_figure
+    from sysid_jax.datasets import load_macstepien
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ LIMIT = 10.0  # [V] the amplifier's range
 def identify() -> sj.Fit:
     """The energy fit of 10 s of a simulated QUBE-Servo 2 with 2048-count encoders."""
     t = np.arange(0.0, 10.0, 1e-3)
-    run = sj.simulate(sj.qube_servo2(), t, sj.swing(t))
+    run = sj.simulate(sj.qube_servo2(), t, sj.excitation.swing(t))
     angles = sj.Trajectory(t, sj.quantise(run.q, counts_per_rev=2048), run.v)
     return sj.fit_energy(angles)
 

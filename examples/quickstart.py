@@ -22,7 +22,7 @@ def main(out_dir: Path) -> dict:
     # 1. A QUBE-Servo 2-like rig driven by a saturated swinging input for 10 s at 1 kHz.
     true = sj.qube_servo2()
     t = np.arange(10_001) * 1e-3
-    traj = sj.simulate(true, t, sj.swing(t))
+    traj = sj.simulate(true, t, sj.excitation.swing(t))
 
     # 2. What a rig records: angles from 2048 counts/rev encoders, no velocities, pendulum
     #    angle zero hanging down (as on the QUBE), written to a CSV file.

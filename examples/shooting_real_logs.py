@@ -43,16 +43,16 @@ def every_log() -> list[dict]:
     import sysid_jax as sj
 
     rows = []
-    for name in sj.macstepien_logs():
+    for name in sj.datasets.macstepien_logs():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # undetermined directions are reported below
-            traj = sj.load_macstepien(name, start="command")
+            traj = sj.datasets.load_macstepien(name, start="command")
             if not np.any(np.asarray(traj.v) != 0):
                 continue
             t0 = time.perf_counter()
             try:
-                fit = sj.fit_shooting(traj, throw=False)
-            except sj.IdentifiabilityError as e:  # a constant input from the first command
+                fit = sj.fit_shooting(traj, solver=sj.MultipleShooting(throw=False))
+            except sj.exceptions.IdentifiabilityError as e:  # a constant first command
                 rows.append({"log": name, "samples": traj.n_samples, "converged": False,
                              "steps": 0, "seconds": round(time.perf_counter() - t0, 1),
                              "undetermined": [], "message": str(e)})
@@ -73,10 +73,11 @@ def with_effect() -> dict:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        fitting = [sj.load_macstepien(n, start="command") for n in FIT_LOGS]
-        held = sj.load_macstepien(HELD_OUT, start="command")
-        nominal = sj.fit_shooting(fitting, throw=False)
-        extended = sj.fit_shooting(fitting, effects=(EFFECT,), throw=False)
+        fitting = [sj.datasets.load_macstepien(n, start="command") for n in FIT_LOGS]
+        held = sj.datasets.load_macstepien(HELD_OUT, start="command")
+        lenient = sj.MultipleShooting(throw=False)
+        nominal = sj.fit_shooting(fitting, solver=lenient)
+        extended = sj.fit_shooting(fitting, effects=(EFFECT,), solver=lenient)
     out = {"fitted_on": list(FIT_LOGS), "held_out": HELD_OUT, "effect": EFFECT}
     for label, fit in (("nominal", nominal), ("with_" + EFFECT, extended)):
         val = sj.validate(fit, held)

@@ -1,7 +1,7 @@
 """Identify the home-built Furuta pendulum from two real logs and validate on a third.
 
 Data: the shared macstepien logs (../shared/data/furuta_macstepien, loaded with
-`sysid_jax.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
+`sysid_jax.datasets.load_macstepien`): sine responses at 1 V and 4 V for fitting, the 2 V sine
 response held out. Both estimators are fitted (the energy regressor, then multiple shooting
 from it) and each is judged on the held-out log: fit % of the free run and of the 0.2 s-ahead
 prediction (MATLAB `compare`), and the residual tests of MATLAB `resid` (99 % band, lags +-25).
@@ -28,12 +28,13 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     import numpy as np
 
     from sysid_jax import (
+        MultipleShooting,
         fit_energy,
         fit_shooting,
-        load_macstepien,
         validate,
         validation_figure,
     )
+    from sysid_jax.datasets import load_macstepien
 
     out_dir = Path(out_dir)
     with warnings.catch_warnings():
@@ -46,7 +47,7 @@ def main(out_dir: str | Path = "validate_real_logs") -> dict:
     # friction, unmodelled, is absorbed there). Kept, labelled, as the shooting fit's start and
     # as the comparison it is.
     energy = fit_energy(fitting, allow_unphysical=True)
-    shooting = fit_shooting(fitting, start=energy, throw=False)
+    shooting = fit_shooting(fitting, energy, solver=MultipleShooting(throw=False))
     report = {"fitted_on": list(FIT_LOGS), "validated_on": HELD_OUT,
               "shooting_converged": shooting.converged, "shooting_message": shooting.message,
               "energy": energy.params.as_dict(), "energy_physical": energy.physical,

@@ -30,7 +30,8 @@ def main(out: str = "velocity_real_logs.png") -> dict:
     tr = sj.read_trajectory(FILE, columns=COLUMNS, pendulum_zero="down")
     t, q, logged = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.qd)
     dt = np.diff(t)
-    est = {m: sj.velocity(t, q, m, **o) for m, o in ESTIMATORS}
+    bare = tr.with_velocities(None)
+    est = {m: np.asarray(sj.estimate_velocities(bare, m, **o).qd) for m, o in ESTIMATORS}
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), constrained_layout=True)
     window = (t > 2.0) & (t < 3.0)
     axes[0].plot(t[window], logged[window, 1], "k.", ms=2, label="drive's estimate")

@@ -121,12 +121,12 @@ def foreign_csv(path: Path, traj: sj.Trajectory) -> Path:
 
 
 @cache
-def swingup(seed: int = 0, run: int = 0) -> sj.TwinRun:
-    """`sj.swingup_twin`, once per session."""
-    return sj.swingup_twin(seed, run=run)
+def swingup(seed: int = 0, run: int = 0) -> sj.datasets.TwinRun:
+    """`sj.datasets.swingup_twin`, once per session."""
+    return sj.datasets.swingup_twin(seed, run=run)
 
 
 @cache
-def balance(seed: int = 0) -> sj.TwinRun:
-    """`sj.balance_twin`, once per session."""
-    return sj.balance_twin(seed)
+def balance(seed: int = 0) -> sj.datasets.TwinRun:
+    """`sj.datasets.balance_twin`, once per session."""
+    return sj.datasets.balance_twin(seed)

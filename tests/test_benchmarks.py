@@ -47,7 +47,7 @@ def test_fit_pem_stays_near_the_truth():
     # The inertias, gravity moment and arm damping are well determined by 0.2 s predictions
     # (measured < 1 % on these 2 runs); the pendulum damping (b2/k ~ 0.006, a torque ~100x
     # smaller than gravity's at these speeds) is not (measured 13 %), hence its looser bound.
-    data = sj.qube_twin(2, seed=0)
+    data = sj.datasets.qube_twin(2, seed=0)
     true = np.asarray(sj.qube_servo2().to_vector())
     fit = fit_pem(data, true, start_friction=0.02, start_delay=0.004)
     rel = np.abs(fit["theta"] / true - 1)
@@ -62,7 +62,7 @@ def test_fit_pem_stays_near_the_truth():
 
 
 def test_fit_pem_arguments():
-    data = sj.qube_twin(1, seed=0)
+    data = sj.datasets.qube_twin(1, seed=0)
     with pytest.raises(ValueError, match="positive"):
         fit_pem(data, np.r_[np.asarray(sj.qube_servo2().to_vector())[:5], -1.0])
     with pytest.raises(ValueError, match="six parameters"):

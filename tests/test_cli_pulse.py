@@ -51,7 +51,7 @@ def run_csv(tmp_path):
     import sysid_jax as sj
 
     t = np.arange(1500) * 2e-3
-    sim = sj.simulate(sj.qube_servo2(), t, sj.swing(t))
+    sim = sj.simulate(sj.qube_servo2(), t, sj.excitation.swing(t))
     return write_trajectory(tmp_path / "run.csv", Trajectory(
         t, sj.quantise(sim.q, counts_per_rev=2048), np.asarray(sim.v), hold="zoh"))
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from sysid_jax._data.files import write_trajectory
-from sysid_jax._estimate.shooting import ShootingFit
+from sysid_jax._estimate.shooting import MultipleShooting, ShootingFit
 from sysid_jax._model.effects import EFFECTS, with_values
 from sysid_jax._model.model import PARAM_NAMES, FurutaParams, Model, qube_servo2
 from sysid_jax._model.trajectory import Trajectory
@@ -75,6 +75,7 @@ def shooting(monkeypatch) -> _Shooting:
     stub = _Shooting()
     module = types.ModuleType("sysid_jax._estimate.shooting")
     module.ConvergenceError = stub.ConvergenceError
+    module.MultipleShooting = MultipleShooting
     module.fit_shooting = stub.fit_shooting
     monkeypatch.setitem(sys.modules, "sysid_jax._estimate.shooting", module)
     return stub
@@ -114,7 +115,8 @@ def test_flags_pass_through_and_json_has_delay_and_effects(shooting, data, tmp_p
                            "--effects", "coulomb_arm, deadzone", "--json", str(out))
     assert rc == 0, err
     (call,) = shooting.calls
-    assert call["estimate_delay"] is True and call["effects"] == ("coulomb_arm", "deadzone")
+    assert call["solver"].estimate_delay is True
+    assert call["effects"] == ("coulomb_arm", "deadzone")
     record = json.loads(out.read_text())
     assert record["delay"] == pytest.approx(DELAY)
     assert record["effects"] == {"coulomb_arm": {"friction_arm": pytest.approx(FRICTION)}}
@@ -154,7 +156,7 @@ def test_effects_option(shooting, data, capsys, flags, estimate_delay, effects):
     rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", *flags)
     assert rc == 0, err
     (call,) = shooting.calls
-    assert call["estimate_delay"] is estimate_delay and call["effects"] == effects
+    assert call["solver"].estimate_delay is estimate_delay and call["effects"] == effects
 
 
 @pytest.mark.parametrize("spec", ["coulomb_arm,backlash", " , "])
@@ -178,17 +180,18 @@ def test_ways_out_pass_through(shooting, data, tmp_path, capsys):
                       "--segment", "0.1", "--prior", "preset", "--prior-spread", "0.3")
     assert rc == 0, err
     (call,) = shooting.calls
+    solver = call["solver"]
     assert call["fixed"] == ("pendulum_damping", "arm_damping")
-    assert call["max_steps"] == 300 and call["segment"] == 0.1
-    assert call["prior_spread"] == 0.3
-    assert call["prior"].params.as_dict() == pytest.approx(qube_servo2().as_dict())
+    assert solver.max_steps == 300 and solver.segment == 0.1
+    assert solver.prior_spread == 0.3
+    assert solver.prior.params.as_dict() == pytest.approx(qube_servo2().as_dict())
     assert call["start"].params.as_dict() == pytest.approx(qube_servo2().as_dict())
     shooting.calls.clear()
     rc, _, err = _run(capsys, "fit", str(data), "--method", "shooting", "--start", "preset",
                       "--segment", "auto")
     assert rc == 0, err
     (call,) = shooting.calls
-    assert "segment" not in call and call["start"].params.as_dict() == pytest.approx(
+    assert call["solver"].segment == "auto" and call["start"].params.as_dict() == pytest.approx(
         qube_servo2().as_dict())
 
 
@@ -416,11 +419,11 @@ class _Diagnose:
         self.calls.append(kwargs)
         if isinstance(self.result, BaseException):
             raise self.result
-        return types.SimpleNamespace(
+        record = dict(
             effects=[], verdict=[], conclusion="nothing to add",
             where={"strongest_regions": []}, seconds=1.0,
-            unexplained={"gap_share": 0.0, "searched": False, "discovered": [], "tried": []},
-            to_json=lambda: {"verdict": []})
+            unexplained={"gap_share": 0.0, "searched": False, "discovered": [], "tried": []})
+        return types.SimpleNamespace(**record, to_json=lambda advice=None: dict(record))
 
 
 @pytest.mark.parametrize("with_params", [False, True])

@@ -89,7 +89,7 @@ def test_holds_outside_the_range_are_named_as_neither():
     report = detect_hold(balance(0).traj)
     assert report.reading == "jitter" and report.hold == "zoh" and "jitter" in report.evidence
     # A held input without a delay is held, as before.
-    free = sj.swingup_twin(0, delay=0.0)
+    free = sj.datasets.swingup_twin(0, delay=0.0)
     assert detect_hold(free.traj).reading == "held"
 
 
@@ -142,7 +142,7 @@ def test_swingup_fit_with_its_effects_recovers_the_rig(tmp_path, capsys):
 def test_swingup_fit_without_its_effects_ends_at_a_stationary_point():
     # The model lacks the friction, the spring and the delay: the fit is biased, but it ends
     # at a physical stationary point and says so.
-    fit = sj.fit_shooting(swingup(1).traj, throw=False)
+    fit = sj.fit_shooting(swingup(1).traj, solver=sj.MultipleShooting(throw=False))
     assert fit.converged and fit.physical
     assert "stationary point" in fit.message and fit.stationarity <= 0.01
     assert fit.objective == "linked"
@@ -173,13 +173,13 @@ def test_bang_bang_rig_six_times_weaker_than_the_preset():
     # Acceptance 2 on one seed (20 in the benchmark): from the default start and from the
     # preset, six times off in every parameter.
     gain = 1 / 6
-    runs = sj.qube_twin(10, seed=0, gain=gain)
+    runs = sj.datasets.qube_twin(10, seed=0, gain=gain)
     true = np.asarray(sj.qube_servo2().to_vector()) / gain
     for start in (None, sj.qube_servo2()):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            fit = sj.fit_shooting(runs, estimate_delay=True, effects=("coulomb_arm",),
-                                  start=start)
+            fit = sj.fit_shooting(runs, start, effects=("coulomb_arm",),
+                                  solver=sj.MultipleShooting(estimate_delay=True))
         assert fit.converged
         assert np.max(np.abs(rel_err(fit.theta, true))) <= 0.02
         # Six times the stated start is named (the default start states none).
@@ -196,8 +196,8 @@ def test_the_delay_never_goes_below_zero():
     cont = sj.simulate(params, t, v, hold="continuous")
     data = sj.Trajectory(t, sj.quantise(cont.q, 2 * np.pi / 4096), v)  # read as held
     with pytest.warns(UserWarning, match="presses against zero.*continuous"):
-        fit = sj.fit_shooting(data, start=params, estimate_delay=True, warmup=None,
-                              holdout=0.0, throw=False)
+        fit = sj.fit_shooting(data, params, solver=sj.MultipleShooting(
+            estimate_delay=True, warmup=None, holdout=0.0, throw=False))
     assert float(fit.delay) >= 0.0 and any("presses against zero" in n for n in fit.notes)
 
 
@@ -235,7 +235,7 @@ def test_a_weak_run_follows_the_rig(tmp_path, capsys):
     # its own; with only --pendulum-zero given the weak file takes the convention its 19
     # siblings show, and the joint fit runs.
     conv = sj.Convention("down", arm_sign=1, pendulum_sign=-1)  # the QUBE's own encoders
-    runs = sj.qube_twin(19, seed=2)
+    runs = sj.datasets.qube_twin(19, seed=2)
     t = np.arange(501) / 125.0
     tiny = sj.simulate(sj.qube_servo2(), t, 0.05 * np.sin(2 * np.pi * 0.7 * t),
                        q0=(0.0, np.pi))
@@ -262,7 +262,7 @@ def test_diagnose_never_calls_a_gap_far_above_its_floor_noise():
     # the candidates offered, so none passes; the nominal model's held-out error is far above
     # the noise floor, and the conclusion says so instead of "within noise".
     diag = sj.diagnose([swingup(4).traj, swingup(4, run=1).traj],
-                       candidates=["pendulum_inertia"], discover_top=0)
+                       search=sj.EffectSearch(candidates=["pendulum_inertia"], discover_top=0))
     over = diag.nominal["over_noise_floor"]
     assert over > 10
     assert diag.verdict == [] and "within noise" not in diag.conclusion
@@ -274,11 +274,11 @@ def test_diagnose_never_calls_a_gap_far_above_its_floor_noise():
 
 
 def test_the_conclusion_follows_the_noise_floor():
-    from sysid_jax._judge.diagnose import _conclude
+    from sysid_jax._report.diagnosis_text import conclude
 
     first = [{"name": "deadzone", "reduction": 0.02,
               "evidence": {"z": 0.4, "z_critical": 2.7}}]
-    far = _conclude([], [], first, {}, {"over_noise_floor": 3e4})
-    near = _conclude([], [], first, {}, {"over_noise_floor": 1.1})
+    far = conclude([], [], first, {}, {"over_noise_floor": 3e4})
+    near = conclude([], [], first, {}, {"over_noise_floor": 1.1})
     assert "within noise" not in far and "30,000 times the noise floor" in far
     assert "within noise" in near

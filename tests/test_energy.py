@@ -14,7 +14,9 @@ import pytest
 
 import sysid_jax as sj
 from helpers import quantised, reference_rig, rel_err, tree_allclose, unchecked
+from lab_baseline import fit_energy_lab
 from sysid_jax._data import excitation as excitation
+from sysid_jax._estimate.energy import auto_stride, energy_rows
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +42,7 @@ def test_noiseless_accuracy_beats_seed(smooth_rig):
     # O(dt^4) against the trapezoid's O(dt^2): measured ~3e-8 against ~9e-6 here.
     params, traj = smooth_rig
     ours = np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector())))
-    seed = np.max(np.abs(rel_err(sj.fit_energy_lab(traj), params.to_vector())))
+    seed = np.max(np.abs(rel_err(fit_energy_lab(traj), params.to_vector())))
     trapezoid = np.max(np.abs(rel_err(sj.fit_energy(traj, quadrature="trapezoid").theta,
                                       params.to_vector())))
     assert ours <= 1e-6
@@ -95,7 +97,7 @@ def test_convergence_order_of_quadrature():
         t = np.arange(int(2 * rate) + 1) / rate
         traj = sj.simulate(params, t, excitation.multisine(t, amplitude=3.0), hold="continuous")
         for rule in ("interval", "trapezoid"):
-            A, d, _ = sj.energy_rows(traj, quadrature=rule)
+            A, d, _ = energy_rows(traj, quadrature=rule)
             errs[rule, rate] = np.max(np.abs(np.asarray(A @ params.to_vector() - d)))
     assert errs["interval", 250] / errs["interval", 500] > 7.0
     assert 3.5 < errs["trapezoid", 250] / errs["trapezoid", 500] < 4.5
@@ -154,19 +156,19 @@ def test_auto_stride_spaces_rows_10_ms_apart():
         t = np.arange(int(seconds * rate)) / rate
         return sj.Trajectory(t, np.zeros((t.size, 2)), np.zeros(t.size))
 
-    assert sj.auto_stride(traj(1000)) == 10
-    assert sj.auto_stride(traj(2000)) == 20
-    assert sj.auto_stride(traj(100)) == 1 and sj.auto_stride(traj(30)) == 1
+    assert auto_stride(traj(1000)) == 10
+    assert auto_stride(traj(2000)) == 20
+    assert auto_stride(traj(100)) == 1 and auto_stride(traj(30)) == 1
     # at least 200 rows: 1 s at 1 kHz gets a row every 4th sample
-    assert sj.auto_stride(traj(1000, 1.0)) == 4
+    assert auto_stride(traj(1000, 1.0)) == 4
     # windowed rows need a divisor of the window
-    assert sj.auto_stride(traj(1000), rows="windowed", window=200) == 10
-    assert sj.auto_stride(traj(1000), rows="windowed", window=55) == 5
+    assert auto_stride(traj(1000), rows="windowed", window=200) == 10
+    assert auto_stride(traj(1000), rows="windowed", window=55) == 5
     # padding (a shorter first experiment) does not enter the sample interval
     padded = sj.stack([traj(1000, 0.5), traj(1000)])
-    assert padded.mask is not None and sj.auto_stride(padded) == 2
+    assert padded.mask is not None and auto_stride(padded) == 2
     # estimated velocities: a row at every sample
-    assert sj.auto_stride(traj(1000), estimated=True) == 1
+    assert auto_stride(traj(1000), estimated=True) == 1
     # fit_energy records what it used
     params, exact = reference_rig(seconds=2.0)
     fit = sj.fit_energy(exact)
@@ -236,13 +238,13 @@ def test_gram_solver_declines_ill_conditioned_and_fit_falls_back():
     q = np.column_stack([np.asarray(good.q[:, 0]), np.pi + cumulative_trapezoid(w2, t, initial=0)])
     weak = sj.Trajectory(good.t, q, good.v, qd=np.column_stack([qd[:, 0], w2]))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", sj.IllConditionedWarning)
+        warnings.simplefilter("ignore", sj.exceptions.IllConditionedWarning)
         both = sj.fit_energy([good, weak], joint=False, allow_unphysical=True)
         alone = sj.fit_energy(weak, allow_unphysical=True)
     cond = np.asarray(both.solution.condition_number)
     assert 1e4 < cond[1] < 1e6 and cond[0] < 1e2
     assert both.stride == alone.stride == 10  # stride="auto" at 1 kHz
-    A, d, w = sj.energy_rows(weak, stride=both.stride)
+    A, d, w = energy_rows(weak, stride=both.stride)
     qr = solve_lstsq(A, d, w)
     np.testing.assert_allclose(cond[1], float(qr.condition_number), rtol=1e-10)
     # Same QR on a batch and alone: different rounding, forward error ~cond * eps ~ 1e-11.
@@ -298,7 +300,7 @@ def test_pendulum_never_swings_is_flagged():
     q = np.column_stack([np.asarray(traj.q[:, 0]), np.full(3001, np.pi)])
     qd = np.column_stack([np.asarray(traj.qd[:, 0]), np.zeros(3001)])
     frozen = sj.Trajectory(traj.t, q, traj.v, qd=qd)
-    with pytest.raises(sj.IdentifiabilityError, match="pendulum_damping"):
+    with pytest.raises(sj.exceptions.IdentifiabilityError, match="pendulum_damping"):
         sj.fit_energy(frozen)
 
 
@@ -310,7 +312,7 @@ def test_weak_input_warns():
     t = np.arange(2001) * 1e-3
     traj = quantised(sj.simulate(params, t, 0.02 * excitation.step(t, t_on=0.1)))
     # (Drowned in noise, the estimate is not physical either: kept here to see the warning.)
-    with pytest.warns(sj.IllConditionedWarning, match="poorly.*arm_inertia"):
+    with pytest.warns(sj.exceptions.IllConditionedWarning, match="poorly.*arm_inertia"):
         sj.fit_energy(traj, allow_unphysical=True)
     # ...while the reference experiment fits silently.
     with warnings.catch_warnings():
@@ -328,7 +330,7 @@ def test_a_constant_step_from_rest_identifies_the_rig():
     traj = sj.simulate(params, t, np.full_like(t, 2.0))
     assert np.max(np.abs(rel_err(sj.fit_energy(traj).theta, params.to_vector()))) <= 1e-6
     idle = sj.Trajectory(traj.t, traj.q, 0.0 * traj.v, qd=traj.qd)
-    with pytest.raises(sj.IdentifiabilityError, match="zero throughout"):
+    with pytest.raises(sj.exceptions.IdentifiabilityError, match="zero throughout"):
         sj.fit_energy(idle)
 
 
@@ -352,7 +354,7 @@ def test_a_fit_prints_as_a_table_of_named_values():
 def test_too_few_samples():
     t = np.arange(6) * 1e-3
     traj = sj.Trajectory(t, np.zeros((6, 2)), np.ones(6), qd=np.zeros((6, 2)))
-    with pytest.raises(ValueError, match="more samples than parameters"):
+    with pytest.raises(ValueError, match="has 6 samples; at least 10"):
         sj.fit_energy(traj)
 
 
@@ -366,14 +368,14 @@ def test_fit_and_trajectory_cross_jit():
 
     @eqx.filter_jit
     def through(fit, traj):
-        return fit, sj.energy(fit.params, traj.q, traj.qd), sj.energy_rows(traj)
+        return fit, sj.energy(fit.params, traj.q, traj.qd), energy_rows(traj)
 
     out, H, (A, d, w) = through(fit, traj)
     assert (out.stride, out.velocity, out.rows) == (fit.stride, fit.velocity, fit.rows)
     assert tree_allclose(out, fit)  # exactly: the leaves pass through
     np.testing.assert_allclose(np.asarray(H), np.asarray(sj.energy(fit.params, traj.q, traj.qd)),
                                rtol=1e-12)
-    A0, d0, w0 = sj.energy_rows(traj)
+    A0, d0, w0 = energy_rows(traj)
     scale = np.abs(np.asarray(A0)).max(axis=0)
     np.testing.assert_allclose(np.asarray(A) / scale, np.asarray(A0) / scale, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(d), np.asarray(d0), rtol=0,

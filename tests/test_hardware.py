@@ -12,6 +12,7 @@ import pytest
 
 import sysid_jax as sj
 from helpers import QSTEP, pausing_progress, rel_err, spinning_thread
+from sysid_jax._model.model import accelerations as model_accelerations
 from sysid_jax._rig import protocol as P
 from sysid_jax._rig.record import RecordError, record
 from sysid_jax._rig.simdevice import SimDevice, accelerations, rk4_step
@@ -25,7 +26,7 @@ def test_simdevice_physics_is_model_accelerations():
     rng = np.random.default_rng(0)
     for _ in range(20):
         q, qd, v = rng.uniform(-3, 3, 2), rng.uniform(-20, 20, 2), rng.uniform(-5, 5)
-        ref = np.asarray(sj.accelerations(p, q, qd, v))
+        ref = np.asarray(model_accelerations(p, q, qd, v))
         np.testing.assert_allclose(accelerations(theta, q[1], qd[0], qd[1], v), ref, rtol=1e-12)
 
 

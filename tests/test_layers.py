@@ -19,6 +19,12 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "sysid_jax"
 LAYERS = ("_jit", "_model", "_data", "_rig", "_signals", "_simulate", "_estimate", "_judge",
           "_design", "_report", "cli")
 TOP = "sysid_jax"  # the public surface: only the command line may use it
+#: The one downward-facing exception: the diagnosis's result says itself in words and JSON
+#: through the report layer, imported when asked (`Diagnosis.to_json`, inside the method), so
+#: that the judging layer holds data and `_report` holds every sentence.
+RENDERS = {("sysid_jax._judge.diagnose", "sysid_jax._report.diagnosis_json")}
+#: Public submodules beside `__init__.py`: re-exports of the layers' names, nothing else.
+PUBLIC = {"datasets.py", "effects.py", "exceptions.py", "excitation.py", "rig.py"}
 
 
 def _module_name(root: Path, path: Path) -> str:
@@ -70,6 +76,8 @@ def layering_violations(root: Path) -> list[str]:
         if src is None:  # the package's own __init__: re-exports only, checked below
             continue
         for line, target in _targets(root, path):
+            if (name, target) in RENDERS:
+                continue
             dst = _layer(target)
             where = f"{path.relative_to(root)}:{line}"
             if dst is None:
@@ -94,7 +102,8 @@ def import_cycles(root: Path) -> list[list[str]]:
             target = target.rpartition(".")[0]
         return target or None
 
-    graph = {m: {r for _, t in _targets(root, p) if (r := resolve(t)) and r != m}
+    graph = {m: {r for _, t in _targets(root, p)
+                 if (r := resolve(t)) and r != m and (m, r) not in RENDERS}
              for m, p in known.items()}
     # a package's __init__ is imported with any of its modules; it is empty in the layers
     cycles, state, stack = [], {}, []
@@ -119,8 +128,17 @@ def import_cycles(root: Path) -> list[list[str]]:
 def test_every_folder_is_a_layer():
     folders = {p.name for p in SRC.iterdir() if p.is_dir() and p.name != "__pycache__"}
     assert folders == set(LAYERS)
-    stray = {p.name for p in SRC.glob("*.py")} - {"__init__.py"}
+    stray = {p.name for p in SRC.glob("*.py")} - {"__init__.py"} - PUBLIC
     assert not stray, f"modules outside the layers: {stray}"
+
+
+@pytest.mark.parametrize("name", sorted(PUBLIC))
+def test_public_submodules_only_re_export(name):
+    tree = ast.parse((SRC / name).read_text())
+    body = [n for n in tree.body
+            if not (isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant))]
+    assert all(isinstance(n, ast.ImportFrom) and n.level == 1 and n.module.startswith("_")
+               or isinstance(n, ast.Assign) and n.targets[0].id == "__all__" for n in body), name
 
 
 def test_no_layer_imports_a_higher_one():

@@ -139,3 +139,24 @@ def test_allow_unphysical_keeps_and_labels(rig, tmp_path, capsys):
     record = json.loads(out.read_text())
     assert record["physical"] is False and any("gravity_moment" in v
                                                for v in record["violations"])
+
+
+def test_python_users_read_argument_names_where_the_command_line_reads_flags(rig):
+    # The same structured cause: `read_trajectory`'s argument words in Python, flags above.
+    from sysid_jax.cli.flags import cause_in_flags
+
+    t, q, v, qd = rig
+    traj = sj.Trajectory(t, q, v, qd)
+    with pytest.raises(sj.exceptions.ConventionError) as e:
+        sj.detect_convention(traj, given={"pendulum_zero": "up"})
+    message = str(e.value)
+    assert 'contradict `pendulum_zero="up"`' in message
+    assert 'Pass `pendulum_zero="down"`' in message and "--" not in message
+    flags = cause_in_flags(e.value.cause, quote="")
+    assert "contradict --pendulum-zero up" in flags and "Pass --pendulum-zero down" in flags
+    swapped = sj.Trajectory(t, q[:, ::-1], v, qd[:, ::-1])
+    with pytest.raises(sj.exceptions.ConventionError, match="columns look swapped") as e:
+        sj.detect_convention(swapped)
+    assert "`columns` of `read_trajectory`" in str(e.value) and "--" not in str(e.value)
+    assert """`columns={"q1": "theta_pend", "q2": "theta_arm"}`""" in str(e.value)
+    assert "--columns q1=theta_pend,q2=theta_arm" in cause_in_flags(e.value.cause, quote="")

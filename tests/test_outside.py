@@ -135,7 +135,7 @@ def test_scale_zero_is_the_nominal_twin():
     # The effect's draws come from their own stream: at scale 0 the record is
     # `withheld_data(None)`'s, sample for sample (exact zeros in the vector field).
     a = outside.outside_data("cogging", seed=5, scale=0.0, input="swing", seconds=SHORT)
-    b = sj.withheld_data(None, seed=5, kind="swing", seconds=SHORT)
+    b = sj.datasets.withheld_data(None, seed=5, kind="swing", seconds=SHORT)
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(a.v, b.v)
     c = outside.outside_data("cogging", seed=5, scale=1.0, input="swing", seconds=SHORT)

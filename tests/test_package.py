@@ -2,6 +2,7 @@
 and examples that use nothing else."""
 
 import ast
+import inspect
 import re
 import subprocess
 import sys
@@ -73,3 +74,111 @@ def test_annotations_are_checked_in_the_test_run():
     with pytest.raises(jaxtyping.TypeCheckError, match="parameter 'hold'"):
         sj.Trajectory(np.arange(3.0), np.zeros((3, 2)), np.zeros(3), hold="linear")
     sj.energy(p, np.zeros((10, 2)), np.zeros((10, 2)))  # while right shapes pass
+
+
+# ------------------------------------------------------------------- the house's rules
+
+SRC = ROOT / "src" / "sysid_jax"
+MODULES = sorted(SRC.rglob("*.py"))
+MAX_NAMES = 60
+MAX_LINES = 500
+#: The recorder's report stays a frozen dataclass: the recorder imports no JAX (its real-time
+#: loop starts without JAX's import, tests/test_hardware.py), and equinox imports JAX.
+NOT_EQUINOX = {"RecordReport"}
+
+
+def _rel(path: Path) -> str:
+    return str(path.relative_to(SRC))
+
+
+def test_at_most_sixty_public_names():
+    assert len(sj.__all__) <= MAX_NAMES, sorted(sj.__all__)
+
+
+@pytest.mark.parametrize("path", MODULES, ids=_rel)
+def test_no_module_over_500_lines(path):
+    n = len(path.read_text().splitlines())
+    assert n <= MAX_LINES, f"{_rel(path)} has {n} lines; split it by job"
+
+
+def test_no_module_imports_another_modules_private_name():
+    offenders = []
+    for path in MODULES:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                offenders += [f"{_rel(path)}: {node.module}.{a.name}" for a in node.names
+                              if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not offenders, offenders
+
+
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]*")
+
+
+def test_no_command_line_flags_below_the_command_line():
+    # Lower layers return what they found (a cause, the setting to change); `cli/` says it
+    # as a flag and Python users read argument names.
+    found = [f"{_rel(p)}:{i}: {m.group()}" for p in MODULES if "cli" not in p.parts
+             for i, line in enumerate(p.read_text().splitlines(), 1)
+             for m in FLAG.finditer(line)]
+    assert not found, found
+
+
+def _public_callables():
+    for space in (sj, sj.datasets, sj.rig, sj.effects):
+        for name in space.__all__:
+            obj = getattr(space, name)
+            if inspect.isfunction(obj) or inspect.isclass(obj):
+                yield name, obj
+
+
+def test_every_result_is_an_equinox_module():
+    import equinox as eqx
+
+    results = set()
+    for name, obj in _public_callables():
+        if inspect.isfunction(obj):
+            results.update(_returned_classes(obj))
+        elif not issubclass(obj, (BaseException, str)) and obj.__module__.startswith("sysid_jax"):
+            if name.endswith(("Fit", "Report", "Choice", "Validation", "Diagnosis", "Design",
+                              "Identifiability", "Plausibility", "Bootstrap", "Run", "Model")):
+                results.add(obj)
+    results = {t for t in results if t.__module__.startswith("sysid_jax")}
+    assert len(results) >= 15, results  # the scan found the results, not nothing
+    plain = sorted(t.__name__ for t in results
+                   if not issubclass(t, eqx.Module) and t.__name__ not in NOT_EQUINOX)
+    assert not plain, plain
+
+
+def _returned_classes(fn):
+    """The classes a function's return annotation names (annotations are strings here:
+    `from __future__ import annotations`), looked up in its module."""
+    fn = inspect.unwrap(fn)
+    ann = fn.__annotations__.get("return")
+    names = re.findall(r"\b[A-Z]\w*", ann) if isinstance(ann, str) else []
+    found = (fn.__globals__.get(n) for n in names)
+    return [c for c in found if inspect.isclass(c)]
+
+
+DOTTED = re.compile(r"\bsysid_jax((?:\.\w+)+)")
+
+
+def test_names_in_docstrings_exist():
+    # A reference to `sysid_jax.x.y` in the source names a module or object that exists.
+    import importlib
+
+    stale = []
+    for path in MODULES:
+        for m in DOTTED.finditer(path.read_text()):
+            parts = ["sysid_jax", *m.group(1).strip(".").split(".")]
+            obj, i = None, len(parts)
+            while i >= 1:
+                try:
+                    obj = importlib.import_module(".".join(parts[:i]))
+                    break
+                except ImportError:
+                    i -= 1
+            for attr in parts[i:]:
+                obj = getattr(obj, attr, None)
+            if obj is None:
+                stale.append(f"{_rel(path)}: {m.group()}")
+    assert not stale, sorted(set(stale))

@@ -99,7 +99,7 @@ def test_dictionary_families_are_named_once_and_normalised_on_the_data():
     assert len(set(labels)) == len(labels)
     assert {f.joint for f in fams} == {"arm", "pendulum"}
     assert "arm: periodic in q1, 8 per turn" in labels
-    data = sj.withheld_data(None, seconds=2.0)
+    data = sj.datasets.withheld_data(None, seconds=2.0)
     normed = families_for([data])
     assert [f.label for f in normed][:16] == labels[:16]
     # Divided by its RMS on the data, every feature has unit RMS there.

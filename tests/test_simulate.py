@@ -5,6 +5,7 @@ import pytest
 
 import sysid_jax as sj
 from helpers import reference_rig, unchecked
+from sysid_jax._estimate.energy import energy_rows
 
 
 @pytest.mark.statistical
@@ -28,7 +29,7 @@ def test_energy_balance_with_input_and_damping():
     # The simulator and the regressor agree: with exact velocities the energy-balance rows
     # evaluated at the true parameters vanish to quadrature accuracy (O(dt^4) per interval).
     params, traj = reference_rig()
-    A, d, w = sj.energy_rows(traj)
+    A, d, w = energy_rows(traj)
     resid = np.asarray(A @ params.to_vector() - d)
     assert np.max(np.abs(resid)) < 1e-7 * np.max(np.abs(np.asarray(d)))
 

@@ -1,4 +1,4 @@
-"""The QUBE twin (`sysid_jax.qube_twin`) has the traits of the user's real recordings."""
+"""The QUBE twin (`sysid_jax.datasets.qube_twin`) has the traits of the user's real recordings."""
 
 import math
 from functools import cache
@@ -14,7 +14,7 @@ STEP = 2 * math.pi / 2048  # one encoder count [rad]
 
 @cache
 def runs(n: int = 8, seed: int = 0) -> tuple:
-    return tuple(sj.qube_twin(n, seed=seed))
+    return tuple(sj.datasets.qube_twin(n, seed=seed))
 
 
 @pytest.mark.statistical
@@ -82,11 +82,11 @@ def test_start_at_rest_detected():
 def test_deterministic_and_prefix_stable():
     # Bitwise: 4 runs (one record, batch padded to 8) are the first 4 of 40 (ten, padded to 16).
     a = runs(40)
-    b = sj.qube_twin(4, seed=0)
+    b = sj.datasets.qube_twin(4, seed=0)
     for x, y in zip(a[:4], b):
         np.testing.assert_array_equal(np.asarray(x.q), np.asarray(y.q))
         np.testing.assert_array_equal(np.asarray(x.v), np.asarray(y.v))
-    c = sj.qube_twin(1, seed=1)
+    c = sj.datasets.qube_twin(1, seed=1)
     assert not np.array_equal(np.asarray(c[0].v), np.asarray(a[0].v))
 
 
@@ -110,6 +110,6 @@ def test_integration_matches_simulate():
 
 def test_twin_arguments():
     with pytest.raises(ValueError, match="`n_runs`"):
-        sj.qube_twin(0)
+        sj.datasets.qube_twin(0)
     with pytest.raises(ValueError, match="`delay`"):
-        sj.qube_twin(1, delay=-0.001)
+        sj.datasets.qube_twin(1, delay=-0.001)

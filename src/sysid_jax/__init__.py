@@ -1,8 +1,8 @@
 """sysid_jax: identify a Furuta pendulum's physics from data, and explain the sim-to-real gap.
 
 The public names are listed once, in `__init__.pyi`, and imported on first use
-(`lazy_loader`, scientific Python's SPEC 1), so that `sysid-jax --help` and the file and
-serial-port modules start without importing JAX.
+(`lazy_loader`, scientific Python's SPEC 1), so that the command line's help and the file
+and serial-port modules start without importing JAX.
 """
 
 from importlib.metadata import PackageNotFoundError, version

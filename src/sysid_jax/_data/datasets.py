@@ -1,36 +1,9 @@
 """The shared real logs of a home-built Furuta pendulum (macstepien/furuta_pendulum), in one call.
 
-The logs (`<data>/furuta_macstepien/*.csv.gz`, see the README there) have columns `t`,
-`u_effort`, `theta_arm`, `theta_pend`, `dtheta_arm`, `dtheta_pend` (and `u_effort_corrected` in
-`hardware_signal_response`). Their quirks and how `load_macstepien` handles them:
-
-- Time is each message's receive time (about 540 Hz, jittered; one interval in
-  `hardware_step_response_2V` is 30 us): kept as recorded, never resampled.
-- The pendulum angle is 0 hanging down and both angles wind without limit (the arm to 370 rad):
-  `pendulum_zero="down"`, angles left unwrapped.
-- `u_effort` is forward-filled from the command topic, so it is held between samples:
-  `hold="zoh"`. `u_effort_corrected` is used where present (the README: the first command of
-  `hardware_signal_response` is missing from `u_effort`).
-- The same defect, not listed in the README, is in `hardware_step_response_01`, `_3V`, `_4V`,
-  `_5V` and `_6V`: the arm starts turning about 0.99 s before the first logged command and is
-  already at the steady speed the command gives when it appears (e.g. 3V: 11.2 rad/s before,
-  11.2 rad/s after). There the logged input is wrong (0) over that second; `load_macstepien`
-  warns (`DataQualityWarning`) whenever the arm turns more than 0.5 rad before the first
-  logged command, and `start=` drops the samples before a given time. In a step the missing
-  command is the first logged one: `backfilled` (the command line's `--backfill-command`)
-  applies it from where the arm last rests, which keeps the spin-up, the part of a step that
-  determines the arm's inertia.
-- `dtheta_*` are the drive's own estimates (its filtering is undocumented; values come in steps
-  of 0.006 rad/s), so they are not used unless asked (`use_velocities=True`); estimators then
-  estimate velocities from the angles like for any encoder data.
-
-Sign conventions, from the step responses: positive `u_effort` turns the arm positively (every
-step file spins up to a positive steady speed, 3.9 rad/s at 0.1 to 19.7 rad/s at 6), so
-`arm_sign=+1`. When the arm accelerates positively from rest (`_0575`, `_2V`, and
-`hardware_signal_response` at 4.90 s), `theta_pend` first decreases (2V: -0.59 rad while the
-arm turns +0.82 rad in the first 0.14 s). In the lab convention (coupling > 0) a hanging
-pendulum starts with q2'' = (coupling / pendulum_inertia) q1'' > 0, as `simulate` reproduces;
-so `pendulum_sign=-1`: lab q2 = pi - theta_pend.
+`load_macstepien` returns the logs (`<data>/furuta_macstepien/*.csv.gz`) with time stamps as
+recorded (never resampled), angles unwrapped, `pendulum_zero="down"`, `arm_sign=+1`,
+`pendulum_sign=-1`, `hold="zoh"`; it warns (`DataQualityWarning`) when the arm turns before the
+first logged command. The logs' quirks: docs/design/signals-and-data.md.
 """
 
 from __future__ import annotations

@@ -1,13 +1,8 @@
 """Reading and writing trajectories: CSV (optionally gzipped), NPZ and MATLAB `.mat` files.
 
-Only NumPy (and SciPy for `.mat`) is imported at module level; `Trajectory` and JAX are imported
-when a trajectory is built, so that a command line that merely imports this module stays fast.
-
-Files keep their own angle convention: the returned `Trajectory` carries it (`Convention`) and
-estimators convert with `Trajectory.to_lab()`. Time stamps are kept exactly as recorded (jittered
-stamps are never resampled). Every problem with a file raises `ValueError` naming the file, the
-column or argument at fault and what was expected. Parsing lives in `_formats.py`, the shared
-real logs in `_datasets.py` (re-exported here).
+Only NumPy (and SciPy for `.mat`) at import. Files keep their own angle convention (the returned
+`Trajectory`'s `Convention`) and their time stamps exactly as recorded. Every problem with a file
+raises `ValueError` naming the file, the column or argument at fault and what was expected.
 """
 
 from __future__ import annotations
@@ -415,7 +410,7 @@ def discard_pending() -> None:
         tmp.unlink(missing_ok=True)
 
 
-def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:
+def write_trajectory(path: str | os.PathLike, data: Trajectory) -> Path:
     """Write one experiment to a `.csv`, `.csv.gz`, `.npz` or `.mat` file (by suffix).
 
     The file carries the convention and hold, so `read_trajectory` returns an equal
@@ -429,25 +424,25 @@ def write_trajectory(path: str | os.PathLike, traj: Trajectory) -> Path:
     **Arguments:**
 
     - `path`: the file to write.
-    - `traj`: an unbatched `Trajectory` without padding (write batches one file per
+    - `data`: an unbatched `Trajectory` without padding (write batches one file per
       experiment, e.g. over `batch.unpad()`).
 
     **Returns:** the path written.
     """
     path = Path(path)
     suffix = file_suffix(path)
-    if traj.batch_shape:
+    if data.batch_shape:
         raise ValueError(
-            f"{path}: cannot write a batched Trajectory (batch shape {traj.batch_shape}); "
+            f"{path}: cannot write a batched Trajectory (batch shape {data.batch_shape}); "
             "write one file per experiment, e.g. `for i, tr in enumerate(batch.unpad())`."
         )
-    if traj.mask is not None and not np.all(np.asarray(traj.mask)):
+    if data.mask is not None and not np.all(np.asarray(data.mask)):
         raise ValueError(f"{path}: the Trajectory has padded samples (`mask`); unpad it first.")
-    c = traj.convention
-    meta = {"pendulum_zero": c.pendulum_zero, "hold": traj.hold,
+    c = data.convention
+    meta = {"pendulum_zero": c.pendulum_zero, "hold": data.hold,
             "arm_sign": str(c.arm_sign), "pendulum_sign": str(c.pendulum_sign)}
-    t, q, v = (np.asarray(a, dtype=float) for a in (traj.t, traj.q, traj.v))
-    qd = None if traj.qd is None else np.asarray(traj.qd, dtype=float)
+    t, q, v = (np.asarray(a, dtype=float) for a in (data.t, data.q, data.v))
+    qd = None if data.qd is None else np.asarray(data.qd, dtype=float)
     with atomic_write(path) as f:
         WRITERS[suffix](f, t, q, v, qd, meta)
     return path

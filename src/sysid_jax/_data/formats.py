@@ -3,7 +3,7 @@
 The readers return `{name: _Entry}` (every column, array, variable or Simulink signal of the file,
 with its own time vector where the file gives one) plus the file's metadata strings; `assemble`
 picks our `t, q, v, qd` from them. NumPy only at import (SciPy is imported for `.mat` files).
-The public functions are in `_io.py`.
+The public functions are in `files.py`.
 """
 
 from __future__ import annotations

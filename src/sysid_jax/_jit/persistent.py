@@ -1,31 +1,9 @@
 """`persistent_jit`: an `eqx.filter_jit` whose traced program outlives the process.
 
-JAX's persistent compilation cache (the command line turns it on, `sysid_jax.cli.cache_dir`)
-keeps what XLA compiled, but every new process still traces each program from Python first.
-For the shooting fit's solves that tracing is most of a first run: a diagnosis of one
-10 s, 1 kHz record spent 24 s of its 53 s tracing 5 programs (`_solve` 10 s, `_refine_states`
-9 s, the slot information 5 s; measured 2026-12-16, `docs/notes.md`), against 16 s for the
-same diagnosis once traced.
-
-So, where the compilation cache is on, a decorated function's program is traced once per
-machine: `jax.export` serialises the lowered program, keyed by everything the trace depends
-on, into `<compilation cache>/sysid_jax_programs/<source fingerprint>/`; a later process
-reads it back and compiles it (from the compilation cache, too). The first program of a new
-fingerprint removes the folders of the others (an edited or upgraded package). The key is
-
-- the function (module and name);
-- this package's source files and the versions of jax, jaxlib, equinox, diffrax, optimistix
-  and lineax (`fingerprint`): a changed line of code is a new key;
-- the backend, the x64 flag;
-- the arguments as `eqx.filter_jit` sees them: the pytree structure with every static value
-  (by `repr`), and each array's shape, dtype and weak type.
-
-Anything that cannot be keyed or exported goes through `eqx.filter_jit` as before: a static
-value whose `repr` names a memory address (a function, say), a call under an outer trace,
-arguments placed on another device than the default one or sharded, host callbacks (the
-fit's progress lines), a cache that is off or unwritable. The failure is
-remembered per key, on disk too, so it is tried once. Results are identical to
-`eqx.filter_jit`'s: the same program, compiled by the same XLA.
+Where JAX's persistent compilation cache is on, a decorated function's program is exported once
+per machine, keyed by the function, this package's source fingerprint, the backend, the x64 flag
+and the arguments' structure, static values, shapes and dtypes, and later processes read it back.
+What cannot be keyed or exported goes through `eqx.filter_jit`; results are identical to it.
 """
 
 from __future__ import annotations
@@ -101,7 +79,7 @@ class _Entry(eqx.Module):
 
 
 class _Persistent:
-    """The decorated function: see the module's docstring."""
+    """The decorated function (docs/design/cli.md)."""
 
     def __init__(self, fn: Callable):
         self._fn = fn
@@ -239,7 +217,7 @@ def _warn_once(message: str) -> None:
 
 def persistent_jit(fn: Callable) -> Callable:
     """`eqx.filter_jit(fn)`, with the traced program kept on disk where JAX's compilation
-    cache is on (see the module's docstring)."""
+    cache is on (docs/design/cli.md)."""
     return _Persistent(fn)
 
 

@@ -1,31 +1,8 @@
-"""The feature dictionary the diagnosis searches for a residual torque (`sysid_jax._judge.
-discover`), in families: the features that describe one physical mechanism together (a
-cogging torque's sine and cosine) and are kept or dropped together.
-
-On the arm:
-
-- `periodic in q1, n per turn`: sin(n q1), cos(n q1), n = 1..16 (cogging, a cable's pull,
-  an unbalanced arm);
-- `Stribeck friction`: sign(q1d) exp(-(q1d/vs)^2), vs = 0.25, 0.5, 1, 2 rad/s (friction that
-  falls off with speed);
-- `drag`: q1d |q1d|; `cubic damping`: q1d^3;
-- `cubic spring`: q1^3 (a cable that stiffens as it winds up);
-- `saturation`: clip(v, -c, c) - v at c = 25, 30, ..., 95 % of the largest |v| (an
-  amplifier that cannot deliver the commanded voltage: the motor sees the clipped one);
-- `gain nonlinearity`: v |v| and v^3 (a motor gain that depends on the voltage);
-- `speed-dependent gain`: v |q1d| (back-EMF or current limiting);
-- `pendulum drag on the arm`: q1d |q2d| (products of the joints' speeds).
-
-On the pendulum:
-
-- `periodic in q2, n per turn`: sin(n q2), cos(n q2), n = 1..4 (n = 1: a pendulum whose zero
-  is off, or a bent rod; 2..4: a cable or an unbalanced hub);
-- `Stribeck friction`, `drag`, `cubic damping` of q2d, as on the arm;
-- `arm drag on the pendulum`: q2d |q1d|.
-
-Coulomb friction, a linear spring, an input offset, a deadzone, an input delay and an extra
-pendulum inertia are the library's candidates (`sysid_jax._model.effects`), tried before the
-dictionary, so they are not here.
+"""The feature dictionary that the diagnosis (`sysid_jax._judge.discover`) searches for a
+residual torque, in families: the features of one physical mechanism (a cogging torque's sine
+and cosine), kept or dropped together. Features of the state and the input, on the arm and on
+the pendulum, in the lab convention; the library's effects (`sysid_jax._model.effects`) are
+tried before the dictionary, so they are not in it.
 """
 
 from __future__ import annotations
@@ -95,7 +72,7 @@ def _speed(x: str, joint: str) -> list[Family]:
 
 
 def dictionary(v_max: float) -> list[Family]:
-    """The families (module doc) for an input whose largest magnitude is `v_max` [V]."""
+    """The families (docs/design/model.md) for an input whose largest magnitude is `v_max` [V]."""
     arm = (_harmonics("q1", "arm", 16) + _speed("q1d", "arm")
            + [Family("cubic spring", "arm", (Feature("cube", "q1", "arm"),), "q1^3")]
            + [Family("saturation", "arm", (Feature("saturation", "v", "arm", a=f * v_max),),

@@ -1,29 +1,9 @@
-"""Unmodelled effects: extensions of the nominal model, each a small module that owns its
-parameters (REFERENCE.md section 4).
+"""Unmodelled effects: extensions of the nominal model, each a small module owning its parameters.
 
-An effect changes the model through one method, `terms(q, qd, u)`, which returns the voltage
-the motor actually sees, extra generalised torques on the two joints (divided by the motor gain
-k, like every parameter) and an extra pendulum inertia on the q2d^2 term. The one vector field
-(`sysid_jax._model.Model.vector_field`) calls nothing else, so a user's own effect is one final
-subclass of `Effect` whose fields are its parameters:
-
-    class Backlash(Effect):
-        width: Float[Array, ""] = eqx.field(default=0.0, converter=jnp.asarray)
-        name = "backlash"
-        param_scales = (0.01,)
-        description = "..."
-
-        def terms(self, q, qd, u):
-            ...
-            return EffectTerms(u=u_seen, arm_torque=...)
-
-The input delay is not an effect of this kind: it shifts the input in time, which the
-simulators do themselves, so it is a field of `Model` (`Model.delay`). `InputDelay` is its
-marker for the diagnosis's candidate list and the command line (`--effects input_delay` is
-`--estimate-delay`).
-
-Coulomb friction sign(w) is smoothed as tanh(w / eps); eps is a module constant reported with
-the result (`COULOMB_EPS`).
+An effect changes the model only through `terms(q, qd, u)` (`EffectTerms`: the voltage the motor
+sees, extra joint torques divided by the motor gain, an extra pendulum inertia); a user's effect
+is one final subclass of `Effect`. The delay is `Model.delay` (`InputDelay` is its marker), and
+Coulomb friction's sign(w) is tanh(w / `COULOMB_EPS`).
 """
 
 # No `from __future__ import annotations`: equinox must see AbstractClassVar unstringified.
@@ -186,7 +166,7 @@ class PendulumInertia(Effect):
 
 
 #: The built-in candidates, by name (each at its nominal, zero, parameters), in the order of
-#: `EFFECT_NAMES` (`sysid_jax._model.names`, the list that `sysid-jax --help` shows).
+#: `EFFECT_NAMES` (`sysid_jax._model.names`, the list that the command line's help shows).
 EFFECTS: dict[str, Effect] = {
     e.name: e
     for e in (CoulombArm(), CoulombPendulum(), InputDelay(), Deadzone(), InputOffset(),

@@ -1,19 +1,8 @@
 """A float64 cosine that XLA can vectorise on a CPU.
 
-XLA's CPU backend evaluates a float64 `cos` one element at a time (a call into the C math
-library), which does not vectorise; the energy regressor's trigonometric basis is full of
-them. Written as plain arithmetic (range reduction, two polynomials, a select) the same
-function fuses with its neighbours into one vectorised loop, and stays within an ulp or two
-of `numpy.cos`.
-
-- Range reduction: x = k pi/2 + r with |r| <= pi/4, k = rint(2x / pi), pi/2 split into three
-  33-bit pieces (Cody and Waite, "Software Manual for the Elementary Functions", 1980), so
-  that each product k * piece is exact for |k| < 2^20, i.e. |x| up to ~1.6e6 rad.
-- cos(r) and sin(r): Taylor polynomials to r^16 and r^17; the first omitted terms are below
-  3e-18 on |r| <= pi/4, far under float64 rounding.
-
-Beyond that (over 250,000 revolutions: no rig's angle) the reduction's error grows like
-|x| eps, the uncertainty float64 x itself carries. float32 input goes to `jnp.cos`.
+`cos` is plain arithmetic (range reduction, two polynomials, a select), so it fuses with its
+neighbours into one vectorised loop, and stays within an ulp or two of `numpy.cos` for |x| up
+to ~1.6e6 rad (beyond, the error grows like |x| eps). float32 input goes to `jnp.cos`.
 """
 
 from __future__ import annotations
@@ -37,7 +26,7 @@ def _horner(coefficients, z):
 
 
 def cos(x: Float[ArrayLike, "*shape"]) -> Float[Array, "*shape"]:
-    """cos(x) elementwise; float64 through vectorisable arithmetic (module docstring)."""
+    """cos(x) elementwise; float64 through vectorisable arithmetic (docs/design/model.md)."""
     x = jnp.asarray(x)
     if x.dtype != jnp.float64:
         return jnp.cos(x)

@@ -1,19 +1,14 @@
 """The identified model linearised about the pendulum's upright or hanging equilibrium: the
 state-space model a controller is designed on.
 
-States x = (q1, q2, q1d, q2d) in the lab convention (q2 = 0 upright), input the voltage v,
-outputs the two angles. `A` and `B` are `jax.jacfwd` of the one vector field
-(`Model.vector_field`), the same the simulators integrate. Effects with a smooth part join
-(a cable spring, an input offset, a thick pendulum's inertia); the input offset and a spring's
-rest angle move the equilibrium's voltage `u0`. Coulomb friction and a deadzone have no
-derivative at rest and are left out (named in `left_out`); the input delay is not a state and
-is reported beside the model (`delay`).
+`linearize` returns a `LinearModel`: x = (q1, q2, q1d, q2d), lab convention (q2 = 0 upright),
+input v, the angles out; `A`, `B` are `jax.jacfwd` of `Model.vector_field`. Effects without a
+derivative at rest are left out (`left_out`); the delay is reported beside it (`delay`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,9 +22,8 @@ NOT_LINEAR = ("coulomb_arm", "coulomb_pendulum", "deadzone", "input_delay")
 EQUILIBRIA = {"up": 0.0, "down": float(np.pi)}
 
 
-@dataclass(frozen=True)
-class LinearModel:
-    """x' = A (x - x0) + B (v - u0), y = C (x - x0) + D (v - u0), about an equilibrium.
+class LinearModel(eqx.Module):
+    """x' = A (x - x0) + B (v - u0), y = C (x - x0) + D (v - u0), about an equilibrium. Final.
 
     **Fields:** `A` (4, 4), `B` (4, 1), `C` (2, 4), `D` (2, 1) (NumPy); `x0` (4,), `u0`
     [V]; `equilibrium` ("up" or "down"); `eigenvalues` of `A` (complex); `delay` [s] (the
@@ -71,7 +65,7 @@ class LinearModel:
 
 def linearize(model: Model | FurutaParams, equilibrium: str = "up") -> LinearModel:
     """`model` linearised about the pendulum upright (`"up"`) or hanging (`"down"`), the arm
-    at 0 and at rest (module doc).
+    at 0 and at rest (docs/design/model.md).
 
     **Arguments:**
 

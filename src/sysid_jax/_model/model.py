@@ -1,19 +1,15 @@
 """The Furuta pendulum model: six base parameters, the energy and the equations of motion.
 
-Everything in the package (simulator, energy regressor, shooting fit) reads the physics from
-this one module, so that a simulator and an estimator can never disagree about a sign.
-
-Convention (the *lab* convention, see `Convention` for data in other conventions): q1 is the arm
-angle, q2 the pendulum angle with q2 = 0 upright, both in radians; the input v is the motor
-voltage; positive v accelerates q1 positively. All six parameters are divided by the motor gain
-k (torque per volt), so the input power is v * q1dot.
+The one source of the physics for the simulator, the energy regressor and the shooting fit.
+Lab convention: q1 the arm angle, q2 the pendulum angle (0 upright) [rad]; the input v is the
+motor voltage, positive v accelerating q1 positively. The six parameters are divided by the motor
+gain k (torque per volt), so the input power is v * q1dot. Other conventions: `Convention`.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -161,7 +157,7 @@ def mass_and_forces(
     """The equations of motion as M(q) qdd = f(q, qd, v): the mass matrix and the right side.
 
     Extra generalised forces (divided by k) and extra q2d^2 inertia (a thick pendulum) are the
-    hooks through which model extensions (`sysid_jax._effects`) enter.
+    hooks through which model extensions (`sysid_jax._model.effects`) enter.
     """
     a1, a2, a3, a4, a5, a6 = (
         params.arm_inertia,
@@ -208,7 +204,7 @@ class Model(eqx.Module):
     unmodelled effects, each effect owning its parameters. Final.
 
     One pytree, so that a fit can hold any part fixed with an `eqx.partition` mask (see
-    `sysid_jax._unknowns`) and every simulator reads the physics from `vector_field`.
+    `sysid_jax._estimate.unknowns`) and every simulator reads the physics from `vector_field`.
 
     **Fields:**
 
@@ -273,8 +269,9 @@ def as_model(model: Model | FurutaParams, *, delay: float | None = None,
     return Model(base.params, base.delay if delay is None else delay, tuple(have.values()))
 
 
-class PhysicalParams(NamedTuple):
-    """Physical quantities recovered from the base parameters (SI units; None where unknown)."""
+class PhysicalParams(eqx.Module):
+    """Physical quantities recovered from the base parameters (SI units; None where unknown).
+    Final."""
 
     motor_gain: float
     arm_inertia_total: float
@@ -289,6 +286,10 @@ class PhysicalParams(NamedTuple):
     pendulum_com: float | None
     pendulum_length: float | None = None
     arm_inertia_own: float | None = None
+
+    def as_dict(self) -> dict[str, float | None]:
+        """The quantities keyed by name, in field order (for printing and JSON)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
 def from_physical(
@@ -399,9 +400,3 @@ def qube_servo2() -> FurutaParams:
         arm_viscous_friction=5e-4,
         pendulum_viscous_friction=3e-5,
     )
-
-
-def natural_frequency(params: FurutaParams) -> float:
-    """Small-oscillation frequency of the hanging pendulum with the arm held [rad/s]."""
-    p = params.as_dict()
-    return math.sqrt(p["gravity_moment"] * G / p["pendulum_inertia"])

@@ -1,31 +1,26 @@
 """Is an identified parameter set physically possible? The gate every fit passes.
 
-In the lab convention (q2 = 0 upright, positive v accelerates q1 positively) a real Furuta
-pendulum has positive inertias, a positive coupling m_p L_r l_c / k, a positive gravity moment
-m_p l_c / k, non-negative damping, and a mass matrix that is positive definite at every angle
-it visits. A fit that breaks one of these has not found the rig's physics: most often the data's
-convention is not what it was said to be, and each mistake leaves its own pattern of signs,
-because the energy regressor's columns only change sign under a flip:
-
-- arm sign flipped: every parameter but the coupling changes sign (negative inertias);
-- pendulum sign flipped: the coupling alone changes sign;
-- pendulum zero wrong (up for down): the coupling and the gravity moment change sign;
-- arm and pendulum columns swapped: negative arm damping and coupling, among others.
-
-Otherwise an unmodelled effect (Coulomb friction, an input delay) or too low a sample rate can
-push a small damping below zero. No JAX here: the check runs on NumPy values after a fit.
+`check_physical` returns a `Plausibility`: positive inertias, coupling and gravity moment,
+non-negative damping, a mass matrix positive definite at every visited angle (lab convention),
+and for a violation its likely `Cause`s (a convention flip, an unmodelled effect) with the
+settings they suggest, in the library's argument names. NumPy only, without JAX.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 
+import equinox as eqx
 import numpy as np
 from jaxtyping import Float
 
+from .advice import Cause, Setting, cause
+
 PARAMS = ("arm_inertia", "pendulum_inertia", "coupling", "gravity_moment", "arm_damping",
           "pendulum_damping")
+
+#: The function whose arguments set the data's convention and columns.
+READ = "read_trajectory"
 
 #: The sign each convention flip gives an otherwise exact energy fit's six parameters.
 FLIP_SIGNS = {
@@ -35,8 +30,7 @@ FLIP_SIGNS = {
 }
 
 
-@dataclass(frozen=True)
-class Violation:
+class Violation(eqx.Module):
     """One broken physical law: which `quantity`, its `value` and what it means."""
 
     quantity: str
@@ -44,23 +38,23 @@ class Violation:
     meaning: str
 
 
-@dataclass(frozen=True)
-class Plausibility:
+class Plausibility(eqx.Module):
     """The result of `check_physical`: `violations` (empty when the parameters are physical)
-    and `causes`, the likely reasons for what was seen, most likely first."""
+    and `causes`, the likely reasons for what was seen (`Cause`s), most likely first."""
 
     violations: tuple[Violation, ...]
-    causes: tuple[str, ...]
+    causes: tuple[Cause, ...]
 
     @property
     def physical(self) -> bool:
         return not self.violations
 
-    def describe(self) -> str:
-        """One line per violation, then the likely causes."""
+    def describe(self, spell: Callable[[Sequence[Setting]], str] | None = None) -> str:
+        """One line per violation, then the likely causes, their settings in Python words or
+        as `spell` says them (`Cause.render`)."""
         lines = [f"{v.quantity} = {v.value:.4g}: {v.meaning}" for v in self.violations]
-        return "; ".join(lines) + (". Likely: " + "; ".join(self.causes) + "." if self.causes
-                                   else "")
+        causes = [str(c) if spell is None else c.render(spell) for c in self.causes]
+        return "; ".join(lines) + (". Likely: " + "; ".join(causes) + "." if causes else "")
 
 
 def convention_flips(theta: Float[np.ndarray, "6"]) -> dict[str, bool]:
@@ -136,24 +130,28 @@ def check_physical(
     return Plausibility(tuple(v), _causes(theta, v) if v else ())
 
 
-def _causes(theta: np.ndarray, violations: Sequence[Violation]) -> tuple[str, ...]:
+def _causes(theta: np.ndarray, violations: Sequence[Violation]) -> tuple[Cause, ...]:
     bad = {x.quantity for x in violations}
     flips = convention_flips(theta)
     causes = []
     if flips["arm_sign"]:
-        causes.append("the arm's sign is flipped (positive v must turn q1 positively): "
-                      "`--arm-sign -1`, or the input's sign")
+        causes.append(cause("the arm's sign is flipped (positive v must turn q1 positively): "
+                            "{}, or the input's sign", Setting("arm_sign", -1, READ)))
     if flips["pendulum_zero"]:
-        causes.append("the pendulum's zero is the other one (hanging for upright): "
-                      "try the other `--pendulum-zero`")
+        causes.append(cause("the pendulum's zero is the other one (hanging for upright): "
+                            "try the other {}", Setting("pendulum_zero", function=READ)))
     if flips["pendulum_sign"]:
-        causes.append("the pendulum's sign is flipped: `--pendulum-sign -1`")
+        causes.append(cause("the pendulum's sign is flipped: {}",
+                            Setting("pendulum_sign", -1, READ)))
     if {"arm_damping", "coupling"} <= bad:
-        causes.append("the arm and pendulum columns may be swapped: check `--columns`")
+        causes.append(cause("the arm and pendulum columns may be swapped: check {}",
+                            Setting("columns", function=READ)))
     if bad & {"arm_damping", "pendulum_damping"}:
-        causes.append("an unmodelled effect (Coulomb friction, an input delay) the damping "
-                      "absorbs: `sysid-jax diagnose FILE`, or `fit --method shooting "
-                      "--estimate-delay --effects coulomb_arm`")
-        causes.append("too low a sample rate, or too much velocity smoothing, for the energy "
-                      "method: try `--method shooting`")
+        causes.append(cause(
+            "an unmodelled effect (Coulomb friction, an input delay) the damping absorbs: {}, "
+            "or {}", Setting("command", "diagnose"),
+            (Setting("command", "fit"), Setting("method", "shooting"),
+             Setting("effects", ("input_delay", "coulomb_arm")))))
+        causes.append(cause("too low a sample rate, or too much velocity smoothing, for the "
+                            "energy method: try {}", Setting("method", "shooting")))
     return tuple(causes)

@@ -1,32 +1,9 @@
 """A residual generalised torque from a dictionary of state and input features: what the
 diagnosis fits when no library effect explains the gap (`sysid_jax._judge.discover`).
 
-A *feature* is one function of the state and the input, acting on one joint:
-
-| shape | value | parameter a | parameter b |
-|---|---|---|---|
-| `harmonic` | sin(a x + b) | harmonic number (per turn) | phase: 0 (sin) or pi/2 (cos) |
-| `stribeck` | x / sqrt(x^2 + eps^2) / (1 + (x / a)^2)^2 | Stribeck velocity [rad/s] | |
-| `drag` | x abs(x) | | |
-| `cube` | x^3 | | |
-| `saturation` | clip(x, -a, a) - x | the level | |
-| `product` | x abs(y) | | index of y |
-
-The Stribeck shape is a smoothed sign (eps = `COULOMB_EPS`) times a bump of width a: a
-rational stand-in for exp(-(x / a)^2) (it agrees to 0.1 of the peak), since every slot is
-evaluated at every solver step of every fit and transcendental functions dominate that cost
-(measured: tanh and exp made the union model's vector field three times slower).
-
-x and y are among `VARIABLES` (q1, q2, q1d, q2d, v), in the lab convention; v is the voltage
-the motor would see without this torque (after the delay and the model's other effects).
-Each value is divided by a norm (its RMS on the data), so a coefficient is the torque's RMS in
-volts-equivalent (every torque is divided by the motor gain, like the six parameters). A
-saturated amplifier, say, is an arm torque of 1 x (clip(v, -a, a) - v): the motor sees the
-clipped voltage.
-
-`ResidualTorque` holds up to `SLOTS` features at once. Its feature choice (`spec`) is data,
-not a parameter (`Effect.settings`): trying another feature changes an array, so the compiled
-fits and predictors serve every choice without recompiling.
+`ResidualTorque` holds up to `SLOTS` features, each a shape (`SHAPES`) of the `VARIABLES`
+(lab convention) divided by its RMS on the data, so a coefficient is the torque's RMS in
+volts-equivalent. The feature choice (`spec`) is data: another choice never recompiles.
 """
 
 # No `from __future__ import annotations`: equinox must see the ClassVar unstringified.
@@ -43,14 +20,13 @@ from .effects import COULOMB_EPS, Effect, EffectTerms
 
 #: The variables a feature may depend on, in the order of `spec`'s variable indices.
 VARIABLES: tuple[str, ...] = ("q1", "q2", "q1d", "q2d", "v")
-#: The feature shapes, in the order of `spec`'s shape codes (module doc's table).
+#: The feature shapes, in the order of `spec`'s shape codes (formulas: docs/design/model.md).
 SHAPES: tuple[str, ...] = ("harmonic", "stribeck", "drag", "cube", "saturation", "product")
 #: The joints a feature may act on, in the order of `spec`'s joint codes.
 JOINTS: tuple[str, ...] = ("arm", "pendulum")
 #: How many features one `ResidualTorque` holds: enough for one periodic family (sine and
 #: cosine) or two single features. Each slot costs every simulation step a few transcendental
-#: functions, union model or not (measured: four slots made each diagnosis refit 1.8 times
-#: slower than none).
+#: functions, union model or not (the cost: docs/design/model.md).
 SLOTS = 2
 
 
@@ -100,7 +76,7 @@ def feature_values(spec: Float[Array, "slots 6"], q: Float[Array, "*n 2"],
           for v in (q[..., 0], q[..., 1], qd[..., 0], qd[..., 1], u)]
     index = lambda i: i.astype(jnp.int32)  # noqa: E731
     # One select per choice (lax.select_n), over all slots at once: in the fits this was
-    # faster than a one-hot sum (measured 6.2 s a fit) and than a loop over the slots (14.6 s).
+    # faster than a one-hot sum and than a loop over the slots (docs/design/model.md).
     x = jax.lax.select_n(index(var), *xs)
     y = jax.lax.select_n(index(jnp.clip(b, 0, len(VARIABLES) - 1)), *xs)
     # Every branch is finite for any spec (safe parameters where a shape is not in use), so

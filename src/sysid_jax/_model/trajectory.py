@@ -1,11 +1,9 @@
 """`Trajectory`: the one container that simulated data, files and the hardware reader all fill.
 
-A trajectory holds sample times, the two joint angles, the input voltage and, optionally, joint
-velocities, with static metadata saying how the input was held between samples and in which
-angle convention the angles are. Several experiments stack on a leading batch axis; experiments
-of different lengths are padded to a common length and carry a boolean `mask` (True = real
-sample). Padding repeats the last real sample with time continuing at the last step, so every
-array stays finite; estimators weight padded samples by zero.
+Sample times, two joint angles, the input voltage and optional joint velocities, with static
+metadata for the input's hold and the angle convention. Experiments stack on a leading batch
+axis; shorter ones are padded (the last real sample repeated, time continuing) and carry a
+boolean `mask` (True = real sample), so every array stays finite; estimators weight padding 0.
 """
 
 from __future__ import annotations

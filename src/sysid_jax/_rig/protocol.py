@@ -1,21 +1,9 @@
 """The serial wire protocol (see docs/protocol.md): frames, a resynchronising parser, unwrapping.
 
 Pure Python and NumPy (no JAX), shared by the hardware reader, the simulated device and tests.
-
-Every frame, in both directions, is
-
-    0xA5 0x5A | type (1) | length (1) | payload (length) | CRC-16/CCITT-FALSE (2, little end)
-
-with the CRC over type, length and payload. All integers are little-endian. Device to host:
-`TELEMETRY` (seq u16, t_us u32, enc1 u16, enc2 u16, applied mV i16, flags u8) at the loop rate,
-and `INFO` (version u8, rate Hz u16, counts/rev u16 x2, limit mV u16, supply mV u16, PWM top
-u16) on request. Host to
-device: `SET_VOLTAGE` (mV i16, applied at the next tick), `SCHEDULE` (mV i16, seq u16: applied
-at the tick that will carry that sequence number), `START`, `STOP` and `GET_INFO` (no payload).
-
-`FrameParser.feed` never raises on any byte content: bytes that do not form a frame with a known
-type, its exact length and a correct CRC are skipped and counted; `ProtocolError` (the one
-documented error) is raised only by `Unwrapper` for a stream it cannot continue.
+Frames are `0xA5 0x5A | type | length | payload | CRC-16/CCITT-FALSE`, integers little-endian.
+`FrameParser.feed` never raises on any byte content (bad bytes are skipped and counted);
+`ProtocolError` is raised only by `Unwrapper`, for a stream it cannot continue.
 """
 
 from __future__ import annotations
@@ -134,20 +122,20 @@ class Info:
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _mv(volts: float) -> int:
+def millivolts(volts: float) -> int:
     return int(round(max(-32.767, min(32.767, float(volts))) * 1000))
 
 
 @no_type_check  # the real-time path: no per-call checks
 def set_voltage(volts: float) -> bytes:
     """A SET_VOLTAGE command (rounded to mV, clipped to the i16 range)."""
-    return encode(SET_VOLTAGE, struct.pack("<h", _mv(volts)))
+    return encode(SET_VOLTAGE, struct.pack("<h", millivolts(volts)))
 
 
 @no_type_check  # the real-time path: no per-call checks
 def schedule(volts: float, seq: int) -> bytes:
     """A SCHEDULE command: `volts` for the tick whose telemetry will carry `seq`."""
-    return encode(SCHEDULE, struct.pack("<hH", _mv(volts), seq & 0xFFFF))
+    return encode(SCHEDULE, struct.pack("<hH", millivolts(volts), seq & 0xFFFF))
 
 
 @dataclass

@@ -1,25 +1,9 @@
 """Run an experiment on a rig over a serial port and record it (pyserial; no JAX).
 
-`record` asks the device for its configuration, starts the stream, sends the excitation as
-voltage commands scheduled `lead` ticks ahead (each for the tick with a given sequence number,
-so the applied input is the excitation sampled at every tick whatever the host's and the USB
-link's latency; clipped to a host-side limit), and appends every valid sample to a CSV file
-that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`, pendulum hanging = 0, zero-order hold).
-
-- The excitation is computed once for the whole recording at the device's rate (a chirp sweeps
-  once over the record), and commands are paced by the host's own timer, against the tick it
-  estimates the device is at: a USB delivery stall neither starves the schedule nor the
-  device's watchdog.
-- A frame's tick is its sequence number counted from the first frame; a tick is *late* when the
-  applied voltage differs from what its scheduled command gives at the device's output
-  resolution (INFO), so PWM rounding is never counted.
-- Lost frames leave a `# sysid_jax gap: ...` line in the file before the next row.
-- The file is written incrementally (flushed every `flush_every` seconds, `os.fsync` every
-  `fsync_every`), so Ctrl-C or a lost link leaves every sample received so far on disk.
-- Whatever ends the run -- the requested duration, an error, Ctrl-C -- the last commands sent
-  are SET_VOLTAGE 0 and STOP, while the port is still open (and the firmware's watchdog zeroes
-  the output if even those cannot arrive), and the report is complete: `RecordError` and
-  `RecordInterrupted` carry it.
+`record` sends the excitation as voltage commands scheduled `lead` ticks ahead and appends every
+valid sample, as it arrives, to a CSV file that `sysid_jax.read_trajectory` loads (`t,q1,q2,v`,
+pendulum hanging = 0, zero-order hold). Whatever ends the run, the last commands sent are
+SET_VOLTAGE 0 and STOP, and `RecordError` and `RecordInterrupted` carry the complete report.
 """
 
 from __future__ import annotations
@@ -33,18 +17,15 @@ import threading
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO, no_type_check
+from typing import no_type_check
 
 import numpy as np
 
 from .._data.excitation import make
-from .._data.formats import csv_header
 from . import protocol as P
-
-HEADER = csv_header({"pendulum_zero": "down", "hold": "zoh", "arm_sign": "1",
-                     "pendulum_sign": "1"}, velocities=False)
+from .state import Drive, Link, Plan, Stream, Writer
 
 
 class RecordError(OSError):
@@ -195,7 +176,7 @@ def record(
     try:
         ctrl_c.__enter__()
         link = _handshake(ser, port, parser, info_timeout, limit)
-        writer = _Writer.create(path, flush_every, fsync_every)
+        writer = Writer.create(path, flush_every, fsync_every)
         report.file_written = True
         plan = drive.plan(seconds, link.dt)
         _stream(link, plan, parser, unwrap, writer, report, seconds, stall_timeout, progress,
@@ -277,135 +258,7 @@ def _check_timing(seconds, lead, stall_timeout) -> None:
         raise ValueError(f"`stall_timeout` must be positive seconds, got {stall_timeout}.")
 
 
-@dataclass(frozen=True)
-class _Drive:
-    """The input side: the excitation [V] as a function of time [s], the host-side limit
-    [V] and how many ticks ahead commands are scheduled."""
-
-    excitation: Callable[[np.ndarray], np.ndarray]
-    limit: float
-    lead: int
-
-    def plan(self, seconds: float, dt: float) -> _Plan:
-        """The commands of every tick of the recording, at the device's tick `dt`: the
-        excitation evaluated once over the whole record (a chirp sweeps once), clipped."""
-        n = int(math.floor(seconds / dt + 1e-9)) + 1
-        u = np.asarray(self.excitation(np.arange(n) * dt), dtype=float).reshape(-1)
-        clipped = int(np.sum(np.abs(u) > self.limit))
-        mv = [P._mv(x) for x in np.clip(u, -self.limit, self.limit)]
-        return _Plan(mv, clipped, self.lead)
-
-
-@dataclass(frozen=True)
-@no_type_check  # the real-time path: no per-call checks
-class _Plan:
-    """The commanded mV of each tick (0 V after the last), how many the host limit clipped,
-    and the lead [ticks]."""
-
-    mv: list[int]
-    clipped: int
-    lead: int
-
-    def at(self, tick: int) -> int:
-        return self.mv[tick] if tick < len(self.mv) else 0
-
-
-@dataclass(frozen=True)
-@no_type_check  # the real-time path: no per-call checks
-class _Link:
-    """The device as the handshake found it.
-
-    **Fields:**
-
-    - `ser`: the open serial-like port; `name`: its name, for messages.
-    - `info`: the device's INFO reply.
-    - `s1`, `s2`: angle per encoder count of the arm and the pendulum [rad].
-    - `dt`: the device's tick [s].
-    """
-
-    ser: object
-    name: object
-    info: P.Info
-    s1: float
-    s2: float
-    dt: float
-
-
-@dataclass
-@no_type_check  # the real-time path: no per-call checks
-class _Stream:
-    """The stream loop's state (mutable: the loop advances it).
-
-    **Fields:**
-
-    - `planned`: ticks 0 .. planned - 1 have been scheduled.
-    - `tick`, `tick_wall`: the latest tick received and the wall-clock time it arrived (at
-      the start, tick 0 and the time of START): the host's estimate of the device's tick is
-      `tick + (now - tick_wall) / dt`.
-    - `t_dev`: device time of the latest sample [s]; `t_row`: of the latest row written.
-    - `last_frame`, `last_sent`, `last_progress`: wall-clock times of the last valid frame,
-      command and progress call.
-    """
-
-    planned: int = 0
-    tick: int = 0
-    tick_wall: float = 0.0
-    t_dev: float = 0.0
-    t_row: float | None = None
-    last_frame: float = 0.0
-    last_sent: float = 0.0
-    last_progress: float = 0.0
-
-
-@dataclass
-@no_type_check  # the real-time path: no per-call checks
-class _Writer:
-    """The CSV file, written incrementally: rows reach the OS every `flush_every` and the disk
-    every `fsync_every` seconds (wall clock). The periodic fsync runs in a thread of its own
-    (one at a time): on a busy disk it can take longer than the device's watchdog (0.25 s on
-    the simulated rig), and the stream loop must keep sending commands meanwhile."""
-
-    fh: TextIO
-    flush_every: float
-    fsync_every: float
-    rows: list[str] = field(default_factory=list)
-    last_flush: float = 0.0
-    last_sync: float = 0.0
-    syncing: threading.Thread | None = None
-
-    @classmethod
-    def create(cls, path: Path, flush_every: float, fsync_every: float) -> _Writer:
-        fh = open(path, "w", encoding="ascii", newline="\n")
-        fh.write(HEADER)
-        fh.flush()
-        return cls(fh, flush_every, fsync_every)
-
-    def tick(self, now: float) -> None:
-        """Write the pending rows if it is time to."""
-        if now - self.last_flush >= self.flush_every and self.rows:
-            self.fh.write("".join(self.rows))
-            self.rows.clear()
-            self.fh.flush()
-            self.last_flush = now
-            if now - self.last_sync >= self.fsync_every and not (
-                    self.syncing is not None and self.syncing.is_alive()):
-                self.syncing = threading.Thread(target=os.fsync, args=(self.fh.fileno(),),
-                                                name="sysid_jax fsync", daemon=True)
-                self.syncing.start()
-                self.last_sync = now
-
-    def close(self) -> None:
-        """Write the pending rows, sync to disk and close."""
-        if self.rows:
-            self.fh.write("".join(self.rows))
-        self.fh.flush()
-        if self.syncing is not None:
-            self.syncing.join()
-        os.fsync(self.fh.fileno())
-        self.fh.close()
-
-
-def _drive(seconds, limit, lead, excitation, excitation_options) -> _Drive:
+def _drive(seconds, limit, lead, excitation, excitation_options) -> Drive:
     """The checked arguments; a bad excitation fails here, before anything moves (it is
     tried over the whole record at 1 kHz)."""
     if not limit > 0:
@@ -417,10 +270,10 @@ def _drive(seconds, limit, lead, excitation, excitation_options) -> _Drive:
     if u.shape != t.shape or not np.all(np.isfinite(u)):
         raise ValueError(f"the excitation must give one finite voltage per time, got shape "
                          f"{u.shape} for {t.shape[0]} times.")
-    return _Drive(drive, limit, lead)
+    return Drive(drive, limit, lead)
 
 
-def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -> _Link:
+def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -> Link:
     info = _info(ser, parser, timeout)
     if info.version != P.PROTOCOL_VERSION:
         raise RecordError(f"the device on {getattr(ser, 'port', port)} speaks protocol version "
@@ -432,19 +285,19 @@ def _handshake(ser, port, parser: P.FrameParser, timeout: float, limit: float) -
         warnings.warn(f"`limit`={limit} V is above the device's own limit "
                       f"{info.limit_mv / 1000} V, which applies as well.",
                       stacklevel=3)  # record's caller
-    return _Link(ser, getattr(ser, "port", port), info, 2 * math.pi / info.counts1,
+    return Link(ser, getattr(ser, "port", port), info, 2 * math.pi / info.counts1,
                  2 * math.pi / info.counts2, 1.0 / info.rate_hz)
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper,
-            writer: _Writer, report: RecordReport, seconds: float, stall_timeout: float,
+def _stream(link: Link, plan: Plan, parser: P.FrameParser, unwrap: P.Unwrapper,
+            writer: Writer, report: RecordReport, seconds: float, stall_timeout: float,
             progress: Callable[[RecordReport], None] | None, ctrl_c: _CtrlC) -> None:
     """Start the stream and read samples until device time `seconds`, scheduling commands
     by the host's timer (until `ctrl_c.hit`)."""
     report.clipped = plan.clipped
     now = time.monotonic()
-    st = _Stream(tick_wall=now, last_frame=now, last_sent=now, last_progress=now)
+    st = Stream(tick_wall=now, last_frame=now, last_sent=now, last_progress=now)
     writer.last_flush = writer.last_sync = now
     # START (seq 0, schedule cleared) with the first commands behind it: tick 0 on. Python's
     # cyclic garbage collector waits until the stream ends: a full collection in a process
@@ -490,8 +343,8 @@ def _stream(link: _Link, plan: _Plan, parser: P.FrameParser, unwrap: P.Unwrapper
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _take(frames: list, link: _Link, plan: _Plan, unwrap: P.Unwrapper, writer: _Writer,
-          report: RecordReport, st: _Stream, seconds: float, now: float) -> bool:
+def _take(frames: list, link: Link, plan: Plan, unwrap: P.Unwrapper, writer: Writer,
+          report: RecordReport, st: Stream, seconds: float, now: float) -> bool:
     """Queue the rows of the valid telemetry in `frames`; whether any was taken."""
     got = False
     for f in frames:
@@ -524,7 +377,7 @@ def _take(frames: list, link: _Link, plan: _Plan, unwrap: P.Unwrapper, writer: _
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _commands(plan: _Plan, st: _Stream, upto: int) -> bytes:
+def _commands(plan: Plan, st: Stream, upto: int) -> bytes:
     """The SCHEDULE frames of ticks `st.planned` .. `upto` - 1 (seq = tick mod 2^16, START
     having set seq 0); advances `st.planned`."""
     out = b"".join(P.schedule(plan.at(k) / 1000, k) for k in range(st.planned, upto))
@@ -533,7 +386,7 @@ def _commands(plan: _Plan, st: _Stream, upto: int) -> bytes:
 
 
 @no_type_check  # the real-time path: no per-call checks
-def _schedule(link: _Link, plan: _Plan, st: _Stream, now: float) -> None:
+def _schedule(link: Link, plan: Plan, st: Stream, now: float) -> None:
     """Schedule up to `lead` ticks ahead of the device's estimated tick, never more than
     `MAX_LEAD` beyond the last tick received; with nothing new, repeat the last command now
     and then (the watchdog)."""

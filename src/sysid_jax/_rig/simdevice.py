@@ -1,26 +1,9 @@
 """A simulated rig that speaks the wire protocol on a pseudo-terminal (no hardware needed).
 
-`SimDevice` starts a child process that opens a pseudo-terminal pair (`os.openpty`) and plays
-the firmware's part on the master side (docs/protocol.md, version 2): it answers `GET_INFO`,
-streams `TELEMETRY` at the loop rate after `START` (which resets the sequence number and the
-schedule), applies the `SET_VOLTAGE` (which clears the schedule) and `SCHEDULE` commands it
-receives (clipped to its own limit, zeroed by a latched watchdog when commands stop), and
-integrates the pendulum. Its output applies every mV exactly (INFO's PWM top 0). The host
-opens `device.port` (the slave side) with pyserial, exactly as it would open `/dev/ttyACM0`.
-
-Physics: the equations of `sysid_jax._model.accelerations` (the same Lagrangian, written out
-here in plain Python floats because a per-sample JAX call would be far too slow for a real-time
-loop; a test checks both agree to rounding), integrated with fixed-step RK4, two steps per loop
-tick, the voltage held over each tick (zero-order hold, as the firmware's PWM does), accurate
-far below one encoder count (a test compares it with diffrax). The encoders report
-round(angle / step) relative to the start (pendulum hanging = 0), as 16-bit wrapping counters;
-the clock starts close to its wrap so that every recording crosses it (the sequence number
-starts at 0, as START says).
-
-Time runs `speed` times faster than the wall clock (the device's own time stamps are the
-simulation time, so a scaled run records exactly what a real-time run would). Faults: a fraction
-`corrupt` of frames gets one byte altered, `drop=(t, duration)` loses every frame in that window,
-`disconnect=t` closes the link at device time t (as an unplugged cable).
+`SimDevice` plays the firmware (docs/protocol.md, version 2) in a child process on a pty's master
+side; the host opens `device.port` with pyserial. The plant is `accelerations` under RK4, two
+steps a tick, the voltage held; time runs `speed` times the wall clock; faults are `corrupt`,
+`drop` and `disconnect` (docs/design/rig.md).
 """
 
 from __future__ import annotations
@@ -40,12 +23,12 @@ from typing import no_type_check
 
 from . import protocol as P
 
-G = 9.81  # the same constant as sysid_jax._model.G (that module imports JAX)
+G = 9.81  # the same constant as sysid_jax._model.model.G (that module imports JAX)
 
 
 @no_type_check  # the real-time path: no per-call checks
 def accelerations(theta, q2: float, w1: float, w2: float, v: float) -> tuple[float, float]:
-    """(q1dd, q2dd): `sysid_jax._model.accelerations` for plain floats (lab convention)."""
+    """(q1dd, q2dd): `sysid_jax._model.model.accelerations` for plain floats (lab convention)."""
     a1, a2, a3, a4, a5, a6 = theta
     s, c = math.sin(q2), math.cos(q2)
     m11, m12, m22 = a1 + a2 * s * s, a3 * c, a2
@@ -80,22 +63,22 @@ class SimDevice:
     - `rate`: loop rate [Hz]. `counts_per_rev`: encoder resolution (both joints).
     - `speed`: simulated seconds per wall-clock second (1 = real time).
     - `limit`: the device's own voltage limit [V].
-    - `corrupt`, `drop`, `disconnect`, `seed`: faults (see the module docstring).
+    - `corrupt`, `drop`, `disconnect`, `seed`: faults (docs/design/rig.md).
     - `watchdog`: wall-clock seconds without a command after which the output is forced to 0
       (wall clock, not device time: it guards the link, whose stalls are wall-clock stalls).
     - `keep`: keep `sent` and `applied` (below); False for long runs, whose record grows by
-      about 420 bytes per tick, 1.5 GB an hour at 1 kHz (the command line's `record
-      --simulated` keeps none).
+      about 420 bytes per tick, 1.5 GB an hour at 1 kHz (the command line's simulated
+      recording keeps none).
 
     **What the device did** (read while it runs or after `close`): `sent`, every telemetry
     frame written intact (what the host may record); `applied`, every (tick, volts) applied;
     `command` and `streaming`, the last command and whether it streams; `paused`, the
     pauses of its process (below).
 
-    The firmware loop runs in a child Python process (`python -m sysid_jax._rig.simdevice
-    --serve`), as a rig's microcontroller runs beside the host: a thread of the host's
-    process would share its interpreter lock, and at a few times real time the two loops
-    then starved each other (late ticks and a tripped watchdog on a loaded 2-core machine).
+    The firmware loop runs in a child Python process (`serve`), as a rig's microcontroller
+    runs beside the host: a thread of the host's process would share its interpreter lock,
+    and at a few times real time the two loops then starved each other (late ticks and a
+    tripped watchdog on a loaded 2-core machine).
     The child is in a session of its own, so a Ctrl-C at the terminal reaches the host only,
     and it exits when the host's end of its control pipe closes. When the operating system
     pauses the child (a loaded or virtual machine) and it falls more than 20 ms behind the
@@ -137,8 +120,7 @@ class SimDevice:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "sysid_jax._rig.simdevice", "--serve",
-             json.dumps(self._config)],
+            [sys.executable, "-c", _CHILD, json.dumps(self._config)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
             start_new_session=True)
         try:
@@ -247,6 +229,9 @@ class SimDevice:
 
 
 _START_TIMEOUT = 30.0  # a fresh interpreter on a loaded machine
+#: The child process's program: `serve` with the configuration it is given.
+_CHILD = ("import sys; from sysid_jax._rig.simdevice import serve; "
+          "sys.exit(serve(sys.argv[1]))")
 _PAUSE = 0.02  # [s wall] how far the firmware loop may fall behind the wall clock
 _REPLY_TIMEOUT = 10.0
 _BACKLOG = 1 << 20  # [bytes] frames kept for a host that does not read (55 s at 1 kHz)
@@ -423,31 +408,11 @@ class _Firmware:
                     time.sleep(0.01)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m sysid_jax._rig.simdevice [--speed S] [--corrupt C]`: print the port and run
-    until Ctrl-C. (`--serve CONFIG` is the child process of `SimDevice`: it prints the port as
-    JSON and answers requests on its standard input.)"""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m sysid_jax._rig.simdevice")
-    ap.add_argument("--speed", type=float, default=1.0)
-    ap.add_argument("--corrupt", type=float, default=0.0)
-    ap.add_argument("--serve", metavar="CONFIG", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.serve is not None:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the host handles Ctrl-C, then stops us
-        firmware = _Firmware(**json.loads(args.serve))
-        os.write(1, (json.dumps({"port": firmware.port}) + "\n").encode())
-        firmware.serve(0)
-        return 0
-    with SimDevice(speed=args.speed, corrupt=args.corrupt, keep=False) as dev:
-        print(dev.port, flush=True)
-        try:
-            while True:
-                time.sleep(1)
-        except KeyboardInterrupt:
-            return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def serve(config: str) -> int:
+    """Run the firmware of `SimDevice`'s child process: `config` is its settings as JSON; it
+    prints the port as JSON and answers requests on its standard input until they end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the host handles Ctrl-C, then stops us
+    firmware = _Firmware(**json.loads(config))
+    os.write(1, (json.dumps({"port": firmware.port}) + "\n").encode())
+    firmware.serve(0)
+    return 0

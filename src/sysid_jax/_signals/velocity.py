@@ -1,37 +1,17 @@
 """Velocity estimation from measured angles.
 
-Estimators (NumPy/SciPy; they run before the jitted fits). All take the true sample times:
-
-- `"savgol"`: Savitzky-Golay differentiation (local polynomial least squares, zero phase).
-  On a uniform grid this is `scipy.signal.savgol_filter(deriv=1)`; on jittered time stamps the
-  same local fit is done on the actual times (no resampling). The window is a number of samples
-  (`window` seconds at the mean rate).
-- `"butter"`: central differences, then a Butterworth low-pass applied forwards and backwards
-  (`scipy.signal.sosfiltfilt`, zero phase). A recursive filter assumes equal spacing, so on
-  jittered stamps the angles are first *resampled*: linearly interpolated onto a uniform grid at
-  the median sample interval, filtered there, and the velocity is interpolated back (linearly) to
-  the original times. Nothing else changes the time base.
-- `"kalman"`: the Rauch-Tung-Striebel smoother of a constant-acceleration model (state angle,
-  velocity, acceleration; white jerk of spectral density `S`), with measurement noise
-  R = step^2 / 12 (uniform quantisation of an encoder with angle step `step`). Each interval is
-  discretised with its own length, so jitter and gaps are exact. The smoother's mean is computed
-  as the equivalent banded least-squares problem (the MAP estimate of the same Gauss-Markov
-  model, identical to a forward Kalman filter plus RTS pass with a diffuse prior), which SciPy
-  solves in O(n). Its steady-state (Wiener) response is H(f) = 1 / (1 + (f / f_c)^6), zero
-  phase, half amplitude at f_c, with (2 pi f_c)^6 = S / (R dt): `cutoff` sets f_c directly,
-  or `jerk` sets S and the quantisation step then decides the smoothing.
-- `"diff"`: central differences (`numpy.gradient` on the true times), unsmoothed.
-
-`sysid_jax.choose_velocity` (in `_judge`, above the estimators it calls) picks an estimator and
-its setting by how well the identified model predicts held-out data, never by smoothness.
+Estimators (NumPy/SciPy; they run before the jitted fits), all on the true sample times:
+`"savgol"` (Savitzky-Golay, zero phase), `"butter"` (Butterworth forwards and backwards; jittered
+stamps are resampled for it alone), `"kalman"` (an RTS smoother, quantisation noise step^2 / 12)
+and `"diff"` (central differences). `sysid_jax.choose_velocity` picks one.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 
+import equinox as eqx
 import numpy as np
 from scipy import linalg, signal
 
@@ -40,24 +20,63 @@ from .._model.trajectory import Trajectory
 from .quantise import smallest_change
 
 
-@dataclass(frozen=True)
-class VelocitySetting:
-    """A velocity estimator and its options, as both fits take it (`velocity=`).
+class Options(Mapping):
+    """An estimator's options: a read-only, hashable mapping (equal to the dict it copies), so
+    that a setting is a static part of a pytree and can be hashed and compared."""
 
-    `sysid_jax.choose_velocity` returns one (a `VelocityChoice`, which also says why).
+    __slots__ = ("_items",)
+
+    def __init__(self, options: Mapping | None = None):
+        self._items = dict(options or {})
+
+    def __getitem__(self, key):
+        return self._items[key]
+
+    def __iter__(self):
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __hash__(self) -> int:
+        return hash(frozenset(self._items.items()))
+
+    def __repr__(self) -> str:
+        return repr(self._items)
+
+
+class AbstractVelocitySetting(eqx.Module):
+    """A velocity estimator and its options, as both fits take it (`velocity=`): a
+    `VelocitySetting`, or the `VelocityChoice` that `sysid_jax.choose_velocity` returns.
+
+    **Fields:** `method` (one of `VELOCITY_METHODS`), `options` (its keyword arguments, see
+    `velocity`), `reason` (why it was chosen, where it was; "" otherwise).
     """
 
-    method: str = "savgol"
-    options: Mapping = field(default_factory=lambda: {"window": 0.02})
-    reason: str = ""  # why it was chosen, where it was
+    method: eqx.AbstractVar[str]
+    options: eqx.AbstractVar[Mapping]
+    reason: eqx.AbstractVar[str]
 
-    def __post_init__(self):
+    def __check_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"velocity `method` must be one of {METHODS}, got {self.method!r}.")
 
     def describe(self) -> str:
         text = label(self.method, self.options)
         return f"{text} (auto: {self.reason})" if self.reason else text
+
+
+class VelocitySetting(AbstractVelocitySetting):
+    """A velocity estimator and its options, as both fits take it (`velocity=`). Final.
+
+    `sysid_jax.choose_velocity` returns a `VelocityChoice`, which both fits take alike and which
+    also says why.
+    """
+
+    method: str = eqx.field(default="savgol", static=True)
+    options: Mapping = eqx.field(default=Options({"window": 0.02}), static=True,
+                                 converter=Options)
+    reason: str = eqx.field(default="", static=True)  # why it was chosen, where it was
 
 
 def label(method: str, options: Mapping | None) -> str:
@@ -74,10 +93,10 @@ def label(method: str, options: Mapping | None) -> str:
 DEFAULT_VELOCITY = VelocitySetting("savgol", {"window": 0.02})
 
 
-def as_setting(velocity: str | VelocitySetting, options: Mapping | None = None
-               ) -> VelocitySetting:
+def as_setting(velocity: str | AbstractVelocitySetting, options: Mapping | None = None
+               ) -> AbstractVelocitySetting:
     """`velocity=` as both fits take it: a method name (with `options`) or a setting."""
-    if isinstance(velocity, VelocitySetting):
+    if isinstance(velocity, AbstractVelocitySetting):
         if options:
             raise ValueError("pass `velocity_options` only with a method name, not with a "
                              "`VelocitySetting`, which carries its own options.")
@@ -204,7 +223,7 @@ KALMAN_CHUNK = 100_000
 
 
 def _kalman_banded(t: np.ndarray, x: np.ndarray, cutoff: float, dt_m: float) -> np.ndarray:
-    """The smoother's mean as one banded least-squares solve (see the module docstring)."""
+    """The smoother's mean as one banded least-squares solve (docs/design/signals-and-data.md)."""
     n = t.shape[0]
     # Work in time units of the median interval with R = 1: only S / (R dt) shapes the mean.
     s_tau = (2 * math.pi * cutoff * dt_m) ** 6
@@ -263,17 +282,18 @@ def velocity(t, x, method: str = "savgol", **options) -> np.ndarray:
     raise ValueError(f"velocity `method` must be one of {METHODS}, got {method!r}.")
 
 
-def estimate_velocities(traj: Trajectory, method: str | VelocitySetting = "savgol", **options
-                        ) -> Trajectory:
-    """A copy of `traj` with `qd` estimated from `q` (batched and padded trajectories too).
+def estimate_velocities(data: Trajectory, method: str | AbstractVelocitySetting = "savgol",
+                        **options) -> Trajectory:
+    """A copy of `data` (a `Trajectory`, batched and padded ones too) with `qd` estimated
+    from `q`.
 
     `method`: a name (options: see `velocity`) or a `VelocitySetting`.
     """
-    if isinstance(method, VelocitySetting):
+    if isinstance(method, AbstractVelocitySetting):
         method, options = method.method, {**method.options, **options}
-    t = np.asarray(traj.t)
-    q = np.asarray(traj.q)
-    mask = None if traj.mask is None else np.asarray(traj.mask)
+    t = np.asarray(data.t)
+    q = np.asarray(data.q)
+    mask = None if data.mask is None else np.asarray(data.mask)
     if t.ndim == 1:
         qd = velocity(t, q, method, **options)
     else:
@@ -285,4 +305,4 @@ def estimate_velocities(traj: Trajectory, method: str | VelocitySetting = "savgo
             n = flat_t.shape[1] if flat_m is None else int(flat_m[b].sum())
             out[b, :n] = velocity(flat_t[b, :n], flat_q[b, :n], method, **options)
         qd = out.reshape(q.shape)
-    return traj.with_velocities(qd)
+    return data.with_velocities(qd)

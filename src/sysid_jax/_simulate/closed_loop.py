@@ -1,34 +1,17 @@
 """Closed-loop twins: records of a QUBE-Servo-like rig held near its unstable point by a
 controller that sees only the encoders, in the files' own convention.
 
-Two kinds, after the real records a user brought (a QUBE-Servo 2 swinging up and balancing
-at 500 Hz, a QUBE-Servo 3 balanced by a learned policy):
-
-- `swingup_twin`: the QUBE-Servo 2 preset with Coulomb friction and a cable spring on the arm
-  and an input delay of 1-3 ms, 2048 counts/rev, 500 Hz. Energy pumping (with a pull of the
-  arm towards its centre) until the pendulum is within `CATCH` of upright, then a linear
-  (LQR) balance controller; the catch comes 2-4 s into the 10 s run and the voltage spikes
-  at the switch. Each run starts in motion near the bottom.
-- `balance_twin`: a noisy stabilising policy at about 500 Hz with jittered time stamps
-  (median 2.0 ms, 0.5 to 3 ms). It differentiates the raw counts, so the voltage jumps with
-  each count (std 1-2 V, clipped at 3.5 V); the amplifier has a deadband of 0.65 V. The
-  pendulum stays within about 0.1 rad of upright while the arm wanders over about 0.6 rad.
-
-Both controllers read the quantised angles (with a random sub-count offset per encoder) and
-nothing else, so the input is correlated with the encoder noise, as on a real rig. The plant
-is the library's one vector field (`Model.vector_field`, the fits' own), integrated between
-events (a time stamp, where the controller updates, or a time stamp plus the delay, where
-the motor starts to see that update) by classical RK4, so hold and delay are exact for any
-stamps. The records come back in the convention such files have (pendulum zero upright, a
-positive voltage turning q1 negative: `FILE_CONVENTION`), with no velocities.
+`swingup_twin` (energy pumping, then LQR balance; 500 Hz, 2048 counts/rev) and `balance_twin` (a
+noisy policy, jittered stamps, a deadband) return angles-only records in `FILE_CONVENTION`
+(pendulum zero upright, a positive voltage turning q1 negative); hold and delay are exact.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import partial
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,9 +31,8 @@ CATCH, DROP = 0.3, 0.6
 RK4_STEPS = 6  # RK4 steps between two events (events are at most 3 ms apart)
 
 
-@dataclass(frozen=True)
-class TwinRun:
-    """One closed-loop record and its truth.
+class TwinRun(eqx.Module):
+    """One closed-loop record and its truth. Final.
 
     **Fields:** `traj` (the record, in `FILE_CONVENTION`, angles quantised, no velocities),
     `model` (the true `Model`, lab convention), `catch` (time of the first catch [s], None
@@ -214,7 +196,7 @@ def _quantised_record(model, x0, t, delay, counts_per_rev, rng, noise, gains, co
 
 def swingup_twin(seed: int = 0, *, run: int = 0, seconds: float = 10.0, rate: float = 500.0,
                  delay: float | None = None, counts_per_rev: int = COUNTS_PER_REV) -> TwinRun:
-    """One swing-up-and-balance record (module doc).
+    """One swing-up-and-balance record (docs/design/simulation.md).
 
     Needs `jax.config.update("jax_enable_x64", True)`.
 
@@ -255,8 +237,8 @@ def swingup_twin(seed: int = 0, *, run: int = 0, seconds: float = 10.0, rate: fl
 def balance_twin(seed: int = 0, *, run: int = 0, seconds: float = 10.0,
                  counts_per_rev: int = COUNTS_PER_REV, delay: float = 0.0,
                  deadzone: float = 0.65) -> TwinRun:
-    """One record of a rig balanced upright by a noisy policy (module doc), with time stamps
-    jittered about 2 ms (0.5-3 ms).
+    """One record of a rig balanced upright by a noisy policy (docs/design/simulation.md), with
+    time stamps jittered about 2 ms (0.5-3 ms).
 
     Needs `jax.config.update("jax_enable_x64", True)`.
 

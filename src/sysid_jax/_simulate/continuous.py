@@ -1,11 +1,8 @@
 """A continuous-time plant fed a continuous input: what a Simulink model logs.
 
-A Simulink simulation of the rig integrates the plant with the input evaluated at every solver
-step (a Sine Wave or a Signal Builder block, through a Saturation block), and its To Workspace
-blocks then log the angles and the input at a fixed rate. The logged input is *continuous*: it
-is not held between the samples, nor linear between them. `simulate_input` reproduces that
-workflow: the input is a function of time, evaluated by the solver wherever it needs it, and the
-record is sampled at the times `t` (`Trajectory(hold="continuous")`).
+`simulate_input` takes the input as a function of time, evaluated by the solver wherever it
+needs it, and samples the record at the times `t` (`Trajectory(hold="continuous")`): the logged
+input is neither held nor linear between the samples.
 """
 
 from __future__ import annotations

@@ -1,17 +1,9 @@
 """k-step-ahead prediction with the state estimated from the samples just before it.
 
-For every window of held-out data the model's state at the window's start is estimated from
-its first `observe` samples (Gauss-Newton on the four initial states, angles only), and the
-model then predicts the next `horizon` samples from there. The prediction errors over those
-samples are the *k-step errors*. Estimating the state by fitting the angles, rather than taking
-filtered velocities, keeps the error floor of a right model near the encoder's quantisation
-noise: the noise of filtered velocities alone would throw a prediction of a swinging pendulum
-off by more than the effects a diagnosis looks for.
-
-The model is a `sysid_jax._model.Model` (parameters, input delay and effects), simulated by
-`sysid_jax._segments.simulate_segment` with as many solver steps per sample as
-`sysid_jax._segments.substeps_for` asks (none longer than about 4 ms), so that 125 Hz data is
-predicted to well below an encoder count, as 1 kHz data is.
+For every window of held-out data the state at its start is fitted to its first `observe`
+samples' angles (Gauss-Newton on the four initial states), and the model predicts the next
+`horizon` samples with `sysid_jax._simulate.segments.simulate_segment`. The prediction errors
+over those samples are the *k-step errors*.
 """
 
 from __future__ import annotations

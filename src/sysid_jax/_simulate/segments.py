@@ -1,20 +1,9 @@
 """Fixed-grid simulation of short segments: the engine of the shooting fit, the k-step
 predictor and the bootstrap.
 
-Each sample interval is integrated with `substeps` steps of a `diffrax` solver (default
-`diffrax.Tsit5`, 5th order) inside a `jax.lax.scan`. The vector field is the model's one
-(`Model.vector_field`), as in `sysid_jax._simulate`. A zero-order-hold input is exact here:
-every step lies inside one hold interval, so the field is smooth over each step
-(`made_jump=True` restarts the FSAL stage, which belongs to the old input). Padded steps have
-zero length and leave the state unchanged.
-
-**Input delay, exactly.** With a delay d = (m + f) dt (m whole samples, 0 <= f < 1), the motor
-sees, during interval k, the held value v[k - m - 1] for the first f of it and v[k - m] for the
-rest. With `delayed=True` every interval is split there into two parts, each integrated on its
-own, so a fractional delay is a switch between samples (as `simulate` models it, with jump
-times), not an interpolated voltage. The split point moves continuously with d, so the
-states are differentiable in the delay (the derivative of a flow with respect to a switching
-time). A continuous input is linear on each part.
+Each sample interval is `substeps` steps of a `diffrax` solver (default `Tsit5`) on
+`Model.vector_field` in a `jax.lax.scan`: a zero-order-hold input is exact, padded steps leave
+the state unchanged, and `delayed=True` makes an input delay an exact, differentiable switch.
 """
 
 from __future__ import annotations

@@ -1,11 +1,8 @@
 """Simulation of the Furuta pendulum through diffrax.
 
-Zero-order-hold inputs are handled exactly: the solver is told every sample time as a jump time
-(`diffrax.ClipStepSizeController(jump_ts=...)`), so it steps to just before each switch and
-restarts just after it, and never integrates across a discontinuity of the vector field.
-Continuous inputs are linear between samples (a first-order hold); their kinks are passed the
-same way. A smooth input fed continuously, as a Simulink plant is, is `simulate_input`'s (the
-energy fit reads `hold="continuous"` data as smooth: a cubic between the samples).
+Zero-order-hold inputs are exact: every sample time is a jump time of the step-size controller,
+so no step crosses a switch. Continuous inputs are linear between samples (a first-order hold);
+a smooth input fed continuously, as a Simulink plant is, is `simulate_input`'s.
 """
 
 from __future__ import annotations
@@ -87,7 +84,7 @@ def simulate(
     - `delay`: input delay [s] (default: the model's, else 0): the motor sees v(t - delay),
       switching exactly between samples.
     - `effects`: unmodelled effects the simulated plant has, `Effect`s with their parameters
-      (`sysid_jax.CoulombArm(0.02)`) or `(name, values)` pairs; applied in order to the
+      (`sysid_jax.effects.CoulombArm(0.02)`) or `(name, values)` pairs; applied in order to the
       delayed input. Used to build data whose effect the nominal model lacks.
     - `progress`: a progress bar on stderr (long records are solved in pieces of `PIECE`
       samples, each restarting at a sample time).
@@ -186,10 +183,3 @@ def _solve_in_pieces(model, t, v, y0, hold, rtol, atol, pieces, progress):
         chunks.append(out[known - a + 1:])
         prev, prev_start = out, a
     return jnp.concatenate(chunks)
-
-
-def simulate_batch(params: FurutaParams, t, v, q0, qd0, **kwargs) -> Trajectory:
-    """`simulate` over a leading batch axis of `params`, `t`, `v`, `q0`, `qd0` (via `jax.vmap`)."""
-    return jax.vmap(lambda p, tt, vv, a, b: simulate(p, tt, vv, a, b, **kwargs))(
-        params, jnp.asarray(t), jnp.asarray(v), jnp.asarray(q0), jnp.asarray(qd0)
-    )

@@ -1,36 +1,9 @@
 """A QUBE-Servo-2-like "twin": data that behave like recordings from a real commercial rig.
 
-The traits follow a user's report of 150 real recordings:
-
-- 125 Hz, runs of 4 s cut from a few long continuous records, so that most runs (~94 %) start
-  with arm and pendulum moving, at any angle; a quarter of the records have their first run
-  cut at power-on (rig at rest, pendulum hanging), which gives the ~6 % that start at rest;
-- a bang-bang input of +-`voltage`, held between random switches (median 3 samples = 24 ms,
-  95 % within ~120 ms, 80-90 switches per 4 s run; the twin gives 24 ms, ~130 ms and ~90);
-- the pendulum swings hard (median span ~3.6 rad per run, speeds of ~20-30 rad/s), going over
-  the top in a few runs;
-- Coulomb friction on the arm and an input delay of a few ms;
-- angles quantised to `counts_per_rev` counts on both encoders, with a random sub-count offset
-  per encoder; only angles and input come back (no velocities), in the lab convention.
-
-How the input is made: a closed-loop "operator" decides the sign at every sample from the state:
-energy pumping toward a randomly changing target swing (a few seconds per target, sometimes
-above the top), plus a pull of the arm toward its centre, so the arm stays within about +-2 rad
-as a real QUBE's does (+-3 rad at the extremes). The sign switches at random with a hazard that
-is high when the command disagrees with the current sign and low when it agrees: chattering, as
-a bang-bang rig shows.
-
-How the plant is integrated: the input is decided in the loop, so the records are integrated by
-a `jax.lax.scan` over samples, each sample interval split at the delayed switching instant and
-stepped with classical RK4 on the library's one vector field (`Model.vector_field`, which the
-fits use too). The delay and the hold are therefore exact; the RK4 error (16 steps on either
-side of the switch, 32 per sample) stays below ~1e-6 rad over 1 s of hard swinging
-(`tests/test_twin.py` checks it against `sysid_jax.simulate`), far below one encoder count
-(3.07 mrad). Records (4 runs' worth each, with gaps) are integrated together (`jax.vmap`):
-150 runs take ~3 s on 2 CPU cores.
-
-The benchmarks and the tests both draw their real-rig-like data from `qube_twin`;
-`python benchmarks/twin.py [n_runs]` prints the statistics of the generated data.
+`qube_twin` gives 125 Hz runs of 4 s driven by a bang-bang input of +-`voltage` from a
+closed-loop operator, with Coulomb friction on the arm, an input delay and angles quantised to
+`counts_per_rev` counts (only angles and input, lab convention). The plant is `Model.vector_field`
+under RK4, exact in the delay and the hold, within ~1e-6 rad over 1 s of hard swinging (float64).
 """
 
 from __future__ import annotations
@@ -212,7 +185,7 @@ def _records(n_records: int, *, seed: int, seconds: float, rate: float, delay: f
 def qube_twin(n_runs: int, *, seed: int = 0, seconds: float = 4.0, rate: float = 125.0,
               delay: float = 0.004, friction: float = 0.02, voltage: float = 7.0,
               counts_per_rev: int = 2048, gain: float = 1.0) -> list[Trajectory]:
-    """`n_runs` angles-only runs of the twin rig (see the module docstring).
+    """`n_runs` angles-only runs of the twin rig (docs/design/simulation.md).
 
     Needs `jax.config.update("jax_enable_x64", True)`: the RK4 accuracy quoted above and the
     bitwise reproducibility are float64's.

@@ -18,8 +18,8 @@ from .._signals.quantise import COUNTS_PER_REV, quantise
 from .simulate import simulate
 
 #: Magnitudes at which each effect makes the nominal model's held-out 0.2 s prediction error
-#: about 2.3-3x larger than the true model's, on the reference rig and input (measured by
-#: tests/test_diagnose.py::test_reference_magnitudes_double_the_gap).
+#: about 2.3-3x larger than the true model's, on the reference rig and input (as
+#: tests/test_diagnose.py::test_reference_magnitudes_double_the_gap checks).
 REFERENCE_MAGNITUDE = {
     "coulomb_arm": (0.025,),
     "coulomb_pendulum": (0.01,),
@@ -47,7 +47,7 @@ def withheld_data(effects: dict[str, tuple] | None = None, *, seed: int = 0,
 
     **Arguments:**
 
-    - `effects`: `{name: parameters}` of built-in effects (`sysid_jax.EFFECTS`), e.g.
+    - `effects`: `{name: parameters}` of built-in effects (`sysid_jax.effects.EFFECTS`), e.g.
       `REFERENCE_MAGNITUDE`'s; "input_delay" sets the plant's delay. None: the nominal plant.
     - `seed`: of the input's frequencies and the encoder offsets.
     - `kind`: "swing" (saturated two-sine) or "multisine" input.

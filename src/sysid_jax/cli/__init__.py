@@ -1,18 +1,9 @@
 """The command line: `sysid-jax demo | simulate | fit | ports | record | validate | diagnose |
 design | identifiability | export` (console script `sysid-jax`, `sysid_jax.cli:main`).
 
-One module per command (`demo`, `simulate`, `fit` with its `estimators`, `ports`, `record`,
-`validate`, `diagnose`, `design`, `identifiability`, `export`); each parses its flags, calls
-the library and prints. What they share is in `common`, the parser in `parser`. Only the
-standard library is imported at module level, so that `sysid-jax --help` does not wait for
-JAX; every command imports what it needs when it runs.
-
-To add a subcommand `X`, write a module `X` with `add(subparsers)` (which creates the
-subparser and calls `set_defaults(func=run)`) and `run(args) -> int`, and add it to
-`parser.COMMANDS`. Commands raise `ValueError`/`OSError` with a message for the user; `main`
-prints it on one line and returns 2 (`--debug` prints the traceback first; the status is the
-same). Running out of memory is reported the same way, and Ctrl-C is one line and status
-130. The global flags (`parser.GLOBAL_FLAGS`) go before or after the command's name.
+One module per command, each with `add(subparsers)` and `run(args) -> int`; only the standard
+library is imported at module level. A command's `ValueError`/`OSError` is printed on one line
+with status 2 (`--debug` adds the traceback); Ctrl-C is one line and status 130.
 """
 
 from __future__ import annotations
@@ -24,7 +15,7 @@ import sys
 import warnings
 
 from .common import PROG, WRITTEN, CliError, check_outputs, one_line, out_of_memory
-from .flags import in_flags
+from .flags import error_in_flags, in_flags
 from .parser import build_parser, parse
 from .pulse import heartbeat, log_compiles
 
@@ -142,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             return int(args.func(args) or 0)
     except (ValueError, OSError) as e:
         _traceback(args.debug)
-        print(f"{PROG}: error: {in_flags(one_line(e))}", file=sys.stderr)
+        print(f"{PROG}: error: {error_in_flags(e, one_line(e))}", file=sys.stderr)
         return 2
     except Exception as e:  # out of memory outside a fit (`fit` says more: fit_failures)
         if not out_of_memory(e):

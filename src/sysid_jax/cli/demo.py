@@ -30,9 +30,9 @@ def add(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .._judge.demo import run_demo
     from .._model.model import PARAM_NAMES
     from .._report.fit_json import write_fit
+    from .demo_run import run_demo
 
     res = run_demo(args.seed)
     theta_true = np.asarray(res.true.to_vector())

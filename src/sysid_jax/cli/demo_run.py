@@ -17,11 +17,11 @@ from jaxtyping import Float
 
 from .._data import excitation
 from .._estimate.energy import EnergyFit, fit_energy
+from .._judge.validate import fit_percent
 from .._model.model import FurutaParams, qube_servo2
 from .._model.trajectory import Trajectory
 from .._signals.quantise import quantise
 from .._simulate.simulate import simulate
-from .validate import fit_percent
 
 
 class DemoResult(eqx.Module):

@@ -57,8 +57,9 @@ def add(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .._data.excitation import write_excitation
-    from .._design.design import DesignError, Limits, design_excitation
+    from .._design.design import DesignError, design_excitation
     from .._design.information import value_of
+    from .._design.settings import InputDesign, Limits
     from .._model.effects import EFFECTS
     from .._model.model import Model, qube_servo2
 
@@ -81,6 +82,9 @@ def run(args: argparse.Namespace) -> int:
     model = Model(qube_servo2()) if args.params is None else load_model(args.params)
     limits = Limits(args.limit, args.arm_range, full_turns=not args.no_full_turns,
                     slew=args.slew)
+    method = InputDesign(effects=effects, estimate_delay=args.delay,
+                         counts_per_rev=args.counts_per_rev, bandwidth=args.bandwidth,
+                         seed=args.seed, fits=fits, criterion=args.criterion)
     show = getattr(args, "show_progress", False)
 
     def say(line):
@@ -88,10 +92,7 @@ def run(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr, flush=True)
 
     try:
-        d = design_excitation(model, args.seconds, args.rate, limits, effects=effects,
-                              delay=args.delay, counts=args.counts_per_rev,
-                              bandwidth=args.bandwidth, seed=args.seed, fits=fits,
-                              criterion=args.criterion,
+        d = design_excitation(model, args.seconds, args.rate, limits, method=method,
                               progress=say)
     except DesignError as e:
         raise CliError(str(e).replace("arm range", "arm range (--arm-range)")

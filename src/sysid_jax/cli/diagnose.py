@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .common import load_model, positive, table, wrote
+from .flags import flag_words
 from .reading import add_reading_options, read_all
 
 
@@ -40,31 +41,35 @@ def add(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .._judge.diagnose import diagnose
+    from .._judge.search import EffectSearch
     from .._report.fit_json import write_json
 
     positive("--horizon", args.horizon)
     start = {} if args.params is None else {"start": load_model(args.params)}
     trajs = read_all(args)
     cands = None if args.candidates is None else [c.strip() for c in args.candidates.split(",")]
-    diag = diagnose(trajs, candidates=cands, horizon=args.horizon, holdout=args.holdout,
+    search = EffectSearch(candidates=cands, horizon=args.horizon, holdout=args.holdout)
+    diag = diagnose(trajs, search=search,
                     progress=(lambda line: print(line, file=sys.stderr, flush=True))
                     if getattr(args, "show_progress", False) else None, **start)
+    # One report, its suggested settings said as this command's flags.
+    record = {**diag.to_json(advice=flag_words), "files": [str(f) for f in args.files]}
     print()
     print(table(["effect", "score", "gap before (arm / pend.)", "gap after", "reduction",
-                 "z / needed", ""], [_row(e) for e in diag.effects]))
-    print(f"\nverdict: {', '.join(diag.verdict) or 'none'}\n{diag.conclusion}")
-    if diag.where["strongest_regions"]:
+                 "z / needed", ""], [_row(e) for e in record["effects"]]))
+    print(f"\nverdict: {', '.join(record['verdict']) or 'none'}\n{record['conclusion']}")
+    if record["where"]["strongest_regions"]:
         print("where (nominal model):")
-        for line in diag.where["strongest_regions"][:4]:
+        for line in record["where"]["strongest_regions"][:4]:
             print(f"  - {line}")
-    for line in unexplained_lines(diag.unexplained):
+    for line in unexplained_lines(record["unexplained"]):
         print(line)
-    print(f"({diag.seconds:.0f} s)")
-    record = {**diag.to_json(), "files": [str(f) for f in args.files]}
+    print(f"({record['seconds']:.0f} s)")
     if args.plot is not None:
         from .._report.diagnosis_figure import diagnosis_figure
 
-        wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files))))
+        wrote(diagnosis_figure(diag, args.plot, title=", ".join(map(str, args.files)),
+                               advice=flag_words))
     wrote(write_json(args.json, record))
     return 0
 

@@ -7,7 +7,7 @@ import argparse
 import contextlib
 
 from .common import CliError, load_model, one_line, out_of_memory, positive
-from .flags import in_flags
+from .flags import in_flags, plausibility_in_flags
 
 
 def effects_option(args: argparse.Namespace) -> tuple[bool, tuple[str, ...]]:
@@ -37,8 +37,9 @@ _SHOOTING_FLAGS = ("start", "fix", "max_steps", "segment", "prior")
 
 
 def shooting_options(args: argparse.Namespace) -> dict:
-    """The shooting fit's keyword arguments from its flags (checked before any file is
-    read); an error for a shooting flag given with another method."""
+    """The shooting fit's `start` and `fixed`, and fields of its `MultipleShooting`, from its
+    flags (checked before any file is read); an error for a shooting flag given with another
+    method."""
     given = [f"--{k.replace('_', '-')}" for k in _SHOOTING_FLAGS
              if getattr(args, k, None) is not None]
     if given and args.method != "shooting":
@@ -109,22 +110,24 @@ def run_fit(method: str, trajectories: list, args: argparse.Namespace):
                           velocity=_energy_velocity(trajectories, args),
                           allow_unphysical=getattr(args, "allow_unphysical", False))
     if method == "shooting":
-        from .._estimate.shooting import ConvergenceError, fit_shooting
+        from .._estimate.shooting import ConvergenceError, MultipleShooting, fit_shooting
 
         if args.independent:
             raise CliError("--independent is not supported with --method shooting; run one "
                            "fit per file instead.")
         options = shooting_options(args)
+        start, fixed = options.pop("start", None), options.pop("fixed", ())
         try:
             # Its velocities only start the segment states: "auto" means the default.
             velocity = "savgol" if args.velocity in (None, "auto") else args.velocity
             estimate_delay, effects = effects_option(args)
+            solver = MultipleShooting(
+                velocity=velocity, estimate_delay=estimate_delay,
+                allow_unphysical=getattr(args, "allow_unphysical", False), **options)
             # Progress on the terminal: one line per Levenberg-Marquardt step (iteration, cost,
             # trust-region step size), for the warm-up and for the main solve.
-            return fit_shooting(trajectories, velocity=velocity, estimate_delay=estimate_delay,
-                                effects=effects, progress=getattr(args, "show_progress", False),
-                                allow_unphysical=getattr(args, "allow_unphysical", False),
-                                **options)
+            return fit_shooting(trajectories, start=start, solver=solver, effects=effects,
+                                fixed=fixed, progress=getattr(args, "show_progress", False))
         except ConvergenceError as e:
             raise CliError(not_converged(e, args)) from e
     raise CliError(f"unknown method {method!r}.")
@@ -185,7 +188,7 @@ def fit_failures(args: argparse.Namespace, trajectories: list):
         report = e.plausibility
         raise CliError(
             f"refused: the {args.method} fit of {names} is not physical: "
-            + in_flags(report.describe()) + " Nothing was written; --allow-unphysical keeps "
+            + plausibility_in_flags(report) + " Nothing was written; --allow-unphysical keeps "
             "such a result, labelled.") from e
     except Exception as e:
         if isinstance(e, CliError) or not out_of_memory(e):

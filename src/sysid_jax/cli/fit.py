@@ -9,6 +9,7 @@ from pathlib import Path
 from .._model.names import EFFECT_NAMES, VELOCITY_METHODS
 from .common import CliError, table, warnings_held, wrote
 from .estimators import effects_option, fit_failures, not_finite, run_fit, shooting_options
+from .flags import plausibility_in_flags
 from .reading import add_convention_options, columns, read_all
 
 
@@ -130,7 +131,7 @@ def _rows(fit, theta, boot: dict | None) -> tuple[list[list[str]], str]:
     held = "input_delay" not in fit.estimated
     rows.append(["input_delay", f"{1e3 * delay:.6e}",
                  "fixed" if held else fmt(std.get("input_delay"), 1e3), "ms"])
-    for name, values in effects.items():  # units depend on the effect (sysid_jax.EFFECTS)
+    for name, values in effects.items():  # units depend on the effect (sysid_jax.effects.EFFECTS)
         for param, x in values.items():
             rows.append([f"{name}.{param}", f"{x:.6e}", fmt(std.get(param)), ""])
     return rows, label
@@ -200,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     print("\n" + "; ".join(summary))
     if not fit.physical:
         print("UNPHYSICAL (kept by --allow-unphysical): " + "; ".join(
-            p.describe() for p in fit.plausibility if not p.physical))
+            plausibility_in_flags(p) for p in fit.plausibility if not p.physical))
     if args.json is not None:
         if "velocity" in details:  # the energy fit says where its velocities came from
             velocity = "from file" if details["velocity"] == "given" else details["velocity"]

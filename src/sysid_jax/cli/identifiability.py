@@ -75,13 +75,13 @@ def run(args: argparse.Namespace) -> int:
         (data,) = read_all(args)
         what = "recording"
     try:
-        rep = identifiability(data, model, counts=args.counts_per_rev, estimate=estimate,
+        rep = identifiability(model, data, counts_per_rev=args.counts_per_rev, estimate=estimate,
                               threshold=args.threshold)
     except ValueError as e:
         raise CliError(f"{args.file}: {e}".replace("(`model=`)", "(--params FIT.json)")) from None
     print(f"{args.file} ({what}):")
     for line in rep.lines():
-        print(line.replace("`counts=`", "--counts-per-rev N"))
+        print(line.replace("`counts_per_rev=`", "--counts-per-rev N"))
     if rep.pairs:
         print()
         print(table(["effect pair", "distance [noise std]", "separable"],

@@ -1,12 +1,9 @@
-"""No silence over 5 s on a terminal: a line when the command has printed nothing for a
-while, naming the program JAX is compiling, with the time it has taken so far.
+"""No silence over 5 s on a terminal: a line when the command has printed nothing for
+`EVERY` seconds, naming the program JAX is compiling and the time it has taken so far.
 
-The command's own progress lines go through `sys.stderr`, which is stamped with the time of
-each write; a thread prints a line when the last one is `EVERY` seconds old. JAX names what
-it compiles in its log (`jax_log_compiles`: "Compiling jit(f) ..." and "Finished XLA
-compilation of jit(f) ..."), which a handler here reads instead of printing.
-
-Standard library only at module level.
+Progress lines go through a time-stamped `sys.stderr`; a thread prints the line, and a log
+handler reads JAX's compile messages (`jax_log_compiles`) instead of printing them. Standard
+library only at module level.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import argparse
 import sys
 
 from .common import CliError, one_line
-from .flags import CONVENTION_FLAGS, in_flags
+from .flags import CONVENTION_FLAGS, error_in_flags
 
 
 def with_hold(paths, trajs: list, metas: list[dict], args: argparse.Namespace) -> list:
@@ -126,5 +126,5 @@ def _rig_parts(paths, sources, reports, errors) -> dict:
             continue
         missing = [k for k, s in source.items() if s == "detected" and k not in rig]
         if missing:
-            raise CliError(f"{path}: {in_flags(one_line(error))}") from error
+            raise CliError(f"{path}: {error_in_flags(error, one_line(error))}") from error
     return rig
