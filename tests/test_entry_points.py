@@ -68,3 +68,19 @@ def test_every_entry_point_gives_the_same_error_for_the_same_mistake():
         wrong = {name: e for name, e in errors.items() if not e.startswith(start)}
         assert not wrong, (case, wrong)
         assert len(set(errors.values())) == 1, (case, errors)  # the same words from each
+
+
+def test_detect_hold_ignores_the_hold_the_experiments_were_read_with():
+    # detect_hold reads the hold from the data, so experiments read with different holds are
+    # its input, not a mistake: the normaliser's one-hold rule is off there.
+    import jax
+    import numpy as np
+
+    import sysid_jax as sj
+
+    jax.config.update("jax_enable_x64", True)
+    t = np.arange(2000) * 1e-3
+    tr = sj.simulate(sj.qube_servo2(), t, 2.0 * np.sin(12 * t), q0=(0.0, np.pi))
+    a = sj.Trajectory(tr.t, tr.q, tr.v, hold="zoh")
+    b = sj.Trajectory(tr.t, tr.q, tr.v, hold="continuous")
+    assert sj.detect_hold([a, b]) == sj.detect_hold([a, a])

@@ -55,11 +55,10 @@ def _rows(traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([A, d0 - d1]) * w[:, None], d0 * w
 
 
-def hold_share(traj: Trajectory | Sequence[Trajectory]) -> float:
+def hold_share(trajs: Sequence[Trajectory]) -> float:
     """beta (docs/design/judging.md): the least-squares share of the continuous reading of the input
     power, over one experiment or several of one rig (one regression). Velocities are
     estimated from the angles where there are none."""
-    trajs = [traj] if isinstance(traj, Trajectory) else list(traj)
     parts = [_rows(tr) for tr in trajs]
     M = np.concatenate([m for m, _ in parts])
     y = np.concatenate([d for _, d in parts])
@@ -78,7 +77,7 @@ def jitter(traj: Trajectory) -> float:
 def detect_hold(data: Trajectory | Sequence[Trajectory]) -> HoldReport:
     """The hold of a rig's input ("zoh" or "continuous") from one experiment or all of them
     (docs/design/judging.md); the experiments' own `hold` is ignored."""
-    trajs = experiments(data, lab=False)
+    trajs = experiments(data, lab=False, same_hold=False)  # its own `hold` is ignored
     spread = max(jitter(tr) for tr in trajs)
     if spread > JITTER:
         return HoldReport("zoh", None, (

@@ -24,6 +24,7 @@ def experiments(
     single: bool = False,
     lab: bool = True,
     min_samples: int = MIN_SAMPLES,
+    same_hold: bool = True,
     what: str = "data",
 ) -> list[Trajectory]:
     """The experiments of `data`, checked, one unbatched `Trajectory` each.
@@ -35,9 +36,11 @@ def experiments(
     - `single`: the caller takes exactly one experiment.
     - `lab`: convert to the lab convention (`Trajectory.to_lab`); False keeps the data's own.
     - `min_samples`: the fewest samples an experiment may have.
+    - `same_hold`: require one `hold` for all (False where the caller reads the hold itself).
     - `what`: the argument's name, as the caller's errors should say it.
 
-    **Returns:** a non-empty list of unbatched trajectories sharing one `hold`.
+    **Returns:** a non-empty list of unbatched trajectories (sharing one `hold`, unless
+    `same_hold` is False).
 
     **Raises:** `TypeError` for anything that is not a `Trajectory` (or a sequence of them);
     `ValueError` for no experiments, too few samples, mixed holds, or several experiments where
@@ -70,7 +73,7 @@ def experiments(
                 f"{min_samples} are needed."
             )
     holds = sorted({tr.hold for tr in trajs})
-    if len(holds) != 1:
+    if same_hold and len(holds) != 1:
         raise ValueError(
             f"the experiments of `{what}` must share one `hold`, got {holds}; read the files "
             "with the same `hold`."
