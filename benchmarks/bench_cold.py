@@ -12,14 +12,24 @@ Goals (issue "Cold start and scale"), on the 2-core machine: energy fit <= 5 s c
 <= 1.5 s warm; shooting fit <= 20 s cold and <= 3 s warm; diagnose <= 45 s cold and <= 20 s
 warm; design <= 40 s cold. This script measures; it does not assert them.
 
-Run: `python benchmarks/bench_cold.py [--cases fit,shooting,diagnose,design]`. One JSON line
-per case and state to `benchmarks/results/bench_cold.jsonl`, and a table on stdout.
+`--programs on,off` runs each case also with `SYSID_JAX_PROGRAMS=off` (JAX's compilation cache
+alone, every program traced again: the baseline for `sysid_jax._jit.persistent`), each with a
+cache folder of its own, the two interleaved so that a change in the machine's load hits both;
+each line records `programs_cache` ("on" or "off"). The kept programs are keyed by the package's
+source, so each line also records `source`, a digest of the package's files when it ran: a
+cold and warm pair whose sources differ (the tree edited meanwhile) is no warm measurement.
+
+Run: `python benchmarks/bench_cold.py [--cases fit,shooting,diagnose,design] [--programs on,off]`.
+One JSON line per case, state and setting to `benchmarks/results/bench_cold.jsonl`, and a table
+on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
+import importlib.util
 import json
 import os
 import platform
@@ -68,8 +78,18 @@ def cases(data: Path, out: Path) -> dict[str, list[str]]:
     }
 
 
-def run(args: list[str], cache: Path) -> dict:
-    env = {**os.environ, "SYSID_JAX_CACHE": str(cache)}
+def source() -> str:
+    """A digest of the package's Python files, where the child processes import them from
+    (found without importing the package)."""
+    root = Path(importlib.util.find_spec("sysid_jax").origin).parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def run(args: list[str], cache: Path, programs: str) -> dict:
+    env = {**os.environ, "SYSID_JAX_CACHE": str(cache), "SYSID_JAX_PROGRAMS": programs}
     proc = subprocess.run([sys.executable, "-c", CHILD, *args], env=env, capture_output=True,
                           text=True, stdin=subprocess.DEVNULL)
     line = next((x for x in proc.stderr.splitlines() if x.startswith("BENCH ")), None)
@@ -85,8 +105,13 @@ def run(args: list[str], cache: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="fit,shooting,diagnose,design")
+    ap.add_argument("--programs", default="on",
+                    help="comma-separated settings of SYSID_JAX_PROGRAMS to run, of on,off")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
+    settings = args.programs.split(",")
+    if not settings or any(x not in ("on", "off") for x in settings):
+        ap.error(f"--programs takes 'on', 'off' or 'on,off', not {args.programs!r}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = tmp / "run.csv"  # 10 s at 1 kHz, 2048 counts/rev, angles only
@@ -96,20 +121,23 @@ def main() -> None:
                        env={**os.environ, "SYSID_JAX_CACHE": "off"})
         meta = {"date": datetime.date.today().isoformat(), "machine": platform.machine(),
                 "cpus": os.cpu_count(), "python": platform.python_version()}
-        print(f"{'case':10s} {'state':5s} {'wall s':>7s} {'compile s':>9s} {'run s':>6s} "
-              f"{'programs':>8s} {'loaded':>6s}")
+        print(f"{'case':10s} {'state':5s} {'kept':4s} {'wall s':>7s} {'compile s':>9s} "
+              f"{'run s':>6s} {'programs':>8s} {'loaded':>6s}")
         for name, argv in cases(data, tmp).items():
             if name not in args.cases.split(","):
                 continue
-            cache = tmp / f"cache-{name}"
             for state in ("cold", "warm"):
-                s = run(argv, cache)
-                row = {"case": name, "state": state, **{k: round(v, 2) if isinstance(v, float)
-                                                         else v for k, v in s.items()}, **meta}
-                print(f"{name:10s} {state:5s} {s['wall_s']:7.1f} {s['compile_s']:9.1f} "
-                      f"{s['run_s']:6.1f} {s['programs']:8d} {s['loaded']:6d}", flush=True)
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+                for programs in settings:
+                    s = run(argv, tmp / f"cache-{name}-{programs}", programs)
+                    row = {"case": name, "state": state, "programs_cache": programs,
+                           "source": source(),
+                           **{k: round(v, 2) if isinstance(v, float) else v
+                              for k, v in s.items()}, **meta}
+                    print(f"{name:10s} {state:5s} {programs:4s} {s['wall_s']:7.1f} "
+                          f"{s['compile_s']:9.1f} {s['run_s']:6.1f} {s['programs']:8d} "
+                          f"{s['loaded']:6d}", flush=True)
+                    with open(args.out, "a") as f:
+                        f.write(json.dumps(row) + "\n")
 
 
 if __name__ == "__main__":

@@ -30,15 +30,16 @@ _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _UNEXPORTABLE = b"unexportable"
 _ANY_CUSTOM_CALL = (jax.export.DisabledSafetyCheck.custom_call("ALL"),)
 _CALLBACK = re.compile(r"custom_call @\w*callback")
+_SOURCE = Path(__file__).resolve().parents[1]  # the tree `fingerprint` reads (tests point it away)
 
 
 @functools.cache
 def fingerprint() -> str:
-    """A digest of this package's source files and of the versions it traces with."""
+    """A digest of this package's source files and of the versions it traces with; read once
+    per process."""
     h = hashlib.sha256()
-    root = Path(__file__).resolve().parents[1]
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
+    for path in sorted(_SOURCE.rglob("*.py")):
+        h.update(str(path.relative_to(_SOURCE)).encode())
         h.update(path.read_bytes())
     for name in _PACKAGES:
         try:
