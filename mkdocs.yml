@@ -62,6 +62,7 @@ nav:
       - The six parameters: parameters.md
       - The energy method: energy.md
       - Trajectory matching: shooting.md
+      - Across devices: scale.md
       - Diagnosing the gap: diagnosis.md
       - Designing the experiment: design.md
       - Recording from a rig: recorder.md

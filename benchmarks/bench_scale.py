@@ -26,6 +26,19 @@ markdown table and a summary line on stdout.
 Run: `python benchmarks/bench_scale.py [--sizes 1,10,50,150] [--quick] [--no-scipy]
 [--dry-run]`. `--dry-run` replaces the shooting fit by the energy fit alone (to test the
 harness).
+
+Across devices: `python benchmarks/bench_scale.py --devices 1,2,4 [--runs 150]` fits the first
+`--runs` twin runs (the same data, default 150: 75,150 samples) with the same call and
+`MultipleShooting(devices=...)`, once per device count, each in a fresh child process started
+with `XLA_FLAGS=--xla_force_host_platform_device_count=N` (N host devices; N = 1 is the default
+`devices=None`, the others "all"). Each child times its first call (`first_s`: compilation and
+run) with the compile time apart (`compile_s`, summed from a `jax.monitoring` listener on
+`/jax/core/compile/backend_compile_duration`), and a second call on the same data (`steady_s`:
+the compiled programs reused). Each line also holds the worst relative difference of the six
+parameters (and of the friction, and the delay's in ms) to the one-device fit of the same run.
+One JSON line per device count appended to `benchmarks/results/bench_scale_devices.jsonl`, and
+a table on stdout. Host devices share the machine's cores: on a machine with fewer cores than
+devices, more devices cannot be faster.
 """
 
 from __future__ import annotations
@@ -161,16 +174,69 @@ def child_scipy(path: str, n: int) -> dict:
     return out
 
 
+def child_devices(path: str, n: int, n_devices: int) -> dict:
+    import jax
+    import jax.monitoring as mon
+
+    compiled = {"s": 0.0, "programs": 0}
+
+    def on_duration(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled["s"] += seconds
+            compiled["programs"] += 1
+
+    mon.register_event_duration_secs_listener(on_duration)
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from sysid_jax import MultipleShooting, fit_shooting
+
+    if jax.device_count() != n_devices:
+        raise RuntimeError(f"asked for {n_devices} host devices, JAX has {jax.device_count()}")
+    runs = _load_runs(path, n)
+    solver = MultipleShooting(estimate_delay=True, throw=False,
+                              devices=None if n_devices == 1 else "all")
+
+    def fit_once():
+        fit = fit_shooting(runs, effects=("coulomb_arm",), solver=solver)
+        jax.block_until_ready(jax.tree_util.tree_leaves(fit.params))
+        return fit
+
+    start = time.perf_counter()
+    fit_once()
+    out = {"first_s": time.perf_counter() - start, "compile_s": compiled["s"],
+           "programs": compiled["programs"]}
+    start = time.perf_counter()
+    fit = fit_once()
+    out["steady_s"] = time.perf_counter() - start
+    out["steady_compile_s"] = compiled["s"] - out["compile_s"]
+    friction = fit.model.effect_values()["coulomb_arm"]["friction_arm"]
+    out.update(devices=n_devices, device_kind=jax.devices()[0].device_kind,
+               converged=bool(fit.converged), n_steps=int(fit.n_steps),
+               segments=int(np.asarray(fit.segment_states).shape[0]),
+               theta=[float(x) for x in np.asarray(fit.params.to_vector())],
+               delay=float(fit.delay), peak_rss_kib=_peak_rss_kib(),
+               **_errors(np.asarray(fit.params.to_vector()), float(fit.delay), friction))
+    return out
+
+
 # -------------------------------------------------------------------------- parent side
 
 
-def _spawn(case: str, path: str, n: int, timeout: float, dry_run: bool = False) -> dict:
+def _spawn(case: str, path: str, n: int, timeout: float, dry_run: bool = False,
+           n_devices: int | None = None) -> dict:
     cmd = [sys.executable, __file__, "--case", case, "--data", path, "--n", str(n)]
+    env = None
     if dry_run:
         cmd.append("--dry-run")
+    if n_devices is not None:
+        cmd += ["--n-devices", str(n_devices)]
+        env = {**os.environ, "XLA_FLAGS": " ".join(
+            [os.environ.get("XLA_FLAGS", ""),
+             f"--xla_force_host_platform_device_count={n_devices}"]).strip()}
     start = time.perf_counter()
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
     wall = time.perf_counter() - start
@@ -225,6 +291,71 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _devices_table(rows: list[dict]) -> str:
+    head = ("| host devices | segments | first call [s] | compile [s] | steady [s] | steps "
+            "| converged | max rel. diff to 1 device (6 params) | friction rel. diff "
+            "| delay diff [ms] |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        d = r.get("vs_one_device") or {}
+        lines.append("| " + " | ".join([
+            str(r["requested_devices"]), _fmt(r.get("segments"), "d"),
+            _fmt(r.get("first_s"), ".1f"), _fmt(r.get("compile_s"), ".1f"),
+            _fmt(r.get("steady_s"), ".1f"), _fmt(r.get("n_steps"), "d"),
+            str(r.get("converged", r.get("error", "-")))[:40],
+            _fmt(d.get("max_rel_diff"), ".1e"), _fmt(d.get("friction_rel_diff"), ".1e"),
+            _fmt(d.get("delay_diff_ms"), ".1e"),
+        ]) + " |")
+    return "\n".join(lines)
+
+
+def run_devices(args) -> None:
+    """The shooting fit of `args.runs` runs on each of `args.devices` host-device counts."""
+    import jax
+    import numpy as np
+
+    counts = [int(c) for c in args.devices.split(",")]
+    if not counts or any(c < 1 for c in counts):
+        raise SystemExit(f"--devices: expected positive device counts, got {args.devices!r}")
+    counts = sorted(set(counts) | {1})  # the one-device fit is the reference
+    jax.config.update("jax_enable_x64", True)  # the twin needs float64 (see its docstring)
+    from sysid_jax.datasets import qube_twin
+
+    runs = qube_twin(args.runs, seed=LAB, delay=DELAY, friction=FRICTION)
+    out_path = Path(args.out) if args.out else HERE / "results" / "bench_scale_devices.jsonl"
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    machine = _machine()
+    rows, ref = [], None
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "runs.npz")
+        np.savez(path, t=np.stack([np.asarray(r.t) for r in runs]),
+                 q=np.stack([np.asarray(r.q) for r in runs]),
+                 v=np.stack([np.asarray(r.v) for r in runs]))
+        for n_dev in counts:
+            print(f"[{n_dev} host devices] shooting fit of {len(runs)} runs ...", flush=True)
+            res = _spawn("devices", path, len(runs), args.timeout, n_devices=n_dev)
+            row = {"case": "devices", "requested_devices": n_dev, "runs": len(runs),
+                   "samples": len(runs) * runs[0].n_samples, "rate_hz": 125.0,
+                   "seconds_per_run": 4.0, "seed": LAB, **machine, **res}
+            if n_dev == 1 and "theta" in res:
+                ref = res
+            if ref is not None and "theta" in res:
+                theta, base = np.asarray(res["theta"]), np.asarray(ref["theta"])
+                row["vs_one_device"] = {
+                    "max_rel_diff": float(np.max(np.abs(theta / base - 1))),
+                    "friction_rel_diff": abs(res["friction"] / ref["friction"] - 1),
+                    "delay_diff_ms": abs(res["delay"] - ref["delay"]) * 1e3}
+            rows.append(row)
+            with open(out_path, "a") as fh:
+                fh.write(json.dumps(row) + "\n")
+            print(json.dumps(row), flush=True)
+    print()
+    print(f"QUBE twin, {len(runs)} runs, seed {LAB}; {machine['machine']}, "
+          f"{machine['cpu_count']} CPUs, jax {machine['jax']}, {machine['date']}")
+    print(_devices_table(rows))
+    print(f"(appended to {out_path})")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="1,10,50,150")
@@ -237,16 +368,27 @@ def main(argv=None) -> None:
                         help="seconds the scipy baseline may take before it is capped")
     parser.add_argument("--timeout", type=float, default=3600.0, help="per child [s]")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--devices", default=None,
+                        help="host-device counts, e.g. 1,2,4: the fit across devices instead")
+    parser.add_argument("--runs", type=int, default=150, help="runs of the --devices fit")
     # child side
-    parser.add_argument("--case", choices=("shooting", "scipy"), help=argparse.SUPPRESS)
+    parser.add_argument("--case", choices=("shooting", "scipy", "devices"),
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--n-devices", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--data", help=argparse.SUPPRESS)
     parser.add_argument("--n", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
+    if args.case == "devices":
+        print(json.dumps(child_devices(args.data, args.n, args.n_devices)))
+        return
     if args.case:
         out = (child_shooting(args.data, args.n, args.dry_run) if args.case == "shooting"
                else child_scipy(args.data, args.n))
         print(json.dumps(out))
+        return
+    if args.devices is not None:
+        run_devices(args)
         return
 
     sizes = [1, 10] if args.quick else [int(s) for s in args.sizes.split(",")]

@@ -162,7 +162,9 @@ class Problem(eqx.Module):
       to it, so that a poorly modelled step cannot throw a parameter far into a region it
       never returns from.
     - `progress(*progress_args, step, cost, lam, accepted)`, if given, is called from inside
-      the compiled loop after each step.
+      the compiled loop after each step, as an ordered callback unless `ordered` is False
+      (a program over several devices, where JAX orders no callbacks; the loop's steps
+      still run one after another).
     """
 
     linearise: Callable[[Array, Array], tuple[Array, Blocks]] = eqx.field(static=True)
@@ -173,6 +175,7 @@ class Problem(eqx.Module):
     cap: Float[Array, " P"]
     progress: Callable | None = eqx.field(static=True, default=None)
     progress_args: tuple = ()
+    ordered: bool = eqx.field(static=True, default=True)
 
 
 class LMState(eqx.Module):
@@ -348,7 +351,7 @@ class SchurLevenbergMarquardt(eqx.Module):
         done, result = _stop(done, result, lam > self.max_damping, RESULTS.stagnation)
         if problem.progress is not None:
             jax.debug.callback(problem.progress, *problem.progress_args, step, cost_new, lam,
-                               ok, ordered=True)
+                               ok, ordered=problem.ordered)
         state = LMState(cost=cost_new, blocks=b_new, lam=lam, nu=nu, step=step, c_ref=c_ref,
                         done=done, result=result)
         return (z_new, jnp.where(ok, x1, x)), state
@@ -396,16 +399,17 @@ def levenberg_marquardt(
     floor: float | Float[Array, ""] = 0.0,
     progress: Callable | None = None, progress_args=(), lam0: float = 1e-3, window: int = 15,
     crawl: float | Float[Array, ""] = 3e-3, lower=None, upper=None, cap=None,
+    ordered: bool = True,
 ) -> LMResult:
     """Minimise 1/2 |residuals|^2 over (z, x), z within [`lower`, `upper`]: `least_squares`
     with `SchurLevenbergMarquardt(rtol=ftol, atol=xtol, gtol, floor, crawl, window,
     initial_damping=lam0)` on the `Problem` of the other arguments (`lower`, `upper`, `cap`
-    default to none)."""
+    default to none; `ordered` says whether `progress` is an ordered callback)."""
     lower = jnp.full_like(z0, -jnp.inf) if lower is None else jnp.asarray(lower, z0.dtype)
     upper = jnp.full_like(z0, jnp.inf) if upper is None else jnp.asarray(upper, z0.dtype)
     cap = jnp.full_like(z0, jnp.inf) if cap is None else jnp.asarray(cap, z0.dtype)
     solver = SchurLevenbergMarquardt(rtol=ftol, atol=xtol, gtol=gtol, floor=floor, crawl=crawl,
                                      window=window, initial_damping=lam0)
     problem = Problem(linearise, cost_of, active, lower, upper, cap, progress,
-                      tuple(progress_args))
+                      tuple(progress_args), ordered)
     return least_squares(solver, problem, (z0, x0), max_steps=max_steps)

@@ -25,6 +25,7 @@ from .layout import held_windows
 from .outcome import fit_result, ran_away, warn_far
 from .result import SHOOTING_NAMES, ConvergenceError, ShootingFit
 from .settings import MultipleShooting
+from .sharding import segment_mesh
 from .stages import (
     Plan,
     choose_start,
@@ -71,7 +72,7 @@ def fit_shooting(
       states too, without a warm-up); default the better of the energy fit and a regression
       of the equations of motion (`start` module).
     - `solver`: the settings (`MultipleShooting`: segments, tolerances, stages, objective,
-      prior, delay, whether to raise).
+      prior, delay, whether to raise, the devices the segments are split over).
     - `effects`: unmodelled effects to extend the model with (`Effect`s or names); their
       parameters are estimated too. "input_delay" means `estimate_delay=True`.
     - `fixed`: names (from `names`) held at their start values.
@@ -153,7 +154,8 @@ def _plan(trajs: list[Trajectory], model: Model, solver: MultipleShooting,
         zoh=trajs[0].hold == "zoh", delayed=delayed,
         substeps=solver.substeps or substeps_for(dt, delayed),
         held=held_windows(trajs, dt, holdout=solver.holdout, seconds=WINDOW) if seg_s else (),
-        prior=_prior_center(solver), sink=progress_sink(progress))
+        prior=_prior_center(solver), sink=progress_sink(progress),
+        mesh=segment_mesh(solver.devices))
 
 
 def _prior_center(solver: MultipleShooting) -> tuple[np.ndarray, float] | None:

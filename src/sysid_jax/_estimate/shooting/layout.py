@@ -210,10 +210,11 @@ class Cut:
 
 
 def cut(trajs: list[Trajectory], layout: Layout, margin: int,
-        velocity: AbstractVelocitySetting) -> Cut:
+        velocity: AbstractVelocitySetting, multiple: int = 1) -> Cut:
     """The per-segment arrays of `layout` (consecutive linked segments share their boundary
     sample, which belongs to the later one), padded to `bucket` sizes: samples per segment
-    to a multiple of 8, segments to `bucket` of their number."""
+    to a multiple of 8, segments to `bucket` of their number, then to a multiple of
+    `multiple` (the devices they are split over)."""
     n1 = -(-(max(layout.length) + 1) // 8) * 8
     qds = {}
     t_s, v_s, q_s, w_s, x0_s, where, dur = [], [], [], [], [], [], []
@@ -240,7 +241,8 @@ def cut(trajs: list[Trajectory], layout: Layout, margin: int,
         dur.append(float(t[s0 + m] - t[s0]))
     dts = np.array([np.mean(np.diff(np.asarray(tr.t))) for tr in trajs]).mean()
     n_real = len(t_s)
-    for _ in range(bucket(n_real) - n_real):  # empty rows: zero-length steps, no weight
+    rows = -(-bucket(n_real) // multiple) * multiple
+    for _ in range(rows - n_real):  # empty rows: zero-length steps, no weight
         t_s.append(np.full(n1, t_s[-1][-1]))
         v_s.append(np.zeros_like(v_s[-1]))
         q_s.append(np.zeros_like(q_s[-1]))

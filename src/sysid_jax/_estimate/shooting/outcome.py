@@ -12,6 +12,7 @@ from ..._model.model import PARAM_NAMES, Model
 from ..covariance import marginal_covariance, white
 from ..unknowns import DELAY
 from . import problem
+from .layout import bucket
 from .result import RESULTS, ShootingFit, why
 from .stages import Plan, Stage, code, held_out_scores, prior_terms, worse_than_start
 from .start import as_start
@@ -45,8 +46,10 @@ def fit_result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list
                source: str, first: Model) -> ShootingFit:
     """The `ShootingFit` of the kept solve: covariances, residual statistics, held-out
     check, outcome and message."""
-    seg, unk, out, lin = stage.seg, stage.unk, stage.out, stage.linearisation
-    r_ang, defect = np.asarray(lin.r), np.asarray(lin.c)
+    unk, out, lin = stage.unk, stage.out, stage.linearisation
+    # The defects of the layout's segments and of the rows that pad them to a `bucket`, not
+    # of those that pad them to a multiple of the devices (the RMS is one device's).
+    r_ang, defect = np.asarray(lin.r), np.asarray(lin.c)[:bucket(stage.n_real) - 1]
     on_free = [k for k, o in enumerate(plan.on) if o]
     n_ang = int(np.sum(stage.w))
     cov, cov_hac, weak, barely = _covariances(plan, stage, on_free, n_ang)
@@ -65,7 +68,7 @@ def fit_result(plan: Plan, stage: Stage, steps: int, objective: str, notes: list
         model=model,
         covariance=jnp.asarray(cov),
         covariance_hac=jnp.asarray(cov_hac),
-        segment_states=jnp.asarray((np.asarray(seg.X0) + np.asarray(out.x)
+        segment_states=jnp.asarray((stage.X0 + np.asarray(out.x)
                                     * problem.XSCALE[None, :])[:stage.n_real]),
         cost=jnp.asarray(lin.cost),
         residual_rms=jnp.asarray(np.sqrt(np.sum(r_ang**2) / max(2 * n_ang, 1))),

@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
 from ..._jit.persistent import persistent_jit
@@ -22,6 +23,7 @@ from ..._simulate.segments import Segment, fit_state, simulate_segment
 from .. import lm as lm
 from ..unknowns import Unknowns
 from .layout import Cut
+from .sharding import gather, spread
 
 #: Scales of the segment-state unknowns (q [rad], qd [rad/s]).
 XSCALE = np.array([1e-3, 1e-3, 1e-2, 1e-2])
@@ -31,7 +33,9 @@ class Segments(eqx.Module):
     """The segmented data (arrays) and how to simulate it (static). Final.
 
     `cscale` (S - 1, 4) weights each continuity defect (zero where two segments are not
-    linked)."""
+    linked). With a `mesh`, the per-segment arrays are split along the segment axis over its
+    devices (`sharding.spread`), and so are the simulations and Jacobians computed from them.
+    """
 
     data: Segment  # batched: t (S, n1), vext (S, m), dt (S,)
     q: Float[Array, "S n1 2"]
@@ -42,6 +46,7 @@ class Segments(eqx.Module):
     zoh: bool = eqx.field(static=True)
     delayed: bool = eqx.field(static=True)
     substeps: int = eqx.field(static=True)
+    mesh: Mesh | None = eqx.field(static=True, default=None)
 
     def simulate(self, model: Model, x0, data: Segment):
         return simulate_segment(model, x0, data, margin=self.margin,
@@ -50,7 +55,8 @@ class Segments(eqx.Module):
     def states(self, unk: Unknowns, z, x):
         model = unk.to_model(z)
         X0 = self.X0 + x * XSCALE[None, :]
-        return jax.vmap(self.simulate, in_axes=(None, 0, 0))(model, X0, self.data)
+        return spread(self.mesh, jax.vmap(self.simulate, in_axes=(None, 0, 0))(model, X0,
+                                                                               self.data))
 
     def residuals(self, states, x):
         r = (states[..., :2] - self.q) * self.w[..., None]
@@ -72,8 +78,9 @@ class Segments(eqx.Module):
             return out, out
 
         X0 = self.X0 + x * XSCALE[None, :]
-        (Jz, Jx), states = jax.vmap(jax.jacfwd(one, argnums=(0, 1), has_aux=True),
-                                    in_axes=(None, 0, 0))(z, X0, self.data)
+        (Jz, Jx), states = spread(self.mesh, jax.vmap(
+            jax.jacfwd(one, argnums=(0, 1), has_aux=True), in_axes=(None, 0, 0))(z, X0,
+                                                                                 self.data))
         r, c = self.residuals(states, x)
         xs = jnp.asarray(XSCALE)
         A, Cz = self.z_rows(Jz)
@@ -96,8 +103,8 @@ class Segments(eqx.Module):
         def one(cv, x0, data):
             return self.simulate(unk.to_model(jnp.zeros(unk.size).at[cols].set(cv)), x0, data)
 
-        Jc = jax.vmap(jax.jacfwd(one), in_axes=(None, 0, 0))(jnp.zeros(cols.shape[0]), X0,
-                                                              self.data)
+        Jc = spread(self.mesh, jax.vmap(jax.jacfwd(one), in_axes=(None, 0, 0))(
+            jnp.zeros(cols.shape[0]), X0, self.data))
         return self.z_rows(Jc)
 
     def linearise(self, unk, z, x):
@@ -109,21 +116,31 @@ class Segments(eqx.Module):
 
 
 def segments(cut: Cut, linked: np.ndarray, *, margin, zoh, delayed, substeps,
-             continuity_weight) -> Segments:
-    linked = np.concatenate([np.asarray(linked, float),
-                             np.zeros(cut.w.shape[0] - 1 - len(linked))])  # empty rows
-    """The compiled problem's arrays for `cut`; `linked` (S - 1,) says which defects count.
+             continuity_weight, mesh: Mesh | None = None) -> Segments:
+    """The compiled problem's arrays for `cut`; `linked` (S - 1,) says which defects count;
+    with a `mesh`, split over its devices (`cut`'s rows a multiple of their number).
 
     A defect is weighted like one segment's worth of angle residuals (the angles times the
     square root of its samples, the velocities times its duration as well), times
     `continuity_weight`."""
+    linked = np.concatenate([np.asarray(linked, float),
+                             np.zeros(cut.w.shape[0] - 1 - len(linked))])  # empty rows
     n = cut.w.sum(axis=1)[:-1]
     T = cut.duration[:-1]
     cscale = continuity_weight * np.sqrt(np.maximum(n, 1.0))[:, None] * np.stack(
         [np.ones_like(T), np.ones_like(T), T, T], axis=1) * np.asarray(linked, float)[:, None]
-    j = {k: jnp.asarray(getattr(cut, k)) for k in ("t", "vext", "dt", "q", "w", "X0")}
-    return Segments(Segment(j["t"], j["vext"], j["dt"]), j["q"], j["w"], j["X0"],
-                    jnp.asarray(cscale.reshape(-1, 4)), margin, zoh, delayed, substeps)
+    cscale = cscale.reshape(-1, 4)
+    if mesh is None:
+        j = {k: jnp.asarray(getattr(cut, k)) for k in ("t", "vext", "dt", "q", "w", "X0")}
+        cscale = jnp.asarray(cscale)
+    else:  # (S - 1) rows do not split evenly: the defects' weights are kept whole
+        if cut.w.shape[0] % mesh.size:
+            raise ValueError(f"{cut.w.shape[0]} segments do not split over {mesh.size} "
+                             "devices: cut them with `multiple` = the device count.")
+        j = spread(mesh, {k: getattr(cut, k) for k in ("t", "vext", "dt", "q", "w", "X0")})
+        cscale = gather(mesh, cscale)
+    return Segments(Segment(j["t"], j["vext"], j["dt"]), j["q"], j["w"], j["X0"], cscale,
+                    margin, zoh, delayed, substeps, mesh)
 
 
 SINK: list = [None]  # where the compiled loop's progress goes (set by the caller)
@@ -168,11 +185,12 @@ def solve(seg: Segments, unk: Unknowns, x0, active, stage, crawl, prior_mean, pr
     out = lm.levenberg_marquardt(
         linearise, cost_of, jnp.zeros(unk.size), x0, active=active, max_steps=max_steps,
         ftol=ftol, xtol=xtol, gtol=gtol, floor=floor, progress=_report if report else None,
-        progress_args=(stage,), crawl=crawl, lower=lower, upper=upper, cap=cap)
+        progress_args=(stage,), crawl=crawl, lower=lower, upper=upper, cap=cap,
+        ordered=seg.mesh is None)
     cost, b = seg.linearise(unk, out.z, out.x)[:2]
     cost, b = _with_prior(cost, b, out.z, prior_mean, prior_weight)
     free = active * (1.0 - lm.pressed(out.z, b.gz, lower, upper))
-    return out, lm.decrement(b, free), b.gz, cost
+    return gather(seg.mesh, (out, lm.decrement(b, free), b.gz, cost))
 
 
 @persistent_jit
@@ -209,8 +227,8 @@ def final(seg: Segments, unk: Unknowns, z, x) -> Linearisation:
     F, Yz = lm.marginal_information(blocks)
     g = blocks.gz - jnp.einsum("sxp,sx->p", Yz, blocks.gx)
     hx = lm.tridiagonal_solve(blocks.D, blocks.E, blocks.gx[..., None])[..., 0]
-    return Linearisation(cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn),
-                         0.5 * jnp.sum(blocks.gx * hx))
+    return gather(seg.mesh, Linearisation(cost, r, c, A, B, F, Yz, g, (Cz, Cx, cn),
+                                          0.5 * jnp.sum(blocks.gx * hx)))
 
 
 @persistent_jit
@@ -228,7 +246,7 @@ def refine_states(seg: Segments, unk: Unknowns, z, observe: int, iterations: int
         return fit_state(model, x0, data, q[: observe + 1], w[: observe + 1],
                          iterations=iterations, **kw)
 
-    X = jax.vmap(one)(seg.X0, seg.data, seg.q, seg.w)
+    X = spread(seg.mesh, jax.vmap(one)(seg.X0, seg.data, seg.q, seg.w))
     return (X - seg.X0) / XSCALE[None, :]
 
 

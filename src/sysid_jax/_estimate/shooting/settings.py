@@ -12,6 +12,7 @@ import equinox as eqx
 
 from ..._model.model import FurutaParams, Model
 from ..._signals.velocity import DEFAULT_VELOCITY, AbstractVelocitySetting, as_setting
+from .sharding import as_devices
 
 #: The share of each experiment the fit keeps out by default.
 HOLDOUT = 0.15
@@ -60,6 +61,12 @@ class MultipleShooting(eqx.Module):
     - `throw`: raise `ConvergenceError` when the fit fails (else return its result code).
     - `allow_unphysical`: keep a result no real rig can have (labelled `fit.physical`
       False) instead of raising `UnphysicalFitError`. Implied by `throw=False`.
+    - `devices`: where the segments are simulated and linearised: None (the default device),
+      "all" (`jax.devices()`: every process's after `jax.distributed.initialize`) or a
+      sequence of jax devices. With several, the segments are split evenly over them (padded
+      with empty ones to a multiple of their number) and XLA sums the parameter-sized parts
+      of each step over the devices; the result is the one-device fit's up to the order of
+      those sums (round-off).
     """
 
     segment: float | str | None = "auto"
@@ -84,6 +91,7 @@ class MultipleShooting(eqx.Module):
     active: Sequence[str] | None = None
     throw: bool = True
     allow_unphysical: bool = False
+    devices: str | tuple | None = eqx.field(default=None, static=True, converter=as_devices)
 
     def __check_init__(self):
         segment = self.segment

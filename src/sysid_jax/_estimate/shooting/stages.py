@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from ..._model.model import FurutaParams, Model
 from ..._model.trajectory import Trajectory
@@ -27,6 +28,7 @@ from . import problem
 from .layout import Layout, cut, growth_rates, segment_layout
 from .result import RESULTS
 from .settings import MultipleShooting
+from .sharding import spread
 from .start import simulable
 
 #: A result is stationary when a Gauss-Newton step would still lower the cost by at most this
@@ -59,8 +61,9 @@ WORSE_FACTOR, WORSE_Z = 1.05, 2.0
 
 @dataclass(frozen=True)
 class Plan:
-    """What every stage of one fit shares: the data, the unknowns, the simulation and the
-    solver settings (`solver`, checked against the data and the start)."""
+    """What every stage of one fit shares: the data, the unknowns, the simulation, the
+    solver settings (`solver`, checked against the data and the start) and the devices'
+    mesh the segments are split over (`sharding.segment_mesh`; None: one device)."""
 
     trajs: list[Trajectory]
     solver: MultipleShooting
@@ -77,6 +80,7 @@ class Plan:
     held: tuple
     prior: tuple[np.ndarray, float] | None
     sink: Callable[[str], None] | None
+    mesh: Mesh | None = None
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,7 @@ class Stage:
     n_res: int
     where: list
     w: np.ndarray
+    X0: np.ndarray  # (S, 4) the segments' initial states from the data, on the host
     n_real: int
     cost: float  # at the result: the data's and the prior's, without a restart's pull
     free: np.ndarray  # per unknown, 1 where estimated and not pressed against a bound
@@ -200,10 +205,12 @@ def prior_terms(plan: Plan, unk: Unknowns, sigma2: float) -> tuple[np.ndarray, n
 
 def _segments(plan: Plan, layout: Layout) -> tuple:
     """The data of `layout`'s segments (`layout.Cut`) and their compiled problem."""
-    c = cut(plan.trajs, layout, plan.margin, plan.solver.velocity)
+    mesh = plan.mesh
+    c = cut(plan.trajs, layout, plan.margin, plan.solver.velocity,
+            multiple=1 if mesh is None else mesh.size)
     seg = problem.segments(c, np.asarray(layout.linked, dtype=float), margin=plan.margin,
                            zoh=plan.zoh, delayed=plan.delayed, substeps=plan.substeps,
-                           continuity_weight=plan.solver.continuity_weight)
+                           continuity_weight=plan.solver.continuity_weight, mesh=mesh)
     return c, seg
 
 
@@ -216,7 +223,8 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
     unk = make_unknowns(model, plan.free, plan.dt)
     if states is not None:
         states = np.concatenate([np.asarray(states), c.X0[len(states):]])  # empty rows
-        x0 = jnp.asarray((states - c.X0) / problem.XSCALE[None, :])
+        x0 = (states - c.X0) / problem.XSCALE[None, :]
+        x0 = jnp.asarray(x0) if plan.mesh is None else spread(plan.mesh, x0)
     else:
         observe = min(int(c.t.shape[1]) - 1, max(8, int(round(0.05 / plan.dt))))
         x0 = problem.refine_states(seg, unk, jnp.zeros(unk.size), observe)
@@ -242,7 +250,7 @@ def run_stage(plan: Plan, model: Model, layout: Layout, stage: int, ftol: float,
     free = np.asarray(plan.on) * (1.0 - np.asarray(lm.pressed(out.z, jnp.asarray(gz),
                                                                jnp.asarray(lower),
                                                                jnp.asarray(upper))))
-    return Stage(seg, unk, layout, out, np.asarray(gz), n_res, c.where, c.w,
+    return Stage(seg, unk, layout, out, np.asarray(gz), n_res, c.where, c.w, c.X0,
                  c.n_real, float(cost), free, mean, weight)
 
 
