@@ -175,6 +175,7 @@ def test_fit_quantised_file_with_estimated_velocities(tmp_path, capsys):
     assert np.max(np.abs(_theta(record) / true - 1)) < 0.05
 
 
+@pytest.mark.statistical  # end to end: the command with its velocity choice
 def test_fit_without_velocities_chooses_them(tmp_path, capsys, monkeypatch):
     # No --velocity and a file of angles only: the command line asks choose_velocity (the
     # fit itself takes no "auto"), passes its choice on and says what it chose and why.

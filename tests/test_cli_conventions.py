@@ -99,6 +99,7 @@ def test_a_recording_is_never_written_over(tmp_path, capsys):
 # ---------------------------------------------------------------------- flags and help
 
 
+@pytest.mark.statistical  # end to end: several commands
 def test_global_flags_go_after_the_command_too(run_csv, tmp_path):
     out = tmp_path / "fit.json"
     proc = _cli("fit", run_csv, "--quiet", "--progress", "-o", out)

@@ -71,6 +71,7 @@ def test_simulate_refuses_both_inputs(planned, tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
 
 
+@pytest.mark.statistical  # end to end: two commands
 def test_identifiability_of_a_planned_input_and_a_recording(planned, tmp_path, capsys):
     path, _ = planned
     js = tmp_path / "ident.json"

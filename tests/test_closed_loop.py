@@ -80,6 +80,7 @@ def test_a_pendulum_held_upright_is_not_read_as_hanging(make):
         assert any("held upright" in e or "unstable" in e for e in report.evidence)
 
 
+@pytest.mark.statistical  # end to end: hold detection on closed-loop twins
 def test_holds_outside_the_range_are_named_as_neither():
     # The swing-up twin's input is held, but its delay of 1-3 ms pulls the share below zero;
     # the balance twin's stamps jitter (a rig host's receive times): both read as held.
@@ -187,6 +188,7 @@ def test_bang_bang_rig_six_times_weaker_than_the_preset():
         assert bool(far) == (start is not None), far
 
 
+@pytest.mark.statistical  # end to end: shooting fits of closed-loop twins
 def test_the_delay_never_goes_below_zero():
     # An input that is continuous between samples, read as held, looks like a delay of minus
     # half a sample: the fit stops at zero and says what that suggests.
@@ -256,7 +258,7 @@ def test_a_weak_run_follows_the_rig(tmp_path, capsys):
         assert (c["pendulum_zero"], c["arm_sign"], c["pendulum_sign"]) == ("down", 1, -1), name
 
 
-@pytest.mark.statistical  # ~150 s
+@pytest.mark.slow  # a whole diagnosis of two closed-loop twin runs, minutes
 def test_diagnose_never_calls_a_gap_far_above_its_floor_noise():
     # Acceptance 10, second half: the swing-up twin's friction, spring and delay are not among
     # the candidates offered, so none passes; the nominal model's held-out error is far above

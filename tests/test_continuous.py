@@ -53,6 +53,7 @@ def _power(t, v, w_poly):
     return np.asarray(out[0])
 
 
+@pytest.mark.statistical  # long simulations
 def test_the_power_of_a_cubic_voltage_is_exact_on_any_grid():
     rng = np.random.default_rng(0)
     t = np.cumsum(rng.uniform(0.5e-3, 1.5e-3, 200))
@@ -66,6 +67,7 @@ def test_the_power_of_a_cubic_voltage_is_exact_on_any_grid():
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.statistical  # long simulations
 def test_a_saturated_cubic_is_integrated_through_its_corners():
     # A cubic clipped at +-L (plateaus many samples long): each interval that runs into or out
     # of the plateau is split at the corner the unsaturated side's cubic finds.

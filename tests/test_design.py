@@ -56,6 +56,7 @@ def test_savgol_operator_is_the_library_filter():
     assert np.max(np.abs(ours - velocity(t, q, "savgol"))) < 1e-8
 
 
+@pytest.mark.statistical  # end to end: fits of a simulated record
 def test_energy_estimate_is_fit_energy():
     # The differentiable twin must be the same estimate, to rounding (1e-12 relative).
     tr = sj.datasets.withheld_data(seed=3, seconds=2.0)
@@ -65,6 +66,7 @@ def test_energy_estimate_is_fit_energy():
     assert np.allclose(ours, theirs, rtol=1e-9)
 
 
+@pytest.mark.statistical  # many simulations (finite differences)
 def test_angle_jacobian_matches_finite_differences_of_simulate():
     # The design's Jacobian (Tsit5 on the sample grid, forward mode) against central
     # differences of the adaptive simulator (Dopri8, 1e-10 tolerances): a relative step of
@@ -197,6 +199,7 @@ def test_prbs_is_a_binary_sequence_switching_on_its_period():
     assert np.all(changes % 50 == 0)
 
 
+@pytest.mark.statistical  # end to end: identifiability of a simulated record
 def test_identifiability_names_the_structurally_equal_pair():
     # An input offset and the spring's rest-angle torque are the same constant torque: any
     # experiment leaves them inseparable (distance ~0), while Coulomb friction and the

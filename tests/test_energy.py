@@ -320,6 +320,7 @@ def test_weak_input_warns():
         sj.fit_energy(quantised(reference_rig()[1]))
 
 
+@pytest.mark.statistical  # end to end: a fit of a simulated step
 def test_a_constant_step_from_rest_identifies_the_rig():
     # u = 2 V from the first sample on: constant, yet it puts power in (u * dq1) while the arm
     # spins up and sets the pendulum swinging, which fixes the gain-scaled parameters (only

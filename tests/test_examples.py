@@ -11,8 +11,10 @@ pytestmark = pytest.mark.statistical  # end to end, on the shared real logs
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 # Examples that take minutes run only with the slow marker. The real-log diagnosis (about two
-# minutes) runs by default: issue 14 asks the suite to report its unexplained part.
-SLOW: set[str] = set()
+# minutes) runs by default: issue 14 asks the suite to report its unexplained part. The
+# shooting fit of the real logs (its default logs) is `test_shooting_converges_on_every_real_log`'s
+# subset, kept for `-m slow` with it.
+SLOW: set[str] = {"shooting_real_logs.py"}
 
 
 @pytest.mark.parametrize(

@@ -104,6 +104,7 @@ def test_the_mat_file_holds_the_model(tmp_path, capsys):
     assert sysid["params"]["gravity_moment"] == pytest.approx(PRESET.gravity_moment)
 
 
+@pytest.mark.statistical  # end to end: an exported module in a subprocess
 def test_the_python_module_gives_a_statespace(tmp_path):
     control = pytest.importorskip("control")
     path = _fit_file(tmp_path)

@@ -180,6 +180,9 @@ _solve = jax.jit(lambda y, box, max_steps, rtol, atol: lm.least_squares(
     _solver(rtol, atol), _TOY.problem(**box), y, max_steps=max_steps))
 _init = jax.jit(lambda y, box: _solver().init(_TOY.problem(**box), y))
 _step = jax.jit(lambda y, state, box: _solver().step(_TOY.problem(**box), y, state))
+_terminate = jax.jit(lambda y, state, box: _solver().terminate(_TOY.problem(**box), y, state))
+_postprocess = jax.jit(lambda y, state, result, box: _solver().postprocess(
+    _TOY.problem(**box), y, state, result))
 
 
 def test_steps_by_hand_equal_the_solve():
@@ -190,11 +193,10 @@ def test_steps_by_hand_equal_the_solve():
     # a few steps of this well-conditioned problem amplify that far less than to 1e-12.
     max_steps = 30
     full = _solve(_TOY.y0, _BOX, max_steps, 1e-12, 1e-12)
-    solver, problem = _solver(), _TOY.problem(**_BOX)
     y, state = _TOY.y0, _init(_TOY.y0, _BOX)
     costs = [float(state.cost)]
     for k in range(max_steps):
-        done, result = solver.terminate(problem, y, state)
+        done, result = _terminate(y, state, _BOX)
         assert bool(done) == (k > 0 and k == int(full.steps))
         if done:
             break
@@ -204,7 +206,7 @@ def test_steps_by_hand_equal_the_solve():
     assert 2 < int(full.steps) < max_steps  # converged, after a few steps
     assert bool(result == lm.RESULTS.successful) and bool(full.result == result)
     assert all(b <= a for a, b in zip(costs, costs[1:], strict=False))  # accepted or held
-    out = solver.postprocess(problem, y, state, result)
+    out = _postprocess(y, state, result, _BOX)
     for mine, theirs in [(out.z, full.z), (out.x, full.x), (out.cost, full.cost),
                          (out.lam, full.lam)]:
         np.testing.assert_allclose(np.asarray(mine), np.asarray(theirs), rtol=1e-12, atol=0)

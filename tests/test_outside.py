@@ -117,6 +117,7 @@ def test_cogging_phase_varies_with_the_seed_at_fixed_amplitude():
 SHORT = 1.0  # [s]: the data tests simulate 1 s, enough to tell records apart
 
 
+@pytest.mark.statistical  # end to end: twin simulations
 def test_outside_data_is_deterministic_and_varies_with_the_seed():
     a = outside.outside_data("arm_drag", seed=3, input="multisine", seconds=SHORT)
     b = outside.outside_data("arm_drag", seed=3, input="multisine", seconds=SHORT)
@@ -131,6 +132,7 @@ def test_outside_data_is_deterministic_and_varies_with_the_seed():
     assert np.abs(frac).max() < 1e-6
 
 
+@pytest.mark.statistical  # end to end: twin simulations
 def test_scale_zero_is_the_nominal_twin():
     # The effect's draws come from their own stream: at scale 0 the record is
     # `withheld_data(None)`'s, sample for sample (exact zeros in the vector field).

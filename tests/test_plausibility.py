@@ -67,6 +67,7 @@ def test_a_cause_keeps_its_settings_apart_from_its_text():
         Cause("two {} and {}", ((Setting("columns"),),))
 
 
+@pytest.mark.statistical  # end to end: a real fit
 def test_the_signs_come_from_a_real_fit_on_misread_data():
     # Simulated, then read with the pendulum's sign flipped: the energy fit is the same
     # least-squares problem with one column negated, so the coupling alone turns negative.

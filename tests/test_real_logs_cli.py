@@ -157,6 +157,7 @@ def test_step_logs_agree_once_the_first_command_is_back(capsys, tmp_path):
     assert abs(damping[0] / damping[1] - 1) < 0.1, damping
 
 
+@pytest.mark.slow  # a shooting fit of a whole real log on the command line, minutes
 def test_the_shooting_table_has_one_labelled_std_and_no_warning_from_its_start(capsys,
                                                                               tmp_path):
     # A newcomer's trust, acceptance 3: the 2 V sine log, the shooting fit at the command

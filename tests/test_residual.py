@@ -93,6 +93,7 @@ def test_with_residual_keeps_found_coefficients():
     assert isinstance(appended.effects[-1], ResidualTorque)
 
 
+@pytest.mark.statistical  # end to end: the dictionary on a simulated record
 def test_dictionary_families_are_named_once_and_normalised_on_the_data():
     fams = dictionary(5.0)
     labels = [f.label for f in fams]
