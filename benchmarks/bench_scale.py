@@ -72,6 +72,14 @@ def _peak_rss_kib() -> int:
     return int(rss // 1024) if sys.platform == "darwin" else int(rss)
 
 
+def _save_runs(path: str, runs) -> None:
+    """The runs' arrays in one file, for the children (`_load_runs`)."""
+    import numpy as np
+
+    np.savez(path, **{k: np.stack([np.asarray(getattr(r, k)) for r in runs])
+                      for k in ("t", "q", "v")})
+
+
 def _load_runs(path: str, n: int):
     import numpy as np
 
@@ -268,15 +276,21 @@ def _fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
+def _markdown(head: str, cells: list[list[str]]) -> str:
+    """A markdown table: `head` (its header line) and one row per list of cells."""
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in cells])
+
+
 def _table(rows: list[dict]) -> str:
     head = ("| runs | shooting first [s] | steady [s] | peak RSS [MiB] | converged | steps "
             "| worst rel err | delay err [ms] | friction [V] | scipy runs | scipy [s] "
             "| scipy worst rel err | scipy delay err [ms] | scipy friction [V] |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    cells = []
     for r in rows:
         s, p = r.get("shooting", {}), r.get("scipy") or {}
         rss = s.get("peak_rss_kib")
-        lines.append("| " + " | ".join([
+        cells.append([
             str(r["runs"]),
             _fmt(s.get("first_s"), ".1f"), _fmt(s.get("steady_s"), ".1f"),
             _fmt(None if rss is None else rss / 1024, ".0f"),
@@ -287,26 +301,26 @@ def _table(rows: list[dict]) -> str:
             _fmt(p.get("runs"), "d"), _fmt(p.get("seconds"), ".1f"),
             _fmt(p.get("worst_rel_error"), ".2e"), _fmt(p.get("delay_error_ms"), "+.3f"),
             _fmt(p.get("friction"), ".4f"),
-        ]) + " |")
-    return "\n".join(lines)
+        ])
+    return _markdown(head, cells)
 
 
 def _devices_table(rows: list[dict]) -> str:
     head = ("| host devices | segments | first call [s] | compile [s] | steady [s] | steps "
             "| converged | max rel. diff to 1 device (6 params) | friction rel. diff "
             "| delay diff [ms] |")
-    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    cells = []
     for r in rows:
         d = r.get("vs_one_device") or {}
-        lines.append("| " + " | ".join([
+        cells.append([
             str(r["requested_devices"]), _fmt(r.get("segments"), "d"),
             _fmt(r.get("first_s"), ".1f"), _fmt(r.get("compile_s"), ".1f"),
             _fmt(r.get("steady_s"), ".1f"), _fmt(r.get("n_steps"), "d"),
             str(r.get("converged", r.get("error", "-")))[:40],
             _fmt(d.get("max_rel_diff"), ".1e"), _fmt(d.get("friction_rel_diff"), ".1e"),
             _fmt(d.get("delay_diff_ms"), ".1e"),
-        ]) + " |")
-    return "\n".join(lines)
+        ])
+    return _markdown(head, cells)
 
 
 def run_devices(args) -> None:
@@ -328,9 +342,7 @@ def run_devices(args) -> None:
     rows, ref = [], None
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "runs.npz")
-        np.savez(path, t=np.stack([np.asarray(r.t) for r in runs]),
-                 q=np.stack([np.asarray(r.q) for r in runs]),
-                 v=np.stack([np.asarray(r.v) for r in runs]))
+        _save_runs(path, runs)
         for n_dev in counts:
             print(f"[{n_dev} host devices] shooting fit of {len(runs)} runs ...", flush=True)
             res = _spawn("devices", path, len(runs), args.timeout, n_devices=n_dev)
@@ -397,7 +409,6 @@ def main(argv=None) -> None:
     out_path.parent.mkdir(parents=True, exist_ok=True)
 
     import jax
-    import numpy as np
 
     jax.config.update("jax_enable_x64", True)  # the twin needs float64 (see its docstring)
     from sysid_jax.datasets import qube_twin
@@ -411,9 +422,7 @@ def main(argv=None) -> None:
     scipy_rate = None  # seconds per run of the last scipy case
     with tempfile.TemporaryDirectory() as tmp, open(out_path, "w") as fh:
         path = os.path.join(tmp, "runs.npz")
-        np.savez(path, t=np.stack([np.asarray(r.t) for r in runs]),
-                 q=np.stack([np.asarray(r.q) for r in runs]),
-                 v=np.stack([np.asarray(r.v) for r in runs]))
+        _save_runs(path, runs)
         for n in sizes:
             row = {"runs": n, "samples": n * runs[0].n_samples, "rate_hz": 125.0,
                    "seconds_per_run": 4.0, "seed": LAB, "true_delay_ms": DELAY * 1e3,
