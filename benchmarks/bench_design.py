@@ -21,8 +21,22 @@ Parts (`--part`, default all):
   rounding seeds each, diagnosed with all built-in candidates; counted: verdicts naming the
   right one alone (not in a group with the other). Baseline: the best standard signal's data.
 
+- `robust`: on a rig that is not the model (issue 29): a twin whose damping is 2.4x (arm) and
+  17x (pendulum) the preset's. The standard inputs (multisines of several bands, chirps of
+  several ranges, PRBS of several periods) each get the largest amplitude that keeps the twin's
+  arm within range (bisection in simulation of the twin itself: a baseline tuned on the rig,
+  stronger than any the user could play blind); the best is the baseline. Against it: the
+  design from the preset with the model alone (nominal) and with the default spread
+  (`Spread.box()`, robust), and the design from a pilot fit (a 10 s multisine recorded on the
+  twin, energy fit, spread from its std). Each input is recorded on the twin with
+  `--seeds` encoder grid offsets and start angles, 2048 counts/rev, and fitted by the energy
+  fit with the velocity estimator `choose_velocity` picks on the first record (as
+  `sysid-jax fit` does). Reported: the worst parameter's RMS relative error over the refits.
+  And on the preset itself: the robust design against the nominal design.
+
 Run: `python benchmarks/bench_design.py [--part P] [--seeds 20] [--out FILE]` (about 40 min
-for everything on 2 cores); one JSON line per case and a summary line.
+for design, mc and separate on 2 cores, about 25 min for robust); one JSON line per case and a
+summary line.
 """
 
 from __future__ import annotations
@@ -181,9 +195,171 @@ def part_separate(sj, limits, seeds, baseline, say):
     return rows
 
 
+#: The twin of the `robust` part: factors on the preset's arm and pendulum damping.
+TWIN_DAMPING = (2.4, 17.0)
+
+
+def twin_params(sj):
+    """The QUBE-Servo 2 preset with the twin's damping (`TWIN_DAMPING`)."""
+    theta = np.asarray(sj.qube_servo2().to_vector()).copy()
+    theta[4:] *= TWIN_DAMPING
+    return sj.FurutaParams.from_vector(theta)
+
+
+def band_multisine(t, f_lo, f_hi, seed=0):
+    """Unit-peak sum of equal sines at every harmonic of 1/T from `f_lo` to `f_hi` [Hz],
+    random phases."""
+    T = t[-1] - t[0] + (t[1] - t[0])
+    f = np.arange(max(1, round(f_lo * T)), round(f_hi * T) + 1) / T
+    phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, f.size)
+    v = np.sin(2 * np.pi * f[None, :] * t[:, None] + phase[None, :]).sum(axis=1)
+    return v / np.max(np.abs(v))
+
+
+def standard_candidates(sj, t):
+    """Standard inputs of several frequency contents (unit peak), for the `robust` part."""
+    out = {}
+    for lo, hi in ((0.1, 2.0), (0.5, 4.0), (0.5, 8.0), (1.0, 10.0)):
+        out[f"multisine {lo:g}-{hi:g} Hz"] = band_multisine(t, lo, hi)
+    for seed in range(3):
+        out[f"multisine (built-in, seed {seed})"] = sj.excitation.multisine(
+            t, amplitude=1.0, seed=seed) / 2.0
+    for f0, f1 in ((0.2, 5.0), (0.5, 8.0), (0.5, 12.0), (1.0, 20.0)):
+        out[f"chirp {f0:g}-{f1:g} Hz"] = sj.excitation.chirp(t, amplitude=1.0, f0=f0, f1=f1)
+    for period in (0.01, 0.02, 0.05):
+        out[f"prbs {period:g} s"] = sj.excitation.prbs(t, amplitude=1.0, period=period)
+    return out
+
+
+def largest_within(sj, rig, t, base, limits, iters=12):
+    """`base` (unit peak) times the largest gain up to the voltage limit whose simulation on
+    `rig` keeps every limit (bisection); and the gain."""
+    def ok(g):
+        v = g * base
+        return not limits.violations(t, np.asarray(sj.simulate(rig, t, v).q), v)
+
+    hi = limits.voltage
+    if ok(hi):
+        return hi * base, hi
+    lo = 0.0
+    for _ in range(iters):
+        g = 0.5 * (lo + hi)
+        lo, hi = (g, hi) if ok(g) else (lo, g)
+    return lo * base, lo
+
+
+def records(sj, rig, t, v, seeds):
+    """`seeds` records of `v` on `rig`: start angles within 10 mrad of rest, 2048 counts/rev
+    with a random grid offset per joint."""
+    out = []
+    for seed in range(seeds):
+        rng = np.random.default_rng(1000 + seed)
+        q0 = (rng.uniform(-0.01, 0.01), np.pi + rng.uniform(-0.01, 0.01))
+        tr = sj.simulate(rig, t, v, q0=q0)
+        q = sj.quantise(tr.q, STEP, offset=rng.uniform(0, STEP, 2))
+        out.append(sj.Trajectory(tr.t, q, tr.v))
+    return out
+
+
+def energy_errors(sj, rig, t, v, seeds):
+    """RMS relative error per parameter of the energy fit over `seeds` records (the velocity
+    estimator chosen on the first, as `sysid-jax fit` chooses it), and the choice."""
+    data = records(sj, rig, t, v, seeds)
+    choice = sj.choose_velocity(data[0])
+    theta = np.asarray(sj.fit_energy(data, joint=False, velocity=choice,
+                                     allow_unphysical=True).theta)
+    truth = np.asarray(rig.to_vector())
+    rel = np.sqrt(np.mean(((theta - truth) / truth) ** 2, axis=0))
+    return rel, f"{choice.method} {dict(choice.options)}"
+
+
+def pilot_model(sj, rig, t, limits):
+    """The pilot of the sequential design: the built-in multisine at the largest amplitude
+    within the limits on the twin, one record, the energy fit; its model and std."""
+    v, _ = largest_within(sj, rig, t, sj.excitation.multisine(t, amplitude=1.0) / 2.0, limits)
+    data = records(sj, rig, t, v, 1)[0]
+    fit = sj.fit_energy(data, velocity=sj.choose_velocity(data), allow_unphysical=True)
+    return fit
+
+
+def part_robust(sj, limits, seeds, say):
+    from sysid_jax._design.settings import Spread
+
+    t = np.arange(int(SECONDS * RATE) + 1) / RATE
+    rig = twin_params(sj)
+    rows = []
+
+    def evaluate(name, v, on, gain=None, **extra):
+        q = np.asarray(sj.simulate(on, t, v).q)
+        began = time.perf_counter()
+        rel, velocity = energy_errors(sj, on, t, v, seeds)
+        row = {"part": "robust", "input": name, "on": "twin" if on is rig else "preset",
+               "gain": gain, "seeds": seeds, "v_max": float(np.max(np.abs(v))),
+               "arm_max": float(np.max(np.abs(q[:, 0] - q[0, 0]))),
+               "relative_rms_error": rel.tolist(), "worst": float(np.max(rel)),
+               "worst_parameter": sj.PARAM_NAMES[int(np.argmax(rel))], "velocity": velocity,
+               "seconds": time.perf_counter() - began, **extra}
+        rows.append(row)
+        say(f"robust, {name} on the {row['on']}: worst RMS relative error {row['worst']:.3g} "
+            f"({row['worst_parameter']}), |v| <= {row['v_max']:.2f} V, arm "
+            f"{row['arm_max']:.2f} rad")
+        return row
+
+    for name, base in standard_candidates(sj, t).items():
+        v, g = largest_within(sj, rig, t, base, limits)
+        evaluate(name, v, rig, gain=g, standard=True)
+
+    def design(label, model, spread):
+        began = time.perf_counter()
+        d = sj.design_excitation(model, SECONDS, RATE, limits,
+                                 method=sj.InputDesign(spread=spread), progress=say)
+        took = time.perf_counter() - began
+        spread_rel = {k: list(r) for k, r in d.relative_spread().items()}
+        say(f"{label}: designed in {took:.0f} s; expected relative std over the spread "
+            + ", ".join(f"{k} {a:.2g}-{b:.2g}" for k, (a, b) in spread_rel.items()))
+        return d, {"design_seconds": took, "spread": d.spread.source,
+                   "members": d.spread.size, "expected_relative_std_range": spread_rel,
+                   "spread_arm": np.asarray(d.spread_arm).tolist()}
+
+    preset = sj.qube_servo2()
+    nominal, info_n = design("designed from the preset, nominal", preset, None)
+    robust, info_r = design("designed from the preset, robust", preset, Spread.box())
+    pilot = pilot_model(sj, rig, t, limits)
+    spread = Spread.of_std(np.asarray(pilot.theta), np.asarray(pilot.std))
+    piloted, info_p = design("designed from a pilot fit", pilot.params, spread)
+    for name, d, info in (("designed from the preset, nominal", nominal, info_n),
+                          ("designed from the preset, robust", robust, info_r),
+                          ("designed from a pilot fit", piloted, info_p)):
+        evaluate(name, d.v, rig, **info)
+    for name, d, info in (("designed from the preset, nominal", nominal, info_n),
+                          ("designed from the preset, robust", robust, info_r)):
+        evaluate(name, d.v, preset, **info)
+    return rows
+
+
+def robust_summary(rows) -> dict:
+    """The `robust` part's ratios (issue 29's acceptance)."""
+    twin = [r for r in rows if r["part"] == "robust" and r["on"] == "twin"]
+    if not twin:
+        return {}
+    best = min((r for r in twin if r.get("standard")), key=lambda r: r["worst"])
+    by = {r["input"]: r for r in twin}
+    pre = {r["input"]: r for r in rows if r["part"] == "robust" and r["on"] == "preset"}
+    out = {"robust: best standard on the twin": [best["input"], best["worst"]]}
+    for name in ("designed from the preset, nominal", "designed from the preset, robust",
+                 "designed from a pilot fit"):
+        out[f"robust: {name} / best standard"] = by[name]["worst"] / best["worst"]
+        out[f"robust: {name}, arm on the twin"] = by[name]["arm_max"]
+    out["robust: on the preset, robust / nominal design"] = (
+        pre["designed from the preset, robust"]["worst"]
+        / pre["designed from the preset, nominal"]["worst"])
+    return out
+
+
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", choices=("design", "mc", "separate", "all"), default="all")
+    ap.add_argument("--part", choices=("design", "mc", "separate", "robust", "all"),
+                    default="all")
     ap.add_argument("--seeds", type=int, default=20, help="rounding seeds of the Monte Carlo")
     ap.add_argument("--separate-seeds", type=int, default=10)
     ap.add_argument("--out", help="also append the JSON lines here")
@@ -211,6 +387,8 @@ def main(argv=None) -> list[dict]:
         t = np.arange(int(SECONDS * RATE) + 1) / RATE
         base = scaled(sj, t, sj.excitation.chirp(t, amplitude=1.0), limits)[0]
         rows += part_separate(sj, limits, args.separate_seeds, ("chirp", base), say)
+    if args.part in ("robust", "all"):
+        rows += part_robust(sj, limits, args.seeds, say)
     summary = {"summary": True, "date": datetime.date.today().isoformat(),
                "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
                "seconds": SECONDS, "rate": RATE, "limit": VOLTS, "arm_range": ARM}
@@ -224,6 +402,7 @@ def main(argv=None) -> list[dict]:
                 if r["input"].startswith("designed"):
                     summary[f"{r['input']} / best standard, {fit}"] = (
                         r["mc"][fit]["worst"] / best["mc"][fit]["worst"])
+    summary.update(robust_summary(rows))
     for r in rows:
         if r["part"] == "design":
             summary[f"design seconds, {r['input']}"] = r["design_seconds"]

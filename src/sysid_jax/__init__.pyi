@@ -5,7 +5,7 @@ from . import datasets, effects, exceptions, excitation, rig
 from ._data.files import read_trajectory, write_trajectory
 from ._design.design import Design, design_excitation
 from ._design.identifiability import Identifiability, identifiability
-from ._design.settings import InputDesign, Limits
+from ._design.settings import InputDesign, Limits, Spread
 from ._estimate.energy import EnergyFit, fit_energy, shard_batch
 from ._estimate.result import Fit
 from ._estimate.shooting import fit_shooting

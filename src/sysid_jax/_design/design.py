@@ -39,7 +39,7 @@ from .information import (
     steps_of,
 )
 from .objective import REST, Problem, objective
-from .settings import InputDesign, Limits
+from .settings import InputDesign, Limits, Spread
 
 #: BFGS's relative and absolute tolerance on the coefficients.
 _BFGS_TOL = 1e-6
@@ -78,6 +78,10 @@ class Design(eqx.Module):
     - `seconds_taken`: the design's wall time [s]; `steps`: BFGS steps in all; `rounds`:
       penalty rounds; `coefficients`: the harmonics' (a, b), with `frequencies` [Hz].
     - `limits`, `counts_per_rev`: the limits and the encoders' resolution it was designed for.
+    - `spread`: the `Spread` of models it was designed for (one member: the model alone);
+      `spread_std`, `spread_energy_std`: (members, ...) `std` and `energy_std` of each member
+      (the first row is the nominal model's); `spread_arm`: (members,) each member's
+      largest |arm angle| [rad] from the start in the check simulation.
     """
 
     t: np.ndarray
@@ -98,9 +102,28 @@ class Design(eqx.Module):
     limits: Limits
     counts_per_rev: int
     model: Model = eqx.field(repr=False)
+    spread: Spread = eqx.field(static=True, default_factory=Spread.nominal)
+    spread_std: np.ndarray | None = None
+    spread_energy_std: np.ndarray | None = None
+    spread_arm: np.ndarray | None = None
 
     def std_table(self) -> dict[str, float]:
         return dict(zip(self.names, map(float, self.std), strict=True))
+
+    def relative_spread(self) -> dict[str, tuple[float, float]]:
+        """Per quantity: the (smallest, largest) expected relative std of the trajectory fit
+        over the spread's members (the energy fit's for the six parameters, where larger)."""
+        from .information import value_of
+
+        out = {}
+        for i, n in enumerate(self.names):
+            v = abs(value_of(self.model, n))
+            scale = np.asarray([row[i] if i < 6 else 1.0 for row in self.spread.scales]) * v
+            rel = np.asarray(self.spread_std)[:, i] / scale if v else np.full(len(scale), np.nan)
+            if self.spread_energy_std is not None and i < 6:
+                rel = np.maximum(rel, np.asarray(self.spread_energy_std)[:, i] / scale)
+            out[n] = (float(np.min(rel)), float(np.max(rel)))
+        return out
 
 
 @moved_to(InputDesign, "method", renamed={"delay": "estimate_delay", "counts": "counts_per_rev"})
@@ -132,16 +155,26 @@ def design_excitation(
     `method.rounds`.
     """
     began = time.perf_counter()
+    say = progress or (lambda s: None)
     problem = _problem(model, seconds, rate, limits, method)
-    solved = _solve(problem, progress or (lambda s: None))
-    out = predict(problem.model, solved.t, solved.v, problem.free, method.counts_per_rev)
+    solved = _solve(problem, say)
+    members = problem.members()
+    outs = []
+    for i, m in enumerate(members):
+        if len(members) > 1:
+            say(f"expected precision of member {i + 1} of {len(members)} of the spread")
+        outs.append(predict(m, solved.t, solved.v, problem.free, method.counts_per_rev))
+    out = outs[0]
     return Design(
         t=solved.t, v=solved.v, names=out["names"], std=out["std"], std_white=out["std_white"],
         energy_std=out["energy_std"], information=out["information"], q=solved.q,
         criterion=solved.criterion, start_criterion=solved.start_criterion,
         seconds_taken=time.perf_counter() - began, steps=solved.steps, rounds=solved.rounds,
         frequencies=problem.freqs, coefficients=np.asarray(solved.w).reshape(2, -1),
-        limits=limits, counts_per_rev=method.counts_per_rev, model=problem.model)
+        limits=limits, counts_per_rev=method.counts_per_rev, model=problem.model,
+        spread=problem.spread, spread_std=np.stack([o["std"] for o in outs]),
+        spread_energy_std=np.stack([o["energy_std"] for o in outs]),
+        spread_arm=np.asarray(solved.arms))
 
 
 def _problem(model, seconds: float, rate: float, limits: Limits, method: InputDesign
@@ -176,6 +209,7 @@ class _Solved(NamedTuple):
     start_criterion: float
     steps: int
     rounds: int
+    arms: list[float]
 
 
 def _solve(problem: Problem, say: Callable[[str], None]) -> _Solved:
@@ -200,14 +234,20 @@ def _solve(problem: Problem, say: Callable[[str], None]) -> _Solved:
         steps += int(sol.stats["num_steps"])
         v = problem.voltage(w)
         t = np.arange(v.size) / problem.rate
-        q = np.asarray(simulate(problem.model, t, v, q0=REST[:2]).q)
-        fail = limits.violations(t, q, v)
+        fail, arms, q = [], [], None
+        for i, m in enumerate(problem.members()):
+            qm = np.asarray(simulate(m, t, v, q0=REST[:2]).q)
+            q = qm if q is None else q
+            arms.append(float(np.max(np.abs(qm[:, 0] - qm[0, 0]))))
+            who = "" if problem.spread.size == 1 else (
+                "the nominal model: " if i == 0 else f"member {i + 1} of the spread: ")
+            fail += [who + f for f in limits.violations(t, qm, v)]
         crit = float(fwd(w)[0])
         say(f"design round {r + 1}: criterion {crit:.3f} (start {start_crit:.3f}), "
             f"{int(sol.stats['num_steps'])} steps"
             + (f"; {'; '.join(fail)}" if fail else "; within the limits"))
         if not fail:
-            return _Solved(w, t, v, q, crit, start_crit, steps, r + 1)
+            return _Solved(w, t, v, q, crit, start_crit, steps, r + 1, arms)
         weight *= _WEIGHT_GROWTH
     raise DesignError(
         "no input within the limits was found: " + "; ".join(fail) + ". Widen the arm "
@@ -254,5 +294,6 @@ def _start(fwd, freqs: np.ndarray, seed: int) -> Array:
     return w
 
 
-__all__ = ["Limits", "InputDesign", "Design", "DesignError", "design_excitation", "predict",
+__all__ = ["Limits", "InputDesign", "Spread", "Design", "DesignError", "design_excitation",
+           "predict",
            "REST"]

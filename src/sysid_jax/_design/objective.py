@@ -14,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._model.model import PARAM_NAMES, Model
+from .._model.model import PARAM_NAMES, FurutaParams, Model
 from .._simulate.segments import simulate_segment
 from .energy_information import energy_estimate
 from .information import angle_jacobian, information, quantisation_sigma, record_segment, setting
-from .settings import InputDesign, Limits
+from .settings import InputDesign, Limits, Spread
 
 #: Rest, hanging (lab convention).
 REST = (0.0, math.pi, 0.0, 0.0)
@@ -43,6 +43,18 @@ class Problem(eqx.Module):
     limits: Limits
     freqs: np.ndarray
     method: InputDesign
+
+    @property
+    def spread(self) -> Spread:
+        return self.method.spread or Spread.nominal()
+
+    def members(self) -> list[Model]:
+        """The models the design serves: the spread's factors on the nominal model's six
+        parameters (the first is the nominal model)."""
+        theta = np.asarray(self.model.params.to_vector())
+        return [eqx.tree_at(lambda m: m.params, self.model,
+                            FurutaParams.from_vector(theta * np.asarray(row)))
+                for row in self.spread.scales]
 
     def grid(self, rate: float) -> np.ndarray:
         """The sample times [s] of the record at `rate` [Hz]."""
@@ -80,20 +92,40 @@ def log_precision(var, kind: str):
     return -0.5 * jnp.log(jnp.mean((var / jnp.max(var)) ** p)) / p - 0.5 * jnp.log(jnp.max(var))
 
 
+def _stacked(trees):
+    """One pytree whose array leaves stack those of `trees` (same structure) on a new
+    leading axis, for `jax.vmap` over the spread's members."""
+    return jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)
+
+
+def over_spread(member: Callable, trees: list) -> Callable:
+    """v -> (the mean over the members `trees` of `member(v, one)`'s criterion, the sum of
+    their penalties): the robust criterion, and every member's limits; one `jax.vmap` over
+    the members (a lone member is called as it is)."""
+    if len(trees) == 1:
+        return lambda v: member(v, trees[0])
+    stacked = _stacked(trees)
+
+    def value(v):
+        crit, pen = jax.vmap(member, in_axes=(None, 0))(v, stacked)
+        return jnp.mean(crit), jnp.sum(pen)
+
+    return value
+
+
 def energy_term(problem: Problem, rate: float) -> Objective:
     """(The energy fit's criterion, the limits' penalty) as functions of the coefficients on
     a grid at `rate`: the criterion from the fit's covariance relative to the parameters
-    under white rounding noise (whose scale only shifts it)."""
-    model, limits, kind = problem.model, problem.limits, problem.method.criterion
+    under white rounding noise (whose scale only shifts it), averaged over the spread."""
+    limits, kind = problem.limits, problem.method.criterion
     t = problem.grid(rate)
     Phi = jnp.asarray(basis(t, problem.freqs))
     tj = jnp.asarray(t)
-    _, margin, substeps, delayed = setting(model, rate, [])
-    theta0 = model.params.to_vector()
+    _, margin, substeps, delayed = setting(problem.model, rate, [])
     x0 = jnp.asarray(REST)
 
-    def value(w):
-        v = limits.voltage * jnp.tanh(Phi @ w)
+    def member(v, model):
+        theta0 = model.params.to_vector()
         q = simulate_segment(model, x0, record_segment(tj, v, margin), margin=margin,
                              delayed=delayed, substeps=substeps, solver=_SOLVER)[:, :2]
         G = jax.jacrev(lambda qm: energy_estimate(t, v)(qm) / theta0)(q).reshape(_SIX, -1)
@@ -102,31 +134,41 @@ def energy_term(problem: Problem, rate: float) -> Objective:
             return -jnp.linalg.slogdet(G @ G.T)[1] / (2.0 * _SIX), pen
         return log_precision(jnp.sum(G**2, axis=1), kind), pen
 
+    robust = over_spread(member, problem.members())
+
+    def value(w):
+        return robust(limits.voltage * jnp.tanh(Phi @ w))
+
     return value
 
 
 def shooting_term(problem: Problem, rate: float) -> Objective:
     """(The trajectory fit's criterion, the limits' penalty) as functions of the coefficients
     on a grid at `rate`: the criterion from the information of the quantities `free` with the
-    initial state profiled out, in log(1 / relative std)."""
+    initial state profiled out, in log(1 / relative std), averaged over the spread."""
     limits, kind = problem.limits, problem.method.criterion
     t = problem.grid(rate)
     Phi = jnp.asarray(basis(t, problem.freqs))
     tj = jnp.asarray(t)
-    unk, margin, substeps, delayed = setting(problem.model, rate, problem.free)
+    unks = [setting(m, rate, problem.free) for m in problem.members()]
+    size, margin, substeps, delayed = unks[0][0].size, *unks[0][1:]
     sigma = quantisation_sigma(problem.method.counts_per_rev)
     x0 = jnp.asarray(REST)
 
-    def value(w):
-        v = limits.voltage * jnp.tanh(Phi @ w)
+    def member(v, unk):
         states, J = angle_jacobian(unk, tj, v, x0, margin=margin, substeps=substeps,
                                    delayed=delayed, solver=_SOLVER)
-        F = information(J, sigma, unk.size)
+        F = information(J, sigma, size)
         if kind == "D":
-            crit = jnp.linalg.slogdet(F)[1] / unk.size
+            crit = jnp.linalg.slogdet(F)[1] / size
         else:
             crit = 2.0 * log_precision(jnp.diag(jnp.linalg.inv(F)), kind)
         return 0.5 * crit, penalty(states[:, :2], v, rate, limits)
+
+    robust = over_spread(member, [u[0] for u in unks])
+
+    def value(w):
+        return robust(limits.voltage * jnp.tanh(Phi @ w))
 
     return value
 
@@ -153,4 +195,4 @@ def objective(problem: Problem) -> Objective:
 
 
 __all__ = ["REST", "WORST_POWER", "Problem", "basis", "penalty", "log_precision",
-           "energy_term", "shooting_term", "objective"]
+           "over_spread", "energy_term", "shooting_term", "objective"]

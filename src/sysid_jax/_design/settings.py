@@ -24,6 +24,114 @@ def _names(x: str | Sequence[str]) -> tuple[str, ...]:
     return (x,) if isinstance(x, str) else tuple(x)
 
 
+#: The six parameters' order (`sysid_jax.PARAM_NAMES`), by index of `Spread.scales`' columns.
+_ARM_DAMPING, _PENDULUM_DAMPING, _SIX = 4, 5, 6
+
+
+def _two_level(n: int) -> np.ndarray:
+    """(runs, n) of +-1: an orthogonal two-level array (the columns of a Sylvester Hadamard
+    matrix after the first), the fewest runs (a power of two above n) whose columns are
+    balanced and pairwise orthogonal."""
+    from scipy.linalg import hadamard
+
+    runs = 2 ** math.ceil(math.log2(n + 1))
+    return hadamard(runs)[:, 1:n + 1].astype(float)
+
+
+def _rows(x) -> tuple[tuple[float, ...], ...]:
+    rows = tuple(tuple(float(v) for v in row) for row in np.atleast_2d(np.asarray(x, float)))
+    return rows
+
+
+class Spread(eqx.Module):
+    """The models a design must serve when the rig's parameters are not known well: each a
+    factor on each of the nominal model's six parameters. Final.
+
+    The robust criterion is the mean over the members of each one's criterion (log 1 / std),
+    and every limit must hold for every member (docs/design/design-of-experiments.md).
+
+    **Fields:**
+
+    - `scales`: one row per member, six factors on the parameters (`sysid_jax.PARAM_NAMES`'
+      order); the first row is the nominal model (all ones).
+    - `source`: what the spread stands for, in words (for reports).
+
+    Build one with `Spread.box` (factors a rig's datasheet cannot pin down) or `Spread.of_std`
+    (a fit's standard deviations); `Spread.nominal()` is the model alone.
+    """
+
+    scales: tuple[tuple[float, ...], ...] = eqx.field(static=True, converter=_rows)
+    source: str = eqx.field(static=True, default="")
+
+    def __check_init__(self):
+        s = np.asarray(self.scales)
+        if s.ndim != 2 or s.shape[1] != _SIX or not s.shape[0]:
+            raise ValueError(f"`scales` must be (members, 6) factors on the six parameters, got "
+                             f"shape {s.shape}.")
+        if not (np.all(np.isfinite(s)) and np.all(s > 0)):
+            raise ValueError("`scales` must be positive finite factors.")
+        if not np.allclose(s[0], 1.0):
+            raise ValueError("the first row of `scales` must be the nominal model (all ones).")
+
+    @property
+    def size(self) -> int:
+        return len(self.scales)
+
+    @classmethod
+    def nominal(cls) -> Spread:
+        """The nominal model alone: the plain (local) design."""
+        return cls(np.ones((1, _SIX)), "the nominal model")
+
+    @classmethod
+    def box(cls, gain: float = 1.25, arm_damping: float = 3.0,
+            pendulum_damping: float = 10.0) -> Spread:
+        """The nominal model and the corners of a box in (motor gain, arm damping, pendulum
+        damping), each from 1/factor to factor times the nominal, in a balanced two-level
+        fraction (4 corners for the 3 factors; a factor of 1 drops out).
+
+        The defaults: the motor gain k = kt / Rm is on the datasheet but Rm drifts with the
+        winding's temperature (copper: +0.39 %/K, so about 25 % over 60 K); published viscous
+        damping values disagree by more than 10x between sources (`qube_servo2`), the
+        pendulum's most. The six parameters are each divided by the gain, so a gain factor g
+        scales all six by 1/g."""
+        factors = {"gain": gain, "arm_damping": arm_damping,
+                   "pendulum_damping": pendulum_damping}
+        for name, f in factors.items():
+            if not (np.isfinite(f) and f >= 1):
+                raise ValueError(f"`{name}` must be a factor >= 1 (the box spans 1/{name} to "
+                                 f"{name} times the nominal), got {f!r}.")
+        used = [(n, f) for n, f in factors.items() if f > 1]
+        if not used:
+            return cls.nominal()
+        signs = _two_level(len(used))
+        log = np.zeros((signs.shape[0], _SIX))
+        for j, (name, f) in enumerate(used):
+            step = signs[:, j] * math.log(f)
+            if name == "gain":
+                log -= step[:, None]
+            else:
+                log[:, _ARM_DAMPING if name == "arm_damping" else _PENDULUM_DAMPING] += step
+        words = ", ".join(f"{n.replace('_', ' ')} x/{f:g}" for n, f in used)
+        return cls(np.vstack([np.ones(_SIX), np.exp(log)]), f"a box: {words}")
+
+    @classmethod
+    def of_std(cls, values, std, width: float = 2.0) -> Spread:
+        """The nominal model and `width` standard deviations either way of each parameter (a
+        fit's `std` at its `values`), in a balanced two-level fraction (8 members for 6
+        parameters); log-normal, so that no member has a negative parameter."""
+        values, std = np.asarray(values, float), np.asarray(std, float)
+        if values.shape != (_SIX,) or std.shape != (_SIX,):
+            raise ValueError(f"`values` and `std` must be the six parameters' (6,), got "
+                             f"{values.shape} and {std.shape}.")
+        if not (np.all(np.isfinite(std)) and np.all(std >= 0)):
+            raise ValueError("`std` must be finite and non-negative (a fit that determined every "
+                             "parameter).")
+        rel = np.log1p(width * std / np.abs(values))
+        signs = _two_level(_SIX)
+        return cls(np.vstack([np.ones(_SIX), np.exp(signs * rel[None, :])]),
+                   f"a fit's spread: +-{width:g} std of each parameter")
+
+
 class Limits(eqx.Module):
     """What the rig allows. Final.
 
@@ -97,6 +205,8 @@ class InputDesign(eqx.Module):
     - `criterion`: "worst" (a power mean of the relative variances that the least
       determined parameter dominates), "A" (their mean) or "D" (the log-determinant: the
       D-optimal design).
+    - `spread`: the models the design must serve (a `Spread`): the criterion is averaged
+      over them and every limit holds for each; None is the model alone.
     """
 
     effects: tuple[str, ...] = eqx.field(static=True, default=(), converter=_names)
@@ -110,8 +220,12 @@ class InputDesign(eqx.Module):
     seed: int = eqx.field(static=True, default=0)
     fits: tuple[str, ...] = eqx.field(static=True, default=FITS, converter=_names)
     criterion: str = eqx.field(static=True, default="worst")
+    spread: Spread | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
+        if self.spread is not None and not isinstance(self.spread, Spread):
+            raise TypeError(f"`spread` must be a sysid_jax.Spread or None, got "
+                            f"{type(self.spread).__name__}.")
         bad = sorted(set(self.fits) - set(FITS))
         if bad or not self.fits:
             raise ValueError(f"`fits` must name 'shooting' and/or 'energy', got "
@@ -131,4 +245,4 @@ class InputDesign(eqx.Module):
                 raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
 
 
-__all__ = ["Limits", "InputDesign", "FITS", "CRITERIA"]
+__all__ = ["Limits", "InputDesign", "Spread", "FITS", "CRITERIA"]

@@ -188,6 +188,21 @@ def load_model(spec: str):
     return Model(_params_of_json(obj))
 
 
+def load_std(spec: str):
+    """The six parameters' std of `--params SPEC` when it is a fit's JSON that has them (the
+    `std` of `write_fit`), else None."""
+    import numpy as np
+
+    from .._model.model import PARAM_NAMES
+
+    obj = _read_params_json(spec)
+    std = obj.get("std") if _is_fit(obj) else None
+    if not isinstance(std, dict) or any(std.get(n) is None for n in PARAM_NAMES):
+        return None
+    out = np.asarray([std[n] for n in PARAM_NAMES], dtype=float)
+    return out if np.all(np.isfinite(out)) else None
+
+
 def load_params(spec: str | None):
     """`--params` of `simulate`: the `FurutaParams` of `load_model` (QUBE-Servo 2 if None)."""
     from .._model.model import qube_servo2

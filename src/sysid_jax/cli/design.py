@@ -8,7 +8,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import CliError, load_model, positive, replacing, table, written, wrote
+from .._model.names import VELOCITY_METHODS
+from .common import (
+    CliError,
+    load_model,
+    load_std,
+    positive,
+    replacing,
+    table,
+    warnings_held,
+    written,
+    wrote,
+)
+from .reading import add_convention_options, columns
 
 
 def add(subparsers) -> None:
@@ -34,6 +46,18 @@ def add(subparsers) -> None:
     p.add_argument("--params", default=None, metavar="FIT.json",
                    help="the rig's model: a fit's JSON (`fit --json`) or inline JSON as for "
                    "`simulate --params` (default: the QUBE-Servo 2 preset)")
+    p.add_argument("--pilot", default=None, metavar="RECORD.csv",
+                   help="a short record of a standard input on the rig (e.g. `record "
+                   "--excitation multisine`): fit it (the energy fit, as `fit` does) and "
+                   "design for the fitted model; the reading flags of `fit` apply to it")
+    p.add_argument("--spread", choices=("auto", "box", "none"), default="auto",
+                   help="the models the design must serve, its criterion averaged over "
+                   "them and every limit kept on each: box: the motor gain x/1.25, the arm "
+                   "damping x/3 and the pendulum damping x/10 (what a datasheet does not "
+                   "pin down; conservative: the arm range holds for the least damped, "
+                   "strongest member); none: the model alone; auto (default): 2 std of each "
+                   "parameter either way for a fit (--pilot, or --params with std), else "
+                   "none")
     p.add_argument("--for", dest="fits", default="shooting,energy", metavar="FITS",
                    help="the fits to design for: shooting, energy or shooting,energy "
                    "(default both)")
@@ -52,10 +76,55 @@ def add(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the start (default 0)")
     p.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
                    help="write the design's figure (input, arm, pendulum, expected stds)")
+    g = p.add_argument_group("reading --pilot (as for `fit`; its angles in rad, or --degrees)")
+    add_convention_options(g)
+    g.add_argument("--hold", default=None, choices=("zoh", "continuous"), help="as for `fit`")
+    g.add_argument("--columns", type=columns, default=None, metavar="ROLE=COL,...",
+                   help="as for `fit`")
+    g.add_argument("--degrees", action="store_true", help="as for `fit`")
+    g.add_argument("--velocity", default=None, choices=VELOCITY_METHODS, help="as for `fit`")
     p.set_defaults(func=run)
 
 
+def _pilot(args: argparse.Namespace):
+    """`--pilot`: the energy fit of the record, as `fit` runs it (velocity choice
+    included); its model and std."""
+    import copy
+
+    import numpy as np
+
+    from .estimators import fit_failures, run_fit
+    from .reading import read_all
+
+    if args.params is not None:
+        raise CliError("--pilot fits the model from the record; drop --params (or --pilot).")
+    ns = copy.copy(args)
+    ns.files, ns.rows, ns.independent = [args.pilot], "cumulative", False
+    ns.allow_unphysical = False
+    ns.counts_per_rev = None  # design's own --counts-per-rev is the noise, not the file's unit
+    trajectories = read_all(ns)
+    with warnings_held(not getattr(args, "debug", False)), fit_failures(ns, trajectories):
+        fit = run_fit("energy", trajectories, ns)
+    std = np.asarray(fit.std, dtype=float)
+    print(f"pilot {args.pilot}: energy fit, velocities {fit.velocity}; designing for it",
+          file=sys.stderr)
+    return fit.model, (np.asarray(fit.theta, float), std if np.all(np.isfinite(std)) else None)
+
+
+def _spread(choice: str, fitted):
+    """The `Spread` of `--spread` (`fitted`: a fit's (values, std), or None)."""
+    from .._design.settings import Spread
+
+    if choice == "box":
+        return Spread.box()
+    if choice == "none" or fitted is None or fitted[1] is None:
+        return None
+    return Spread.of_std(*fitted)
+
+
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .._data.excitation import write_excitation
     from .._design.design import DesignError, design_excitation
     from .._design.information import value_of
@@ -79,12 +148,21 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise CliError(f"--separate: unknown effect(s) {unknown}; known: "
                        f"{[e for e in EFFECTS if e != 'input_delay']} (the delay is --delay).")
-    model = Model(qube_servo2()) if args.params is None else load_model(args.params)
+    fitted = None
+    if args.pilot is not None:
+        model, fitted = _pilot(args)
+    elif args.params is None:
+        model = Model(qube_servo2())
+    else:
+        model = load_model(args.params)
+        std = load_std(args.params)
+        fitted = None if std is None else (np.asarray(model.params.to_vector()), std)
     limits = Limits(args.limit, args.arm_range, full_turns=not args.no_full_turns,
                     slew=args.slew)
     method = InputDesign(effects=effects, estimate_delay=args.delay,
                          counts_per_rev=args.counts_per_rev, bandwidth=args.bandwidth,
-                         seed=args.seed, fits=fits, criterion=args.criterion)
+                         seed=args.seed, fits=fits, criterion=args.criterion,
+                         spread=_spread(args.spread, fitted))
     show = getattr(args, "show_progress", False)
 
     def say(line):
@@ -103,17 +181,24 @@ def run(args: argparse.Namespace) -> int:
                + (", no full turns" if args.no_full_turns else "")
                + f"; for {','.join(fits)}, criterion {args.criterion}"
                + (f"; separating {','.join(effects)}" if effects else "")
+               + (f"; robust over {d.spread.source}" if d.spread.size > 1 else "")
+               + (f"; for the fit of the pilot {args.pilot}" if args.pilot else "")
                + f"\nplay it held (zero-order hold) at {args.rate:g} Hz from rest")
     written(write_excitation(args.out, d.t, d.v, comment))
-    rows = []
+    rows, ranges = [], d.relative_spread() if d.spread.size > 1 else {}
     for i, n in enumerate(d.names):
         v = value_of(d.model, n)
         rel = f"{100 * d.std[i] / abs(v):.3g} %" if v else "-"
         e = ("" if d.energy_std is None or i >= 6
              else f"{d.energy_std[i]:.3g} ({100 * d.energy_std[i] / abs(v):.3g} %)")
-        rows.append([n, f"{v:.5g}", f"{d.std[i]:.3g}", rel, e])
+        lo, hi = ranges.get(n, (np.nan, np.nan))
+        rows.append([n, f"{v:.5g}", f"{d.std[i]:.3g}", rel, e]
+                    + ([f"{100 * lo:.3g}-{100 * hi:.3g} %"] if ranges else []))
     print(table(["quantity", "value", "expected std (trajectory fit)", "relative",
-                 "energy fit"], rows))
+                 "energy fit"] + (["relative over the spread"] if ranges else []), rows))
+    if ranges:
+        print(f"\nspread: {d.spread.size} models, {d.spread.source}; every limit is kept on "
+              f"each (arm within {float(np.max(d.spread_arm)):.3g} rad on all)")
     arm = float(abs(d.q[:, 0] - d.q[0, 0]).max())
     print(f"\nwrote {args.out}{replacing(args.out)}: {d.t.size} samples, "
           f"|v| <= {abs(d.v).max():.3g} V, arm within "
