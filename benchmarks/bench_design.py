@@ -28,10 +28,13 @@ Parts (`--part`, default all):
   stronger than any the user could play blind); the best is the baseline. Against it: the
   design from the preset with the model alone (nominal) and with the default spread
   (`Spread.box()`, robust), and the design from a pilot fit (a 10 s multisine recorded on the
-  twin, energy fit, spread from its std). Each input is recorded on the twin with
+  twin, energy fit, spread from its std, the criterion for its velocity estimator), and the
+  ceiling: the design for the twin's own parameters and the energy fit alone. Each input is
+  recorded on the twin with
   `--seeds` encoder grid offsets and start angles, 2048 counts/rev, and fitted by the energy
   fit with the velocity estimator `choose_velocity` picks on the first record (as
-  `sysid-jax fit` does). Reported: the worst parameter's RMS relative error over the refits.
+  `sysid-jax fit` does). Reported: the worst parameter's RMS relative error over the refits,
+  and the energy fit's predicted scatter (`design.predict`, Savitzky-Golay linearisation).
   And on the preset itself: the robust design against the nominal design.
 
 Run: `python benchmarks/bench_design.py [--part P] [--seeds 20] [--out FILE]` (about 40 min
@@ -283,7 +286,8 @@ def pilot_model(sj, rig, t, limits):
 
 
 def part_robust(sj, limits, seeds, say):
-    from sysid_jax._design.settings import Spread
+    from sysid_jax._design.design import predict
+    from sysid_jax._design.settings import Spread, velocity_of_fit
 
     t = np.arange(int(SECONDS * RATE) + 1) / RATE
     rig = twin_params(sj)
@@ -291,6 +295,8 @@ def part_robust(sj, limits, seeds, say):
 
     def evaluate(name, v, on, gain=None, **extra):
         q = np.asarray(sj.simulate(on, t, v).q)
+        truth = np.asarray(on.to_vector())
+        pred = predict(sj.Model(on), t, v, list(sj.PARAM_NAMES))["energy_std"] / truth
         began = time.perf_counter()
         rel, velocity = energy_errors(sj, on, t, v, seeds)
         row = {"part": "robust", "input": name, "on": "twin" if on is rig else "preset",
@@ -298,10 +304,12 @@ def part_robust(sj, limits, seeds, say):
                "arm_max": float(np.max(np.abs(q[:, 0] - q[0, 0]))),
                "relative_rms_error": rel.tolist(), "worst": float(np.max(rel)),
                "worst_parameter": sj.PARAM_NAMES[int(np.argmax(rel))], "velocity": velocity,
+               "predicted_relative_std": pred.tolist(), "predicted_worst": float(np.max(pred)),
                "seconds": time.perf_counter() - began, **extra}
         rows.append(row)
         say(f"robust, {name} on the {row['on']}: worst RMS relative error {row['worst']:.3g} "
-            f"({row['worst_parameter']}), |v| <= {row['v_max']:.2f} V, arm "
+            f"({row['worst_parameter']}; predicted scatter {row['predicted_worst']:.3g}), "
+            f"|v| <= {row['v_max']:.2f} V, arm "
             f"{row['arm_max']:.2f} rad")
         return row
 
@@ -309,10 +317,10 @@ def part_robust(sj, limits, seeds, say):
         v, g = largest_within(sj, rig, t, base, limits)
         evaluate(name, v, rig, gain=g, standard=True)
 
-    def design(label, model, spread):
+    def design(label, model, spread, **method):
         began = time.perf_counter()
         d = sj.design_excitation(model, SECONDS, RATE, limits,
-                                 method=sj.InputDesign(spread=spread), progress=say)
+                                 method=sj.InputDesign(spread=spread, **method), progress=say)
         took = time.perf_counter() - began
         spread_rel = {k: list(r) for k, r in d.relative_spread().items()}
         say(f"{label}: designed in {took:.0f} s; expected relative std over the spread "
@@ -326,10 +334,15 @@ def part_robust(sj, limits, seeds, say):
     robust, info_r = design("designed from the preset, robust", preset, Spread.box())
     pilot = pilot_model(sj, rig, t, limits)
     spread = Spread.of_std(np.asarray(pilot.theta), np.asarray(pilot.std))
-    piloted, info_p = design("designed from a pilot fit", pilot.params, spread)
+    piloted, info_p = design("designed from a pilot fit", pilot.params, spread,
+                             energy_velocity=velocity_of_fit(pilot))
+    # The ceiling: the design for the twin's own parameters and the energy fit alone.
+    oracle, info_o = design("designed for the twin itself, energy fit", rig, None,
+                            fits=("energy",))
     for name, d, info in (("designed from the preset, nominal", nominal, info_n),
                           ("designed from the preset, robust", robust, info_r),
-                          ("designed from a pilot fit", piloted, info_p)):
+                          ("designed from a pilot fit", piloted, info_p),
+                          ("designed for the twin itself, energy fit", oracle, info_o)):
         evaluate(name, d.v, rig, **info)
     for name, d, info in (("designed from the preset, nominal", nominal, info_n),
                           ("designed from the preset, robust", robust, info_r)):
@@ -347,8 +360,10 @@ def robust_summary(rows) -> dict:
     pre = {r["input"]: r for r in rows if r["part"] == "robust" and r["on"] == "preset"}
     out = {"robust: best standard on the twin": [best["input"], best["worst"]]}
     for name in ("designed from the preset, nominal", "designed from the preset, robust",
-                 "designed from a pilot fit"):
+                 "designed from a pilot fit", "designed for the twin itself, energy fit"):
         out[f"robust: {name} / best standard"] = by[name]["worst"] / best["worst"]
+        out[f"robust: {name} / best standard, predicted scatter"] = (
+            by[name]["predicted_worst"] / best["predicted_worst"])
         out[f"robust: {name}, arm on the twin"] = by[name]["arm_max"]
     out["robust: on the preset, robust / nominal design"] = (
         pre["designed from the preset, robust"]["worst"]

@@ -177,3 +177,25 @@ def test_robust_and_pilot_designs_beat_the_best_standard_input_on_a_rig_unlike_t
     assert summary["robust: on the preset, robust / nominal design"] <= 1.3
     for name in ("designed from the preset, robust", "designed from a pilot fit"):
         assert summary[f"robust: {name}, arm on the twin"] <= bench_design.ARM
+
+
+@pytest.mark.parametrize("dt", [0.004, 0.001])
+def test_kalman_velocity_operator_is_the_library_smoother(dt):
+    # The design's criterion reads the smoother's weights off the library's estimator applied
+    # to impulses, truncated after 4 periods of the cut-off: on a random walk it agrees with
+    # the library to 1e-5 of the velocity's size everywhere, edges included (measured 5e-6).
+    from sysid_jax._design.energy_information import savgol_velocity, velocity_operator
+    from sysid_jax._signals.velocity import velocity
+
+    t = np.arange(3000) * dt
+    x = np.cumsum(np.random.default_rng(0).normal(size=(3000, 2)), axis=0) * 1e-3
+    setting = sj.VelocitySetting("kalman", {"cutoff": 20.0})
+    centre, edge = velocity_operator(dt, setting)
+    ours = np.asarray(savgol_velocity(jnp.asarray(x), jnp.asarray(centre), jnp.asarray(edge)))
+    lib = velocity(t, x, "kalman", cutoff=20.0)
+    assert np.max(np.abs(ours - lib)) <= 1e-5 * np.max(np.abs(lib))
+
+
+def test_energy_velocity_must_be_a_linear_time_symmetric_estimator():
+    with pytest.raises(ValueError, match="`energy_velocity` must be savgol or kalman"):
+        InputDesign(energy_velocity=sj.VelocitySetting("butter", {"cutoff": 20.0}))

@@ -23,6 +23,7 @@ from jaxtyping import Array
 from .._model.effects import get_effect
 from .._model.model import FurutaParams, Model, as_model
 from .._model.settings import moved_to
+from .._signals.velocity import DEFAULT_VELOCITY, AbstractVelocitySetting
 from .._simulate.simulate import simulate
 from .energy_information import energy_map
 from .information import (
@@ -163,7 +164,8 @@ def design_excitation(
     for i, m in enumerate(members):
         if len(members) > 1:
             say(f"expected precision of member {i + 1} of {len(members)} of the spread")
-        outs.append(predict(m, solved.t, solved.v, problem.free, method.counts_per_rev))
+        outs.append(predict(m, solved.t, solved.v, problem.free, method.counts_per_rev,
+                            velocity=method.energy_velocity))
     out = outs[0]
     return Design(
         t=solved.t, v=solved.v, names=out["names"], std=out["std"], std_white=out["std_white"],
@@ -255,12 +257,14 @@ def _solve(problem: Problem, say: Callable[[str], None]) -> _Solved:
 
 
 def predict(model: Model, t: np.ndarray, v: np.ndarray, free: Sequence[str],
-            counts_per_rev: int = COUNTS_PER_REV, x0=REST, energy: bool = True) -> dict:
+            counts_per_rev: int = COUNTS_PER_REV, x0=REST, energy: bool = True,
+            velocity: str | AbstractVelocitySetting = DEFAULT_VELOCITY) -> dict:
     """What a record of the input `v` at the uniform times `t` from `x0` lets each fit
     determine: `std` (the least-squares trajectory fit under rounding with a random grid
     offset, `quantised_covariance`), `std_white` (the Cramer-Rao bound under white noise of
-    the same variance), `energy_std` (the energy fit's six, `energy_information`; None
-    without `energy`), `information`, `names`, `q` (the simulated lab angles)."""
+    the same variance), `energy_std` (the energy fit's six with velocities by `velocity`,
+    `energy_information`; None without `energy`), `information`, `names`, `q` (the
+    simulated lab angles)."""
     rate = 1.0 / float(np.mean(np.diff(t)))
     unk, margin, substeps, delayed = setting(model, rate, free)
     states, J = angle_jacobian_jit(unk, jnp.asarray(t), jnp.asarray(v), jnp.asarray(x0),
@@ -271,7 +275,7 @@ def predict(model: Model, t: np.ndarray, v: np.ndarray, free: Sequence[str],
     cov = quantised_covariance(np.asarray(J), q, step, unk.size)
     energy_std = None
     if energy:
-        G = np.asarray(energy_map(t, q, v))
+        G = np.asarray(energy_map(t, q, v, velocity))
         energy_std = np.sqrt(np.clip(np.diag(offset_covariance(G, q, step)), 0.0, None))
     return {"names": unk.names, "std": std_from_covariance(cov, steps_of(unk)),
             "std_white": std_from(F, steps_of(unk)), "energy_std": energy_std, "information": F,

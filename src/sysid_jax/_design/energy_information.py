@@ -15,7 +15,17 @@ from jaxtyping import Array, Float
 from .._estimate.energy import energy_rows
 from .._estimate.lstsq import solve_lstsq
 from .._model.trajectory import Trajectory
-from .._signals.velocity import savgol_half
+from .._signals.velocity import (
+    DEFAULT_VELOCITY,
+    AbstractVelocitySetting,
+    as_setting,
+    savgol_half,
+    velocity,
+)
+
+#: Where a linear estimator's weights have decayed: this many periods of its cut-off [Hz]
+#: (the Kalman smoother's memory, as `kalman_smooth` pieces long records).
+_MEMORY_PERIODS = 4.0
 
 
 def savgol_operator(dt: float, window_s: float = 0.02, order: int = 3
@@ -34,8 +44,33 @@ def savgol_operator(dt: float, window_s: float = 0.02, order: int = 3
     return centre, dvander @ pinv / dt
 
 
+def velocity_operator(dt: float, setting: AbstractVelocitySetting
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(centre weights, edge rows) of the velocity estimator `setting` on uniform samples at
+    `dt` [s], in `savgol_operator`'s layout: Savitzky-Golay's own coefficients; for the other
+    (linear, time-symmetric) estimators, their weights read off the library's estimator
+    itself applied to unit impulses, over `_MEMORY_PERIODS` periods of their cut-off."""
+    if setting.method == "savgol":
+        opts = dict(setting.options)
+        return savgol_operator(dt, opts.get("window", 0.02), opts.get("order", 3))
+    cutoff = dict(setting.options).get("cutoff")
+    if not cutoff:
+        raise ValueError(f"the design's velocity estimator {setting.describe()} needs a "
+                         "`cutoff` [Hz] (or use savgol).")
+    half = int(np.ceil(_MEMORY_PERIODS / (cutoff * dt)))
+    win = 2 * half + 1
+    n = 3 * win
+    t = np.arange(n) * dt
+    M = velocity(t, np.eye(n), setting.method, **dict(setting.options))  # M[i, j]: d v_i / d x_j
+    if M.shape != (n, n):  # an estimator that does not keep channels apart
+        raise ValueError(f"{setting.describe()} cannot be a design's velocity estimator.")
+    c = n // 2
+    return M[c, c - half:c + half + 1], M[:half, :win]
+
+
 def savgol_velocity(x: Float[Array, "n 2"], centre, edge) -> Float[Array, "n 2"]:
-    """The filter of `savgol_operator` applied to `x` (the JAX twin of SciPy's)."""
+    """The filter of `savgol_operator` (or `velocity_operator`) applied to `x` (the JAX twin
+    of SciPy's)."""
     win = centre.shape[0]
     mid = jnp.stack([jnp.convolve(x[:, j], centre[::-1], mode="valid")
                      for j in range(x.shape[1])], axis=1)
@@ -44,14 +79,16 @@ def savgol_velocity(x: Float[Array, "n 2"], centre, edge) -> Float[Array, "n 2"]
     return jnp.concatenate([left, mid, right], axis=0)
 
 
-def energy_estimate(t: np.ndarray, v, *, window_s: float = 0.02, order: int = 3):
-    """theta(q): `fit_energy`'s estimate (default settings: Savitzky-Golay velocities,
-    cumulative rows, the cubic rule, a row every sample) as a JAX function of the measured
-    lab angles `q` (samples, 2), for the input `v` at the uniform times `t`."""
+def energy_estimate(t: np.ndarray, v, *,
+                    velocity: str | AbstractVelocitySetting = DEFAULT_VELOCITY):
+    """theta(q): `fit_energy`'s estimate (cumulative rows, the cubic rule, a row every sample;
+    velocities by `velocity`, default Savitzky-Golay over 20 ms) as a JAX function of the
+    measured lab angles `q` (samples, 2), for the input `v` at the uniform times `t`."""
     dt = float(np.mean(np.diff(t)))
-    if 2 * savgol_half(dt, window_s, order) + 1 > t.size:
+    centre, edge = velocity_operator(dt, as_setting(velocity))
+    if centre.size > t.size:
         raise ValueError(f"the record ({t.size} samples) is shorter than the velocity filter.")
-    centre, edge = (jnp.asarray(a) for a in savgol_operator(dt, window_s, order))
+    centre, edge = jnp.asarray(centre), jnp.asarray(edge)
     tj = jnp.asarray(t)
 
     def theta(q):
@@ -62,9 +99,12 @@ def energy_estimate(t: np.ndarray, v, *, window_s: float = 0.02, order: int = 3)
     return theta
 
 
-def energy_map(t: np.ndarray, q, v) -> Float[Array, "6 n 2"]:
-    """d theta / d q of the energy fit at the angles `q` (samples, 2), lab convention."""
-    return jax.jacrev(energy_estimate(t, jnp.asarray(v)))(jnp.asarray(q))
+def energy_map(t: np.ndarray, q, v, velocity: str | AbstractVelocitySetting = DEFAULT_VELOCITY
+               ) -> Float[Array, "6 n 2"]:
+    """d theta / d q of the energy fit (velocities by `velocity`) at the angles `q`
+    (samples, 2), lab convention."""
+    return jax.jacrev(energy_estimate(t, jnp.asarray(v), velocity=velocity))(jnp.asarray(q))
 
 
-__all__ = ["savgol_operator", "savgol_velocity", "energy_estimate", "energy_map"]
+__all__ = ["savgol_operator", "velocity_operator", "savgol_velocity", "energy_estimate",
+           "energy_map"]

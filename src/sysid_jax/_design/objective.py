@@ -123,12 +123,16 @@ def energy_term(problem: Problem, rate: float) -> Objective:
     tj = jnp.asarray(t)
     _, margin, substeps, delayed = setting(problem.model, rate, [])
     x0 = jnp.asarray(REST)
+    velocity = problem.method.energy_velocity
+
+    def estimate(v):
+        return energy_estimate(t, v, velocity=velocity)
 
     def member(v, model):
         theta0 = model.params.to_vector()
         q = simulate_segment(model, x0, record_segment(tj, v, margin), margin=margin,
                              delayed=delayed, substeps=substeps, solver=_SOLVER)[:, :2]
-        G = jax.jacrev(lambda qm: energy_estimate(t, v)(qm) / theta0)(q).reshape(_SIX, -1)
+        G = jax.jacrev(lambda qm: estimate(v)(qm) / theta0)(q).reshape(_SIX, -1)
         pen = penalty(q, v, rate, limits)
         if kind == "D":
             return -jnp.linalg.slogdet(G @ G.T)[1] / (2.0 * _SIX), pen

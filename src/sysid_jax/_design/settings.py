@@ -11,6 +11,7 @@ import equinox as eqx
 import numpy as np
 
 from .._signals.quantise import COUNTS_PER_REV
+from .._signals.velocity import DEFAULT_VELOCITY, AbstractVelocitySetting, as_setting
 
 #: The estimators a design can be for.
 FITS = ("shooting", "energy")
@@ -207,6 +208,10 @@ class InputDesign(eqx.Module):
       D-optimal design).
     - `spread`: the models the design must serve (a `Spread`): the criterion is averaged
       over them and every limit holds for each; None is the model alone.
+    - `energy_velocity`: the velocity estimator the energy fit's criterion assumes (a method
+      name or a `VelocitySetting`: savgol, or kalman with a `cutoff`), e.g.
+      `VelocitySetting("kalman", {"cutoff": 20.0})`, what `choose_velocity` picks for 2048
+      counts/rev at 1 kHz.
     """
 
     effects: tuple[str, ...] = eqx.field(static=True, default=(), converter=_names)
@@ -221,11 +226,16 @@ class InputDesign(eqx.Module):
     fits: tuple[str, ...] = eqx.field(static=True, default=FITS, converter=_names)
     criterion: str = eqx.field(static=True, default="worst")
     spread: Spread | None = eqx.field(static=True, default=None)
+    energy_velocity: AbstractVelocitySetting = eqx.field(
+        static=True, default=DEFAULT_VELOCITY, converter=as_setting)
 
     def __check_init__(self):
         if self.spread is not None and not isinstance(self.spread, Spread):
             raise TypeError(f"`spread` must be a sysid_jax.Spread or None, got "
                             f"{type(self.spread).__name__}.")
+        if self.energy_velocity.method not in ("savgol", "kalman"):
+            raise ValueError(f"`energy_velocity` must be savgol or kalman (a linear, "
+                             f"time-symmetric estimator), got {self.energy_velocity.method!r}.")
         bad = sorted(set(self.fits) - set(FITS))
         if bad or not self.fits:
             raise ValueError(f"`fits` must name 'shooting' and/or 'energy', got "
@@ -245,4 +255,19 @@ class InputDesign(eqx.Module):
                 raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
 
 
-__all__ = ["Limits", "InputDesign", "Spread", "FITS", "CRITERIA"]
+def velocity_of_fit(fit) -> AbstractVelocitySetting:
+    """The velocity estimator an energy fit used (`EnergyFit.velocity_choice`), as
+    `InputDesign.energy_velocity`: a design for the fit a pilot record was given; the default
+    where the criterion cannot model it (given velocities, or an estimator other than savgol
+    and kalman with a `cutoff`)."""
+    choice = getattr(fit, "velocity_choice", ())
+    if not choice:
+        return DEFAULT_VELOCITY
+    method, options = choice
+    options = dict(options)
+    if method == "savgol" or (method == "kalman" and "cutoff" in options):
+        return as_setting(method, options)
+    return DEFAULT_VELOCITY
+
+
+__all__ = ["Limits", "InputDesign", "Spread", "FITS", "CRITERIA", "velocity_of_fit"]
