@@ -28,10 +28,10 @@ Parts (`--part`, default all):
   stronger than any the user could play blind); the best is the baseline. Against it: the
   design from the preset with the model alone (nominal) and with the default spread
   (`Spread.box()`, robust), and the design from a pilot fit (a 10 s multisine recorded on the
-  twin, energy fit, spread from its std, the criterion for its velocity estimator), and the
-  ceiling: the design for the twin's own parameters and the energy fit alone. Each input is
-  recorded on the twin with
-  `--seeds` encoder grid offsets and start angles, 2048 counts/rev, and fitted by the energy
+  twin, energy fit, spread from its std; and again with the energy criterion for the pilot
+  fit's own velocity estimator), and the ceiling: the design for the twin's own parameters
+  and the energy fit alone. Each input is recorded on the twin with `--seeds` encoder grid
+  offsets and start angles, 2048 counts/rev, and fitted by the energy
   fit with the velocity estimator `choose_velocity` picks on the first record (as
   `sysid-jax fit` does). Reported: the worst parameter's RMS relative error over the refits,
   and the energy fit's predicted scatter (`design.predict`, Savitzky-Golay linearisation).
@@ -334,14 +334,18 @@ def part_robust(sj, limits, seeds, say):
     robust, info_r = design("designed from the preset, robust", preset, Spread.box())
     pilot = pilot_model(sj, rig, t, limits)
     spread = Spread.of_std(np.asarray(pilot.theta), np.asarray(pilot.std))
-    piloted, info_p = design("designed from a pilot fit", pilot.params, spread,
-                             energy_velocity=velocity_of_fit(pilot))
+    piloted, info_p = design("designed from a pilot fit", pilot.params, spread)
+    # The same, its energy criterion for the pilot fit's own velocity estimator.
+    own, info_v = design("designed from a pilot fit, for its velocity estimator",
+                         pilot.params, spread, energy_velocity=velocity_of_fit(pilot))
     # The ceiling: the design for the twin's own parameters and the energy fit alone.
     oracle, info_o = design("designed for the twin itself, energy fit", rig, None,
                             fits=("energy",))
     for name, d, info in (("designed from the preset, nominal", nominal, info_n),
                           ("designed from the preset, robust", robust, info_r),
                           ("designed from a pilot fit", piloted, info_p),
+                          ("designed from a pilot fit, for its velocity estimator", own,
+                           info_v),
                           ("designed for the twin itself, energy fit", oracle, info_o)):
         evaluate(name, d.v, rig, **info)
     for name, d, info in (("designed from the preset, nominal", nominal, info_n),
@@ -360,7 +364,9 @@ def robust_summary(rows) -> dict:
     pre = {r["input"]: r for r in rows if r["part"] == "robust" and r["on"] == "preset"}
     out = {"robust: best standard on the twin": [best["input"], best["worst"]]}
     for name in ("designed from the preset, nominal", "designed from the preset, robust",
-                 "designed from a pilot fit", "designed for the twin itself, energy fit"):
+                 "designed from a pilot fit",
+                 "designed from a pilot fit, for its velocity estimator",
+                 "designed for the twin itself, energy fit"):
         out[f"robust: {name} / best standard"] = by[name]["worst"] / best["worst"]
         out[f"robust: {name} / best standard, predicted scatter"] = (
             by[name]["predicted_worst"] / best["predicted_worst"])

@@ -107,7 +107,7 @@ def _pilot(args: argparse.Namespace):
         fit = run_fit("energy", trajectories, ns)
     std = np.asarray(fit.std, dtype=float)
     print(f"pilot {args.pilot}: energy fit, velocities {fit.velocity}; designing for the "
-          "fitted model and its velocity estimator", file=sys.stderr)
+          "fitted model", file=sys.stderr)
     return fit, (np.asarray(fit.theta, float), std if np.all(np.isfinite(std)) else None)
 
 
@@ -128,10 +128,9 @@ def run(args: argparse.Namespace) -> int:
     from .._data.excitation import write_excitation
     from .._design.design import DesignError, design_excitation
     from .._design.information import value_of
-    from .._design.settings import InputDesign, Limits, velocity_of_fit
+    from .._design.settings import InputDesign, Limits
     from .._model.effects import EFFECTS
     from .._model.model import Model, qube_servo2
-    from .._signals.velocity import DEFAULT_VELOCITY
 
     for flag, value in (("--seconds", args.seconds), ("--rate", args.rate),
                         ("--limit", args.limit), ("--arm-range", args.arm_range),
@@ -149,10 +148,10 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise CliError(f"--separate: unknown effect(s) {unknown}; known: "
                        f"{[e for e in EFFECTS if e != 'input_delay']} (the delay is --delay).")
-    fitted, velocity = None, DEFAULT_VELOCITY
+    fitted = None
     if args.pilot is not None:
         pilot, fitted = _pilot(args)
-        model, velocity = pilot.model, velocity_of_fit(pilot)
+        model = pilot.model
     elif args.params is None:
         model = Model(qube_servo2())
     else:
@@ -164,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     method = InputDesign(effects=effects, estimate_delay=args.delay,
                          counts_per_rev=args.counts_per_rev, bandwidth=args.bandwidth,
                          seed=args.seed, fits=fits, criterion=args.criterion,
-                         spread=_spread(args.spread, fitted), energy_velocity=velocity)
+                         spread=_spread(args.spread, fitted))
     show = getattr(args, "show_progress", False)
 
     def say(line):
