@@ -67,17 +67,27 @@ def standard_inputs(sj, t):
     }
 
 
+def _largest(ok, hi, iters):
+    """The largest gain in [0, `hi`) that `ok` accepts, by `iters` bisections from 0."""
+    lo = 0.0
+    for _ in range(iters):
+        g = 0.5 * (lo + hi)
+        lo, hi = (g, hi) if ok(g) else (lo, g)
+    return lo
+
+
 def scaled(sj, t, base, limits, iters=14):
     """`base` times the largest gain whose simulation keeps the arm within range, clipped at
     the voltage limit (bisection)."""
-    lo, hi = 0.0, 4 * limits.voltage / np.max(np.abs(base))
-    for _ in range(iters):
-        g = 0.5 * (lo + hi)
-        v = np.clip(g * base, -limits.voltage, limits.voltage)
-        q = np.asarray(sj.simulate(sj.qube_servo2(), t, v).q)
-        ok = not limits.violations(t, q, v)
-        lo, hi = (g, hi) if ok else (lo, g)
-    return np.clip(lo * base, -limits.voltage, limits.voltage), lo
+    def clipped(g):
+        return np.clip(g * base, -limits.voltage, limits.voltage)
+
+    def ok(g):
+        v = clipped(g)
+        return not limits.violations(t, np.asarray(sj.simulate(sj.qube_servo2(), t, v).q), v)
+
+    g = _largest(ok, 4 * limits.voltage / np.max(np.abs(base)), iters)
+    return clipped(g), g
 
 
 def monte_carlo(sj, t, v, seeds, truth):
@@ -85,12 +95,7 @@ def monte_carlo(sj, t, v, seeds, truth):
     shooting; and how many refits converged."""
     est = {"energy": [], "single shooting": [], "multiple shooting": []}
     failed = {k: 0 for k in est}
-    for seed in range(seeds):
-        rng = np.random.default_rng(1000 + seed)
-        q0 = (rng.uniform(-0.01, 0.01), np.pi + rng.uniform(-0.01, 0.01))
-        tr = sj.simulate(sj.qube_servo2(), t, v, q0=q0)
-        q = sj.quantise(tr.q, STEP, offset=rng.uniform(0, STEP, 2))
-        data = sj.Trajectory(tr.t, q, tr.v)
+    for data in records(sj, sj.qube_servo2(), t, v, seeds):
         est["energy"].append(np.asarray(sj.fit_energy(data, allow_unphysical=True).theta))
         for name, seg in (("single shooting", None), ("multiple shooting", "auto")):
             fit = sj.fit_shooting(data, solver=sj.MultipleShooting(segment=seg, throw=False))
@@ -241,14 +246,10 @@ def largest_within(sj, rig, t, base, limits, iters=12):
         v = g * base
         return not limits.violations(t, np.asarray(sj.simulate(rig, t, v).q), v)
 
-    hi = limits.voltage
-    if ok(hi):
-        return hi * base, hi
-    lo = 0.0
-    for _ in range(iters):
-        g = 0.5 * (lo + hi)
-        lo, hi = (g, hi) if ok(g) else (lo, g)
-    return lo * base, lo
+    if ok(limits.voltage):
+        return limits.voltage * base, limits.voltage
+    g = _largest(ok, limits.voltage, iters)
+    return g * base, g
 
 
 def records(sj, rig, t, v, seeds):

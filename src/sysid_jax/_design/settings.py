@@ -40,8 +40,7 @@ def _two_level(n: int) -> np.ndarray:
 
 
 def _rows(x) -> tuple[tuple[float, ...], ...]:
-    rows = tuple(tuple(float(v) for v in row) for row in np.atleast_2d(np.asarray(x, float)))
-    return rows
+    return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(np.asarray(x, float)))
 
 
 class Spread(eqx.Module):

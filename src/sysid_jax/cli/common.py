@@ -175,32 +175,30 @@ def load_model(spec: str):
     """`--params`: the whole `Model` of a fit's JSON file (`sysid_jax._report.fit_json`), or
     a model without delay or effects from six numbers or {name: value} (over the QUBE-Servo 2
     preset); a file or inline JSON."""
-    from .._model.model import Model
-
-    obj = _read_params_json(spec)
-    if _is_fit(obj):
-        from .._report.fit_json import model_from_json
-
-        try:
-            return model_from_json(obj)
-        except (ValueError, TypeError, KeyError) as e:
-            raise CliError(f"--params {spec}: {one_line(e)}") from e
-    return Model(_params_of_json(obj))
+    return load_model_and_std(spec)[0]
 
 
-def load_std(spec: str):
-    """The six parameters' std of `--params SPEC` when it is a fit's JSON that has them (the
-    `std` of `write_fit`), else None."""
+def load_model_and_std(spec: str):
+    """`load_model`'s model, and the six parameters' std when SPEC is a fit's JSON that has
+    them all finite (the `std` of `write_fit`), else None; the document is read once."""
     import numpy as np
 
-    from .._model.model import PARAM_NAMES
+    from .._model.model import PARAM_NAMES, Model
 
     obj = _read_params_json(spec)
-    std = obj.get("std") if _is_fit(obj) else None
+    if not _is_fit(obj):
+        return Model(_params_of_json(obj)), None
+    from .._report.fit_json import model_from_json
+
+    try:
+        model = model_from_json(obj)
+    except (ValueError, TypeError, KeyError) as e:
+        raise CliError(f"--params {spec}: {one_line(e)}") from e
+    std = obj.get("std")
     if not isinstance(std, dict) or any(std.get(n) is None for n in PARAM_NAMES):
-        return None
-    out = np.asarray([std[n] for n in PARAM_NAMES], dtype=float)
-    return out if np.all(np.isfinite(out)) else None
+        return model, None
+    std = np.asarray([std[n] for n in PARAM_NAMES], dtype=float)
+    return model, (std if np.all(np.isfinite(std)) else None)
 
 
 def load_params(spec: str | None):

@@ -11,8 +11,7 @@ from pathlib import Path
 from .._model.names import VELOCITY_METHODS
 from .common import (
     CliError,
-    load_model,
-    load_std,
+    load_model_and_std,
     positive,
     replacing,
     table,
@@ -88,7 +87,7 @@ def add(subparsers) -> None:
 
 def _pilot(args: argparse.Namespace):
     """`--pilot`: the energy fit of the record, as `fit` runs it (velocity choice
-    included); its model and std."""
+    included); its model, and its six std (None where one is not finite)."""
     import copy
 
     import numpy as np
@@ -108,18 +107,20 @@ def _pilot(args: argparse.Namespace):
     std = np.asarray(fit.std, dtype=float)
     print(f"pilot {args.pilot}: energy fit, velocities {fit.velocity}; designing for the "
           "fitted model", file=sys.stderr)
-    return fit, (np.asarray(fit.theta, float), std if np.all(np.isfinite(std)) else None)
+    return fit.model, (std if np.all(np.isfinite(std)) else None)
 
 
-def _spread(choice: str, fitted):
-    """The `Spread` of `--spread` (`fitted`: a fit's (values, std), or None)."""
+def _spread(choice: str, model, std):
+    """The `Spread` of `--spread` (`std`: the six parameters' of a fit of `model`, or None)."""
+    import numpy as np
+
     from .._design.settings import Spread
 
     if choice == "box":
         return Spread.box()
-    if choice == "none" or fitted is None or fitted[1] is None:
+    if choice == "none" or std is None:
         return None
-    return Spread.of_std(*fitted)
+    return Spread.of_std(np.asarray(model.params.to_vector()), std)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,22 +149,18 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise CliError(f"--separate: unknown effect(s) {unknown}; known: "
                        f"{[e for e in EFFECTS if e != 'input_delay']} (the delay is --delay).")
-    fitted = None
     if args.pilot is not None:
-        pilot, fitted = _pilot(args)
-        model = pilot.model
+        model, std = _pilot(args)
     elif args.params is None:
-        model = Model(qube_servo2())
+        model, std = Model(qube_servo2()), None
     else:
-        model = load_model(args.params)
-        std = load_std(args.params)
-        fitted = None if std is None else (np.asarray(model.params.to_vector()), std)
+        model, std = load_model_and_std(args.params)
     limits = Limits(args.limit, args.arm_range, full_turns=not args.no_full_turns,
                     slew=args.slew)
     method = InputDesign(effects=effects, estimate_delay=args.delay,
                          counts_per_rev=args.counts_per_rev, bandwidth=args.bandwidth,
                          seed=args.seed, fits=fits, criterion=args.criterion,
-                         spread=_spread(args.spread, fitted))
+                         spread=_spread(args.spread, model, std))
     show = getattr(args, "show_progress", False)
 
     def say(line):
